@@ -1,0 +1,389 @@
+"""The camera model: OpenCV radial-tangential and OpenCV fisheye lenses.
+
+One type, :class:`Camera`, is used everywhere in endo3d: by the simulator to cast rays, by the
+calibration to hold its result, and by triangulation to lift pixels to rays.
+
+Conventions (see ``docs/conventions.md``): camera frame x right, y down, z forward, millimetres.
+Pixels are (u, v) = (column, row) with (0, 0) the centre of the top-left pixel. Images are arrays
+(rows, cols).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Literal
+
+import numpy as np
+
+CameraModelName = Literal["radtan", "fisheye"]
+
+#: Number of distortion coefficients of each model, in OpenCV's order.
+N_DIST = {"radtan": 5, "fisheye": 4}
+
+_NEWTON_ITERS = 30
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A central camera with an OpenCV lens model.
+
+    Parameters
+    ----------
+    model : {"radtan", "fisheye"}
+        ``"radtan"``: OpenCV's radial-tangential model, ``dist = (k1, k2, p1, p2, k3)``.
+        ``"fisheye"``: OpenCV's fisheye (equidistant polynomial) model, ``dist = (k1, k2, k3, k4)``.
+    width, height : int
+        Image size in pixels.
+    fx, fy : float
+        Focal lengths in pixels.
+    cx, cy : float
+        Principal point in pixels, (u, v) convention.
+    dist : tuple of float
+        Distortion coefficients in OpenCV's order.
+
+    Examples
+    --------
+    >>> cam = Camera("fisheye", 640, 480, 300.0, 300.0, 319.5, 239.5, (0.0, 0.0, 0.0, 0.0))
+    >>> uv, ok = cam.project(np.array([[0.0, 0.0, 10.0]]))
+    >>> uv.round(6).tolist(), ok.tolist()
+    ([[319.5, 239.5]], [True])
+    """
+
+    model: CameraModelName
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    dist: tuple[float, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        if self.model not in N_DIST:
+            raise ValueError(f"model: must be 'radtan' or 'fisheye', got {self.model!r}")
+        dist = tuple(float(d) for d in self.dist) if len(self.dist) else (0.0,) * N_DIST[self.model]
+        if len(dist) != N_DIST[self.model]:
+            raise ValueError(
+                f"dist: the {self.model} model takes {N_DIST[self.model]} coefficients, got {len(dist)}"
+            )
+        object.__setattr__(self, "dist", dist)
+        for name in ("width", "height"):
+            if int(getattr(self, name)) <= 0:
+                raise ValueError(f"{name}: must be a positive number of pixels, got {getattr(self, name)}")
+            object.__setattr__(self, name, int(getattr(self, name)))
+        for name in ("fx", "fy"):
+            val = float(getattr(self, name))
+            if not (val > 0 and math.isfinite(val)):
+                raise ValueError(f"{name}: focal length must be a positive number of pixels, got {val}")
+            object.__setattr__(self, name, val)
+        if not (-0.5 < float(self.cx) < self.width - 0.5):
+            raise ValueError(f"cx: principal point must lie inside the image (-0.5, {self.width - 0.5}), got {self.cx}")
+        if not (-0.5 < float(self.cy) < self.height - 0.5):
+            raise ValueError(f"cy: principal point must lie inside the image (-0.5, {self.height - 0.5}), got {self.cy}")
+        object.__setattr__(self, "cx", float(self.cx))
+        object.__setattr__(self, "cy", float(self.cy))
+        # The lens must map the whole image one-to-one: every corner must lie inside the range where
+        # the distortion polynomial is monotonic (otherwise unprojection is ambiguous).
+        r_corner = self._max_corner_distorted_radius()
+        if not r_corner < self._distorted_radius_limit:
+            what = "field angle" if self.model == "fisheye" else "radius"
+            raise ValueError(
+                f"dist: the lens model folds over inside the image (the corners need a distorted {what} "
+                f"{r_corner:.4g}, the model is monotonic only up to {self._distorted_radius_limit:.4g}); "
+                + ("a radial-tangential lens cannot see 180 degrees or more, use the fisheye model"
+                   if self.model == "radtan" else "reduce the field of view or the distortion")
+            )
+
+    # ------------------------------------------------------------------ basic matrices
+    @property
+    def size(self) -> tuple[int, int]:
+        """Image size as (width, height) in pixels, OpenCV's order."""
+        return (self.width, self.height)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Image array shape (rows, cols)."""
+        return (self.height, self.width)
+
+    @property
+    def K(self) -> np.ndarray:
+        """The (3, 3) intrinsic matrix, float64."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def D(self) -> np.ndarray:
+        """Distortion coefficients as OpenCV wants them, (5,) or (4,) float64."""
+        return np.asarray(self.dist, dtype=np.float64)
+
+    @classmethod
+    def from_opencv(cls, model: CameraModelName, K: np.ndarray, D: np.ndarray, size: tuple[int, int]) -> Camera:
+        """Build a camera from OpenCV's ``K`` (3, 3), ``D`` and ``size = (width, height)``."""
+        K = np.asarray(K, dtype=np.float64)
+        D = np.asarray(D, dtype=np.float64).ravel()
+        n = N_DIST[model]
+        if model == "radtan" and D.size < n:
+            D = np.concatenate([D, np.zeros(n - D.size)])
+        return cls(model, int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2], tuple(D[:n]))
+
+    # ------------------------------------------------------------------ radial profile
+    def _radial_profile(self, r: np.ndarray) -> np.ndarray:
+        """Distorted radius as a function of the undistorted one, ignoring tangential terms.
+
+        radtan: r is the normalised radius tan(theta); fisheye: r is the field angle theta.
+        """
+        r2 = r * r
+        if self.model == "radtan":
+            k1, k2, _, _, k3 = self.dist
+            return r * (1 + r2 * (k1 + r2 * (k2 + r2 * k3)))
+        k1, k2, k3, k4 = self.dist
+        return r * (1 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4))))
+
+    @cached_property
+    def _undistorted_radius_limit(self) -> float:
+        """Largest undistorted radius (tan theta, or theta) where the radial profile is increasing."""
+        r_max = math.pi if self.model == "fisheye" else 50.0
+        r = np.linspace(0.0, r_max, 200001)
+        prof = self._radial_profile(r)
+        bad = np.nonzero(np.diff(prof) <= 0)[0]
+        return float(r[bad[0]]) if bad.size else r_max
+
+    @cached_property
+    def _distorted_radius_limit(self) -> float:
+        return float(self._radial_profile(np.array(self._undistorted_radius_limit)))
+
+    def _max_corner_distorted_radius(self) -> float:
+        corners = np.array([[-0.5, -0.5], [self.width - 0.5, -0.5], [-0.5, self.height - 0.5],
+                            [self.width - 0.5, self.height - 0.5]])
+        xd = (corners[:, 0] - self.cx) / self.fx
+        yd = (corners[:, 1] - self.cy) / self.fy
+        return float(np.max(np.hypot(xd, yd)))
+
+    # ------------------------------------------------------------------ projection
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        """Apply the lens to ideal coordinates.
+
+        Parameters
+        ----------
+        xy : (N, 2) float64
+            radtan: normalised pinhole coordinates (x/z, y/z). fisheye: the same, as OpenCV does;
+            use :meth:`project` for points at or beyond 90 degrees.
+
+        Returns
+        -------
+        (N, 2) float64
+            Distorted normalised coordinates (multiply by f and add c to get pixels).
+        """
+        xy = np.asarray(xy, dtype=np.float64)
+        if self.model == "radtan":
+            return self._distort_radtan(xy[..., 0], xy[..., 1])
+        r = np.hypot(xy[..., 0], xy[..., 1])
+        return self._distort_fisheye_angle(np.arctan(r), xy[..., 0], xy[..., 1], r)
+
+    def _distort_radtan(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        k1, k2, p1, p2, k3 = self.dist
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+        yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([xd, yd], axis=-1)
+
+    def _distort_fisheye_angle(self, theta, a, b, r) -> np.ndarray:
+        """Fisheye distortion from the field angle theta and the direction (a, b) of norm r."""
+        theta_d = self._radial_profile(theta)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = np.where(r > 1e-15, theta_d / np.where(r > 1e-15, r, 1.0), 1.0)
+        return np.stack([a * scale, b * scale], axis=-1)
+
+    def project(self, points_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project 3D points in the camera frame to pixels.
+
+        Parameters
+        ----------
+        points_cam : (N, 3) float64, mm
+            Points in the camera frame.
+
+        Returns
+        -------
+        uv : (N, 2) float64, px
+            Pixel coordinates (u, v); NaN where the point cannot be imaged.
+        valid : (N,) bool
+            False where the point is behind the lens' domain (z <= 0 for radtan, beyond the
+            monotonic range of the lens polynomial for either model). A valid point may still
+            fall outside the image; see :meth:`in_image`.
+        """
+        X = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        x, y, z = X[:, 0], X[:, 1], X[:, 2]
+        rho = np.hypot(x, y)
+        if self.model == "radtan":
+            with np.errstate(invalid="ignore", divide="ignore"):
+                xn, yn = x / z, y / z
+            valid = (z > 0) & (np.hypot(xn, yn) < self._undistorted_radius_limit)
+            xn = np.where(valid, xn, 0.0)
+            yn = np.where(valid, yn, 0.0)
+            d = self._distort_radtan(xn, yn)
+        else:
+            theta = np.arctan2(rho, z)
+            valid = (theta < self._undistorted_radius_limit) & np.isfinite(theta) & (rho + np.abs(z) > 0)
+            d = self._distort_fisheye_angle(theta, x, y, rho)
+        uv = np.empty((X.shape[0], 2))
+        uv[:, 0] = self.fx * d[:, 0] + self.cx
+        uv[:, 1] = self.fy * d[:, 1] + self.cy
+        uv[~valid] = np.nan
+        return uv, valid
+
+    def unproject(self, uv: np.ndarray) -> np.ndarray:
+        """Lift pixels to unit rays in the camera frame.
+
+        Parameters
+        ----------
+        uv : (N, 2) float64, px
+
+        Returns
+        -------
+        (N, 3) float64
+            Unit direction of each pixel's ray; NaN where the pixel lies outside the lens' domain.
+
+        Examples
+        --------
+        >>> cam = Camera("radtan", 640, 480, 500.0, 500.0, 320.0, 240.0, (-0.3, 0.1, 0.0, 0.0, 0.0))
+        >>> uv = np.array([[10.0, 20.0], [600.0, 400.0]])
+        >>> uv2, _ = cam.project(cam.unproject(uv))
+        >>> bool(np.allclose(uv, uv2, atol=1e-8))
+        True
+        """
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        xd = (uv[:, 0] - self.cx) / self.fx
+        yd = (uv[:, 1] - self.cy) / self.fy
+        if self.model == "radtan":
+            x, y, ok = self._undistort_radtan(xd, yd)
+            rays = np.stack([x, y, np.ones_like(x)], axis=-1)
+            rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
+        else:
+            rd = np.hypot(xd, yd)
+            theta, ok = self._invert_profile(rd)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                s = np.where(rd > 1e-15, np.sin(theta) / np.where(rd > 1e-15, rd, 1.0), 0.0)
+            rays = np.stack([s * xd, s * yd, np.cos(theta)], axis=-1)
+        rays[~ok] = np.nan
+        return rays
+
+    def _profile_derivative(self, r: np.ndarray) -> np.ndarray:
+        """d(distorted radius)/d(undistorted radius) of :meth:`_radial_profile`."""
+        r2 = r * r
+        if self.model == "radtan":
+            k1, k2, _, _, k3 = self.dist
+            return 1 + r2 * (3 * k1 + r2 * (5 * k2 + 7 * k3 * r2))
+        k1, k2, k3, k4 = self.dist
+        return 1 + r2 * (3 * k1 + r2 * (5 * k2 + r2 * (7 * k3 + 9 * k4 * r2)))
+
+    def _invert_profile(self, rd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Invert the radial profile by safeguarded Newton iterations; (r, ok)."""
+        lim = self._undistorted_radius_limit
+        ok = np.isfinite(rd) & (rd < self._distorted_radius_limit)
+        rd_c = np.where(ok, rd, 0.0)
+        lo = np.zeros_like(rd_c)
+        hi = np.full_like(rd_c, lim)
+        r = np.clip(rd_c, 0.0, lim)
+        for _ in range(_NEWTON_ITERS):
+            f = self._radial_profile(r) - rd_c
+            lo = np.where(f < 0, r, lo)
+            hi = np.where(f > 0, r, hi)
+            df = self._profile_derivative(r)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                step = np.where(df > 0, f / df, 0.0)
+            r_new = r - step
+            outside = ~((r_new > lo) & (r_new < hi))
+            r = np.where(outside, 0.5 * (lo + hi), r_new)
+            if np.max(np.abs(step), initial=0.0) < 1e-13:
+                break
+        return r, ok
+
+    def _undistort_radtan(self, xd: np.ndarray, yd: np.ndarray):
+        """Invert the radtan model: Newton's method in 2D, started from the radial-only inverse."""
+        k1, k2, p1, p2, k3 = self.dist
+        rd = np.hypot(xd, yd)
+        r, ok = self._invert_profile(rd)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            s = np.where(rd > 1e-15, r / np.where(rd > 1e-15, rd, 1.0), 1.0)
+        x, y = xd * s, yd * s
+        for _ in range(_NEWTON_ITERS):
+            r2 = x * x + y * y
+            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+            drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
+            fx_ = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) - xd
+            fy_ = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y - yd
+            j11 = radial + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
+            j12 = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+            j21 = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+            j22 = radial + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
+            det = j11 * j22 - j12 * j21
+            with np.errstate(invalid="ignore", divide="ignore"):
+                dx = (j22 * fx_ - j12 * fy_) / det
+                dy = (-j21 * fx_ + j11 * fy_) / det
+            dx = np.where(np.isfinite(dx), dx, 0.0)
+            dy = np.where(np.isfinite(dy), dy, 0.0)
+            x = x - dx
+            y = y - dy
+            if max(np.max(np.abs(dx), initial=0.0), np.max(np.abs(dy), initial=0.0)) < 1e-13:
+                break
+        res = self._distort_radtan(x, y)
+        ok = ok & (np.hypot(res[:, 0] - xd, res[:, 1] - yd) < 1e-9 * (1 + rd))
+        ok &= np.hypot(x, y) < self._undistorted_radius_limit
+        return x, y, ok
+
+    def undistort_points(self, uv: np.ndarray) -> np.ndarray:
+        """Pixels to ideal normalised coordinates (x/z, y/z), (N, 2); NaN at or beyond 90 degrees."""
+        rays = self.unproject(uv)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            xy = rays[:, :2] / rays[:, 2:3]
+        xy[~(rays[:, 2] > 1e-12)] = np.nan
+        return xy
+
+    def in_image(self, uv: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
+        """(N,) bool: pixel positions inside the image, ``margin_px`` away from its border."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        lo = -0.5 + margin_px
+        return ((uv[:, 0] >= lo) & (uv[:, 0] <= self.width - 0.5 - margin_px)
+                & (uv[:, 1] >= lo) & (uv[:, 1] <= self.height - 0.5 - margin_px))
+
+    # ------------------------------------------------------------------ whole-image helpers
+    def pixel_grid(self) -> np.ndarray:
+        """(H*W, 2) float64 pixel centres (u, v), row-major (row by row)."""
+        v, u = np.mgrid[0:self.height, 0:self.width]
+        return np.stack([u.ravel(), v.ravel()], axis=-1).astype(np.float64)
+
+    @cached_property
+    def pixel_rays(self) -> np.ndarray:
+        """(H, W, 3) float64 unit rays of every pixel centre (computed once, read-only)."""
+        rays = self.unproject(self.pixel_grid()).reshape(self.height, self.width, 3)
+        rays.setflags(write=False)
+        return rays
+
+    def diagonal_fov_rad(self) -> float:
+        """Field of view across the image diagonal (through the principal point), radians."""
+        c = np.array([[-0.5, -0.5], [self.width - 0.5, self.height - 0.5],
+                      [self.width - 0.5, -0.5], [-0.5, self.height - 0.5]])
+        r = self.unproject(c)
+        a1 = math.acos(float(np.clip(r[0] @ r[1], -1, 1)))
+        a2 = math.acos(float(np.clip(r[2] @ r[3], -1, 1)))
+        return max(a1, a2)
+
+    def undistort_maps(self, target: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """Maps for ``cv2.remap`` that resample this camera's image as seen by ``target``.
+
+        ``target`` is usually a distortion-free radtan camera. Returns (map_u, map_v), each
+        (target.height, target.width) float32, NaN-free (-1 where this camera does not see).
+        """
+        rays = target.pixel_rays.reshape(-1, 3)
+        uv, ok = self.project(rays)
+        uv[~ok] = -1.0
+        return (uv[:, 0].reshape(target.shape).astype(np.float32),
+                uv[:, 1].reshape(target.shape).astype(np.float32))
+
+    def with_size(self, width: int, height: int) -> Camera:
+        """The same lens on a sensor scaled to ``width`` x ``height`` (e.g. a 720p stream of a 1080p camera)."""
+        sx, sy = width / self.width, height / self.height
+        return Camera(self.model, width, height, self.fx * sx, self.fy * sy,
+                      (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.dist)

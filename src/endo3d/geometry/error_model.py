@@ -1,0 +1,313 @@
+"""Theoretical depth and lateral error of a parallax (camera + projector) system.
+
+This is the error model of the seed thesis, section 2.2.3 ("Theoretical Calculation of the
+Error", equations 2.7 to 2.13). In an epipolar plane a point is at ``(x, z)``; the camera sees it
+at angle ``alpha`` and the projector, at baseline ``d``, at angle ``beta``::
+
+    x = z tan(alpha)            x = d - z tan(beta)                      (2.7)
+
+so that ``z = d / (tan(alpha) + tan(beta))`` and, to first order (``delta`` is an error),
+
+* ``|delta z / z| = |(delta tan(alpha) + delta tan(beta)) z / d|``      (2.8)
+* ``|delta z / z| = |z delta tan(alpha) / d|`` if ``tan(beta)`` is exact (2.9)
+* ``|delta z / z| = |delta tan(alpha) / (tan(alpha) + tan(beta))|``     (2.10)
+* ``delta x = delta z tan(alpha) + z delta tan(alpha)``                  (2.11)
+
+With a pixel error ``sigma_px`` and a focal length ``f`` in pixels,
+``delta tan(alpha) = sigma / f``:
+
+* ``|f d delta z / z^2| = sigma``, i.e. ``delta z = z^2 sigma / (f d)``  (2.12)
+* ``delta x = delta z x_px / f + z sigma / f``                           (2.13)
+
+Units: depths and baselines in mm, focal lengths and pixel quantities in pixels. All functions
+broadcast numpy arrays and return a float for scalar inputs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "depth_error_mm",
+    "disparity_px",
+    "lateral_error_mm",
+    "relative_depth_error",
+    "relative_depth_error_angles",
+    "relative_depth_error_two_views",
+]
+
+FloatOrArray = float | NDArray[np.float64]
+
+
+def _shown(a: NDArray[np.float64], bad: NDArray[np.bool_]) -> str:
+    if a.ndim == 0:
+        return repr(float(a))
+    return f"{int(bad.sum())} bad value(s), e.g. {float(a[bad].flat[0])!r}"
+
+
+def _positive(x: ArrayLike, name: str) -> NDArray[np.float64]:
+    a = np.asarray(x, dtype=np.float64)
+    bad = ~(a > 0)
+    if np.any(bad):
+        raise ValueError(f"{name}: must be > 0, got {_shown(a, bad)}")
+    return a
+
+
+def _non_negative(x: ArrayLike, name: str) -> NDArray[np.float64]:
+    a = np.asarray(x, dtype=np.float64)
+    bad = ~(a >= 0)
+    if np.any(bad):
+        raise ValueError(f"{name}: must be >= 0, got {_shown(a, bad)}")
+    return a
+
+
+def _finite(x: ArrayLike, name: str) -> NDArray[np.float64]:
+    a = np.asarray(x, dtype=np.float64)
+    bad = ~np.isfinite(a)
+    if np.any(bad):
+        raise ValueError(f"{name}: must be finite, got {_shown(a, bad)}")
+    return a
+
+
+def _out(a: NDArray[np.float64]) -> FloatOrArray:
+    return float(a) if a.ndim == 0 else a
+
+
+def depth_error_mm(
+    depth_mm: ArrayLike, baseline_mm: ArrayLike, focal_px: ArrayLike, sigma_px: ArrayLike
+) -> FloatOrArray:
+    """Absolute depth error, eq. 2.12 solved for ``delta z``: ``z^2 sigma / (f d)``.
+
+    Parameters
+    ----------
+    depth_mm : float or array_like
+        Working depth ``z``, mm, > 0.
+    baseline_mm : float or array_like
+        Camera-projector baseline ``d``, mm, > 0.
+    focal_px : float or array_like
+        Camera focal length ``f``, pixels, > 0.
+    sigma_px : float or array_like
+        Pixel localisation error ``sigma``, pixels, >= 0.
+
+    Returns
+    -------
+    float or ndarray
+        Depth error ``delta z``, mm, broadcast shape of the inputs.
+
+    Raises
+    ------
+    ValueError
+        If depth, baseline or focal is not > 0, or sigma is not >= 0.
+
+    Examples
+    --------
+    >>> round(depth_error_mm(30.0, 5.0, 1000.0, 0.1), 12)
+    0.018
+    """
+    z = _positive(depth_mm, "depth_mm")
+    d = _positive(baseline_mm, "baseline_mm")
+    f = _positive(focal_px, "focal_px")
+    s = _non_negative(sigma_px, "sigma_px")
+    return _out(z * z * s / (f * d))
+
+
+def relative_depth_error(
+    depth_mm: ArrayLike, baseline_mm: ArrayLike, focal_px: ArrayLike, sigma_px: ArrayLike
+) -> FloatOrArray:
+    """Relative depth error, eq. 2.9 with ``delta tan(alpha) = sigma / f``: ``z sigma / (f d)``.
+
+    Parameters
+    ----------
+    depth_mm : float or array_like
+        Working depth ``z``, mm, > 0.
+    baseline_mm : float or array_like
+        Baseline ``d``, mm, > 0.
+    focal_px : float or array_like
+        Focal length ``f``, pixels, > 0.
+    sigma_px : float or array_like
+        Pixel error ``sigma``, pixels, >= 0.
+
+    Returns
+    -------
+    float or ndarray
+        ``|delta z / z|``, dimensionless.
+
+    Raises
+    ------
+    ValueError
+        If depth, baseline or focal is not > 0, or sigma is not >= 0.
+
+    Examples
+    --------
+    >>> round(relative_depth_error(30.0, 5.0, 1000.0, 0.1), 12)
+    0.0006
+    """
+    z = _positive(depth_mm, "depth_mm")
+    d = _positive(baseline_mm, "baseline_mm")
+    f = _positive(focal_px, "focal_px")
+    s = _non_negative(sigma_px, "sigma_px")
+    return _out(z * s / (f * d))
+
+
+def relative_depth_error_angles(
+    tan_alpha: ArrayLike, tan_beta: ArrayLike, focal_px: ArrayLike, sigma_px: ArrayLike
+) -> FloatOrArray:
+    """Relative depth error from the viewing angles, eq. 2.10.
+
+    ``|delta z / z| = (sigma / f) / (tan(alpha) + tan(beta))``, where
+    ``tan(alpha) + tan(beta) = d / z``.
+
+    Parameters
+    ----------
+    tan_alpha : float or array_like
+        Tangent of the camera viewing angle (from its optical axis, towards the projector).
+    tan_beta : float or array_like
+        Tangent of the projector angle (from its axis, towards the camera).
+    focal_px : float or array_like
+        Focal length ``f``, pixels, > 0.
+    sigma_px : float or array_like
+        Pixel error ``sigma``, pixels, >= 0.
+
+    Returns
+    -------
+    float or ndarray
+        ``|delta z / z|``, dimensionless.
+
+    Raises
+    ------
+    ValueError
+        If ``tan_alpha + tan_beta`` (which equals ``d / z``) is not > 0, focal is not > 0 or
+        sigma is not >= 0.
+
+    Examples
+    --------
+    >>> round(relative_depth_error_angles(0.1, 5.0 / 30.0 - 0.1, 1000.0, 0.1), 12)
+    0.0006
+    """
+    ta = _finite(tan_alpha, "tan_alpha")
+    tb = _finite(tan_beta, "tan_beta")
+    total = _positive(ta + tb, "tan_alpha + tan_beta")
+    f = _positive(focal_px, "focal_px")
+    s = _non_negative(sigma_px, "sigma_px")
+    return _out((s / f) / total)
+
+
+def relative_depth_error_two_views(
+    depth_mm: ArrayLike, baseline_mm: ArrayLike, dtan_alpha: ArrayLike, dtan_beta: ArrayLike
+) -> FloatOrArray:
+    """Relative depth error when both angles are uncertain, eq. 2.8.
+
+    ``|delta z / z| = |(dtan_alpha + dtan_beta) z / d|``.
+
+    Parameters
+    ----------
+    depth_mm : float or array_like
+        Working depth ``z``, mm, > 0.
+    baseline_mm : float or array_like
+        Baseline ``d``, mm, > 0.
+    dtan_alpha : float or array_like
+        Error on ``tan(alpha)`` (camera), dimensionless (``sigma / f`` for a pixel error).
+    dtan_beta : float or array_like
+        Error on ``tan(beta)`` (projector or second camera), dimensionless.
+
+    Returns
+    -------
+    float or ndarray
+        ``|delta z / z|``, dimensionless.
+
+    Raises
+    ------
+    ValueError
+        If depth or baseline is not > 0, or an angle error is not finite.
+
+    Examples
+    --------
+    >>> round(relative_depth_error_two_views(30.0, 5.0, 1e-4, 1e-4), 12)
+    0.0012
+    """
+    z = _positive(depth_mm, "depth_mm")
+    d = _positive(baseline_mm, "baseline_mm")
+    da = _finite(dtan_alpha, "dtan_alpha")
+    db = _finite(dtan_beta, "dtan_beta")
+    return _out(np.abs((da + db) * z / d))
+
+
+def lateral_error_mm(
+    depth_mm: ArrayLike,
+    baseline_mm: ArrayLike,
+    focal_px: ArrayLike,
+    sigma_px: ArrayLike,
+    x_px: ArrayLike,
+) -> FloatOrArray:
+    """Lateral error, eq. 2.13: ``delta z |x_px| / f + z sigma / f``, ``delta z`` from eq. 2.12.
+
+    Parameters
+    ----------
+    depth_mm : float or array_like
+        Working depth ``z``, mm, > 0.
+    baseline_mm : float or array_like
+        Baseline ``d``, mm, > 0.
+    focal_px : float or array_like
+        Focal length ``f``, pixels, > 0.
+    sigma_px : float or array_like
+        Pixel error ``sigma``, pixels, >= 0.
+    x_px : float or array_like
+        Pixel offset of the point from the principal point (along the baseline), pixels.
+
+    Returns
+    -------
+    float or ndarray
+        Lateral error ``delta x``, mm. Smallest at the image centre.
+
+    Raises
+    ------
+    ValueError
+        If depth, baseline or focal is not > 0, sigma is not >= 0 or x_px is not finite.
+
+    Examples
+    --------
+    >>> round(lateral_error_mm(30.0, 5.0, 1000.0, 0.1, 0.0), 12)
+    0.003
+    >>> round(lateral_error_mm(30.0, 5.0, 1000.0, 0.1, -500.0), 12)
+    0.012
+    """
+    dz = np.asarray(depth_error_mm(depth_mm, baseline_mm, focal_px, sigma_px))
+    z = np.asarray(depth_mm, dtype=np.float64)
+    f = np.asarray(focal_px, dtype=np.float64)
+    s = np.asarray(sigma_px, dtype=np.float64)
+    x = _finite(x_px, "x_px")
+    return _out(dz * np.abs(x) / f + z * s / f)
+
+
+def disparity_px(depth_mm: ArrayLike, baseline_mm: ArrayLike, focal_px: ArrayLike) -> FloatOrArray:
+    """Parallax disparity of a point at depth ``z``: ``f d / z`` pixels.
+
+    Parameters
+    ----------
+    depth_mm : float or array_like
+        Depth ``z``, mm, > 0.
+    baseline_mm : float or array_like
+        Baseline ``d``, mm, > 0.
+    focal_px : float or array_like
+        Focal length ``f``, pixels, > 0.
+
+    Returns
+    -------
+    float or ndarray
+        Disparity, pixels.
+
+    Raises
+    ------
+    ValueError
+        If an argument is not > 0.
+
+    Examples
+    --------
+    >>> round(disparity_px(30.0, 5.0, 1000.0), 9)
+    166.666666667
+    """
+    z = _positive(depth_mm, "depth_mm")
+    d = _positive(baseline_mm, "baseline_mm")
+    f = _positive(focal_px, "focal_px")
+    return _out(f * d / z)

@@ -1,0 +1,187 @@
+"""The virtual device: what ``device.json`` holds (true camera, projector, laser, optics, sensor).
+
+The file is validated on load: every field has its allowed range, and an error names the field.
+It is ground truth: the pipeline never reads it, only the simulator, the tests and the benches.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from endo3d.geometry.camera import N_DIST, Camera
+from endo3d.geometry.projector import Projector, rotation_from_rotvec
+
+DEVICE_FILE_VERSION = 1
+
+
+class DeviceError(ValueError):
+    """An invalid device description; the message names the field and the allowed range."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class CameraSpec(_Strict):
+    """The camera's intrinsics (OpenCV conventions, pixels)."""
+
+    model: Literal["radtan", "fisheye"] = "fisheye"
+    width: int = Field(1920, gt=0, le=8192, description="image width, px")
+    height: int = Field(1080, gt=0, le=8192, description="image height, px")
+    fx: float = Field(1100.0, gt=0, description="focal length, px")
+    fy: float = Field(1100.0, gt=0, description="focal length, px")
+    cx: float = Field(961.3, description="principal point u, px")
+    cy: float = Field(538.2, description="principal point v, px")
+    dist: tuple[float, ...] = (-0.045, 0.012, -0.004, 0.0006)
+
+    @model_validator(mode="after")
+    def _check(self) -> CameraSpec:
+        if len(self.dist) != N_DIST[self.model]:
+            raise ValueError(f"dist: the {self.model} model takes {N_DIST[self.model]} coefficients, got {len(self.dist)}")
+        self.to_camera()  # raises ValueError naming the field
+        return self
+
+    def to_camera(self) -> Camera:
+        return Camera(self.model, self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.dist))
+
+
+class ProjectorSpec(_Strict):
+    """The laser-DOE projector's pose in the camera frame."""
+
+    rotvec_rad: tuple[float, float, float] = Field(
+        (0.012, -0.1651, 0.02), description="rotation vector of R_cam_from_proj, radians")
+    t_mm: tuple[float, float, float] = Field(
+        (5.0, 0.25, 0.4), description="projector centre in the camera frame, mm")
+
+    @field_validator("rotvec_rad")
+    @classmethod
+    def _rot(cls, v):
+        if not math.sqrt(sum(x * x for x in v)) < math.pi / 2:
+            raise ValueError("rotation angle must be below 90 degrees (the projector looks forward)")
+        return v
+
+    @field_validator("t_mm")
+    @classmethod
+    def _base(cls, v):
+        b = math.sqrt(sum(x * x for x in v))
+        if not 0.5 <= b <= 50.0:
+            raise ValueError(f"baseline |t_mm| must be within 0.5-50 mm, got {b:.3g} mm")
+        return v
+
+
+class LaserSpec(_Strict):
+    wavelength_nm: float = Field(650.0, ge=380.0, le=1100.0, description="laser wavelength, nm")
+    power: float = Field(1.0, gt=0, le=100.0, description="relative power; 1 puts a frontal line at 30 mm near 2/3 of full scale")
+    speckle_contrast: float = Field(0.25, ge=0.0, le=1.0, description="speckle contrast (std/mean), 1 = fully developed")
+    speckle_grain_px: float = Field(1.6, ge=0.5, le=20.0, description="mean speckle grain size, px")
+
+
+class OpticsSpec(_Strict):
+    blur_sigma_px: float = Field(0.7, ge=0.0, le=10.0, description="in-focus PSF sigma, px")
+    focus_mm: float = Field(30.0, gt=1.0, le=500.0, description="best-focus distance, mm")
+    defocus_px_mm: float = Field(12.0, ge=0.0, le=1000.0, description="defocus sigma per 1/mm away from focus, px*mm")
+    vignetting: float = Field(0.45, ge=0.0, lt=1.0, description="relative fall-off at the image corners")
+
+
+class SensorSpec(_Strict):
+    full_well_e: float = Field(9000.0, gt=10.0, description="electrons at the saturation level")
+    read_noise_e: float = Field(4.0, ge=0.0, description="read noise, electrons rms")
+    black_level_dn: float = Field(2.0, ge=0.0, lt=64.0, description="black level, 8-bit DN")
+    ambient_leak: float = Field(0.06, ge=0.0, le=1.0, description="share of the white light present in pattern frames")
+    white_level: float = Field(0.55, gt=0.0, le=4.0, description="white-light exposure of a frontal wall at 30 mm, share of full scale")
+
+
+class DeviceSpec(_Strict):
+    """Everything the simulator needs to know about a device; the content of ``device.json``."""
+
+    version: int = DEVICE_FILE_VERSION
+    name: str = "endo3d-virtual-hd"
+    camera: CameraSpec = CameraSpec()
+    projector: ProjectorSpec = ProjectorSpec()
+    laser: LaserSpec = LaserSpec()
+    optics: OpticsSpec = OpticsSpec()
+    sensor: SensorSpec = SensorSpec()
+
+    @field_validator("version")
+    @classmethod
+    def _version(cls, v):
+        if v != DEVICE_FILE_VERSION:
+            raise ValueError(f"unsupported device file version {v}, this endo3d reads version {DEVICE_FILE_VERSION}")
+        return v
+
+    def camera_model(self) -> Camera:
+        return self.camera.to_camera()
+
+    def projector_model(self, pattern=None) -> Projector:
+        return Projector(rotation_from_rotvec(np.array(self.projector.rotvec_rad)), np.array(self.projector.t_mm), pattern)
+
+    def scaled(self, width: int, height: int) -> DeviceSpec:
+        """The same device with the sensor resampled to ``width`` x ``height`` (for fast tests)."""
+        cam = self.camera_model().with_size(width, height)
+        s = width / self.camera.width
+        cs = self.camera.model_copy(update=dict(width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy,
+                                                 cx=cam.cx, cy=cam.cy))
+        lz = self.laser.model_copy(update=dict(speckle_grain_px=max(0.5, self.laser.speckle_grain_px * s)))
+        op = self.optics.model_copy(update=dict(blur_sigma_px=self.optics.blur_sigma_px * s,
+                                                defocus_px_mm=self.optics.defocus_px_mm * s))
+        return self.model_copy(update=dict(camera=cs, laser=lz, optics=op, name=f"{self.name}-{width}x{height}"))
+
+
+def _format_error(err: ValidationError, source: str) -> str:
+    first = err.errors()[0]
+    loc = ".".join(str(p) for p in first["loc"]) or "(root)"
+    msg = first["msg"].removeprefix("Value error, ")
+    extra = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
+    return f"{source}: {loc}: {msg}{extra}"
+
+
+def device_from_dict(data: dict, source: str = "device") -> DeviceSpec:
+    """Validate a device description; :class:`DeviceError` naming the field on failure."""
+    try:
+        return DeviceSpec.model_validate(data)
+    except ValidationError as err:
+        raise DeviceError(_format_error(err, source)) from None
+
+
+def load_device(path: str | Path) -> DeviceSpec:
+    """Read and validate ``device.json``.
+
+    Raises
+    ------
+    DeviceError
+        When the file is missing, not JSON, or a field is out of range (the message names it).
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DeviceError(f"{path}: no such file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DeviceError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise DeviceError(f"{path}: must hold a JSON object")
+    return device_from_dict(data, str(path))
+
+
+def device_to_json(device: DeviceSpec) -> str:
+    """The device as pretty JSON text (what ``device.json`` holds)."""
+    return device.model_dump_json(indent=2) + "\n"
+
+
+def default_device() -> DeviceSpec:
+    """The default virtual endoscope: 1920x1080 fisheye, ~120 degrees diagonal, 5 mm baseline, 650 nm.
+
+    Examples
+    --------
+    >>> dev = default_device()
+    >>> cam = dev.camera_model()
+    >>> 115 < np.degrees(cam.diagonal_fov_rad()) < 125, round(dev.projector_model().baseline_mm, 2)
+    (True, 5.02)
+    """
+    return DeviceSpec()

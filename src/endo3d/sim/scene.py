@@ -1,0 +1,471 @@
+"""Analytic scenes for the virtual endoscope and their ray casting.
+
+A scene is a set of solid primitives made of tissue (or metal, for an instrument). Free space is
+what lies outside every solid, so the first surface a ray meets is the smallest *entry* parameter over
+the primitives: a polyp (a sphere) on a wall (a half-space) is ``min(t_wall, t_sphere)``; a colon lumen
+is a cylinder whose *outside* is tissue. Every primitive returns its entry ``t`` (inf where it is not
+hit) and the outward unit normal there. Scenes are pydantic models, so ``scene.json`` is validated on
+load and documents the truth (a polyp's true base diameter, for example).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Literal, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+SCENE_FILE_VERSION = 1
+Vec3 = tuple[float, float, float]
+
+
+class SceneError(ValueError):
+    """An invalid scene description; the message names the field."""
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, dtype=np.float64)
+    return v / np.linalg.norm(v)
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("...i,...i->...", a, b)
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    """Row norms of (N, 3), faster than np.linalg.norm for this shape."""
+    return np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2])
+
+
+def _cull(o: np.ndarray, d: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Indices of the unit rays (N, 3) from ``o`` that may pass within ``radius`` of ``centre``."""
+    q = centre - o
+    if q.ndim == 1:
+        dist = float(np.sqrt(q @ q))
+        if dist <= radius * 1.001:
+            return np.arange(d.shape[0])
+        cos_lim = math.sqrt(max(0.0, 1.0 - (radius / dist) ** 2)) - 1e-9
+        return np.nonzero(d @ (q / dist) > cos_lim)[0]
+    return np.arange(d.shape[0])
+
+
+class _Prim(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    material: Literal["tissue", "metal"] = "tissue"
+    name: str = ""
+
+    @staticmethod
+    def _nonzero(v: Vec3, what: str) -> Vec3:
+        if math.sqrt(sum(x * x for x in v)) < 1e-9:
+            raise ValueError(f"{what} must be a non-zero vector")
+        return v
+
+
+class Plane(_Prim):
+    """Half-space of tissue behind a plane. ``normal`` points into the tissue (away from the camera)."""
+
+    type: Literal["plane"] = "plane"
+    point: Vec3
+    normal: Vec3
+
+    @field_validator("normal")
+    @classmethod
+    def _n(cls, v):
+        return cls._nonzero(v, "normal")
+
+    def entry(self, o: np.ndarray, d: np.ndarray):
+        n = _unit(self.normal)
+        p = np.asarray(self.point)
+        nd = d @ n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((p - o) @ n if o.ndim == 1 else _dot(p - o, n)) / nd
+        t = np.where((nd > 1e-12) & (t > 0), t, np.inf)
+        normal = np.broadcast_to(-n, d.shape)
+        return t, normal
+
+    def signed(self, X: np.ndarray) -> np.ndarray:
+        """Signed distance, positive inside the tissue, mm."""
+        return (X - np.asarray(self.point)) @ _unit(self.normal)
+
+
+class Sphere(_Prim):
+    """A solid ball (a spherical-cap polyp when its centre sits below a wall)."""
+
+    type: Literal["sphere"] = "sphere"
+    centre: Vec3
+    radius_mm: float = Field(gt=0.05, le=100.0)
+
+    def entry(self, o: np.ndarray, d: np.ndarray):
+        return Ellipsoid(centre=self.centre, radii_mm=(self.radius_mm,) * 3).entry(o, d)
+
+
+class Ellipsoid(_Prim):
+    """A solid ellipsoid with semi-axes ``radii_mm`` along the columns of ``rotation``'s matrix."""
+
+    type: Literal["ellipsoid"] = "ellipsoid"
+    centre: Vec3
+    radii_mm: Vec3
+    rotvec_rad: Vec3 = (0.0, 0.0, 0.0)
+
+    @field_validator("radii_mm")
+    @classmethod
+    def _r(cls, v):
+        if min(v) <= 0.05 or max(v) > 100:
+            raise ValueError("semi-axes must be within 0.05-100 mm")
+        return v
+
+    def _R(self) -> np.ndarray:
+        from endo3d.geometry.projector import rotation_from_rotvec
+        return rotation_from_rotvec(np.asarray(self.rotvec_rad))
+
+    def entry(self, o: np.ndarray, d: np.ndarray):
+        t = np.full(d.shape[0], np.inf)
+        n = np.full(d.shape, np.nan)
+        c = np.asarray(self.centre)
+        idx = _cull(o, d, c, max(self.radii_mm))
+        if idx.size == 0:
+            return t, n
+        dsub = d[idx]
+        osub = o if o.ndim == 1 else o[idx]
+        R = self._R()
+        inv_r = 1.0 / np.asarray(self.radii_mm)
+        # to the unit-sphere frame
+        oc = ((osub - c) @ R) * inv_r
+        dd = (dsub @ R) * inv_r
+        a = _dot(dd, dd)
+        b = (dd @ oc) if oc.ndim == 1 else _dot(dd, oc)
+        cc = (oc @ oc - 1.0) if oc.ndim == 1 else _dot(oc, oc) - 1.0
+        disc = b * b - a * cc
+        ok = disc > 0
+        sq = np.sqrt(np.where(ok, disc, 0.0))
+        ts = (-b - sq) / a  # entry: the smaller root
+        ts = np.where(ok & (ts > 0), ts, np.inf)
+        X = osub + np.where(np.isfinite(ts), ts, 0.0)[:, None] * dsub
+        g = ((X - c) @ R) * inv_r * inv_r
+        ns = g @ R.T
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ns /= _norm(ns)[:, None]
+        t[idx] = ts
+        n[idx] = ns
+        return t, n
+
+
+class Lumen(_Prim):
+    """A colon lumen: the tissue is *outside* an infinite cylinder (the camera is inside it)."""
+
+    type: Literal["lumen"] = "lumen"
+    axis_point: Vec3
+    axis_dir: Vec3
+    radius_mm: float = Field(gt=1.0, le=60.0)
+
+    @field_validator("axis_dir")
+    @classmethod
+    def _a(cls, v):
+        return cls._nonzero(v, "axis_dir")
+
+    def _radial(self, X: np.ndarray) -> np.ndarray:
+        a = _unit(self.axis_dir)
+        q = X - np.asarray(self.axis_point)
+        return q - (q @ a)[..., None] * a
+
+    def signed(self, X: np.ndarray) -> np.ndarray:
+        return _norm(self._radial(X)) - self.radius_mm
+
+    def entry(self, o: np.ndarray, d: np.ndarray):
+        a = _unit(self.axis_dir)
+        q = o - np.asarray(self.axis_point)
+        q_perp = q - (q @ a) * a if q.ndim == 1 else q - _dot(q, a)[:, None] * a
+        d_perp = d - (d @ a)[:, None] * a
+        A = _dot(d_perp, d_perp)
+        B = d_perp @ q_perp if q_perp.ndim == 1 else _dot(d_perp, q_perp)
+        C = (q_perp @ q_perp if q_perp.ndim == 1 else _dot(q_perp, q_perp)) - self.radius_mm ** 2
+        disc = B * B - A * C
+        ok = (disc > 0) & (A > 1e-15)
+        sq = np.sqrt(np.where(ok, disc, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (-B + sq) / A  # leaving the cylinder = entering the tissue
+        t = np.where(ok & (t > 0), t, np.inf)
+        X = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+        rad = self._radial(X)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            n = -rad / _norm(rad)[:, None]
+        return t, n
+
+
+class Bump(BaseModel):
+    """A Gaussian bump of tissue on a host surface: height ``height_mm`` toward free space."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    centre: Vec3 = Field(description="a point on the host surface")
+    height_mm: float = Field(gt=0.0, le=30.0)
+    sigma_mm: float = Field(gt=0.1, le=30.0)
+
+    @property
+    def diameter_mm(self) -> float:
+        """Base diameter, taken as 4 sigma (where the height falls to 13.5 %)."""
+        return 4.0 * self.sigma_mm
+
+
+class BumpyWall(_Prim):
+    """A plane or lumen host whose surface carries Gaussian bumps (flat polyps, folds)."""
+
+    type: Literal["bumpy"] = "bumpy"
+    host: Union[Plane, Lumen] = Field(discriminator="type")
+    bumps: tuple[Bump, ...]
+
+    def _f(self, X: np.ndarray) -> np.ndarray:
+        """Implicit function, positive inside the tissue, mm-like."""
+        f = self.host.signed(X)
+        for b in self.bumps:
+            c = np.asarray(b.centre)
+            if isinstance(self.host, Plane):
+                n = _unit(self.host.normal)
+                q = X - c
+                q = q - (q @ n)[..., None] * n
+            else:
+                # distance along the wall: project X radially onto the cylinder
+                rad = self.host._radial(X)
+                rn = np.linalg.norm(rad, axis=-1, keepdims=True)
+                Xs = X - rad + rad / np.maximum(rn, 1e-12) * self.host.radius_mm
+                q = Xs - c
+            f = f + b.height_mm * np.exp(-0.5 * _dot(q, q) / b.sigma_mm ** 2)
+        return f
+
+    def entry(self, o: np.ndarray, d: np.ndarray):
+        t_host, n_host = self.host.entry(o, d)
+        t = t_host.copy()
+        n = np.array(n_host, dtype=np.float64)
+        near = np.zeros(t.shape, bool)
+        spans = []
+        for b in self.bumps:
+            c = np.asarray(b.centre)
+            rb = math.sqrt((4.5 * b.sigma_mm) ** 2 + b.height_mm ** 2)
+            tb, _ = Sphere(centre=b.centre, radius_mm=rb).entry(o, d)
+            # rays starting inside the bound: search from the start
+            inside0 = np.linalg.norm(o - c, axis=-1) < rb
+            tb = np.where(inside0, 0.0, tb)
+            hit = np.isfinite(tb)
+            near |= hit
+            spans.append(np.where(hit, tb, np.inf))
+        idx = np.nonzero(near)[0]
+        if idx.size:
+            t_lo = np.min(np.stack(spans, 0)[:, idx], axis=0)
+            oo = o if o.ndim == 1 else o[idx]
+            dd = d[idx]
+            t_hi_host = np.where(np.isfinite(t_host[idx]), t_host[idx], t_lo + 1e3)
+            t_hi = t_hi_host + 1e-6
+            t_lo = np.minimum(t_lo, t_hi)
+            ns = 48
+            ts = t_lo[:, None] + (t_hi - t_lo)[:, None] * np.linspace(0.0, 1.0, ns)[None, :]
+            P = (oo[None, None, :] if oo.ndim == 1 else oo[:, None, :]) + ts[..., None] * dd[:, None, :]
+            f = self._f(P.reshape(-1, 3)).reshape(ts.shape)
+            inside = f > 0
+            first = np.argmax(inside, axis=1)
+            has = inside[np.arange(idx.size), first] & (first > 0)
+            k = np.maximum(first, 1)
+            a = ts[np.arange(idx.size), k - 1]
+            bnd = ts[np.arange(idx.size), k]
+            for _ in range(40):
+                m = 0.5 * (a + bnd)
+                Pm = (oo if oo.ndim == 1 else oo) + m[:, None] * dd
+                fm = self._f(Pm)
+                a = np.where(fm > 0, a, m)
+                bnd = np.where(fm > 0, m, bnd)
+            tr = 0.5 * (a + bnd)
+            # the host hit stays where the sampling found no earlier crossing
+            new_t = np.where(has, tr, t_host[idx])
+            t[idx] = new_t
+            Xh = (oo if oo.ndim == 1 else oo) + np.where(np.isfinite(new_t), new_t, 0.0)[:, None] * dd
+            eps = 1e-4
+            grad = np.stack([(self._f(Xh + eps * e) - self._f(Xh - eps * e)) / (2 * eps) for e in np.eye(3)], -1)
+            with np.errstate(invalid="ignore"):
+                n[idx] = -grad / np.linalg.norm(grad, axis=-1, keepdims=True)
+        t = np.where(t > 0, t, np.inf)
+        return t, n
+
+
+class StepEdge(_Prim):
+    """A wall with a step: the part on the +``step_dir`` side is raised by ``height_mm`` toward the camera."""
+
+    type: Literal["step"] = "step"
+    point: Vec3
+    normal: Vec3
+    step_dir: Vec3
+    height_mm: float = Field(gt=0.0, le=30.0)
+
+    def entry(self, o: np.ndarray, d: np.ndarray):
+        n = _unit(self.normal)
+        s = _unit(np.asarray(self.step_dir) - (np.asarray(self.step_dir) @ n) * n)
+        p = np.asarray(self.point)
+        t1, n1 = Plane(point=self.point, normal=self.normal).entry(o, d)
+        t2, n2 = Plane(point=tuple(p - self.height_mm * n), normal=self.normal).entry(o, d)
+        tr, nr = Plane(point=self.point, normal=tuple(s)).entry(o, d)
+
+        def side(t):
+            X = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
+            return (X - p) @ s, (X - p) @ n
+
+        s1, _ = side(t1)
+        s2, _ = side(t2)
+        _, hr = side(tr)
+        t1 = np.where(s1 < 0, t1, np.inf)
+        t2 = np.where(s2 >= 0, t2, np.inf)
+        tr = np.where((hr > -self.height_mm) & (hr < 0), tr, np.inf)
+        ts = np.stack([t1, t2, tr], 0)
+        k = np.argmin(ts, axis=0)
+        t = ts[k, np.arange(ts.shape[1])]
+        normals = np.stack([np.broadcast_to(n1, d.shape), np.broadcast_to(n2, d.shape), np.broadcast_to(nr, d.shape)], 0)
+        return t, normals[k, np.arange(ts.shape[1])]
+
+
+class Capsule(_Prim):
+    """A solid capsule (an instrument's shaft with a rounded tip), usually ``material="metal"``."""
+
+    type: Literal["capsule"] = "capsule"
+    p0: Vec3
+    p1: Vec3
+    radius_mm: float = Field(gt=0.1, le=20.0)
+
+    def entry(self, o: np.ndarray, d: np.ndarray):
+        p0, p1 = np.asarray(self.p0), np.asarray(self.p1)
+        t_all = np.full(d.shape[0], np.inf)
+        n_all = np.full(d.shape, np.nan)
+        L = float(np.linalg.norm(p1 - p0))
+        idx = _cull(o, d, 0.5 * (p0 + p1), 0.5 * L + self.radius_mm)
+        if idx.size == 0:
+            return t_all, n_all
+        d = d[idx]
+        o = o if o.ndim == 1 else o[idx]
+        a = (p1 - p0) / L
+        q = o - p0
+        q_perp = q - (q @ a) * a if q.ndim == 1 else q - _dot(q, a)[:, None] * a
+        d_perp = d - (d @ a)[:, None] * a
+        A = _dot(d_perp, d_perp)
+        B = d_perp @ q_perp if q_perp.ndim == 1 else _dot(d_perp, q_perp)
+        C = (q_perp @ q_perp if q_perp.ndim == 1 else _dot(q_perp, q_perp)) - self.radius_mm ** 2
+        disc = B * B - A * C
+        ok = (disc > 0) & (A > 1e-15)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tc = (-B - np.sqrt(np.where(ok, disc, 0.0))) / A
+        X = o + np.where(ok, tc, 0.0)[:, None] * d
+        s = (X - p0) @ a
+        tc = np.where(ok & (tc > 0) & (s >= 0) & (s <= L), tc, np.inf)
+        rad = (X - p0) - s[:, None] * a
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nc = rad / _norm(rad)[:, None]
+        t0, n0 = Sphere(centre=self.p0, radius_mm=self.radius_mm).entry(o, d)
+        t1, n1 = Sphere(centre=self.p1, radius_mm=self.radius_mm).entry(o, d)
+        ts = np.stack([tc, t0, t1], 0)
+        k = np.argmin(ts, axis=0)
+        j = np.arange(ts.shape[1])
+        t_all[idx] = ts[k, j]
+        n_all[idx] = np.stack([nc, n0, n1], 0)[k, j]
+        return t_all, n_all
+
+
+Primitive = Annotated[Union[Plane, Sphere, Ellipsoid, Lumen, BumpyWall, StepEdge, Capsule], Field(discriminator="type")]
+
+
+class Polyp(BaseModel):
+    """Ground truth of a polyp: the primitive that makes it and its true size."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    kind: Literal["cap", "ellipsoid", "gaussian"]
+    diameter_mm: float = Field(gt=0.0, le=60.0, description="true base diameter along the pattern line")
+    height_mm: float = Field(gt=0.0, le=60.0)
+    base_centre: Vec3
+
+
+class Scene(BaseModel):
+    """A scene: its primitives, the truth about its polyps, and texture settings; ``scene.json``."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    version: int = SCENE_FILE_VERSION
+    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")
+    description: str = ""
+    primitives: tuple[Primitive, ...] = Field(min_length=1)
+    polyps: tuple[Polyp, ...] = ()
+    wet: float = Field(0.15, ge=0.0, le=1.0, description="share of the surface with a liquid film (specular)")
+    texture_seed: int = Field(0, ge=0)
+    motion_blur_px: float = Field(0.0, ge=0.0, le=50.0)
+    motion_angle_deg: float = Field(0.0, ge=-180.0, le=180.0)
+
+    @field_validator("version")
+    @classmethod
+    def _version(cls, v):
+        if v != SCENE_FILE_VERSION:
+            raise ValueError(f"unsupported scene file version {v}, this endo3d reads version {SCENE_FILE_VERSION}")
+        return v
+
+    @model_validator(mode="after")
+    def _origin_free(self) -> Scene:
+        # the endoscope tip must be in free space
+        o = np.zeros((1, 3))
+        for p in self.primitives:
+            if isinstance(p, (Plane, Lumen)) and p.signed(o)[0] > 0:
+                raise ValueError(f"primitives: the camera (origin) lies inside the tissue of {p.type} {p.name!r}")
+        return self
+
+
+class Hit(BaseModel):
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+    t: np.ndarray  # (N,) ray parameter, inf where nothing
+    normal: np.ndarray  # (N, 3) outward unit normal
+    prim: np.ndarray  # (N,) index of the primitive hit, -1 where nothing
+
+
+def cast_rays(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> Hit:
+    """First surface hit by each ray.
+
+    Parameters
+    ----------
+    scene : Scene
+    origin : (3,) float64, mm
+        Common origin of the rays (the camera or the projector centre), in free space.
+    dirs : (N, 3) float64
+        Unit directions.
+
+    Returns
+    -------
+    Hit
+        ``t`` (N,) distance in mm (inf for no hit), ``normal`` (N, 3), ``prim`` (N,) int.
+    """
+    o = np.asarray(origin, dtype=np.float64).reshape(3)
+    d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
+    ok = np.all(np.isfinite(d), axis=1)
+    d_safe = np.where(ok[:, None], d, np.array([0.0, 0.0, 1.0]))
+    best = np.full(d.shape[0], np.inf)
+    normal = np.full(d.shape, np.nan)
+    prim = np.full(d.shape[0], -1, np.int32)
+    for i, p in enumerate(scene.primitives):
+        t, n = p.entry(o, d_safe)
+        better = ok & (t < best)
+        best = np.where(better, t, best)
+        normal[better] = n[better]
+        prim[better] = i
+    return Hit(t=best, normal=normal, prim=prim)
+
+
+def scene_from_dict(data: dict, source: str = "scene") -> Scene:
+    """Validate a scene description; :class:`SceneError` naming the field on failure."""
+    try:
+        return Scene.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        loc = ".".join(str(p) for p in first["loc"]) or "(root)"
+        raise SceneError(f"{source}: {loc}: {first['msg'].removeprefix('Value error, ')}") from None
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate ``scene.json`` (:class:`SceneError` naming the file and field)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SceneError(f"{path}: no such file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise SceneError(f"{path}: not valid JSON ({err})") from None
+    return scene_from_dict(data, str(path))
