@@ -23,7 +23,6 @@ SETTINGS = settings(max_examples=200, deadline=None)
 
 coord = st.floats(-50.0, 50.0, allow_nan=False, allow_infinity=False)
 vec3 = st.tuples(coord, coord, coord).map(np.array)
-unit_coord = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
 rotvec = st.tuples(
     st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0)
 ).map(lambda v: Rotation.from_rotvec(np.array(v)).as_matrix())
@@ -404,3 +403,25 @@ def test_points_on_rays():
     assert X[0].tolist() == [3.0, 2.0, 3.0]
     assert np.all(np.isnan(X[1]))
     assert points_on_rays(np.zeros(3), d, 1.5).tolist() == [[1.5, 0.0, 0.0], [0.0, 3.0, 0.0]]
+
+
+@pytest.mark.parametrize("alpha", [1e-11, -1e-11, 1e-9, -1e-9, 1e-6, -1e-6, 0.999, -0.999])
+def test_cone_near_planar_and_near_degenerate_alpha(alpha):
+    rng = np.random.default_rng(2)
+    R = Rotation.from_rotvec([0.4, 0.1, -0.2]).as_matrix()
+    apex = np.array([3.0, -2.0, 1.0])
+    g_max = np.sqrt(1 - alpha**2)
+    beta = rng.uniform(-0.9, 0.9, 200) * g_max
+    r = rng.uniform(5.0, 80.0, 200)
+    P = np.array([cone_point(apex, R, alpha, b, rr) for b, rr in zip(beta, r, strict=True)])
+    origin = np.array([0.0, 0.0, -5.0])
+    d = P - origin
+    t = intersect_ray_cone(origin, d, apex, R[:, 0], alpha, front=R[:, 2])
+    X = points_on_rays(origin, d, t)
+    # each hit is on the cone, and at or before P
+    assert np.all(np.isfinite(t))
+    assert np.all(t <= 1 + 1e-9)
+    np.testing.assert_allclose(cone_residual(X, apex, R[:, 0], alpha), 0.0, atol=1e-9)
+    first = t > 1 - 1e-9
+    assert first.mean() > 0.5
+    np.testing.assert_allclose(X[first], P[first], atol=1e-7)

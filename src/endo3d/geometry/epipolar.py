@@ -42,6 +42,10 @@ __all__ = [
 
 FloatArray = NDArray[np.float64]
 
+#: The epipole is "at infinity" (reported as NaN) when the projector centre's depth is below
+#: this fraction of its distance to the camera centre.
+EPIPOLE_Z_TOL = 1e-12
+
 
 class CameraLike(Protocol):
     """What the epipolar functions need from a camera."""
@@ -305,7 +309,8 @@ def epipole_px(camera: CameraLike, projector: ProjectorLike) -> FloatArray:
     -------
     ndarray, shape (2,)
         (u, v) pixels; may lie far outside the image. ``NaN`` when the centre is not in front of
-        the camera (``z <= 0``) or ``camera.project`` reports invalid.
+        the camera (``z <= 1e-12 |t_cam_from_proj|``, i.e. behind, or so close to ``z = 0`` that
+        the epipole is at infinity) or ``camera.project`` reports invalid.
 
     Examples
     --------
@@ -319,7 +324,7 @@ def epipole_px(camera: CameraLike, projector: ProjectorLike) -> FloatArray:
     [nan, nan]
     """
     c = np.asarray(projector.t_cam_from_proj, dtype=np.float64).reshape(3)
-    if not c[2] > 0:
+    if not c[2] > EPIPOLE_Z_TOL * np.linalg.norm(c):
         return np.full(2, np.nan)
     uv, valid = camera.project(c[None, :])
     uv = np.asarray(uv, dtype=np.float64).reshape(2)

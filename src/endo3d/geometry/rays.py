@@ -20,6 +20,7 @@ rays, ...) rather than raising, so that whole images can be processed at once.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
@@ -424,7 +425,7 @@ class ConeSurface:
 def intersect_ray_surface(
     origins: ArrayLike,
     dirs: ArrayLike,
-    residual_fn: object,
+    residual_fn: Callable[[FloatArray], ArrayLike],
     t_min: ArrayLike,
     t_max: ArrayLike,
     n_samples: int = 64,

@@ -187,6 +187,11 @@ def projector_light(geo: GeometryPass, projector: Projector, scene: Scene, shado
 
 
 # ---------------------------------------------------------------------- optics and sensor
+def laser_gain(device: DeviceSpec) -> float:
+    """Scale of laser radiance: a frontal tissue wall at 30 mm under intensity 1 gives 0.66 of full scale."""
+    return 0.66 / float(albedo_at(650.0, TISSUE_RGB[None, :])[0]) * device.laser.power
+
+
 def vignetting_map(camera: Camera, strength: float) -> np.ndarray:
     """(H, W) float32 relative illumination, 1 at the centre, ``1 - strength`` at the corners."""
     g = camera.pixel_grid()
@@ -335,8 +340,7 @@ def render_pair(device: DeviceSpec, projector: Projector, scene: Scene, rng: np.
     white_img = white_lin.reshape(H, W, 3) * np.float32(device.sensor.white_level / TISSUE_RGB[0])
     laser = np.zeros(N, np.float32)
     laser[idx] = laser_s
-    gain = np.float32(0.66 / albedo_at(650.0, TISSUE_RGB[None, :])[0] * device.laser.power)
-    laser_img = laser.reshape(H, W) * gain
+    laser_img = laser.reshape(H, W) * np.float32(laser_gain(device))
     if options.speckle:
         contrast = device.laser.speckle_contrast if options.speckle_contrast is None else options.speckle_contrast
         laser_img = laser_img * speckle_field((H, W), device.laser.speckle_grain_px, contrast, rng)

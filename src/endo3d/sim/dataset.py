@@ -1,0 +1,170 @@
+"""Write a capture set in the layout of SPEC.md, with the simulator's ground truth beside it.
+
+Everything is written into a hidden temporary folder next to the target and moved into place only
+when complete, so a failure never leaves a half-written set.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from endo3d import __version__
+from endo3d.io.board import Board, board_to_json
+from endo3d.io.errors import InputError
+from endo3d.io.images import write_png
+from endo3d.patterns.pattern import Pattern
+from endo3d.sim.boards import BoardPose, board_texture, camera_views, projector_views, render_board
+from endo3d.sim.device import DeviceSpec, device_to_json
+from endo3d.sim.presets import SceneJob, preset_jobs
+from endo3d.sim.render import RenderOptions, render_pair
+
+SET_FILE_VERSION = 1
+DEFAULT_BOARD = Board(type="chessboard", inner_corners=(9, 6), square_mm=2.0)
+
+
+@dataclass(frozen=True)
+class SimulateOptions:
+    """Options of ``endo3d simulate`` (shared by the API and the command line)."""
+
+    preset: str = "standard"
+    seed: int = 0
+    n_camera_views: int = 16
+    n_projector_views: int = 12
+    board: Board = DEFAULT_BOARD
+    charuco_views: int = 0  # additional ChArUco views in calib/camera_charuco/ (written when > 0)
+    scenes: tuple[str, ...] = ()  # restrict to these scene names (empty: all of the preset)
+    extra_scenes: tuple[SceneJob, ...] = field(default=())  # custom scenes (e.g. from --scene)
+    overwrite: bool = False
+
+
+def _pose_json(poses: list[BoardPose]) -> list[dict]:
+    return [{"rotvec_rad": list(p.rotvec_rad), "t_mm": list(p.t_mm)} for p in poses]
+
+
+def is_capture_set(path: Path) -> bool:
+    """True when ``path`` already holds a capture set (its ``calib/`` or ``scenes/`` or ``set.json``)."""
+    return path.is_dir() and any((path / n).exists() for n in ("set.json", "calib", "scenes", "device.json"))
+
+
+def simulate_set(out: str | Path, device: DeviceSpec, pattern: Pattern, options: SimulateOptions = SimulateOptions(),
+                 progress: Callable[[str, int], None] | None = None) -> Path:
+    """Render a whole capture set: calibration views, pattern pairs and scenes, with ground truth.
+
+    Parameters
+    ----------
+    out : path
+        The set's folder; refused if it already holds a set, unless ``options.overwrite``.
+    device : DeviceSpec
+        The true device (written to ``device.json``).
+    pattern : Pattern
+        What the projector projects.
+    options : SimulateOptions
+    progress : callable(label, total) -> None, optional
+        Called once with the number of frames to render, then with ``(label, 0)`` after each one.
+
+    Returns
+    -------
+    Path of the written set.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder")
+    if is_capture_set(out) and not options.overwrite:
+        raise InputError(f"{out}: already holds a capture set (use --overwrite to replace it)")
+    if out.is_dir() and any(out.iterdir()) and not is_capture_set(out) and not options.overwrite:
+        raise InputError(f"{out}: folder is not empty (use --overwrite to replace it)")
+    cam = device.camera_model()
+    projector = device.projector_model(pattern)
+    rng = np.random.default_rng(options.seed)
+    jobs = preset_jobs(options.preset, projector) + list(options.extra_scenes)
+    if options.scenes:
+        known = {j.scene.name for j in jobs}
+        unknown = [s for s in options.scenes if s not in known]
+        if unknown:
+            raise InputError(f"scenes: unknown scene(s) {', '.join(unknown)}; this preset has {', '.join(sorted(known))}")
+        jobs = [j for j in jobs if j.scene.name in options.scenes]
+    board = options.board
+    cam_poses = camera_views(cam, board, options.n_camera_views, rng)
+    proj_poses = projector_views(cam, projector, board, options.n_projector_views, rng)
+    charuco = Board(type="charuco", inner_corners=(8, 5), square_mm=2.4, dictionary="DICT_4X4_50", marker_mm=1.8)
+    ch_poses = camera_views(cam, charuco, options.charuco_views, rng) if options.charuco_views else []
+    total = len(cam_poses) + 2 * len(proj_poses) + len(ch_poses) + len(jobs)
+    if progress:
+        progress("start", total)
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.part-", dir=out.parent))
+    try:
+        (tmp / "calib" / "camera").mkdir(parents=True)
+        (tmp / "calib" / "projector").mkdir(parents=True)
+        (tmp / "scenes").mkdir()
+        (tmp / "device.json").write_text(device_to_json(device))
+        (tmp / "calib" / "board.json").write_text(board_to_json(board))
+        tex = board_texture(board)
+        for i, pose in enumerate(cam_poses):
+            f = render_board(device, cam, board, tex, pose, rng)
+            write_png(tmp / "calib" / "camera" / f"{i:02d}.png", f.image)
+            if progress:
+                progress(f"camera view {i:02d}", 0)
+        if ch_poses:
+            d = tmp / "calib" / "camera_charuco"
+            d.mkdir()
+            (d / "board.json").write_text(board_to_json(charuco))
+            ctex = board_texture(charuco)
+            for i, pose in enumerate(ch_poses):
+                f = render_board(device, cam, charuco, ctex, pose, rng)
+                write_png(d / f"{i:02d}.png", f.image)
+                if progress:
+                    progress(f"charuco view {i:02d}", 0)
+        for i, pose in enumerate(proj_poses):
+            fw = render_board(device, cam, board, tex, pose, rng)
+            fp = render_board(device, cam, board, tex, pose, rng, projector=projector, white=device.sensor.ambient_leak)
+            write_png(tmp / "calib" / "projector" / f"{i:02d}_white.png", fw.image)
+            write_png(tmp / "calib" / "projector" / f"{i:02d}_pattern.png", fp.image)
+            if progress:
+                progress(f"projector view {i:02d}", 0)
+                progress(f"projector view {i:02d}", 0)
+        for job in jobs:
+            d = tmp / "scenes" / job.scene.name
+            d.mkdir()
+            fr = render_pair(device, projector, job.scene, rng, job.options, camera=cam)
+            write_png(d / "pattern.png", fr.pattern)
+            write_png(d / "white.png", fr.white)
+            np.save(d / "depth.npy", fr.depth_mm.astype(np.float32))
+            (d / "scene.json").write_text(job.scene.model_dump_json(indent=2) + "\n")
+            if progress:
+                progress(f"scene {job.scene.name}", 0)
+        truth = {
+            "version": SET_FILE_VERSION,
+            "camera_views": _pose_json(cam_poses),
+            "projector_views": _pose_json(proj_poses),
+            "charuco_views": _pose_json(ch_poses),
+            "note": "ground truth of the simulator: board poses (X_cam = R X_board + t); never read by the pipeline",
+        }
+        (tmp / "truth_calib.json").write_text(json.dumps(truth, indent=2) + "\n")
+        manifest = {
+            "version": SET_FILE_VERSION,
+            "generator": f"endo3d {__version__} simulate",
+            "preset": options.preset,
+            "seed": options.seed,
+            "pattern": pattern.name,
+            "wavelength_nm": pattern.wavelength_nm,
+            "image_size": [cam.width, cam.height],
+            "scenes": [j.scene.name for j in jobs],
+        }
+        (tmp / "set.json").write_text(json.dumps(manifest, indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
