@@ -23,6 +23,9 @@ CameraModelName = Literal["radtan", "fisheye"]
 N_DIST = {"radtan": 5, "fisheye": 4}
 
 _NEWTON_ITERS = 30
+#: Iterations of the safeguarded (Newton + bisection) inversion of the radial profile; bisection
+#: alone needs ~55 to shrink [0, pi] to machine precision.
+_BRACKET_ITERS = 100
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,19 @@ class Camera:
                 + ("a radial-tangential lens cannot see 180 degrees or more, use the fisheye model"
                    if self.model == "radtan" else "reduce the field of view or the distortion")
             )
+        # The radial check above ignores the tangential terms, which can push the image border past
+        # the fold of the radial polynomial: require that the whole border can be unprojected.
+        if self.model == "radtan" and (self.dist[2] != 0.0 or self.dist[3] != 0.0):
+            border = self._border_pixels()
+            bad = ~np.isfinite(self.unproject(border)[:, 0])
+            if bad.any():
+                u, v = border[np.argmax(bad)]
+                raise ValueError(
+                    f"dist: the lens model folds over inside the image (with the tangential terms "
+                    f"p1={self.dist[2]:.4g}, p2={self.dist[3]:.4g} the border pixel ({u:.1f}, {v:.1f}) "
+                    "cannot be unprojected); a radial-tangential lens cannot see 180 degrees or more, "
+                    "use the fisheye model or reduce the field of view or the distortion"
+                )
 
     # ------------------------------------------------------------------ basic matrices
     @property
@@ -145,13 +161,33 @@ class Camera:
         """Largest undistorted radius (tan theta, or theta) where the radial profile is increasing."""
         r_max = math.pi if self.model == "fisheye" else 50.0
         r = np.linspace(0.0, r_max, 200001)
-        prof = self._radial_profile(r)
-        bad = np.nonzero(np.diff(prof) <= 0)[0]
-        return float(r[bad[0]]) if bad.size else r_max
+        bad = np.nonzero(~(self._profile_derivative(r) > 0))[0]
+        if not bad.size:
+            return r_max
+        # The derivative is 1 at r = 0, so it changes sign between r[bad[0] - 1] and r[bad[0]]:
+        # refine its first root by bisection so that the profile increases on the whole [0, limit).
+        lo, hi = float(r[bad[0] - 1]), float(r[bad[0]])
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if self._profile_derivative(np.array(mid)) > 0:
+                lo = mid
+            else:
+                hi = mid
+        return lo
 
     @cached_property
     def _distorted_radius_limit(self) -> float:
         return float(self._radial_profile(np.array(self._undistorted_radius_limit)))
+
+    def _border_pixels(self) -> np.ndarray:
+        """(M, 2) points along the outer edge of the image (pixel edges, corners included)."""
+        w, h = self.width, self.height
+        u = np.linspace(-0.5, w - 0.5, w + 1)
+        v = np.linspace(-0.5, h - 0.5, h + 1)
+        return np.concatenate([
+            np.column_stack([u, np.full_like(u, -0.5)]), np.column_stack([u, np.full_like(u, h - 0.5)]),
+            np.column_stack([np.full_like(v, -0.5), v]), np.column_stack([np.full_like(v, w - 0.5), v]),
+        ])
 
     def _max_corner_distorted_radius(self) -> float:
         corners = np.array([[-0.5, -0.5], [self.width - 0.5, -0.5], [-0.5, self.height - 0.5],
@@ -286,18 +322,26 @@ class Camera:
         lo = np.zeros_like(rd_c)
         hi = np.full_like(rd_c, lim)
         r = np.clip(rd_c, 0.0, lim)
-        for _ in range(_NEWTON_ITERS):
+        prev_step = np.full_like(rd_c, 2.0 * lim)
+        for _ in range(_BRACKET_ITERS):
             f = self._radial_profile(r) - rd_c
             lo = np.where(f < 0, r, lo)
             hi = np.where(f > 0, r, hi)
             df = self._profile_derivative(r)
             with np.errstate(invalid="ignore", divide="ignore"):
-                step = np.where(df > 0, f / df, 0.0)
-            r_new = r - step
-            outside = ~((r_new > lo) & (r_new < hi))
-            r = np.where(outside, 0.5 * (lo + hi), r_new)
-            if np.max(np.abs(step), initial=0.0) < 1e-13:
+                step = np.where(df > 0, f / df, np.nan)
+            r_newton = r - step
+            # Newton where it stays inside the bracket (the bounds included: a converged iterate
+            # sits on one of them) and converges (each step at most half the previous one, so it
+            # cannot cycle), bisection otherwise; an exact root stays where it is.
+            use_newton = ((r_newton >= lo) & (r_newton <= hi)
+                          & ((np.abs(step) <= 0.5 * np.abs(prev_step)) | (np.abs(step) <= 1e-14 * (1.0 + r))))
+            r_next = np.where(f == 0, r, np.where(use_newton, r_newton, 0.5 * (lo + hi)))
+            prev_step = r_next - r
+            r = r_next
+            if np.max(np.abs(prev_step) / (1.0 + r), initial=0.0) < 1e-15:
                 break
+        ok &= np.abs(self._radial_profile(r) - rd_c) <= 1e-12 * (1.0 + rd_c)
         return r, ok
 
     def _undistort_radtan(self, xd: np.ndarray, yd: np.ndarray):
@@ -366,9 +410,10 @@ class Camera:
         c = np.array([[-0.5, -0.5], [self.width - 0.5, self.height - 0.5],
                       [self.width - 0.5, -0.5], [-0.5, self.height - 0.5]])
         r = self.unproject(c)
-        a1 = math.acos(float(np.clip(r[0] @ r[1], -1, 1)))
-        a2 = math.acos(float(np.clip(r[2] @ r[3], -1, 1)))
-        return max(a1, a2)
+        # field angles from the optical axis add up (also beyond 180 degrees, where the angle
+        # between the two corner rays would fold back)
+        theta = np.arccos(np.clip(r[:, 2], -1.0, 1.0))
+        return float(max(theta[0] + theta[1], theta[2] + theta[3]))
 
     def undistort_maps(self, target: Camera) -> tuple[np.ndarray, np.ndarray]:
         """Maps for ``cv2.remap`` that resample this camera's image as seen by ``target``.

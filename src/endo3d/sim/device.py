@@ -15,12 +15,13 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from endo3d.geometry.camera import N_DIST, Camera
+from endo3d.io.errors import InputError, format_validation_error
 from endo3d.geometry.projector import Projector, rotation_from_rotvec
 
 DEVICE_FILE_VERSION = 1
 
 
-class DeviceError(ValueError):
+class DeviceError(InputError):
     """An invalid device description; the message names the field and the allowed range."""
 
 
@@ -39,6 +40,37 @@ class CameraSpec(_Strict):
     cx: float = Field(961.3, description="principal point u, px")
     cy: float = Field(538.2, description="principal point v, px")
     dist: tuple[float, ...] = (-0.045, 0.012, -0.004, 0.0006)
+    fov_deg: float | None = Field(None, gt=0.0, le=270.0,
+                                  description="diagonal field of view; when given, fx = fy are derived from it")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _focal_from_fov(cls, data):
+        if not isinstance(data, dict) or data.get("fov_deg") is None:
+            return data
+        model = data.get("model", "fisheye")
+        fov = float(data["fov_deg"])
+        if model == "radtan" and fov >= 180.0:
+            raise ValueError(f"fov_deg: a radial-tangential lens cannot see 180 degrees or more (allowed: below 180), "
+                             f"got {fov:g}; use the fisheye model")
+        w, h = int(data.get("width", 1920)), int(data.get("height", 1080))
+        default_dist = cls.model_fields["dist"].default if model == "fisheye" else (0.0,) * 5
+        dist = tuple(data.get("dist", default_dist))
+        if model not in N_DIST or len(dist) != N_DIST[model] or w <= 0 or h <= 0:
+            return data  # the field validators report these
+        half = np.radians(fov / 2)
+        r_und = np.tan(half) if model == "radtan" else half
+        r2 = r_und * r_und
+        if model == "radtan":
+            k1, k2, _, _, k3 = dist
+            r_d = r_und * (1 + r2 * (k1 + r2 * (k2 + r2 * k3)))
+        else:
+            k1, k2, k3, k4 = dist
+            r_d = r_und * (1 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4))))
+        if not r_d > 0:
+            raise ValueError(f"fov_deg: the distortion folds over before {fov:g} degrees")
+        f = float(np.hypot(w / 2, h / 2) / r_d)
+        return {**data, "fx": f, "fy": f}
 
     @model_validator(mode="after")
     def _check(self) -> CameraSpec:
@@ -133,20 +165,12 @@ class DeviceSpec(_Strict):
         return self.model_copy(update=dict(camera=cs, laser=lz, optics=op, name=f"{self.name}-{width}x{height}"))
 
 
-def _format_error(err: ValidationError, source: str) -> str:
-    first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"]) or "(root)"
-    msg = first["msg"].removeprefix("Value error, ")
-    extra = f" (and {err.error_count() - 1} more)" if err.error_count() > 1 else ""
-    return f"{source}: {loc}: {msg}{extra}"
-
-
 def device_from_dict(data: dict, source: str = "device") -> DeviceSpec:
     """Validate a device description; :class:`DeviceError` naming the field on failure."""
     try:
         return DeviceSpec.model_validate(data)
     except ValidationError as err:
-        raise DeviceError(_format_error(err, source)) from None
+        raise DeviceError(format_validation_error(err, source)) from None
 
 
 def load_device(path: str | Path) -> DeviceSpec:
@@ -181,7 +205,7 @@ def default_device() -> DeviceSpec:
     --------
     >>> dev = default_device()
     >>> cam = dev.camera_model()
-    >>> 115 < np.degrees(cam.diagonal_fov_rad()) < 125, round(dev.projector_model().baseline_mm, 2)
+    >>> bool(115 < np.degrees(cam.diagonal_fov_rad()) < 125), round(dev.projector_model().baseline_mm, 2)
     (True, 5.02)
     """
     return DeviceSpec()

@@ -1,0 +1,92 @@
+"""device.json: validated on load, errors name the field and the allowed range."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from endo3d.sim.device import DeviceError, default_device, device_from_dict, device_to_json, load_device
+
+
+def test_default_device_looks_like_a_real_endoscope():
+    dev = default_device()
+    cam = dev.camera_model()
+    assert (cam.width, cam.height) == (1920, 1080)
+    assert cam.model == "fisheye"
+    assert 115 < np.degrees(cam.diagonal_fov_rad()) < 125
+    assert 4.0 <= dev.projector_model().baseline_mm <= 6.0
+    assert dev.laser.wavelength_nm == 650.0
+
+
+def test_round_trip_through_json(tmp_path):
+    dev = default_device()
+    p = tmp_path / "device.json"
+    p.write_text(device_to_json(dev))
+    assert load_device(p) == dev
+
+
+@pytest.mark.parametrize("patch,field,words", [
+    ({"projector": {"t_mm": [0.0, 0.0, 0.0]}}, "projector.t_mm", "baseline"),
+    ({"camera": {"width": 0}}, "camera.width", "greater than 0"),
+    ({"camera": {"fx": -5.0}}, "camera.fx", "greater than 0"),
+    ({"camera": {"model": "radtan", "dist": [-0.45, 0.0, 0.0, 0.0, 0.0], "fx": 600.0, "fy": 600.0}},
+     "camera", "folds over"),
+    ({"camera": {"dist": [0.1, 0.2]}}, "camera", "4 coefficients"),
+    ({"camera": {"cx": 5000.0}}, "camera", "cx"),
+    ({"laser": {"wavelength_nm": 2000.0}}, "laser.wavelength_nm", "less than or equal"),
+    ({"laser": {"speckle_contrast": 1.5}}, "laser.speckle_contrast", "1"),
+    ({"optics": {"vignetting": -0.1}}, "optics.vignetting", "greater than or equal"),
+    ({"version": 7}, "version", "unsupported"),
+    ({"colour": "red"}, "colour", "Extra inputs"),
+])
+def test_invalid_device_names_the_field(patch, field, words):
+    base = json.loads(device_to_json(default_device()))
+    for k, v in patch.items():
+        if isinstance(v, dict):
+            base[k].update(v)
+        else:
+            base[k] = v
+    with pytest.raises(DeviceError) as e:
+        device_from_dict(base, "device.json")
+    msg = str(e.value)
+    assert msg.startswith("device.json: " + field), msg
+    assert words in msg, msg
+    assert "\n" not in msg
+
+
+def test_radtan_lens_over_180_degrees_is_refused():
+    """A pinhole-based model cannot see 180 degrees: the error says so and points to the fisheye model."""
+    with pytest.raises(DeviceError, match="^d: camera.fov_deg: .*180 degrees.*fisheye"):
+        device_from_dict({"camera": {"model": "radtan", "fov_deg": 185.0, "dist": [0.0, 0.0, 0.0, 0.0, 0.0]}}, "d")
+    # the same field of view is fine for a fisheye lens, and fx follows from it
+    dev = device_from_dict({"camera": {"model": "fisheye", "fov_deg": 185.0}})
+    assert abs(np.degrees(dev.camera_model().diagonal_fov_rad()) - 185.0) < 1.0
+    dev = device_from_dict({"camera": {"model": "radtan", "fov_deg": 110.0, "dist": [-0.1, 0.01, 0.0, 0.0, 0.0]}})
+    assert abs(np.degrees(dev.camera_model().diagonal_fov_rad()) - 110.0) < 1.0
+
+
+def test_load_device_errors(tmp_path):
+    with pytest.raises(DeviceError, match="no such file"):
+        load_device(tmp_path / "missing.json")
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(DeviceError, match="not valid JSON"):
+        load_device(bad)
+    arr = tmp_path / "arr.json"
+    arr.write_text("[1, 2]")
+    with pytest.raises(DeviceError, match="JSON object"):
+        load_device(arr)
+
+
+def test_scaled_device_keeps_the_lens():
+    dev = default_device()
+    small = dev.scaled(480, 270)
+    a = dev.camera_model()
+    b = small.camera_model()
+    ray = np.array([[0.3, -0.2, 1.0]])
+    ua, _ = a.project(ray)
+    ub, _ = b.project(ray)
+    np.testing.assert_allclose((ua + 0.5) / 4 - 0.5, ub, atol=1e-9)
+    assert small.projector == dev.projector
