@@ -128,7 +128,7 @@ def demo(
 ) -> None:
     """The main job on the virtual endoscope: simulate the default device and show what it captured."""
     from endo3d.sim.dataset import is_capture_set
-    from endo3d.sim.sheet import contact_sheet
+    from endo3d.sim.sheet import contact_sheet, overview_figure
 
     with _errors():
         data = out / "data"
@@ -137,8 +137,9 @@ def demo(
         out.mkdir(parents=True, exist_ok=True)
         path = _simulate(data, "line", "standard", seed, None, [], is_capture_set(data), 16, 12, 0, [], width)
         sheet = contact_sheet(path, out / "contact_sheet.png")
+        overview = overview_figure(path, out / "overview.png")
         (out / "demo.json").write_text(f'{{"version": 1, "generator": "endo3d {__version__} demo", "seed": {seed}}}\n')
-    err_console.print(f"capture set: {path}\ncontact sheet: {sheet}")
+    err_console.print(f"capture set: {path}\ncontact sheet: {sheet}\noverview: {overview}")
 
 
 @app.command()

@@ -36,18 +36,21 @@ def rotation_from_rotvec(rotvec: np.ndarray) -> np.ndarray:
 def rotvec_from_rotation(R: np.ndarray) -> np.ndarray:
     """Rotation vector (3,) of a (3, 3) rotation matrix (inverse of :func:`rotation_from_rotvec`)."""
     R = np.asarray(R, dtype=np.float64)
-    cos = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
-    theta = float(np.arccos(cos))
-    if theta < 1e-12:
-        return np.zeros(3)
     w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    sin = np.linalg.norm(w) / 2
+    cos = (np.trace(R) - 1) / 2
+    theta = float(np.arctan2(sin, cos))  # accurate at small angles, unlike arccos
+    if theta < 1e-15:
+        return w / 2
     if np.pi - theta < 1e-6:
-        # near 180 degrees: take the axis from the symmetric part
+        # near 180 degrees the skew part vanishes: take the axis from the symmetric part
         M = (R + np.eye(3)) / 2
         axis = M[np.argmax(np.diag(M))]
         axis = axis / np.linalg.norm(axis)
+        if axis @ w < 0:
+            axis = -axis
         return axis * theta
-    return w / (2 * np.sin(theta)) * theta
+    return w / (2 * sin) * theta
 
 
 @dataclass(frozen=True, eq=False)

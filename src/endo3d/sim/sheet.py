@@ -52,3 +52,39 @@ def contact_sheet(set_dir: str | Path, out_png: str | Path, thumb_width: int = 2
     out_png = Path(out_png)
     write_png(out_png, sheet)
     return out_png
+
+
+def overview_figure(set_dir: str | Path, out_png: str | Path, scene: str = "polyp_cap_8mm") -> Path:
+    """A four-panel picture of one scene: white-light frame, pattern frame, ground-truth depth (mm), a board view."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    set_dir = Path(set_dir)
+    d = set_dir / "scenes" / scene
+    white = read_image(d / "white.png")
+    pattern = read_image(d / "pattern.png")
+    depth = np.load(d / "depth.npy")
+    boards = sorted((set_dir / "calib" / "projector").glob("*_pattern.png"))
+    fig, ax = plt.subplots(2, 2, figsize=(12, 7.2), dpi=110)
+    ax[0, 0].imshow(white)
+    ax[0, 0].set_title(f"white-light frame ({scene})")
+    ax[0, 1].imshow(np.clip(pattern.astype(np.float32) * 3.0, 0, 255).astype(np.uint8))
+    ax[0, 1].set_title("pattern frame (laser line, gain x3)")
+    im = ax[1, 0].imshow(depth, cmap="turbo")
+    ax[1, 0].set_title("ground-truth depth z")
+    fig.colorbar(im, ax=ax[1, 0], label="mm", fraction=0.046, pad=0.02)
+    if boards:
+        b = read_image(boards[0])
+        ax[1, 1].imshow(np.clip(b.astype(np.float32) * 3.0, 0, 255).astype(np.uint8))
+        ax[1, 1].set_title(f"calibration pair: {boards[0].name} (gain x3)")
+    for a in ax.ravel():
+        a.set_axis_off()
+    fig.tight_layout()
+    out_png = Path(out_png)
+    tmp = out_png.with_name(out_png.name + ".part.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(out_png)
+    return out_png
