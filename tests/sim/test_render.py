@@ -4,42 +4,22 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.optimize import brentq
 
 from endo3d.patterns import line_pattern, stripes_pattern
 from endo3d.sim.presets import standard_scenes
 from endo3d.sim.render import RenderOptions, channel_response, render_pair, speckle_field
 from endo3d.sim.scene import Plane, Scene
+from endo3d.sim.truth import row_centroids, stripe_u_on_plane
 
 CLEAN = RenderOptions(speckle=False, noise=False, quantize=False, blur=False, vignetting=False,
                       texture=False, specular=False, ambient=False)
 
 
-def _geometric_line_u(camera, projector, plane: Plane, v: float, alpha: float, u_guess: float) -> float:
-    """Column where the stripe alpha crosses row v on the plane, from the device geometry alone."""
-    n = np.asarray(plane.normal, float)
-    n /= np.linalg.norm(n)
-    p0 = np.asarray(plane.point, float)
-
-    def f(u):
-        ray = camera.unproject(np.array([[u, v]]))[0]
-        X = ray * ((p0 @ n) / (ray @ n))
-        return projector.dircos_from_cam(X[None])[0, 0] - alpha
-
-    return brentq(f, u_guess - 8.0, u_guess + 8.0, xtol=1e-10)
+def _geometric_line_u(camera, projector, plane, v, alpha, u_guess):
+    return stripe_u_on_plane(camera, projector, plane, alpha, v, u_guess)
 
 
-def _row_centroids(img: np.ndarray, half: int = 6):
-    rows, cols = [], []
-    for v in range(img.shape[0]):
-        r = img[v]
-        k = int(np.argmax(r))
-        if r[k] <= 0.05 * img.max() or k < half or k >= img.shape[1] - half:
-            continue
-        w = r[k - half:k + half + 1].astype(np.float64)
-        rows.append(v)
-        cols.append(k - half + float((w * np.arange(2 * half + 1)).sum() / w.sum()))
-    return np.array(rows), np.array(cols)
+_row_centroids = row_centroids
 
 
 @pytest.mark.parametrize("depth,tilt", [(20.0, 0.0), (30.0, 0.0), (50.0, 0.0), (30.0, 40.0)])

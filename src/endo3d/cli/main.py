@@ -143,6 +143,37 @@ def demo(
 
 
 @app.command()
+def bench(
+    what: str = typer.Argument("all", help="which bench: all, or sim (geometry and simulator)"),
+    quick: bool = typer.Option(False, "--quick", help="fewer runs and scenes (what CI runs)"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the results as JSON"),
+) -> None:
+    """Accuracy and speed figures against the targets, as a table."""
+    import json as _json
+    from dataclasses import asdict
+
+    from rich.table import Table
+
+    from endo3d.bench.sim import run_sim_bench
+
+    with _errors():
+        if what not in ("all", "sim"):
+            raise CliError(f"bench: unknown bench {what!r}; choose all or sim")
+        with err_console.status("benchmarking") as status:
+            res = run_sim_bench(quick=quick, progress=lambda label: status.update(f"bench: {label}"))
+    table = Table(title=f"endo3d bench ({'quick' if quick else 'full'})")
+    for col in ("section", "what", "value", "unit", "target", "ok"):
+        table.add_column(col)
+    for r in res.rows:
+        ok = "" if r.ok is None else ("yes" if r.ok else "NO")
+        table.add_row(r.section, r.what, f"{r.value:.4g}", r.unit, r.target, ok)
+    Console().print(table)
+    if json_out:
+        json_out.write_text(_json.dumps({"version": 1, "quick": quick, "rows": [asdict(r) for r in res.rows]},
+                                        indent=2) + "\n")
+
+
+@app.command()
 def version() -> None:
     """Print the version."""
     print(__version__)

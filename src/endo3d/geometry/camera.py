@@ -99,17 +99,25 @@ class Camera:
                    if self.model == "radtan" else "reduce the field of view or the distortion")
             )
         # The radial check above ignores the tangential terms, which can push the image border past
-        # the fold of the radial polynomial: require that the whole border can be unprojected.
+        # the fold of the radial polynomial or fold the lens where the radial profile is flat:
+        # require that the whole border can be unprojected and that the distortion's Jacobian stays
+        # positive over the disc of ideal coordinates the image covers.
         if self.model == "radtan" and (self.dist[2] != 0.0 or self.dist[3] != 0.0):
             border = self._border_pixels()
-            bad = ~np.isfinite(self.unproject(border)[:, 0])
-            if bad.any():
-                u, v = border[np.argmax(bad)]
+            rays = self.unproject(border)
+            folded = not np.all(np.isfinite(rays))
+            if not folded:
+                r_img = float(np.max(np.hypot(rays[:, 0], rays[:, 1]) / rays[:, 2]))
+                rho, phi = np.meshgrid(np.linspace(0.0, r_img, 65), np.linspace(0.0, 2 * np.pi, 181))
+                det = self._radtan_jacobian_det(np.concatenate([(rho * np.cos(phi)).ravel(), rays[:, 0] / rays[:, 2]]),
+                                                np.concatenate([(rho * np.sin(phi)).ravel(), rays[:, 1] / rays[:, 2]]))
+                folded = not np.all(det > 0)
+            if folded:
                 raise ValueError(
                     f"dist: the lens model folds over inside the image (with the tangential terms "
-                    f"p1={self.dist[2]:.4g}, p2={self.dist[3]:.4g} the border pixel ({u:.1f}, {v:.1f}) "
-                    "cannot be unprojected); a radial-tangential lens cannot see 180 degrees or more, "
-                    "use the fisheye model or reduce the field of view or the distortion"
+                    f"p1={self.dist[2]:.4g}, p2={self.dist[3]:.4g} it is not one-to-one over the image); "
+                    "a radial-tangential lens cannot see 180 degrees or more, use the fisheye model "
+                    "or reduce the field of view or the distortion"
                 )
 
     # ------------------------------------------------------------------ basic matrices
@@ -136,11 +144,17 @@ class Camera:
     @classmethod
     def from_opencv(cls, model: CameraModelName, K: np.ndarray, D: np.ndarray, size: tuple[int, int]) -> Camera:
         """Build a camera from OpenCV's ``K`` (3, 3), ``D`` and ``size = (width, height)``."""
+        if model not in N_DIST:
+            raise ValueError(f"model: must be 'radtan' or 'fisheye', got {model!r}")
         K = np.asarray(K, dtype=np.float64)
         D = np.asarray(D, dtype=np.float64).ravel()
         n = N_DIST[model]
         if model == "radtan" and D.size < n:
             D = np.concatenate([D, np.zeros(n - D.size)])
+        if D.size > n and np.any(D[n:] != 0):
+            # e.g. CALIB_RATIONAL_MODEL's k4..k6 or the thin-prism terms: not representable here.
+            raise ValueError(f"D: the {model} model takes {n} coefficients, the extra ones must be zero, "
+                             f"got {D[n:].tolist()}")
         return cls(model, int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2], tuple(D[:n]))
 
     # ------------------------------------------------------------------ radial profile
@@ -292,6 +306,9 @@ class Camera:
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         xd = (uv[:, 0] - self.cx) / self.fx
         yd = (uv[:, 1] - self.cy) / self.fy
+        finite = np.isfinite(xd) & np.isfinite(yd)
+        xd = np.where(finite, xd, 0.0)  # NaN / inf pixels: compute on 0, report NaN below
+        yd = np.where(finite, yd, 0.0)
         if self.model == "radtan":
             x, y, ok = self._undistort_radtan(xd, yd)
             rays = np.stack([x, y, np.ones_like(x)], axis=-1)
@@ -302,6 +319,7 @@ class Camera:
             with np.errstate(invalid="ignore", divide="ignore"):
                 s = np.where(rd > 1e-15, np.sin(theta) / np.where(rd > 1e-15, rd, 1.0), 0.0)
             rays = np.stack([s * xd, s * yd, np.cos(theta)], axis=-1)
+        ok &= finite
         rays[~ok] = np.nan
         return rays
 
@@ -349,6 +367,8 @@ class Camera:
         k1, k2, p1, p2, k3 = self.dist
         rd = np.hypot(xd, yd)
         r, ok = self._invert_profile(rd)
+        # outside the lens' domain: iterate on the centre (harmless) instead of overflowing
+        xd, yd, rd = np.where(ok, xd, 0.0), np.where(ok, yd, 0.0), np.where(ok, rd, 0.0)
         with np.errstate(invalid="ignore", divide="ignore"):
             s = np.where(rd > 1e-15, r / np.where(rd > 1e-15, rd, 1.0), 1.0)
         x, y = xd * s, yd * s
@@ -376,6 +396,17 @@ class Camera:
         ok = ok & (np.hypot(res[:, 0] - xd, res[:, 1] - yd) < 1e-9 * (1 + rd))
         ok &= np.hypot(x, y) < self._undistorted_radius_limit
         return x, y, ok
+
+    def _radtan_jacobian_det(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Determinant of d(xd, yd)/d(x, y) of the radtan distortion at ideal coordinates (x, y)."""
+        k1, k2, p1, p2, k3 = self.dist
+        r2 = x * x + y * y
+        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        drad = k1 + r2 * (2 * k2 + 3 * k3 * r2)  # d radial / d r2
+        j11 = radial + 2 * x * x * drad + 2 * p1 * y + 6 * p2 * x
+        j12 = 2 * x * y * drad + 2 * p1 * x + 2 * p2 * y
+        j22 = radial + 2 * y * y * drad + 6 * p1 * y + 2 * p2 * x
+        return j11 * j22 - j12 * j12
 
     def undistort_points(self, uv: np.ndarray) -> np.ndarray:
         """Pixels to ideal normalised coordinates (x/z, y/z), (N, 2); NaN at or beyond 90 degrees."""

@@ -1,0 +1,1 @@
+"""Benchmarks (``endo3d bench``): accuracy, robustness and speed figures against the issues' targets."""

@@ -1,0 +1,55 @@
+"""Ground-truth helpers for tests and benches: where the geometry says a stripe must appear."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import brentq
+
+from endo3d.geometry.camera import Camera
+from endo3d.geometry.projector import Projector
+from endo3d.sim.scene import Plane
+
+
+def stripe_u_on_plane(camera: Camera, projector: Projector, plane: Plane, alpha: float, v: float,
+                      u_guess: float, search_px: float = 8.0) -> float:
+    """Column u (px) where the stripe of direction cosine ``alpha`` crosses image row ``v`` on a plane.
+
+    Solved from the device geometry alone: along the row, the pixel ray meets the plane at a point
+    the projector sees under ``alpha``. NaN when no crossing lies within ``search_px`` of ``u_guess``.
+    """
+    n = np.asarray(plane.normal, float)
+    n = n / np.linalg.norm(n)
+    offset = float(np.asarray(plane.point, float) @ n)
+
+    def f(u: float) -> float:
+        ray = camera.unproject(np.array([[u, v]]))[0]
+        X = ray * (offset / (ray @ n))
+        return float(projector.dircos_from_cam(X[None])[0, 0] - alpha)
+
+    a, b = u_guess - search_px, u_guess + search_px
+    try:
+        fa, fb = f(a), f(b)
+        if not (np.isfinite(fa) and np.isfinite(fb)) or fa * fb > 0:
+            return float("nan")
+        return float(brentq(f, a, b, xtol=1e-10))
+    except ValueError:
+        return float("nan")
+
+
+def row_centroids(img: np.ndarray, half: int = 6, min_share: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Per row: the intensity-weighted centroid (px) within ``half`` px of the row's peak.
+
+    Returns (rows (K,) int, u (K,) float) for the rows whose peak exceeds ``min_share`` of the image max.
+    A simple reference estimator for checking rendered stripes, not the product's line detector.
+    """
+    rows, cols = [], []
+    top = float(img.max())
+    for v in range(img.shape[0]):
+        r = img[v]
+        k = int(np.argmax(r))
+        if r[k] <= min_share * top or k < half or k >= img.shape[1] - half:
+            continue
+        w = r[k - half:k + half + 1].astype(np.float64)
+        rows.append(v)
+        cols.append(k - half + float((w * np.arange(2 * half + 1)).sum() / w.sum()))
+    return np.array(rows, dtype=np.int64), np.array(cols)
