@@ -140,11 +140,11 @@ def standard_scenes(projector: Projector) -> list[Scene]:
     sc.append(Scene(name="polyp_ellipsoid_12mm", description="12 x 9 mm ellipsoidal polyp on a tilted wall at 35 mm",
                     primitives=(wall, polyp), polyps=(truth,), texture_seed=109))
     wall = _frontal(22.0, 15.0, 45.0)
-    bumpy, truth = _bump_on(wall, projector, 0.0, 5.0, 1.2, "wall")
-    sc.append(Scene(name="polyp_flat_5mm", description="5 mm flat (Gaussian) lesion on a wall at 22 mm",
+    bumpy, truth = _bump_on(wall, projector, 0.0, 4.0, 1.0, "wall")
+    sc.append(Scene(name="polyp_flat_4mm", description="4 mm flat (Gaussian) lesion on a wall at 22 mm",
                     primitives=(bumpy,), polyps=(truth,), texture_seed=110))
-    polyp, truth = _cap_on(across, projector, 0.1, 10.0, 0.6, "polyp")
-    sc.append(Scene(name="polyp_lumen_10mm", description="10 mm polyp on the lumen wall, seen across the axis",
+    polyp, truth = _cap_on(across, projector, 0.1, 11.0, 0.6, "polyp")
+    sc.append(Scene(name="polyp_lumen_11mm", description="11 mm polyp on the lumen wall, seen across the axis",
                     primitives=(across, polyp), polyps=(truth,), texture_seed=111))
     bumpy, truth = _bump_on(along, projector, 0.0, 7.0, 2.0, "lumen")
     sc.append(Scene(name="polyp_lumen_flat_7mm", description="7 mm flat lesion on the lumen wall, seen along the axis",
@@ -168,7 +168,7 @@ def adverse_jobs(projector: Projector) -> list[SceneJob]:
     jobs: list[SceneJob] = []
     base = {s.name: s for s in standard_scenes(projector)}
     picks = ["plane_30mm", "tilted_60deg", "lumen_along", "polyp_cap_8mm", "polyp_ellipsoid_12mm",
-             "polyp_lumen_10mm", "polyp_flat_5mm", "instrument"]
+             "polyp_lumen_11mm", "polyp_flat_4mm", "instrument"]
     for i, name in enumerate(picks):
         s = base[name]
         prims = list(s.primitives)

@@ -1,0 +1,191 @@
+"""``system.json``: a calibrated structured-light system (camera, laser, light surfaces, spline, quality).
+
+Versioned and validated on load. A calibration file of another version, or made for another
+pattern, is an error, never a guess.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from endo3d import __version__
+from endo3d.geometry.camera import Camera
+from endo3d.geometry.rays import ConeSurface, PlaneSurface
+from endo3d.io.errors import InputError, format_validation_error
+from endo3d.patterns.pattern import Pattern
+
+SYSTEM_FILE_VERSION = 1
+SYSTEM_KIND = "endo3d-system"
+
+
+class _M(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class CameraEntry(_M):
+    model: Literal["radtan", "fisheye"]
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+    fx: float = Field(gt=0)
+    fy: float = Field(gt=0)
+    cx: float
+    cy: float
+    dist: list[float]
+    rms_px: float = Field(ge=0)
+    heldout_rms_px: dict[str, float] = {}
+    n_views: int = Field(ge=0)
+
+    def to_camera(self) -> Camera:
+        return Camera(self.model, self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.dist))
+
+    @classmethod
+    def from_camera(cls, cam: Camera, rms_px: float, heldout: dict[str, float], n_views: int) -> CameraEntry:
+        return cls(model=cam.model, width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
+                   dist=list(cam.dist), rms_px=rms_px, heldout_rms_px=heldout, n_views=n_views)
+
+
+class LaserEntry(_M):
+    wavelength_nm: float = Field(ge=200, le=2000)
+    channel_weights: tuple[float, float, float]
+    line_axis: Literal["rows", "cols"] = "rows"
+    line_sigma_px: float = Field(gt=0)
+
+
+class SurfaceEntry(_M):
+    """A stripe's model-based light surface: a plane (n . X = offset) or a cone."""
+
+    model: Literal["plane", "cone"]
+    normal: tuple[float, float, float] | None = None
+    offset_mm: float | None = None
+    apex_mm: tuple[float, float, float] | None = None
+    axis: tuple[float, float, float] | None = None
+    alpha: float | None = None
+    rms_mm: float = Field(ge=0)
+
+    def to_surface(self):
+        if self.model == "plane":
+            if self.normal is None or self.offset_mm is None:
+                raise ValueError("a plane surface needs normal and offset_mm")
+            return PlaneSurface(np.array(self.normal), float(self.offset_mm))
+        if self.apex_mm is None or self.axis is None or self.alpha is None:
+            raise ValueError("a cone surface needs apex_mm, axis and alpha")
+        return ConeSurface(np.array(self.apex_mm), np.array(self.axis), float(self.alpha))
+
+
+class SplineEntry(_M):
+    """Model-free calibration: 1/z as a tensor-product B-spline of undistorted (x, y)."""
+
+    tx: list[float]
+    ty: list[float]
+    coeffs: list[float]
+    kx: int = Field(ge=1, le=5)
+    ky: int = Field(ge=1, le=5)
+    bbox: tuple[float, float, float, float]
+    rms_mm: float = Field(ge=0)
+
+    @field_validator("coeffs")
+    @classmethod
+    def _finite(cls, v):
+        if not np.all(np.isfinite(v)):
+            raise ValueError("coefficients must be finite")
+        return v
+
+
+class StripeEntry(_M):
+    id: int
+    alpha: float
+    surface: SurfaceEntry
+    spline: SplineEntry | None = None
+    default_method: Literal["surface", "spline"] = "surface"
+    heldout_rms_mm: dict[str, float] = {}
+
+
+class PatternEntry(_M):
+    name: str
+    n_stripes: int = Field(ge=1)
+    fingerprint: str = Field(min_length=8)
+
+
+class SystemFile(_M):
+    kind: Literal["endo3d-system"] = SYSTEM_KIND
+    version: int
+    generator: str = ""
+    created: str = ""
+    image_size: tuple[int, int]
+    camera: CameraEntry
+    laser: LaserEntry
+    pattern: PatternEntry
+    stripes: list[StripeEntry] = Field(min_length=1)
+    depth_range_mm: tuple[float, float]
+    quality: dict[str, float | int | str] = {}
+    warnings: list[str] = []
+
+
+def pattern_fingerprint(pattern: Pattern) -> str:
+    """A short hash of a pattern's geometry (stripes, grid), to tell calibrations of other patterns apart."""
+    h = hashlib.sha256()
+    h.update(pattern.name.encode())
+    h.update(np.round(np.array(pattern.alpha_range + pattern.beta_range), 9).tobytes())
+    for s in pattern.stripes:
+        h.update(np.round(np.array([s.id, s.alpha, s.beta_min, s.beta_max, s.sigma_alpha]), 9).tobytes())
+        h.update(s.code.encode())
+    return h.hexdigest()[:16]
+
+
+def now_iso() -> str:
+    return datetime.now(timezone.utc).replace(microsecond=0).isoformat()
+
+
+def save_system(system: SystemFile, path: str | Path) -> Path:
+    """Write ``system.json`` atomically (temp file, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(system.model_dump_json(indent=2) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def load_system(path: str | Path, pattern: Pattern | None = None) -> SystemFile:
+    """Read and validate ``system.json``; with ``pattern``, check that the calibration was made for it.
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file, another kind or version, a field out of range, or a calibration of
+        another pattern; the message names the file and the field.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file (make one with endo3d calibrate)") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise InputError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(data, dict) or data.get("kind") != SYSTEM_KIND:
+        raise InputError(f"{path}: kind: not an endo3d calibration file")
+    if data.get("version") != SYSTEM_FILE_VERSION:
+        raise InputError(f"{path}: version: calibration file version {data.get('version')!r} is not supported "
+                         f"(this endo3d {__version__} reads version {SYSTEM_FILE_VERSION}); recalibrate")
+    try:
+        sf = SystemFile.model_validate(data)
+    except ValidationError as err:
+        raise InputError(format_validation_error(err, str(path))) from None
+    try:
+        sf.camera.to_camera()
+        for s in sf.stripes:
+            s.surface.to_surface()
+    except ValueError as err:
+        raise InputError(f"{path}: {err}") from None
+    if pattern is not None and (sf.pattern.fingerprint != pattern_fingerprint(pattern)):
+        raise InputError(f"{path}: pattern: this calibration was made for pattern {sf.pattern.name!r} "
+                         f"({sf.pattern.fingerprint}), not for {pattern.name!r} ({pattern_fingerprint(pattern)})")
+    return sf

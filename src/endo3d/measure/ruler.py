@@ -1,0 +1,195 @@
+"""Measurements on the ruler's line: snapped endpoints, straight and along-surface distances with
+uncertainties, refusals with reasons, and polyp sizing (the bump a polyp makes in the profile).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from endo3d.measure.profile import LineProfile
+
+
+@dataclass(frozen=True)
+class MeasureOptions:
+    """Options of ``endo3d measure`` (shared by the API and the command line)."""
+
+    max_snap_px: float = 12.0  # a clicked point farther than this from the line is refused
+    max_gap_px: float = 25.0  # along-surface distance is refused across a longer gap in the line
+    min_confidence: float = 0.2
+    max_relative_uncertainty: float = 0.25  # refuse when the 1-sigma uncertainty exceeds this share
+    min_polyp_height_mm: float = 0.25  # smaller bumps are not proposed as polyps
+
+
+@dataclass
+class Measurement:
+    """One measurement (see SPEC.md, ``endo3d measure --json``)."""
+
+    distance_mm: float | None
+    along_surface_mm: float | None
+    uncertainty_mm: float | None
+    along_uncertainty_mm: float | None
+    from_px: tuple[float, float] | None
+    to_px: tuple[float, float] | None
+    from_mm: tuple[float, float, float] | None
+    to_mm: tuple[float, float, float] | None
+    refused: str | None
+
+    def to_json(self) -> dict:
+        return {
+            "distance_mm": self.distance_mm, "along_surface_mm": self.along_surface_mm,
+            "uncertainty_mm": self.uncertainty_mm, "along_surface_uncertainty_mm": self.along_uncertainty_mm,
+            "from_px": self.from_px, "to_px": self.to_px, "from_mm": self.from_mm, "to_mm": self.to_mm,
+            "refused": self.refused,
+        }
+
+
+def _refuse(reason: str, a=None, b=None) -> Measurement:
+    return Measurement(None, None, None, None, a, b, None, None, reason)
+
+
+def snap(profile: LineProfile, uv: np.ndarray, max_snap_px: float) -> tuple[int | None, str | None]:
+    """Index of the valid profile point nearest to the image point ``uv`` (2,), or the refusal reason."""
+    if not profile.valid.any():
+        return None, "no laser line found"
+    d_all = np.linalg.norm(profile.uv - np.asarray(uv, float), axis=1)
+    d = np.where(profile.valid, d_all, np.inf)
+    i = int(np.argmin(d))
+    if d[i] > max_snap_px:
+        # say why: is the line there but unusable, or not there at all?
+        j = int(np.nanargmin(np.where(np.isfinite(d_all), d_all, np.inf))) if np.isfinite(d_all).any() else -1
+        if j >= 0 and d_all[j] <= max_snap_px and profile.reason[j] != 0:
+            from endo3d.measure.profile import PROFILE_REASONS
+            why = PROFILE_REASONS.get(int(profile.reason[j]), f"detector code {int(profile.reason[j])}")
+            return None, f"the line near ({uv[0]:.0f}, {uv[1]:.0f}) is not usable: {why}"
+        return None, f"point ({uv[0]:.0f}, {uv[1]:.0f}) is {d[i]:.1f} px from the laser line (max {max_snap_px:g})"
+    return i, None
+
+
+def _sigma_point_along(profile: LineProfile, i: int, e: np.ndarray) -> float:
+    """1-sigma of the projection on unit vector e of point i's position error from detection."""
+    return float(abs(profile.jac_mm_px[i] @ e) * profile.sigma_px[i])
+
+
+def measure(profile: LineProfile, from_uv, to_uv, calib_rms_mm: float = 0.0,
+            options: MeasureOptions = MeasureOptions()) -> Measurement:
+    """Distance between two image points snapped to the laser line.
+
+    Returns the straight 3D distance and the distance along the surface (the profile's arc length),
+    each with a 1-sigma uncertainty: the detection uncertainty propagated through the calibration
+    (independent per point) and the calibration's held-out triangulation RMS (per endpoint). Refuses,
+    with the reason, when a point is not near the line, the line there is unusable or outside the
+    calibrated depth range, or the uncertainty is too large for the distance.
+    """
+    a_uv, b_uv = np.asarray(from_uv, float), np.asarray(to_uv, float)
+    ia, ra = snap(profile, a_uv, options.max_snap_px)
+    if ra:
+        return _refuse(f"from: {ra}")
+    ib, rb = snap(profile, b_uv, options.max_snap_px)
+    if rb:
+        return _refuse(f"to: {rb}")
+    if profile.confidence[ia] < options.min_confidence or profile.confidence[ib] < options.min_confidence:
+        return _refuse("detection confidence too low at an endpoint")
+    Xa, Xb = profile.points[ia], profile.points[ib]
+    fa = (float(profile.uv[ia, 0]), float(profile.uv[ia, 1]))
+    fb = (float(profile.uv[ib, 0]), float(profile.uv[ib, 1]))
+    d = float(np.linalg.norm(Xb - Xa))
+    if ia == ib or d < 1e-9:
+        return _refuse("both points snap to the same place on the line", fa, fb)
+    e = (Xb - Xa) / d
+    var_det = _sigma_point_along(profile, ia, e) ** 2 + _sigma_point_along(profile, ib, e) ** 2
+    sigma = float(np.sqrt(var_det + 2.0 * calib_rms_mm ** 2))
+    # along the surface: the arc length over the valid points between the two ends
+    lo, hi = sorted((ia, ib))
+    idx = np.arange(lo, hi + 1)
+    seg_valid = profile.valid[idx]
+    along = None
+    along_sigma = None
+    pts = profile.points[idx][seg_valid]
+    uvs = profile.uv[idx][seg_valid]
+    if pts.shape[0] >= 2 and np.linalg.norm(np.diff(uvs, axis=0), axis=1).max() <= options.max_gap_px:
+        along = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
+        along_sigma = sigma  # endpoint and calibration terms, as for the straight distance
+    Xa_t, Xb_t = tuple(map(float, Xa)), tuple(map(float, Xb))
+    if sigma > options.max_relative_uncertainty * d:
+        return Measurement(None, None, None, None, fa, fb, Xa_t, Xb_t,
+                           f"uncertainty {sigma:.2f} mm is too large for a {d:.2f} mm distance")
+    return Measurement(d, along, sigma, along_sigma, fa, fb, Xa_t, Xb_t, None)
+
+
+# ------------------------------------------------------------------------------------ polyps
+@dataclass
+class PolypProposal:
+    """The bump a polyp makes in the profile, and its extent along the line (the two base points)."""
+
+    found: bool
+    reason: str | None
+    base_from_px: tuple[float, float] | None = None
+    base_to_px: tuple[float, float] | None = None
+    size_mm: float | None = None
+    uncertainty_mm: float | None = None
+    height_mm: float | None = None
+    apex_px: tuple[float, float] | None = None
+
+
+def _arc_length(P: np.ndarray) -> np.ndarray:
+    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))]
+
+
+def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: MeasureOptions = MeasureOptions()) -> PolypProposal:
+    """Propose a polyp's base points on the line: the bump toward the camera above the wall's trend.
+
+    The wall under the line is a smooth curve (a plane or the lumen); it is fitted robustly, as
+    a quadratic of the range against arc length, to the points that are not raised. The bump is the
+    connected raised region around the highest point; each base point is where the bump's flank
+    (the points between 15 % and 50 % of its height, fitted by a line) meets the wall.
+    """
+    v = profile.valid
+    if v.sum() < 20:
+        return PolypProposal(False, "too few line points to look for a polyp")
+    P = profile.points[v]
+    uv = profile.uv[v]
+    s = _arc_length(P)
+    r = np.linalg.norm(P, axis=1)
+    keep = np.ones(len(s), bool)
+    for _ in range(8):
+        c = np.polyfit(s[keep], r[keep], 2)
+        h = np.polyval(c, s) - r  # raised toward the camera > 0
+        sd = 1.4826 * np.median(np.abs(h[keep] - np.median(h[keep]))) + 1e-6
+        new = h < max(3 * sd, 0.05)
+        if np.array_equal(new, keep) or new.sum() < 10:
+            break
+        keep = new
+    k = int(np.argmax(h))
+    hmax = float(h[k])
+    if hmax < max(options.min_polyp_height_mm, 5 * sd):
+        return PolypProposal(False, f"no polyp on the line (highest bump {hmax:.2f} mm)")
+
+    def base(direction: int) -> float | None:
+        j = k
+        while 0 <= j + direction < len(s) and h[j + direction] > 0.15 * hmax:
+            j += direction
+        idx = np.arange(min(j, k), max(j, k) + 1)
+        fl = idx[(h[idx] >= 0.15 * hmax) & (h[idx] <= 0.5 * hmax)]
+        if fl.size < 2:
+            return float(s[j]) if 0 < j < len(s) - 1 else None
+        a, b = np.polyfit(s[fl], h[fl], 1)
+        if a == 0 or not np.isfinite(a):
+            return None
+        return float(-b / a)
+
+    s0, s1 = base(-1), base(+1)
+    if s0 is None or s1 is None or s0 < s[0] or s1 > s[-1]:
+        return PolypProposal(False, "the polyp is not fully on the line (a base point is outside the profile)")
+
+    def at(sq: float):
+        return (np.array([np.interp(sq, s, P[:, i]) for i in range(3)]),
+                (float(np.interp(sq, s, uv[:, 0])), float(np.interp(sq, s, uv[:, 1]))))
+
+    Xa, pa = at(s0)
+    Xb, pb = at(s1)
+    size = float(np.linalg.norm(Xb - Xa))
+    # uncertainty: base localisation (flank noise) and calibration
+    sig = float(np.sqrt(2 * (sd / max(hmax, 1e-6) * (s1 - s0) / 2) ** 2 + 2 * calib_rms_mm ** 2))
+    return PolypProposal(True, None, pa, pb, size, sig, hmax, (float(uv[k, 0]), float(uv[k, 1])))
