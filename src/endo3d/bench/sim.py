@@ -123,7 +123,7 @@ def run_sim_bench(quick: bool = False, progress=None) -> BenchResult:
     scenes = {s.name: s for s in standard_scenes(proj)}
     runs = 2 if quick else 5
     names = ["plane_30mm", "polyp_cap_8mm"] if quick else ["plane_30mm", "polyp_cap_8mm", "lumen_along",
-                                                            "polyp_flat_5mm", "instrument"]
+                                                            "polyp_flat_4mm", "instrument"]
     rng = np.random.default_rng(0)
     for name in names:
         t = _median_time(lambda: render_pair(dev, proj, scenes[name], rng, camera=cam), runs) / 2

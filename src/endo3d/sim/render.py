@@ -18,21 +18,25 @@ laser wavelength, so a red, green or near-infrared laser lands in the channels i
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
+import scipy.fft
 
 from endo3d.geometry.camera import Camera
 from endo3d.geometry.projector import Projector
 from endo3d.sim.device import DeviceSpec
 from endo3d.sim import _kernels as _k
-from endo3d.sim.scene import Hit, Scene, cast_rays
+from endo3d.sim.scene import Hit, Scene, cast_rays, cast_rays_into
 
 #: Reference geometry for the exposure constants: a frontal wall at 30 mm.
 REF_DISTANCE_MM = 30.0
 #: Tissue albedo in (R, G, B) under white light, before texture.
 TISSUE_RGB = np.array([0.78, 0.42, 0.33])
 METAL_RGB = np.array([0.55, 0.56, 0.58])
+#: What a vessel takes away from the albedo in (R, G, B) at its centre line.
+VESSEL_RGB = np.array([0.15, 0.55, 0.5])
 
 
 def channel_response(wavelength_nm: float) -> np.ndarray:
@@ -81,8 +85,9 @@ class RenderOptions:
 
 
 # ---------------------------------------------------------------------- surface appearance
-def _solid_noise(X: np.ndarray, seed: int, octaves: int = 5, base_mm: float = 4.0) -> np.ndarray:
-    """Smooth pseudo-random solid texture in about [-1, 1] of 3D points (N, 3), fixed to the surface."""
+@lru_cache(maxsize=256)
+def _noise_params(seed: int, octaves: int, base_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Wave vectors (K, 3), phases (K,) and amplitudes (K,), float32, of a solid noise field."""
     rng = np.random.default_rng(seed)
     kdirs, phases, amps = [], [], []
     for k in range(octaves):
@@ -94,8 +99,16 @@ def _solid_noise(X: np.ndarray, seed: int, octaves: int = 5, base_mm: float = 4.
             amps.append(0.6 ** k)
     amps = np.asarray(amps)
     amps = amps / amps.sum() * 1.6
-    return _k.solid_noise(np.ascontiguousarray(X, dtype=np.float32), np.asarray(kdirs, np.float32),
-                          np.asarray(phases, np.float32), amps.astype(np.float32))
+    out = (np.asarray(kdirs, np.float32), np.asarray(phases, np.float32), amps.astype(np.float32))
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
+def _solid_noise(X: np.ndarray, seed: int, octaves: int = 5, base_mm: float = 4.0) -> np.ndarray:
+    """Smooth pseudo-random solid texture in about [-1, 1] of 3D points (N, 3), fixed to the surface."""
+    kd, ph, am = _noise_params(int(seed), int(octaves), float(base_mm))
+    return _k.solid_noise_fast(np.ascontiguousarray(X, dtype=np.float32), kd, ph, am)
 
 
 def surface_albedo(scene: Scene, X: np.ndarray, prim: np.ndarray, texture: bool = True) -> np.ndarray:
@@ -108,7 +121,7 @@ def surface_albedo(scene: Scene, X: np.ndarray, prim: np.ndarray, texture: bool 
         # vessels: thin dark-red ridges of a warped noise field
         v = _solid_noise(X, scene.texture_seed + 1, octaves=2, base_mm=7.0)
         vessel = np.exp(-((v / 0.05) ** 2)).astype(np.float32)
-        alb *= (1.0 - vessel[:, None] * np.array([0.15, 0.55, 0.5], np.float32))
+        alb *= (1.0 - vessel[:, None] * VESSEL_RGB.astype(np.float32))
     for i, p in enumerate(scene.primitives):
         if p.material == "metal":
             alb[prim == i] = METAL_RGB
@@ -192,45 +205,124 @@ def laser_gain(device: DeviceSpec) -> float:
     return 0.66 / float(albedo_at(650.0, TISSUE_RGB[None, :])[0]) * device.laser.power
 
 
-def vignetting_map(camera: Camera, strength: float) -> np.ndarray:
-    """(H, W) float32 relative illumination, 1 at the centre, ``1 - strength`` at the corners."""
+@lru_cache(maxsize=16)
+def _vignetting_cached(camera: Camera, strength: float) -> np.ndarray:
     g = camera.pixel_grid()
     r2 = ((g[:, 0] - camera.cx) ** 2 + (g[:, 1] - camera.cy) ** 2)
     r2 /= r2.max()
-    return (1.0 - strength * r2).reshape(camera.shape).astype(np.float32)
+    vig = (1.0 - strength * r2).reshape(camera.shape).astype(np.float32)
+    vig.setflags(write=False)
+    return vig
+
+
+def vignetting_map(camera: Camera, strength: float) -> np.ndarray:
+    """(H, W) float32 relative illumination, 1 at the centre, ``1 - strength`` at the corners.
+
+    Computed once per camera and strength (the array is shared and read-only).
+    """
+    return _vignetting_cached(camera, float(strength))
 
 
 def defocus_sigma_px(device: DeviceSpec, depth_mm: np.ndarray) -> np.ndarray:
     """PSF sigma per pixel (px) from the in-focus blur and a thin-lens defocus term."""
+    sigma, _, _ = _defocus_sigma(device, depth_mm)
+    return sigma
+
+
+def _defocus_sigma(device: DeviceSpec, depth_mm: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """:func:`defocus_sigma_px` and its minimum and maximum."""
     o = device.optics
-    z = np.where(np.isfinite(depth_mm), depth_mm, o.focus_mm)
-    defocus = o.defocus_px_mm * np.abs(1.0 / z - 1.0 / o.focus_mm)
-    return np.sqrt(o.blur_sigma_px ** 2 + defocus ** 2).astype(np.float32)
+    depth = np.asarray(depth_mm)
+    out = np.empty(depth.shape, np.float32)
+    if depth.size == 0:
+        return out, 0.0, 0.0
+    lo, hi = _k.defocus_sigma(np.ascontiguousarray(depth), float(o.blur_sigma_px), float(o.defocus_px_mm),
+                              float(o.focus_mm), out)
+    return out, float(lo), float(hi)
+
+
+@dataclass(frozen=True)
+class _BlurPlan:
+    """How :func:`apply_blur` blurs for a sigma map: not at all, one Gaussian, or a blend of levels."""
+
+    kind: str  # "none", "single", "levels"
+    sigma: float = 0.0
+    levels: tuple[float, ...] = ()
+    use: np.ndarray | None = None  # (4,) bool: levels some pixel weighs
+    pos: np.ndarray | None = None  # (H, W) float32 position of each pixel's sigma among the levels
+
+    @property
+    def radius_px(self) -> int:
+        """Half-width of the widest kernel that the blur uses (cv2's float kernel: 4 sigma)."""
+        s = self.sigma if self.kind == "single" else (max(self.levels) if self.levels else 0.0)
+        return int(np.ceil(4.0 * s)) + 2 if self.kind != "none" else 0
+
+
+def _blur_plan(sigma_map: np.ndarray, smin: float | None = None, smax: float | None = None) -> _BlurPlan:
+    if smin is None or smax is None:
+        smin, smax = float(np.min(sigma_map)), float(np.max(sigma_map))
+    if smax < 0.05:
+        return _BlurPlan("none")
+    if smax - smin < 0.02:
+        return _BlurPlan("single", sigma=smax)
+    levels = np.geomspace(max(smin, 0.05), smax, 4)
+    pos = np.empty(sigma_map.shape, np.float32)
+    use = np.zeros(len(levels), np.bool_)
+    _k.blur_positions(np.ascontiguousarray(sigma_map, dtype=np.float32), levels, pos, use)
+    return _BlurPlan("levels", levels=tuple(float(x) for x in levels), use=use, pos=pos)
+
+
+def _gauss(img: np.ndarray, s: float) -> np.ndarray:
+    return cv2.GaussianBlur(img, (0, 0), sigmaX=float(s), sigmaY=float(s), borderType=cv2.BORDER_REFLECT)
+
+
+def _blur_plane(img: np.ndarray, plan: _BlurPlan, pos: np.ndarray | None = None,
+                out: np.ndarray | None = None) -> np.ndarray:
+    """Blur one float32 plane (H, W) by a plan, into ``out`` if given; ``pos``: the plan's positions
+    for this plane (for a crop)."""
+    if plan.kind == "none":
+        if out is None:
+            return img
+        out[...] = img
+        return out
+    if plan.kind == "single":
+        if out is None:
+            return _gauss(img, plan.sigma)
+        return cv2.GaussianBlur(img, (0, 0), sigmaX=plan.sigma, sigmaY=plan.sigma, dst=out,
+                                borderType=cv2.BORDER_REFLECT)
+    bs = [_gauss(img, s) if plan.use[k] else None for k, s in enumerate(plan.levels)]
+    first = next(b for b in bs if b is not None)
+    bs = [first if b is None else b for b in bs]  # unused levels weigh exactly zero everywhere
+    if out is None:
+        out = np.empty(img.shape, np.float32)
+    _k.blend_levels(bs[0], bs[1], bs[2], bs[3], plan.pos if pos is None else pos, out)
+    return out
 
 
 def apply_blur(img: np.ndarray, sigma_map: np.ndarray) -> np.ndarray:
     """Spatially varying Gaussian blur: blend of a few blur levels by the per-pixel sigma (H, W)."""
-    smin, smax = float(np.min(sigma_map)), float(np.max(sigma_map))
-    if smax < 0.05:
+    plan = _blur_plan(sigma_map)
+    if plan.kind == "none":
         return img
-    if smax - smin < 0.02:
-        return cv2.GaussianBlur(img, (0, 0), sigmaX=smax, sigmaY=smax, borderType=cv2.BORDER_REFLECT)
-    levels = np.geomspace(max(smin, 0.05), smax, 4)
-    pos = np.interp(sigma_map, levels, np.arange(len(levels))).astype(np.float32)
-    out = np.zeros_like(img)
-    for k, s in enumerate(levels):
-        w = np.clip(1.0 - np.abs(pos - k), 0.0, 1.0)  # hat weights sum to one
-        if not np.any(w > 0):
-            continue
-        b = cv2.GaussianBlur(img, (0, 0), sigmaX=float(s), sigmaY=float(s), borderType=cv2.BORDER_REFLECT)
-        out += b * (w[..., None] if img.ndim == 3 else w)
-    return out
+    if img.dtype != np.float32:
+        if plan.kind == "single":
+            return _gauss(img, plan.sigma)
+        out = np.zeros_like(img)
+        for k, s in enumerate(plan.levels):
+            w = np.clip(1.0 - np.abs(plan.pos - k), 0.0, 1.0)
+            if plan.use[k]:
+                out += _gauss(img, s) * (w[..., None] if img.ndim == 3 else w)
+        return out
+    if img.ndim == 2:
+        return _blur_plane(np.ascontiguousarray(img), plan)
+    # cv2 blurs single planes much faster than interleaved channels
+    planes = [_blur_plane(np.ascontiguousarray(img[..., c]), plan) for c in range(img.shape[2])]
+    return np.stack(planes, axis=-1)
 
 
-def motion_blur(img: np.ndarray, length_px: float, angle_deg: float) -> np.ndarray:
-    """Linear motion blur of ``length_px`` along ``angle_deg`` (image axes, u right, v down)."""
+def _motion_kernel(length_px: float, angle_deg: float) -> np.ndarray | None:
     if length_px < 0.5:
-        return img
+        return None
     n = int(np.ceil(length_px)) | 1
     k = np.zeros((n, n), np.float32)
     c = n // 2
@@ -243,7 +335,20 @@ def motion_blur(img: np.ndarray, length_px: float, angle_deg: float) -> np.ndarr
             if 0 <= x0 + dx < n and 0 <= y0 + dy < n:
                 k[y0 + dy, x0 + dx] += w
     k /= k.sum()
+    return k
+
+
+def motion_blur(img: np.ndarray, length_px: float, angle_deg: float) -> np.ndarray:
+    """Linear motion blur of ``length_px`` along ``angle_deg`` (image axes, u right, v down)."""
+    k = _motion_kernel(length_px, angle_deg)
+    if k is None:
+        return img
     return cv2.filter2D(img, -1, k, borderType=cv2.BORDER_REFLECT)
+
+
+@lru_cache(maxsize=32)
+def _pupil_count(Hp: int, Wp: int, lim: float) -> int:
+    return int(_k.pupil_count(Hp, Wp, lim))
 
 
 def speckle_field(shape: tuple[int, int], grain_px: float, contrast: float, rng: np.random.Generator) -> np.ndarray:
@@ -257,31 +362,100 @@ def speckle_field(shape: tuple[int, int], grain_px: float, contrast: float, rng:
         return np.ones(shape, np.float32)
     H, W = shape
     Hp, Wp = cv2.getOptimalDFTSize(H), cv2.getOptimalDFTSize(W)
-    fy = np.fft.fftfreq(Hp)[:, None]
-    fx = np.fft.fftfreq(Wp)[None, :]
-    pupil = (fx ** 2 + fy ** 2) <= (1.0 / (2.0 * grain_px)) ** 2
-    field = np.zeros((Hp, Wp), np.complex64)
-    n = int(pupil.sum())
-    field[pupil] = (rng.standard_normal(n) + 1j * rng.standard_normal(n)).astype(np.complex64)
-    u = np.fft.ifft2(field)[:H, :W]
-    S = (u.real ** 2 + u.imag ** 2).astype(np.float32)
-    S /= S.mean()
-    return (1.0 + contrast * (S - 1.0)).astype(np.float32)
+    lim = (1.0 / (2.0 * grain_px)) ** 2
+    n = _pupil_count(Hp, Wp, lim)
+    z = np.empty(2 * n, np.float32)  # real and imaginary parts, standard normal
+    _k.gauss_fill(_seed(rng), z)
+    field = np.empty((Hp, Wp), np.complex64)
+    _k.fill_pupil(field, lim, z)
+    u = scipy.fft.ifft2(field, workers=1, overwrite_x=True)
+    out = np.empty((H, W), np.float32)
+    _k.speckle_from_field(u, H, W, float(contrast), out)
+    return out
+
+
+def _seed(rng: np.random.Generator) -> np.uint64:
+    """A 64-bit seed drawn from the generator, for the kernels' counter-based normals."""
+    return np.uint64(rng.integers(0, 2 ** 64, dtype=np.uint64))
+
+
+def _readout_constants(device: DeviceSpec):
+    s = device.sensor
+    return (np.float32(s.full_well_e), np.float32(s.read_noise_e ** 2), np.float32(s.black_level_dn),
+            np.float32(255.0 - s.black_level_dn))
 
 
 def sensor_readout(signal: np.ndarray, device: DeviceSpec, rng: np.random.Generator,
                    noise: bool = True, quantize: bool = True) -> np.ndarray:
-    """Linear signal (share of full well, float32 (H, W, 3)) to an 8-bit frame (uint8), or float if not quantised."""
-    s = device.sensor
-    e = np.maximum(signal, 0.0) * np.float32(s.full_well_e)
-    if noise:
-        # shot noise (Gaussian approximation of Poisson, exact in mean and variance) plus read noise
-        sd = np.sqrt(e + np.float32(s.read_noise_e ** 2))
-        e = e + sd * rng.standard_normal(e.shape, dtype=np.float32)
-    dn = s.black_level_dn + e / np.float32(s.full_well_e) * np.float32(255.0 - s.black_level_dn)
-    if not quantize:
-        return dn.astype(np.float32)
-    return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
+    """Linear signal (share of full well, float32 (H, W, 3)) to an 8-bit frame (uint8), or float if not quantised.
+
+    Shot noise (Gaussian approximation of Poisson, exact in mean and variance) plus read noise.
+    """
+    sig = np.ascontiguousarray(signal, dtype=np.float32)
+    fw, rn2, black, gain = _readout_constants(device)
+    seed = _seed(rng) if noise else np.uint64(0)
+    out_u8 = np.empty(sig.shape, np.uint8) if quantize else np.empty(1, np.uint8)
+    out_f = np.empty(1, np.float32) if quantize else np.empty(sig.shape, np.float32)
+    _k.readout_flat(sig.reshape(-1), seed, bool(noise), fw, rn2, black, gain, bool(quantize),
+                    out_u8.reshape(-1), out_f.reshape(-1))
+    return out_u8 if quantize else out_f
+
+
+def _crop_box(bbox: np.ndarray, pad: int, H: int, W: int) -> tuple[int, int, int, int] | None:
+    """(r0, r1, c0, c1) half-open box of a kernel's inclusive bbox grown by ``pad``; None if empty."""
+    r0, r1, c0, c1 = (int(x) for x in bbox)
+    if r1 < r0 or c1 < c0:
+        return None
+    return max(r0 - pad, 0), min(r1 + 1 + pad, H), max(c0 - pad, 0), min(c1 + 1 + pad, W)
+
+
+def _frame_readout(white: np.ndarray, wcoef, laser: np.ndarray | None, box, lcoef, vig: np.ndarray | None,
+                   device: DeviceSpec, rng: np.random.Generator, noise: bool, quantize: bool) -> np.ndarray:
+    """Compose wcoef * white (P, H, W) + lcoef * laser (crop at box) times vignetting, and read it out."""
+    _, H, W = white.shape
+    fw, rn2, black, gain = _readout_constants(device)
+    seed = _seed(rng) if noise else np.uint64(0)
+    has_laser = laser is not None
+    lz = laser if has_laser else np.zeros((1, 1), np.float32)
+    r0, c0 = (box[0], box[2]) if has_laser else (0, 0)
+    out_u8 = np.empty((H, W, 3), np.uint8) if quantize else np.empty((1, 1, 3), np.uint8)
+    out_f = np.empty((1, 1, 3), np.float32) if quantize else np.empty((H, W, 3), np.float32)
+    _k.compose_readout(white, np.asarray(wcoef, np.float32), lz, r0, c0, np.asarray(lcoef, np.float32), has_laser,
+                       vig if vig is not None else np.ones((1, 1), np.float32), vig is not None, seed, bool(noise),
+                       fw, rn2, black, gain, bool(quantize), out_u8, out_f)
+    return out_u8 if quantize else out_f
+
+
+def _optics(planes: np.ndarray, laser: np.ndarray | None, box, plan: _BlurPlan | None,
+            motion: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Defocus blur and motion blur of white-light planes (P, H, W) and of a laser crop (at box).
+
+    Both are linear, so blurring the white light and the laser apart and adding them after is the
+    blur of their sum; the laser crop has a margin of zeros wider than the kernels.
+    """
+    if plan is not None and plan.kind != "none":
+        out = np.empty_like(planes)
+        for c in range(planes.shape[0]):
+            _blur_plane(planes[c], plan, out=out[c])
+        planes = out
+        if laser is not None:
+            pos = None if plan.pos is None else np.ascontiguousarray(plan.pos[box[0]:box[1], box[2]:box[3]])
+            laser = _blur_plane(laser, plan, pos)
+    if motion is not None:
+        out = np.empty_like(planes)
+        for c in range(planes.shape[0]):
+            cv2.filter2D(planes[c], -1, motion, dst=out[c], borderType=cv2.BORDER_REFLECT)
+        planes = out
+        if laser is not None:
+            laser = cv2.filter2D(laser, -1, motion, borderType=cv2.BORDER_REFLECT)
+    return planes, laser
+
+
+def _optics_pad(plan: _BlurPlan | None, motion: np.ndarray | None) -> int:
+    pad = plan.radius_px if plan is not None else 0
+    if motion is not None:
+        pad += motion.shape[0] // 2 + 1
+    return pad
 
 
 # ---------------------------------------------------------------------- frames
@@ -311,52 +485,93 @@ def render_pair(device: DeviceSpec, projector: Projector, scene: Scene, rng: np.
     options : RenderOptions
     """
     cam = camera or device.camera_model()
-    geo = geometry_pass(cam, scene)
-    N = geo.X.shape[0]
     H, W = cam.shape
-    idx = np.nonzero(geo.valid)[0]
-    X = geo.X[idx]
-    nrm = geo.hit.normal[idx]
-    prim = geo.hit.prim[idx]
-    alb = surface_albedo(scene, X, prim, options.texture)
-    is_metal = np.isin(prim, [i for i, p in enumerate(scene.primitives) if p.material == "metal"])
-    wet = wet_mask(scene, X, scene.wet)
-    liquid = wet_mask(scene, X, options.liquid) if options.liquid > 0 else np.zeros(len(idx), np.float32)
-    if options.specular:
-        spec_w = (0.6 * wet + 0.35 * is_metal + 6.0 * liquid).astype(np.float32)
-        spec_l = (2.5 * wet + 1.5 * is_metal + 25.0 * liquid).astype(np.float32)
-    else:
-        spec_w = spec_l = np.zeros(len(idx), np.float32)
+    N = H * W
+    rays3 = np.ascontiguousarray(cam.pixel_rays, dtype=np.float64)
+    rays = rays3.reshape(N, 3)
+    # geometry: first hit of every pixel's ray (float64 distances; float32 normals are enough to shade)
+    t = np.empty(N)
+    nrm = np.empty((N, 3), np.float32)
+    prim = np.empty(N, np.int32)
+    cast_rays_into(scene, np.zeros(3), rays, t, nrm, prim)
 
-    E, lit, ldir = projector_light(geo, projector, scene)
-    lam = projector.pattern.wavelength_nm if projector.pattern is not None else device.laser.wavelength_nm
-    resp = channel_response(lam).astype(np.float32)
-    alb_l = albedo_at(lam, alb).astype(np.float32)
-    white_s, laser_s = _k.shade(X, np.ascontiguousarray(nrm), np.ascontiguousarray(alb, dtype=np.float32), alb_l,
-                                E[idx], np.ascontiguousarray(ldir[idx]), spec_w, spec_l, REF_DISTANCE_MM,
-                                float(options.specular_gain))
-    white_lin = np.zeros((N, 3), np.float32)
-    white_lin[idx] = white_s
-    white_img = white_lin.reshape(H, W, 3) * np.float32(device.sensor.white_level / TISSUE_RGB[0])
-    laser = np.zeros(N, np.float32)
-    laser[idx] = laser_s
-    laser_img = laser.reshape(H, W) * np.float32(laser_gain(device))
+    # first pass: depth, liquid-film noise, pattern light before shadows
+    pat = projector.pattern
+    need_w = scene.wet > 0 or options.liquid > 0
+    kd_w, ph_w, am_w = _noise_params(scene.texture_seed + 7, 2, 5.0)
+    if pat is not None:
+        pat_args = (projector.R_cam_from_proj, projector.t_cam_from_proj, pat.image, pat.alpha_range[0], pat.dalpha,
+                    pat.beta_range[0], pat.dbeta)
+    else:
+        pat_args = (np.eye(3), np.zeros(3), np.zeros((2, 2), np.float32), 0.0, 1.0, 0.0, 1.0)
+    E = np.empty(N, np.float32)
+    on_idx = np.empty(N, np.int64)
+    w_film = np.empty(N if need_w else 1, np.float32)
+    depth = np.empty(N, np.float32)
+    n_on, n_valid = _k.render_prepass(rays3, t, nrm, need_w, kd_w, ph_w, am_w, pat is not None, *pat_args,
+                                      REF_DISTANCE_MM, E, on_idx, w_film, depth)
+    # projector shadows: the pattern reaches a point only if nothing lies between it and the projector
+    lit = np.zeros(N, np.bool_)
+    if n_on:
+        sub = on_idx[:n_on]
+        dirs = np.empty((n_on, 3))
+        r = np.empty(n_on)
+        tp = np.ascontiguousarray(projector.t_cam_from_proj, dtype=np.float64)
+        _k.shadow_rays(rays3, t, sub, tp, dirs, r)
+        ts = np.empty(n_on)
+        cast_rays_into(scene, projector.centre_cam, dirs, ts, np.empty((n_on, 3), np.float32),
+                       np.empty(n_on, np.int32))
+        _k.apply_shadows(sub, ts, r, E, lit)
+
+    # liquid film (scene.wet) and liquid blobs (options.liquid): thresholds of the same noise field
+    def film_threshold(share: float) -> float:
+        if share <= 0 or n_valid == 0:
+            return 0.0
+        return float(_k.quantile_valid(w_film, t, 1.0 - share)) if n_valid > 10 else 0.5
+
+    wet_on = scene.wet > 0 and n_valid > 0
+    liq_on = options.liquid > 0 and n_valid > 0
+    thr_wet = film_threshold(scene.wet)
+    thr_liq = film_threshold(options.liquid)
+
+    # second pass: albedo and shading
+    lam = pat.wavelength_nm if pat is not None else device.laser.wavelength_nm
+    resp = channel_response(lam)
+    metal = np.array([p.material == "metal" for p in scene.primitives], np.bool_)
+    kd1, ph1, am1 = _noise_params(scene.texture_seed, 5, 4.0)
+    kd2, ph2, am2 = _noise_params(scene.texture_seed + 1, 2, 7.0)
+    white = np.empty((3, H, W), np.float32)
+    laser = np.empty((H, W), np.float32)
+    bbox = np.empty(4, np.int64)
+    _k.render_shade(rays3, t, nrm, prim, metal, E, np.ascontiguousarray(projector.t_cam_from_proj, dtype=np.float64),
+                    w_film, np.float32(thr_wet), wet_on, w_film, np.float32(thr_liq), liq_on, bool(options.texture),
+                    kd1, ph1, am1, kd2, ph2, am2, bool(options.specular), float(options.specular_gain), resp / resp.sum(),
+                    TISSUE_RGB.astype(np.float32), METAL_RGB.astype(np.float32), VESSEL_RGB.astype(np.float32),
+                    REF_DISTANCE_MM, np.float32(device.sensor.white_level / TISSUE_RGB[0]),
+                    np.float32(options.snr_scale), np.float32(laser_gain(device)), white, laser, bbox)
+    depth = depth.reshape(H, W)
+
+    # optics: defocus and motion blur (linear: the white light and the laser crop are blurred apart)
+    plan = motion = None
+    if options.blur:
+        sigma, smin, smax = _defocus_sigma(device, depth)
+        plan = _blur_plan(sigma, smin, smax)
+        motion = _motion_kernel(scene.motion_blur_px, scene.motion_angle_deg)
+    box = _crop_box(bbox, _optics_pad(plan, motion), H, W)
     if options.speckle:
         contrast = device.laser.speckle_contrast if options.speckle_contrast is None else options.speckle_contrast
-        laser_img = laser_img * speckle_field((H, W), device.laser.speckle_grain_px, contrast, rng)
-    pattern_img = laser_img[..., None] * resp[None, None, :]
-    if options.ambient:
-        pattern_img = pattern_img + np.float32(device.sensor.ambient_leak) * white_img
+        S = speckle_field((H, W), device.laser.speckle_grain_px, contrast, rng)
+    laser_crop = None
+    if box is not None:
+        laser_crop = np.ascontiguousarray(laser[box[0]:box[1], box[2]:box[3]])
+        if options.speckle and contrast > 0:
+            _k.multiply_speckle(laser_crop, S, box[0], box[2])
+    white, laser_crop = _optics(white, laser_crop, box, plan, motion)
 
-    depth = geo.depth_mm
-    frames = []
-    for img in (pattern_img, white_img):
-        img = img.astype(np.float32) * np.float32(options.snr_scale)
-        if options.blur:
-            img = apply_blur(img, defocus_sigma_px(device, depth))
-            img = motion_blur(img, scene.motion_blur_px, scene.motion_angle_deg)
-        if options.vignetting:
-            img = img * vignetting_map(cam, device.optics.vignetting)[..., None]
-        frames.append(sensor_readout(img, device, rng, options.noise, options.quantize))
-    return FramePair(frames[0], frames[1], depth, lit.reshape(H, W))
-
+    vig = vignetting_map(cam, device.optics.vignetting) if options.vignetting else None
+    amb = np.float32(device.sensor.ambient_leak) if options.ambient else np.float32(0.0)
+    pattern_frame = _frame_readout(white, (amb, amb, amb), laser_crop, box, resp.astype(np.float32), vig, device, rng,
+                                   options.noise, options.quantize)
+    white_frame = _frame_readout(white, (1.0, 1.0, 1.0), None, None, (0.0, 0.0, 0.0), vig, device, rng,
+                                 options.noise, options.quantize)
+    return FramePair(pattern_frame, white_frame, depth, lit.reshape(H, W))

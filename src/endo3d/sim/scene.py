@@ -18,6 +18,8 @@ from typing import Annotated, Literal, Union
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from endo3d.sim import _kernels as _k
+
 SCENE_FILE_VERSION = 1
 Vec3 = tuple[float, float, float]
 
@@ -52,6 +54,31 @@ def _cull(o: np.ndarray, d: np.ndarray, centre: np.ndarray, radius: float) -> np
     return np.arange(d.shape[0])
 
 
+def _rows(*vals) -> np.ndarray:
+    """One row of the kernels' parameter table (float64, padded to ``_k.N_PARAMS``)."""
+    flat = np.concatenate([np.ravel(np.asarray(v, dtype=np.float64)) for v in vals])
+    row = np.zeros(_k.N_PARAMS)
+    row[:flat.size] = flat
+    return row
+
+
+def _ellipsoid_row(centre, R: np.ndarray, radii) -> np.ndarray:
+    radii = np.asarray(radii, dtype=np.float64)
+    return _rows(centre, R, 1.0 / radii, [float(np.max(radii))])
+
+
+def _kernel_entry(prim, o: np.ndarray, d: np.ndarray):
+    """``entry`` of a primitive with a numba kernel: (t (N,), normal (N, 3)), both float64."""
+    kind, P = prim._kernel_table()
+    O = np.ascontiguousarray(np.asarray(o, dtype=np.float64).reshape(-1, 3))
+    D = np.ascontiguousarray(np.asarray(d, dtype=np.float64).reshape(-1, 3))
+    t = np.empty(D.shape[0])
+    n = np.empty((D.shape[0], 3))
+    if D.shape[0]:
+        _k.entry_prim(O, D, kind, P, O.shape[0] == 1, t, n)
+    return t, n
+
+
 class _Prim(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
     material: Literal["tissue", "metal"] = "tissue"
@@ -76,15 +103,11 @@ class Plane(_Prim):
     def _n(cls, v):
         return cls._nonzero(v, "normal")
 
+    def _kernel_table(self):
+        return _k.KIND_PLANE, _rows(_unit(self.normal), self.point)[None, :]
+
     def entry(self, o: np.ndarray, d: np.ndarray):
-        n = _unit(self.normal)
-        p = np.asarray(self.point)
-        nd = d @ n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = ((p - o) @ n if o.ndim == 1 else _dot(p - o, n)) / nd
-        t = np.where((nd > 1e-12) & (t > 0), t, np.inf)
-        normal = np.broadcast_to(-n, d.shape)
-        return t, normal
+        return _kernel_entry(self, o, d)
 
     def signed(self, X: np.ndarray) -> np.ndarray:
         """Signed distance, positive inside the tissue, mm."""
@@ -98,8 +121,11 @@ class Sphere(_Prim):
     centre: Vec3
     radius_mm: float = Field(gt=0.05, le=100.0)
 
+    def _kernel_table(self):
+        return _k.KIND_ELLIPSOID, _ellipsoid_row(self.centre, np.eye(3), (self.radius_mm,) * 3)[None, :]
+
     def entry(self, o: np.ndarray, d: np.ndarray):
-        return Ellipsoid(centre=self.centre, radii_mm=(self.radius_mm,) * 3).entry(o, d)
+        return _kernel_entry(self, o, d)
 
 
 class Ellipsoid(_Prim):
@@ -121,36 +147,11 @@ class Ellipsoid(_Prim):
         from endo3d.geometry.projector import rotation_from_rotvec
         return rotation_from_rotvec(np.asarray(self.rotvec_rad))
 
+    def _kernel_table(self):
+        return _k.KIND_ELLIPSOID, _ellipsoid_row(self.centre, self._R(), self.radii_mm)[None, :]
+
     def entry(self, o: np.ndarray, d: np.ndarray):
-        t = np.full(d.shape[0], np.inf)
-        n = np.full(d.shape, np.nan)
-        c = np.asarray(self.centre)
-        idx = _cull(o, d, c, max(self.radii_mm))
-        if idx.size == 0:
-            return t, n
-        dsub = d[idx]
-        osub = o if o.ndim == 1 else o[idx]
-        R = self._R()
-        inv_r = 1.0 / np.asarray(self.radii_mm)
-        # to the unit-sphere frame
-        oc = ((osub - c) @ R) * inv_r
-        dd = (dsub @ R) * inv_r
-        a = _dot(dd, dd)
-        b = (dd @ oc) if oc.ndim == 1 else _dot(dd, oc)
-        cc = (oc @ oc - 1.0) if oc.ndim == 1 else _dot(oc, oc) - 1.0
-        disc = b * b - a * cc
-        ok = disc > 0
-        sq = np.sqrt(np.where(ok, disc, 0.0))
-        ts = (-b - sq) / a  # entry: the smaller root
-        ts = np.where(ok & (ts > 0), ts, np.inf)
-        X = osub + np.where(np.isfinite(ts), ts, 0.0)[:, None] * dsub
-        g = ((X - c) @ R) * inv_r * inv_r
-        ns = g @ R.T
-        with np.errstate(invalid="ignore", divide="ignore"):
-            ns /= _norm(ns)[:, None]
-        t[idx] = ts
-        n[idx] = ns
-        return t, n
+        return _kernel_entry(self, o, d)
 
 
 class Lumen(_Prim):
@@ -174,25 +175,11 @@ class Lumen(_Prim):
     def signed(self, X: np.ndarray) -> np.ndarray:
         return _norm(self._radial(X)) - self.radius_mm
 
+    def _kernel_table(self):
+        return _k.KIND_LUMEN, _rows(_unit(self.axis_dir), self.axis_point, [self.radius_mm])[None, :]
+
     def entry(self, o: np.ndarray, d: np.ndarray):
-        a = _unit(self.axis_dir)
-        q = o - np.asarray(self.axis_point)
-        q_perp = q - (q @ a) * a if q.ndim == 1 else q - _dot(q, a)[:, None] * a
-        d_perp = d - (d @ a)[:, None] * a
-        A = _dot(d_perp, d_perp)
-        B = d_perp @ q_perp if q_perp.ndim == 1 else _dot(d_perp, q_perp)
-        C = (q_perp @ q_perp if q_perp.ndim == 1 else _dot(q_perp, q_perp)) - self.radius_mm ** 2
-        disc = B * B - A * C
-        ok = (disc > 0) & (A > 1e-15)
-        sq = np.sqrt(np.where(ok, disc, 0.0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = (-B + sq) / A  # leaving the cylinder = entering the tissue
-        t = np.where(ok & (t > 0), t, np.inf)
-        X = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
-        rad = self._radial(X)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            n = -rad / _norm(rad)[:, None]
-        return t, n
+        return _kernel_entry(self, o, d)
 
 
 class Bump(BaseModel):
@@ -296,29 +283,14 @@ class StepEdge(_Prim):
     step_dir: Vec3
     height_mm: float = Field(gt=0.0, le=30.0)
 
-    def entry(self, o: np.ndarray, d: np.ndarray):
+    def _kernel_table(self):
         n = _unit(self.normal)
         s = _unit(np.asarray(self.step_dir) - (np.asarray(self.step_dir) @ n) * n)
-        p = np.asarray(self.point)
-        t1, n1 = Plane(point=self.point, normal=self.normal).entry(o, d)
-        t2, n2 = Plane(point=tuple(p - self.height_mm * n), normal=self.normal).entry(o, d)
-        tr, nr = Plane(point=self.point, normal=tuple(s)).entry(o, d)
+        p = np.asarray(self.point, dtype=np.float64)
+        return _k.KIND_STEP, _rows(n, s, p, [self.height_mm], p - self.height_mm * n)[None, :]
 
-        def side(t):
-            X = o + np.where(np.isfinite(t), t, 0.0)[:, None] * d
-            return (X - p) @ s, (X - p) @ n
-
-        s1, _ = side(t1)
-        s2, _ = side(t2)
-        _, hr = side(tr)
-        t1 = np.where(s1 < 0, t1, np.inf)
-        t2 = np.where(s2 >= 0, t2, np.inf)
-        tr = np.where((hr > -self.height_mm) & (hr < 0), tr, np.inf)
-        ts = np.stack([t1, t2, tr], 0)
-        k = np.argmin(ts, axis=0)
-        t = ts[k, np.arange(ts.shape[1])]
-        normals = np.stack([np.broadcast_to(n1, d.shape), np.broadcast_to(n2, d.shape), np.broadcast_to(nr, d.shape)], 0)
-        return t, normals[k, np.arange(ts.shape[1])]
+    def entry(self, o: np.ndarray, d: np.ndarray):
+        return _kernel_entry(self, o, d)
 
 
 class Capsule(_Prim):
@@ -329,41 +301,16 @@ class Capsule(_Prim):
     p1: Vec3
     radius_mm: float = Field(gt=0.1, le=20.0)
 
-    def entry(self, o: np.ndarray, d: np.ndarray):
-        p0, p1 = np.asarray(self.p0), np.asarray(self.p1)
-        t_all = np.full(d.shape[0], np.inf)
-        n_all = np.full(d.shape, np.nan)
+    def _kernel_table(self):
+        p0, p1 = np.asarray(self.p0, dtype=np.float64), np.asarray(self.p1, dtype=np.float64)
         L = float(np.linalg.norm(p1 - p0))
-        idx = _cull(o, d, 0.5 * (p0 + p1), 0.5 * L + self.radius_mm)
-        if idx.size == 0:
-            return t_all, n_all
-        d = d[idx]
-        o = o if o.ndim == 1 else o[idx]
         a = (p1 - p0) / L
-        q = o - p0
-        q_perp = q - (q @ a) * a if q.ndim == 1 else q - _dot(q, a)[:, None] * a
-        d_perp = d - (d @ a)[:, None] * a
-        A = _dot(d_perp, d_perp)
-        B = d_perp @ q_perp if q_perp.ndim == 1 else _dot(d_perp, q_perp)
-        C = (q_perp @ q_perp if q_perp.ndim == 1 else _dot(q_perp, q_perp)) - self.radius_mm ** 2
-        disc = B * B - A * C
-        ok = (disc > 0) & (A > 1e-15)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            tc = (-B - np.sqrt(np.where(ok, disc, 0.0))) / A
-        X = o + np.where(ok, tc, 0.0)[:, None] * d
-        s = (X - p0) @ a
-        tc = np.where(ok & (tc > 0) & (s >= 0) & (s <= L), tc, np.inf)
-        rad = (X - p0) - s[:, None] * a
-        with np.errstate(invalid="ignore", divide="ignore"):
-            nc = rad / _norm(rad)[:, None]
-        t0, n0 = Sphere(centre=self.p0, radius_mm=self.radius_mm).entry(o, d)
-        t1, n1 = Sphere(centre=self.p1, radius_mm=self.radius_mm).entry(o, d)
-        ts = np.stack([tc, t0, t1], 0)
-        k = np.argmin(ts, axis=0)
-        j = np.arange(ts.shape[1])
-        t_all[idx] = ts[k, j]
-        n_all[idx] = np.stack([nc, n0, n1], 0)[k, j]
-        return t_all, n_all
+        main = _rows(p0, p1, a, [L, self.radius_mm], 0.5 * (p0 + p1), [0.0, 0.5 * L + self.radius_mm])
+        r3 = (self.radius_mm,) * 3
+        return _k.KIND_CAPSULE, np.stack([main, _ellipsoid_row(p0, np.eye(3), r3), _ellipsoid_row(p1, np.eye(3), r3)])
+
+    def entry(self, o: np.ndarray, d: np.ndarray):
+        return _kernel_entry(self, o, d)
 
 
 Primitive = Annotated[Union[Plane, Sphere, Ellipsoid, Lumen, BumpyWall, StepEdge, Capsule], Field(discriminator="type")]
@@ -434,19 +381,48 @@ def cast_rays(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> Hit:
         ``t`` (N,) distance in mm (inf for no hit), ``normal`` (N, 3), ``prim`` (N,) int.
     """
     o = np.asarray(origin, dtype=np.float64).reshape(3)
-    d = np.asarray(dirs, dtype=np.float64).reshape(-1, 3)
-    ok = np.all(np.isfinite(d), axis=1)
-    d_safe = np.where(ok[:, None], d, np.array([0.0, 0.0, 1.0]))
-    best = np.full(d.shape[0], np.inf)
-    normal = np.full(d.shape, np.nan)
-    prim = np.full(d.shape[0], -1, np.int32)
-    for i, p in enumerate(scene.primitives):
-        t, n = p.entry(o, d_safe)
-        better = ok & (t < best)
-        best = np.where(better, t, best)
-        normal[better] = n[better]
-        prim[better] = i
-    return Hit(t=best, normal=normal, prim=prim)
+    d = np.ascontiguousarray(np.asarray(dirs, dtype=np.float64).reshape(-1, 3))
+    t = np.empty(d.shape[0])
+    normal = np.empty(d.shape)
+    prim = np.empty(d.shape[0], np.int32)
+    cast_rays_into(scene, o, d, t, normal, prim)
+    return Hit(t=t, normal=normal, prim=prim)
+
+
+def _scene_table(scene: Scene, o: np.ndarray, d: np.ndarray):
+    """The kernels' view of a scene: kinds (P,), parameter rows (P,), table (R, N_PARAMS), and the
+    (t, normal) of the primitives without a kernel, stacked (K, N) and (K, N, 3)."""
+    kinds, rows, tables, pre = [], [], [], []
+    n_rows = 0
+    for p in scene.primitives:
+        if hasattr(p, "_kernel_table"):
+            kind, P = p._kernel_table()
+        else:
+            kind, P = _k.KIND_PRE, _rows([len(pre)])[None, :]
+            pre.append(p)
+        kinds.append(kind)
+        rows.append(n_rows)
+        tables.append(P)
+        n_rows += P.shape[0]
+    if pre:
+        ok = np.all(np.isfinite(d), axis=1)
+        d_safe = np.where(ok[:, None], d, np.array([0.0, 0.0, 1.0]))
+        hits = [p.entry(o, d_safe) for p in pre]
+        pre_t = np.ascontiguousarray(np.stack([h[0] for h in hits]), dtype=np.float64)
+        pre_n = np.ascontiguousarray(np.stack([np.asarray(h[1], dtype=np.float64) for h in hits]))
+    else:
+        pre_t, pre_n = np.empty((1, 1)), np.empty((1, 1, 3))
+    return np.array(kinds, np.int64), np.array(rows, np.int64), np.concatenate(tables, 0), pre_t, pre_n
+
+
+def cast_rays_into(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.ndarray, normal: np.ndarray,
+                   prim: np.ndarray) -> None:
+    """:func:`cast_rays` writing into given arrays: t (N,) float64, normal (N, 3) float64 or float32,
+    prim (N,) int; ``dirs`` (N, 3) C-contiguous float64."""
+    o = np.asarray(origin, dtype=np.float64).reshape(1, 3)
+    kinds, rows, P, pre_t, pre_n = _scene_table(scene, o[0], dirs)
+    if dirs.shape[0]:
+        _k.cast_scene(o, dirs, kinds, rows, P, pre_t, pre_n, t, normal, prim)
 
 
 def scene_from_dict(data: dict, source: str = "scene") -> Scene:
