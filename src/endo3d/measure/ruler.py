@@ -51,20 +51,24 @@ def _refuse(reason: str, a=None, b=None) -> Measurement:
 
 def snap(profile: LineProfile, uv: np.ndarray, max_snap_px: float) -> tuple[int | None, str | None]:
     """Index of the valid profile point nearest to the image point ``uv`` (2,), or the refusal reason."""
-    if not profile.valid.any():
+    from endo3d.measure.profile import PROFILE_REASONS
+
+    uv = np.asarray(uv, float)
+    d_all = np.linalg.norm(profile.uv - uv, axis=1)
+    if not np.isfinite(d_all).any():
         return None, "no laser line found"
-    d_all = np.linalg.norm(profile.uv - np.asarray(uv, float), axis=1)
     d = np.where(profile.valid, d_all, np.inf)
     i = int(np.argmin(d))
-    if d[i] > max_snap_px:
-        # say why: is the line there but unusable, or not there at all?
-        j = int(np.nanargmin(np.where(np.isfinite(d_all), d_all, np.inf))) if np.isfinite(d_all).any() else -1
-        if j >= 0 and d_all[j] <= max_snap_px and profile.reason[j] != 0:
-            from endo3d.measure.profile import PROFILE_REASONS
-            why = PROFILE_REASONS.get(int(profile.reason[j]), f"detector code {int(profile.reason[j])}")
-            return None, f"the line near ({uv[0]:.0f}, {uv[1]:.0f}) is not usable: {why}"
-        return None, f"point ({uv[0]:.0f}, {uv[1]:.0f}) is {d[i]:.1f} px from the laser line (max {max_snap_px:g})"
-    return i, None
+    if d[i] <= max_snap_px:
+        return i, None
+    j = int(np.argmin(np.where(np.isfinite(d_all), d_all, np.inf)))
+    if d_all[j] <= max_snap_px:
+        code = int(profile.reason[j])
+        why = PROFILE_REASONS.get(code, f"detector code {code}")
+        return None, f"the line near ({uv[0]:.0f}, {uv[1]:.0f}) is not usable: {why}"
+    if not profile.valid.any():
+        return None, "no usable laser line in the frame"
+    return None, f"point ({uv[0]:.0f}, {uv[1]:.0f}) is {d[i]:.1f} px from the laser line (max {max_snap_px:g})"
 
 
 def _sigma_point_along(profile: LineProfile, i: int, e: np.ndarray) -> float:
@@ -152,10 +156,14 @@ def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: Measure
     uv = profile.uv[v]
     s = _arc_length(P)
     r = np.linalg.norm(P, axis=1)
-    keep = np.ones(len(s), bool)
-    for _ in range(8):
+    # a first fit on everything, then on the lower 60 % (a bump only ever raises points), then
+    # iterate: keep the points within 3 robust sigmas of the wall
+    c = np.polyfit(s, r, 2)
+    h = np.polyval(c, s) - r  # raised toward the camera > 0
+    keep = h <= np.quantile(h, 0.6)
+    for _ in range(10):
         c = np.polyfit(s[keep], r[keep], 2)
-        h = np.polyval(c, s) - r  # raised toward the camera > 0
+        h = np.polyval(c, s) - r
         sd = 1.4826 * np.median(np.abs(h[keep] - np.median(h[keep]))) + 1e-6
         new = h < max(3 * sd, 0.05)
         if np.array_equal(new, keep) or new.sum() < 10:

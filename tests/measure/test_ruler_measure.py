@@ -1,0 +1,123 @@
+"""Measurements on a line profile: distances, uncertainties, refusals, polyp proposals (exact synthetic profiles)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from endo3d.geometry.camera import Camera
+from endo3d.geometry.projector import Projector
+from endo3d.measure.overlay import draw_scale, flat_scale_distance_mm, tick_positions
+from endo3d.measure.profile import RulerModel, line_profile
+from endo3d.measure.ruler import MeasureOptions, find_polyp, measure
+
+CAM = Camera("radtan", 640, 480, 500.0, 500.0, 319.5, 239.5, (-0.1, 0.01, 0.0, 0.0, 0.0))
+PROJ = Projector.from_rotvec(np.array([0.0, -0.1651, 0.0]), np.array([5.0, 0.0, 0.0]))
+MODEL = RulerModel(CAM, PROJ.stripe_surface(0.0), None, "surface", (15.0, 60.0), 0.0)
+
+
+def _profile_on(surface_fn, n=400, sigma_px=0.1):
+    """Line pixels of the light plane on a surface given as z(y) along the line, by exact projection."""
+    betas = np.linspace(-0.45, 0.45, n)
+    d = PROJ.rays_cam(np.zeros(n), betas)
+    c = PROJ.centre_cam
+    # march along each ray to the surface z = surface_fn(X)
+    t = np.full(n, 30.0)
+    for _ in range(60):
+        X = c + t[:, None] * d
+        f = X[:, 2] - surface_fn(X)
+        t -= f / d[:, 2]
+    X = c + t[:, None] * d
+    uv, _ = CAM.project(X)
+    order = np.argsort(uv[:, 1])
+    uv, X = uv[order], X[order]
+    prof = line_profile(uv, np.full(n, sigma_px), np.ones(n), np.zeros(n, int), MODEL)
+    return prof, X
+
+
+def test_distances_on_a_frontal_plane():
+    prof, X = _profile_on(lambda X: np.full(len(X), 30.0))
+    assert prof.valid.all()
+    np.testing.assert_allclose(prof.points, X, atol=1e-6)
+    a, b = prof.uv[50], prof.uv[350]
+    m = measure(prof, a + [3.0, 0.0], b - [2.0, 0.0])  # clicked a little off the line: snapped
+    assert m.refused is None
+    assert m.distance_mm == pytest.approx(np.linalg.norm(X[350] - X[50]), abs=1e-6)
+    assert m.along_surface_mm == pytest.approx(m.distance_mm, rel=1e-6)  # a straight profile
+    assert m.from_px == pytest.approx(tuple(a)) and m.to_px == pytest.approx(tuple(b))
+    # uncertainty from 0.1 px detection noise, compared with the seed's error model at 30 mm
+    from endo3d.geometry.error_model import depth_error_mm
+    dz = depth_error_mm(30.0, 5.0, 500.0, 0.1)
+    assert 0.1 * dz < m.uncertainty_mm < 3 * dz
+
+
+def test_along_surface_exceeds_straight_on_a_curved_wall():
+    prof, X = _profile_on(lambda X: 30.0 + 0.02 * X[:, 1] ** 2)
+    m = measure(prof, prof.uv[20], prof.uv[380])
+    true_along = np.sum(np.linalg.norm(np.diff(X[20:381], axis=0), axis=1))
+    assert m.along_surface_mm == pytest.approx(true_along, rel=1e-4)
+    assert m.along_surface_mm > m.distance_mm * 1.01
+
+
+def test_refusals():
+    prof, _ = _profile_on(lambda X: np.full(len(X), 30.0))
+    far = measure(prof, prof.uv[100] + [40.0, 0.0], prof.uv[300])
+    assert far.distance_mm is None and "px from the laser line" in far.refused and far.refused.startswith("from:")
+    # outside the calibrated depth range
+    model = RulerModel(CAM, PROJ.stripe_surface(0.0), None, "surface", (40.0, 60.0), 0.0)
+    p2 = line_profile(prof.uv, prof.sigma_px, prof.confidence, np.zeros(len(prof), int), model)
+    r = measure(p2, prof.uv[100], prof.uv[300])
+    assert r.distance_mm is None and "outside the calibrated depth range" in r.refused
+    # low confidence
+    p3 = line_profile(prof.uv, prof.sigma_px, np.full(len(prof), 0.05), np.zeros(len(prof), int), MODEL)
+    assert "not usable" in measure(p3, prof.uv[100], prof.uv[300]).refused
+    # no line at all
+    none = line_profile(np.full((10, 2), np.nan), np.ones(10), np.zeros(10), np.ones(10, int), MODEL)
+    assert "no laser line found" in measure(none, (10, 10), (20, 20)).refused
+    # a too-uncertain short distance
+    p4 = line_profile(prof.uv, np.full(len(prof), 20.0), prof.confidence, np.zeros(len(prof), int), MODEL)
+    assert "too large" in measure(p4, prof.uv[100], prof.uv[104]).refused
+    # the same point twice
+    assert "same place" in measure(prof, prof.uv[100], prof.uv[100]).refused
+
+
+def test_polyp_proposal_on_a_cap():
+    a, h = 4.0, 2.4  # base radius, height
+    rho = (a * a + h * h) / (2 * h)
+    centre_y = 0.0
+
+    def surf(X):
+        r2 = (X[:, 0] - 0.0) ** 2 + (X[:, 1] - centre_y) ** 2
+        cap = 30.0 - (np.sqrt(np.clip(rho ** 2 - r2, 0, None)) - (rho - h))
+        return np.minimum(30.0, np.where(r2 < a * a, cap, 30.0))
+
+    prof, X = _profile_on(surf, n=800)
+    p = find_polyp(prof)
+    assert p.found, p.reason
+    assert p.size_mm == pytest.approx(2 * a, rel=0.06)
+    assert p.height_mm == pytest.approx(h, rel=0.05)
+    flat, _ = _profile_on(lambda X: np.full(len(X), 30.0))
+    q = find_polyp(flat)
+    assert not q.found and "no polyp" in q.reason
+
+
+def test_scale_ticks_are_one_mm_apart_in_3d():
+    prof, X = _profile_on(lambda X: 30.0 + 0.3 * X[:, 1])  # a tilted wall
+    ticks = tick_positions(prof)
+    assert len(ticks) > 10
+    pts = [MODEL.triangulate(uv[None])[0] for _, uv, _ in ticks]
+    steps = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    np.testing.assert_allclose(steps, 1.0, atol=0.01)
+    img = draw_scale(np.zeros((480, 640, 3), np.uint8), prof, measure(prof, prof.uv[50], prof.uv[300]), None)
+    assert img.shape == (480, 640, 3) and img.any()
+
+
+def test_flat_scale_is_wrong_on_a_tilted_wall():
+    prof, X = _profile_on(lambda X: 30.0 + 0.8 * X[:, 1])  # ~39 degrees
+    i, j = 80, 320
+    true = np.linalg.norm(X[j] - X[i])
+    m = measure(prof, prof.uv[i], prof.uv[j])
+    mid = X[(i + j) // 2, 2]
+    flat = flat_scale_distance_mm(CAM, prof.uv[i], prof.uv[j], mid)
+    assert abs(m.distance_mm - true) < 1e-4
+    assert abs(flat - true) > 0.1 * true
