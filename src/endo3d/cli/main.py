@@ -142,6 +142,133 @@ def demo(
     err_console.print(f"capture set: {path}\ncontact sheet: {sheet}\noverview: {overview}")
 
 
+def _parse_uv(text: str, what: str) -> tuple[float, float]:
+    try:
+        u, v = (float(x) for x in text.split(","))
+    except ValueError:
+        raise CliError(f"{what}: expected U,V in pixels (e.g. 640,360), got {text!r}") from None
+    return (u, v)
+
+
+@app.command()
+def calibrate(
+    calib_dir: Path = typer.Argument(..., help="the calib/ folder of a capture set (board.json, camera/, projector/)"),
+    pattern: str = typer.Option("line", "--pattern", help="built-in pattern name or pattern folder"),
+    out: Path = typer.Option(Path("system.json"), "-o", "--out", help="calibration file to write"),
+    report: Optional[Path] = typer.Option(None, "--report", help="folder for the HTML calibration report "
+                                          "(default: next to the output, <name>_report/)"),
+    fix_aspect_ratio: bool = typer.Option(False, "--fix-aspect-ratio", help="camera: fx = fy (OpenCV's flag)"),
+) -> None:
+    """Calibrate the camera, then the laser, from the images alone; write system.json and a report."""
+    from endo3d.calib.camera import CameraCalibOptions
+    from endo3d.calib.report import write_report
+    from endo3d.calib.system import CalibrateOptions, calibrate_system
+    from endo3d.io.pattern_files import resolve_pattern
+    from endo3d.io.system import save_system
+
+    with _errors():
+        pat = resolve_pattern(pattern)
+        opts = CalibrateOptions(camera=CameraCalibOptions(fix_aspect_ratio=fix_aspect_ratio))
+        with err_console.status("calibrating") as status:
+            res = calibrate_system(calib_dir, pat, opts, progress=lambda label: status.update(label))
+        rep_dir = report or out.with_name(out.stem + "_report")
+        rep = write_report(res, rep_dir)
+        save_system(res.system, out)
+    q = res.system.quality
+    err_console.print(f"camera: {res.camera.model}, reprojection RMS {res.camera.rms_px:.3f} px over "
+                      f"{len(res.camera.accepted)} views" + (f" ({len(res.camera.rejected)} rejected)" if res.camera.rejected else ""))
+    for name, why in res.camera.rejected:
+        err_console.print(f"  rejected view {name}: {why}")
+    held = ", ".join(f"{k} {v:.4f} mm" for k, v in res.laser.heldout_rms_mm.items())
+    err_console.print(f"laser: {q['laser_pairs_used']}/{q['laser_pairs']} pairs, held-out triangulation RMS: {held}; "
+                      f"default {res.laser.default_method} ({res.laser.surface_model} surface); depth range "
+                      f"{res.laser.depth_range_mm[0]:.1f}-{res.laser.depth_range_mm[1]:.1f} mm")
+    for w in res.system.warnings:
+        err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
+    err_console.print(f"wrote {out} and {rep}")
+
+
+def _frames(paths: list[Path]) -> list[Path]:
+    out: list[Path] = []
+    for p in paths:
+        if p.is_dir():
+            found = sorted(q for q in p.rglob("*") if q.suffix.lower() in (".png", ".jpg", ".jpeg")
+                           and ("pattern" in q.stem or q.parent == p))
+            if not found:
+                raise CliError(f"{p}: no frames in this folder")
+            out += found
+        else:
+            out.append(p)
+    return out
+
+
+@app.command("measure")
+def measure_cmd(
+    frames: list[Path] = typer.Argument(..., help="pattern frame(s), or folders of them"),
+    system: Path = typer.Option(..., "--system", help="system.json from endo3d calibrate"),
+    from_: Optional[str] = typer.Option(None, "--from", help="first point U,V (px), snapped to the line"),
+    to: Optional[str] = typer.Option(None, "--to", help="second point U,V (px), snapped to the line"),
+    polyp: bool = typer.Option(False, "--polyp", help="propose the polyp on the line and measure its base"),
+    as_json: bool = typer.Option(False, "--json", help="one JSON object per frame on stdout"),
+    overlay: Optional[Path] = typer.Option(None, "--overlay", help="folder for the overlays on the white frames"),
+    max_snap_px: float = typer.Option(12.0, "--max-snap-px", min=0.5, max=200.0),
+) -> None:
+    """Distances on the laser line (straight and along the surface) with their uncertainty, or refusals."""
+    import json as _json
+
+    from endo3d.io.images import read_image, write_png
+    from endo3d.io.system import load_system
+    from endo3d.measure.overlay import draw_scale
+    from endo3d.measure.pipeline import Ruler, RulerOptions
+    from endo3d.measure.ruler import MeasureOptions
+
+    refused_any = False
+    with _errors():
+        if not polyp and (from_ is None or to is None):
+            raise CliError("measure: give --from U,V and --to U,V, or --polyp")
+        a = _parse_uv(from_, "--from") if from_ else None
+        b = _parse_uv(to, "--to") if to else None
+        sysf = load_system(system)
+        ruler = Ruler(sysf, RulerOptions(measure=MeasureOptions(max_snap_px=max_snap_px)), source=str(system))
+        paths = _frames(frames)
+        images = [(p, read_image(p)) for p in paths]  # read all first: a bad file stops before any output
+        for p, img in images:
+            ruler.check_frame(img, str(p))
+        if overlay:
+            overlay.mkdir(parents=True, exist_ok=True)
+        for p, img in images:
+            prof = ruler.profile(img, str(p))
+            prop = ruler.polyp(prof) if polyp else None
+            if polyp and (a is None or b is None):
+                if prop is not None and prop.found:
+                    m = ruler.measure(prof, prop.base_from_px, prop.base_to_px)
+                else:
+                    from endo3d.measure.ruler import Measurement
+                    m = Measurement(None, None, None, None, None, None, None, None,
+                                    prop.reason if prop is not None else "no polyp")
+            else:
+                m = ruler.measure(prof, a, b)
+            rec = {"frame": str(p), **m.to_json()}
+            if prop is not None:
+                rec["polyp"] = {"found": prop.found, "reason": prop.reason, "size_mm": prop.size_mm,
+                                "uncertainty_mm": prop.uncertainty_mm, "height_mm": prop.height_mm,
+                                "base_from_px": prop.base_from_px, "base_to_px": prop.base_to_px}
+            refused_any |= m.refused is not None
+            if as_json:
+                print(_json.dumps(rec))
+            elif m.refused is None:
+                along = f", along the surface {m.along_surface_mm:.2f} mm" if m.along_surface_mm is not None else ""
+                print(f"{p}: {m.distance_mm:.2f} +/- {m.uncertainty_mm:.2f} mm{along}")
+            else:
+                err_console.print(f"{p}: refused: {m.refused}", highlight=False)
+            if overlay:
+                white = p.with_name("white" + p.suffix) if p.stem == "pattern" else None
+                base = read_image(white) if white is not None and white.exists() else img
+                write_png(overlay / f"{p.parent.name}_{p.stem}_overlay.png", draw_scale(base, prof, m, prop))
+    if refused_any:
+        raise typer.Exit(1)
+
+
 @app.command()
 def bench(
     what: str = typer.Argument("all", help="which bench: all, or sim (geometry and simulator)"),

@@ -1,0 +1,164 @@
+"""The calibration report: an HTML page with PNG plots (matplotlib), written next to ``system.json``.
+
+Per-view reprojection errors, residual vectors over the image, coverage of the image by the board
+corners, the light-sheet residuals per pose, and the model-based and spline methods compared on the
+held-out poses.
+"""
+
+from __future__ import annotations
+
+import html
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _view_residuals(cam_res):
+    """[(name, uv (N,2), residual (N,2))] from the camera calibration result."""
+    out = []
+    pts = getattr(cam_res, "image_points", {}) or {}
+    res = getattr(cam_res, "residuals", {}) or {}
+    for name in cam_res.accepted:
+        if name in pts and name in res:
+            out.append((name, np.asarray(pts[name]).reshape(-1, 2), np.asarray(res[name]).reshape(-1, 2)))
+    return out
+
+
+def write_report(result, out_dir: str | Path) -> Path:
+    """Write ``index.html`` and its PNG figures into ``out_dir`` (all or nothing); returns the HTML path."""
+    plt = _plt()
+    out_dir = Path(out_dir)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        sysf = result.system
+        cam_res = result.camera
+        las = result.laser
+        W, H = sysf.image_size
+        figs: list[tuple[str, str]] = []
+
+        # 1. per-view reprojection RMS
+        names = list(cam_res.per_view_rms_px.keys())
+        vals = [cam_res.per_view_rms_px[n] for n in names]
+        fig, ax = plt.subplots(figsize=(8, 3.2))
+        ax.bar(range(len(vals)), vals, color="#4c72b0")
+        ax.set_xticks(range(len(vals)), names, rotation=60, fontsize=7)
+        ax.axhline(cam_res.rms_px, color="k", lw=0.8, ls="--", label=f"overall {cam_res.rms_px:.3f} px")
+        ax.set_ylabel("reprojection RMS (px)")
+        ax.set_title(f"camera: {cam_res.model} model, per-view reprojection error")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(tmp / "camera_per_view.png", dpi=110)
+        plt.close(fig)
+        figs.append(("camera_per_view.png", "Per-view reprojection RMS"))
+
+        # 2. residual vectors and 3. coverage
+        vr = _view_residuals(cam_res)
+        if vr:
+            uv = np.concatenate([v[1] for v in vr])
+            r = np.concatenate([v[2] for v in vr])
+            fig, ax = plt.subplots(figsize=(8, 8 * H / W + 0.6))
+            q = ax.quiver(uv[:, 0], uv[:, 1], r[:, 0], r[:, 1], np.linalg.norm(r, axis=1), angles="xy",
+                          scale_units="xy", scale=1.0 / 200.0,
+                          cmap="viridis", width=0.002)
+            fig.colorbar(q, ax=ax, label="residual (px)")
+            ax.set_xlim(-0.5, W - 0.5)
+            ax.set_ylim(H - 0.5, -0.5)
+            ax.set_aspect("equal")
+            ax.set_title("reprojection residuals over the image (arrows x200)")
+            fig.tight_layout()
+            fig.savefig(tmp / "camera_residuals.png", dpi=110)
+            plt.close(fig)
+            figs.append(("camera_residuals.png", "Residual vectors over the image"))
+            fig, ax = plt.subplots(figsize=(8, 8 * H / W + 0.6))
+            for name, p, _ in vr:
+                ax.plot(p[:, 0], p[:, 1], ".", ms=2, label=name)
+            ax.set_xlim(-0.5, W - 0.5)
+            ax.set_ylim(H - 0.5, -0.5)
+            ax.set_aspect("equal")
+            ax.set_title("coverage: board corners of the accepted views")
+            fig.tight_layout()
+            fig.savefig(tmp / "camera_coverage.png", dpi=110)
+            plt.close(fig)
+            figs.append(("camera_coverage.png", "Coverage of the image"))
+
+        # 4. light-sheet residuals per pose
+        surf = las.surface
+        fig, ax = plt.subplots(figsize=(8, 3.4))
+        for s in result.sheets:
+            ax.plot(s.points[:, 2], surf.residual(s.points) * 1e3, ".", ms=2, label=s.name)
+        ax.set_xlabel("depth z (mm)")
+        ax.set_ylabel("distance to the light surface (um)")
+        ax.set_title(f"light-sheet points vs the fitted {las.surface_model} (RMS "
+                     f"{(las.cone.rms_mm if las.surface_model == 'cone' and las.cone else las.plane.rms_mm) * 1e3:.1f} um)")
+        fig.tight_layout()
+        fig.savefig(tmp / "laser_residuals.png", dpi=110)
+        plt.close(fig)
+        figs.append(("laser_residuals.png", "Light-surface residuals"))
+
+        # 5. methods compared on the held-out poses
+        held = [s for s in result.sheets if s.name in las.heldout_poses]
+        if held:
+            fig, ax = plt.subplots(figsize=(8, 3.4))
+            z = np.concatenate([s.points[:, 2] for s in held])
+            for k, e in las.heldout_errors_mm.items():
+                if e.size == z.size:
+                    ax.plot(z, e * 1e3, ".", ms=2, label=f"{k}: RMS {las.heldout_rms_mm[k] * 1e3:.1f} um")
+            ax.set_xlabel("depth z (mm)")
+            ax.set_ylabel("triangulation error (um)")
+            ax.set_title("held-out poses: model-based surfaces vs the cubic-spline calibration")
+            ax.legend()
+            fig.tight_layout()
+            fig.savefig(tmp / "laser_methods.png", dpi=110)
+            plt.close(fig)
+            figs.append(("laser_methods.png", "The two calibration methods on held-out poses"))
+
+        rows = [
+            ("camera model", cam_res.model),
+            ("reprojection RMS", f"{cam_res.rms_px:.4f} px"),
+            ("held-out reprojection RMS", ", ".join(f"{k}: {v:.4f} px" for k, v in cam_res.heldout_rms_px.items())),
+            ("views used / rejected", f"{len(cam_res.accepted)} / {len(cam_res.rejected)}"),
+            ("light surface", las.surface_model),
+            ("laser held-out triangulation RMS", ", ".join(f"{k}: {v * 1e3:.1f} um" for k, v in las.heldout_rms_mm.items())),
+            ("default laser method", las.default_method),
+            ("calibrated depth range", f"{las.depth_range_mm[0]:.1f} - {las.depth_range_mm[1]:.1f} mm"),
+            ("laser pairs used", f"{len(result.sheets)} of {len(result.pairs)}"),
+        ]
+        rej = "".join(f"<li>{html.escape(n)}: {html.escape(w)}</li>" for n, w in cam_res.rejected)
+        rej += "".join(f"<li>pair {html.escape(p.name)}: {html.escape(p.reason or '')}</li>" for p in result.pairs if not p.ok)
+        warn = "".join(f"<li>{html.escape(w)}</li>" for w in sysf.warnings)
+        page = ["<!doctype html><html><head><meta charset='utf-8'><title>endo3d calibration report</title>",
+                "<style>body{font-family:sans-serif;max-width:980px;margin:2em auto}td{padding:2px 10px}"
+                "img{max-width:100%}</style></head><body>",
+                "<h1>endo3d calibration report</h1>",
+                f"<p>{html.escape(sysf.generator)}, {html.escape(sysf.created)}, image {W}x{H}, "
+                f"pattern {html.escape(sysf.pattern.name)}</p><table>"]
+        page += [f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows]
+        page.append("</table>")
+        if rej:
+            page.append(f"<h2>Rejected</h2><ul>{rej}</ul>")
+        if warn:
+            page.append(f"<h2>Warnings</h2><ul>{warn}</ul>")
+        for f, title in figs:
+            page.append(f"<h2>{html.escape(title)}</h2><img src='{f}' alt='{html.escape(title)}'>")
+        page.append("</body></html>")
+        (tmp / "index.html").write_text("\n".join(page))
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        os.replace(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out_dir / "index.html"
