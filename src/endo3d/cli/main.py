@@ -271,33 +271,41 @@ def measure_cmd(
 
 @app.command()
 def bench(
-    what: str = typer.Argument("all", help="which bench: all, or sim (geometry and simulator)"),
-    quick: bool = typer.Option(False, "--quick", help="fewer runs and scenes (what CI runs)"),
+    what: str = typer.Argument("all", help="which bench: all, sim (geometry and simulator) or ruler"),
+    quick: bool = typer.Option(False, "--quick", help="fewer runs, views and pairs (what CI runs)"),
+    work: Path = typer.Option(Path("endo3d-bench"), "--work", help="folder for the simulated sets (reused)"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the results as JSON"),
 ) -> None:
-    """Accuracy and speed figures against the targets, as a table."""
+    """Accuracy, robustness and speed figures against the targets, as a table."""
     import json as _json
     from dataclasses import asdict
 
     from rich.table import Table
 
-    from endo3d.bench.sim import run_sim_bench
+    from endo3d.bench.sim import BenchResult, run_sim_bench
 
     with _errors():
-        if what not in ("all", "sim"):
-            raise CliError(f"bench: unknown bench {what!r}; choose all or sim")
+        if what not in ("all", "sim", "ruler"):
+            raise CliError(f"bench: unknown bench {what!r}; choose all, sim or ruler")
+        res = BenchResult()
         with err_console.status("benchmarking") as status:
-            res = run_sim_bench(quick=quick, progress=lambda label: status.update(f"bench: {label}"))
-    table = Table(title=f"endo3d bench ({'quick' if quick else 'full'})")
+            def log(label: str) -> None:
+                status.update(f"bench: {label}")
+            if what in ("all", "ruler"):
+                from endo3d.bench.ruler import run_ruler_bench
+                res.rows += run_ruler_bench(work, quick=quick, progress=log).rows
+            if what in ("all", "sim"):
+                res.rows += run_sim_bench(quick=quick, progress=log).rows
+    table = Table(title=f"endo3d bench {what} ({'quick' if quick else 'full'})")
     for col in ("section", "what", "value", "unit", "target", "ok"):
         table.add_column(col)
     for r in res.rows:
         ok = "" if r.ok is None else ("yes" if r.ok else "NO")
         table.add_row(r.section, r.what, f"{r.value:.4g}", r.unit, r.target, ok)
-    Console().print(table)
+    Console(width=200).print(table)
     if json_out:
-        json_out.write_text(_json.dumps({"version": 1, "quick": quick, "rows": [asdict(r) for r in res.rows]},
-                                        indent=2) + "\n")
+        json_out.write_text(_json.dumps({"version": 1, "bench": what, "quick": quick,
+                                         "rows": [asdict(r) for r in res.rows]}, indent=2) + "\n")
 
 
 @app.command()

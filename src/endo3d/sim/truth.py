@@ -53,3 +53,38 @@ def row_centroids(img: np.ndarray, half: int = 6, min_share: float = 0.05) -> tu
         rows.append(v)
         cols.append(k - half + float((w * np.arange(2 * half + 1)).sum() / w.sum()))
     return np.array(rows, dtype=np.int64), np.array(cols)
+
+
+def stripe_point_on_row(camera: Camera, projector: Projector, scene, alpha: float, v: float, u_guess: float,
+                        search_px: float = 6.0) -> tuple[float, np.ndarray]:
+    """Where the stripe ``alpha`` truly lies on image row ``v`` of any scene: (u px, 3D point (3,) mm).
+
+    Solves, along the row, for the pixel whose ray meets the scene surface at a point the projector
+    sees under ``alpha`` (the true lit line, from the device geometry and the analytic scene). Returns
+    (nan, nan point) when the crossing is not within ``search_px`` of ``u_guess`` or is occluded.
+    """
+    from endo3d.sim.scene import cast_rays
+
+    nan = (float("nan"), np.full(3, np.nan))
+
+    def X_of(u: float) -> np.ndarray:
+        ray = camera.unproject(np.array([[u, v]]))
+        h = cast_rays(scene, np.zeros(3), ray)
+        return ray[0] * h.t[0]
+
+    def f(u: float) -> float:
+        X = X_of(u)
+        if not np.all(np.isfinite(X)):
+            return float("nan")
+        return float(projector.dircos_from_cam(X[None])[0, 0] - alpha)
+
+    us = np.linspace(u_guess - search_px, u_guess + search_px, 13)
+    fs = np.array([f(u) for u in us])
+    for i in range(len(us) - 1):
+        if np.isfinite(fs[i]) and np.isfinite(fs[i + 1]) and fs[i] * fs[i + 1] <= 0:
+            try:
+                u = float(brentq(f, us[i], us[i + 1], xtol=1e-9))
+            except ValueError:
+                return nan
+            return u, X_of(u)
+    return nan
