@@ -31,7 +31,7 @@ class LaserCalibOptions:
     min_poses: int = 4  # usable poses needed in all
     min_points_per_pose: int = 20
     cone_min_gain: float = 0.05  # the cone replaces the plane only if held-out RMS drops by 5 %
-    spline_knots: tuple[int, int] = (2, 3)  # interior knots along x and y (normalised image coordinates)
+    spline_knots: tuple[int, int] = (1, 1)  # interior knots along x and y (more knots overfit between poses)
     spline_degree: int = 3
     outlier_mm: float = 0.5  # light-sheet points farther than this from a first plane fit are dropped
     depth_margin: float = 0.05  # share of the calibrated depth range still accepted outside it
@@ -160,10 +160,21 @@ def fit_depth_spline(xy: np.ndarray, z: np.ndarray, options: LaserCalibOptions =
         return f"too few light-sheet points for the spline ({xy.shape[0]})"
     x0, x1 = float(xy[:, 0].min()), float(xy[:, 0].max())
     y0, y1 = float(xy[:, 1].min()), float(xy[:, 1].max())
+    # 1/z of a plane light sheet is affine in (x, y): fit that first, then let the spline absorb only
+    # the rest (cone, DOE imperfections), which keeps it stable between the poses
+    A = np.c_[xy, np.ones(len(w))]
+    aff, *_ = np.linalg.lstsq(A, w, rcond=None)
+    resid = w - A @ aff
     tx = np.quantile(xy[:, 0], np.linspace(0, 1, nx + 2)[1:-1])
     ty = np.quantile(xy[:, 1], np.linspace(0, 1, ny + 2)[1:-1])
     try:
-        spl = LSQBivariateSpline(xy[:, 0], xy[:, 1], w, tx, ty, bbox=[x0, x1, y0, y1], kx=k, ky=k)
+        corr = LSQBivariateSpline(xy[:, 0], xy[:, 1], resid, tx, ty, bbox=[x0, x1, y0, y1], kx=k, ky=k)
+        # one spline for the sum: the B-spline basis reproduces affine functions exactly, so a fit
+        # to the sum on a dense grid with the same knots represents it without loss
+        gx, gy = np.meshgrid(np.linspace(x0, x1, 60), np.linspace(y0, y1, 60))
+        gx, gy = gx.ravel(), gy.ravel()
+        total = corr.ev(gx, gy) + aff[0] * gx + aff[1] * gy + aff[2]
+        spl = LSQBivariateSpline(gx, gy, total, tx, ty, bbox=[x0, x1, y0, y1], kx=k, ky=k)
     except (ValueError, RuntimeError) as err:
         return f"spline fit failed: {err}"
     tck_tx, tck_ty = spl.get_knots()

@@ -146,11 +146,11 @@ def calibrate_system(calib_dir: str | Path, pattern: Pattern, options: Calibrate
             results.append(PairResult(name, False, f"white frame: {err}"))
             continue
         det = detect_line(pat, w, options.detect)
-        v = det.valid
+        v = det.valid()
         if v.sum() == 0:
             results.append(PairResult(name, False, "pattern frame: no laser line found"))
             continue
-        widths.append(np.nanmedian(det.width_px[v]))
+        widths.append(np.nanmedian(det.width_px[v]) / 2.355)  # FWHM -> sigma
         uv, X = light_sheet_points(cam, board, R, t, det.uv[v])
         if X.shape[0] < options.laser.min_points_per_pose:
             results.append(PairResult(name, False, f"pattern frame: only {X.shape[0]} line points on the board"))

@@ -108,7 +108,7 @@ def draw_scale(white_rgb: np.ndarray, profile: LineProfile, measurement: Measure
             cv2.drawMarker(img, c, POLYP_RGB, cv2.MARKER_TILTED_CROSS, int(12 * scale), th, cv2.LINE_AA)
         q = np.array(polyp.apex_px)
         cv2.putText(img, f"polyp {polyp.size_mm:.1f} +/- {polyp.uncertainty_mm:.1f} mm",
-                    (int(q[0] + 14 * scale), int(q[1] - 8 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,
+                    (int(q[0] + 14 * scale), int(q[1] + 22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,
                     POLYP_RGB, th, cv2.LINE_AA)
     return img
 
