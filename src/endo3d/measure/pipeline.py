@@ -54,4 +54,4 @@ class Ruler:
         return measure(profile, from_uv, to_uv, self.model.calib_rms_mm, self.options.measure)
 
     def polyp(self, profile: LineProfile) -> PolypProposal:
-        return find_polyp(profile, self.model.calib_rms_mm, self.options.measure)
+        return find_polyp(profile, self.model.calib_rms_mm, self.options.measure, camera=self.model.camera)

@@ -137,67 +137,101 @@ class PolypProposal:
     apex_px: tuple[float, float] | None = None
 
 
-def _arc_length(P: np.ndarray) -> np.ndarray:
-    return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))]
-
-
-def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: MeasureOptions = MeasureOptions()) -> PolypProposal:
+def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: MeasureOptions = MeasureOptions(),
+               camera=None) -> PolypProposal:
     """Propose a polyp's base points on the line: the bump toward the camera above the wall's trend.
 
-    The wall under the line is a smooth curve (a plane or the lumen); it is fitted robustly, as
-    a quadratic of the range against arc length, to the points that are not raised. The bump is the
-    connected raised region around the highest point; each base point is where the bump's flank
-    (the points between 15 % and 50 % of its height, fitted by a line) meets the wall.
+    The profile lies in the light sheet; in that plane the wall under the line is a smooth curve
+    (a plane's trace or the lumen's), fitted robustly as a quadratic ``y_w(t)`` to the points that are
+    not raised (``t`` along the profile's chord, ``y`` toward the camera). The bump is the connected
+    raised region around its highest point. On each side the base is where the flank (points between
+    15 % and 60 % of the height, fitted by a line) meets the wall; where the flank disappears behind
+    the polyp (the line jumps to the wall), the base lies between the foot of the last point seen on
+    the polyp and the first point on the wall: the middle is taken, with half that span as uncertainty.
     """
     v = profile.valid
     if v.sum() < 20:
         return PolypProposal(False, "too few line points to look for a polyp")
     P = profile.points[v]
     uv = profile.uv[v]
-    s = _arc_length(P)
-    r = np.linalg.norm(P, axis=1)
-    # a first fit on everything, then on the lower 60 % (a bump only ever raises points), then
-    # iterate: keep the points within 3 robust sigmas of the wall
-    c = np.polyfit(s, r, 2)
-    h = np.polyval(c, s) - r  # raised toward the camera > 0
-    keep = h <= np.quantile(h, 0.6)
-    for _ in range(10):
-        c = np.polyfit(s[keep], r[keep], 2)
-        h = np.polyval(c, s) - r
-        sd = 1.4826 * np.median(np.abs(h[keep] - np.median(h[keep]))) + 1e-6
-        new = h < max(3 * sd, 0.05)
-        if np.array_equal(new, keep) or new.sum() < 10:
-            break
-        keep = new
+    P0 = P[0]
+    chord = P[-1] - P0
+    if np.linalg.norm(chord) < 1.0:
+        return PolypProposal(False, "the line is too short to look for a polyp")
+    e1 = chord / np.linalg.norm(chord)
+    _, _, vt = np.linalg.svd(P - P.mean(axis=0), full_matrices=False)
+    e2 = np.cross(vt[-1], e1)
+    e2 /= np.linalg.norm(e2)
+    if e2 @ (-P.mean(axis=0)) < 0:
+        e2 = -e2  # toward the camera
+    t = (P - P0) @ e1
+    y = (P - P0) @ e2
+    def robust_wall(deg: int, keep: np.ndarray):
+        sd = 0.05
+        for _ in range(12):
+            c = np.polyfit(t[keep], y[keep], deg)
+            h = y - np.polyval(c, t)
+            sd = 1.4826 * np.median(np.abs(h[keep] - np.median(h[keep]))) + 1e-6
+            new = h < max(3 * sd, 0.05)
+            if np.array_equal(new, keep) or new.sum() < 10:
+                break
+            keep = new
+        return c, h, sd, keep
+
+    # the wall is the lower envelope (a bump only ever raises points): start from the lowest 40 %
+    # with a straight trace (a wall's trace in the light sheet), then allow a curved one (the lumen)
+    # only if it explains the wall points clearly better
+    fits = []
+    for deg in (1, 2):
+        c0 = np.polyfit(t, y, deg)
+        r0 = y - np.polyval(c0, t)
+        fits.append(robust_wall(deg, r0 <= np.quantile(r0, 0.4)))
+    c, h, sd, keep = fits[0]
+    c2, h2, sd2, keep2 = fits[1]
+    if sd2 < 0.7 * sd and keep2.sum() >= 0.5 * keep.sum():
+        c, h, sd, keep = c2, h2, sd2, keep2
     k = int(np.argmax(h))
     hmax = float(h[k])
     if hmax < max(options.min_polyp_height_mm, 5 * sd):
         return PolypProposal(False, f"no polyp on the line (highest bump {hmax:.2f} mm)")
+    step = np.median(np.abs(np.diff(t))) + 1e-9
 
-    def base(direction: int) -> float | None:
+    def base(direction: int) -> tuple[float, float] | None:
         j = k
-        while 0 <= j + direction < len(s) and h[j + direction] > 0.15 * hmax:
+        while 0 <= j + direction < len(t) and h[j + direction] > 0.15 * hmax:
             j += direction
+        nxt = j + direction
+        if not 0 <= nxt < len(t):
+            return None  # the bump runs off the end of the line
         idx = np.arange(min(j, k), max(j, k) + 1)
-        fl = idx[(h[idx] >= 0.15 * hmax) & (h[idx] <= 0.5 * hmax)]
-        if fl.size < 2:
-            return float(s[j]) if 0 < j < len(s) - 1 else None
-        a, b = np.polyfit(s[fl], h[fl], 1)
-        if a == 0 or not np.isfinite(a):
-            return None
-        return float(-b / a)
+        fl = idx[(h[idx] >= 0.15 * hmax) & (h[idx] <= 0.6 * hmax)]
+        jump = abs(t[nxt] - t[j]) > 6 * step or (h[j] - h[nxt]) > 0.3 * hmax
+        if jump and h[j] > 0.3 * hmax:
+            # the flank is hidden: between the foot of the last point on the polyp and the wall
+            return 0.5 * (t[j] + t[nxt]), 0.5 * abs(t[nxt] - t[j])
+        if fl.size >= 2:
+            a, b = np.polyfit(t[fl], h[fl], 1)
+            if a != 0 and np.isfinite(a):
+                tb = float(-b / a)
+                return float(np.clip(tb, min(t[j], t[nxt]) - 2 * step, max(t[j], t[nxt]) + 2 * step)), \
+                    float(sd / abs(a))
+        return float(0.5 * (t[j] + t[nxt])), float(0.5 * abs(t[nxt] - t[j]))
 
-    s0, s1 = base(-1), base(+1)
-    if s0 is None or s1 is None or s0 < s[0] or s1 > s[-1]:
+    b0, b1 = base(-1), base(+1)
+    if b0 is None or b1 is None:
         return PolypProposal(False, "the polyp is not fully on the line (a base point is outside the profile)")
+    (t0, s0), (t1, s1) = b0, b1
 
-    def at(sq: float):
-        return (np.array([np.interp(sq, s, P[:, i]) for i in range(3)]),
-                (float(np.interp(sq, s, uv[:, 0])), float(np.interp(sq, s, uv[:, 1]))))
+    def on_wall(tq: float) -> np.ndarray:
+        return P0 + tq * e1 + np.polyval(c, tq) * e2
 
-    Xa, pa = at(s0)
-    Xb, pb = at(s1)
+    Xa, Xb = on_wall(t0), on_wall(t1)
+    if camera is not None:
+        uva, _ = camera.project(np.array([Xa, Xb]))
+        pa, pb = tuple(map(float, uva[0])), tuple(map(float, uva[1]))
+    else:
+        pa = (float(np.interp(t0, t, uv[:, 0])), float(np.interp(t0, t, uv[:, 1])))
+        pb = (float(np.interp(t1, t, uv[:, 0])), float(np.interp(t1, t, uv[:, 1])))
     size = float(np.linalg.norm(Xb - Xa))
-    # uncertainty: base localisation (flank noise) and calibration
-    sig = float(np.sqrt(2 * (sd / max(hmax, 1e-6) * (s1 - s0) / 2) ** 2 + 2 * calib_rms_mm ** 2))
+    sig = float(np.sqrt(s0 ** 2 + s1 ** 2 + 2 * calib_rms_mm ** 2))
     return PolypProposal(True, None, pa, pb, size, sig, hmax, (float(uv[k, 0]), float(uv[k, 1])))
