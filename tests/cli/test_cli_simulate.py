@@ -166,13 +166,16 @@ def test_corrupt_pattern_folder(tmp_path):
 
 def test_demo_small(tmp_path):
     out = tmp_path / "demo"
-    r = _run(["demo", "--out", str(out), "--width", "240"])
+    r = _run(["demo", "--out", str(out), "--width", "480"])
     assert r.exit_code == 0, r.output
     sheet = read_image(out / "contact_sheet.png")
     assert sheet.ndim == 3 and sheet.shape[1] >= 8 * 200
     assert (out / "data" / "scenes" / "polyp_cap_8mm" / "pattern.png").exists()
+    assert (out / "system.json").exists() and (out / "calibration_report" / "index.html").exists()
+    assert (out / "overlays" / "polyp_cap_8mm.png").exists()
+    assert "polyp sizes" in r.output
     # running it again works (the demo owns its folder)
-    assert _run(["demo", "--out", str(out), "--width", "240"]).exit_code == 0
+    assert _run(["demo", "--out", str(out), "--width", "480"]).exit_code == 0
     # but it will not write into a foreign folder
     foreign = tmp_path / "foreign"
     foreign.mkdir()

@@ -126,7 +126,16 @@ def demo(
     seed: int = typer.Option(0, "--seed", min=0),
     width: int = typer.Option(0, "--width", min=0, max=8192, help="resample the sensor to this width (0: full HD)"),
 ) -> None:
-    """The main job on the virtual endoscope: simulate the default device and show what it captured."""
+    """The main job on the virtual endoscope: simulate, calibrate from the images, measure a polyp."""
+    import json as _json
+
+    from endo3d.calib.report import write_report
+    from endo3d.calib.system import calibrate_system
+    from endo3d.io.images import read_image, write_png
+    from endo3d.io.system import save_system
+    from endo3d.measure.overlay import draw_scale
+    from endo3d.measure.pipeline import Ruler
+    from endo3d.patterns import line_pattern
     from endo3d.sim.dataset import is_capture_set
     from endo3d.sim.sheet import contact_sheet, overview_figure
 
@@ -138,8 +147,41 @@ def demo(
         path = _simulate(data, "line", "standard", seed, None, [], is_capture_set(data), 16, 12, 0, [], width)
         sheet = contact_sheet(path, out / "contact_sheet.png")
         overview = overview_figure(path, out / "overview.png")
-        (out / "demo.json").write_text(f'{{"version": 1, "generator": "endo3d {__version__} demo", "seed": {seed}}}\n')
-    err_console.print(f"capture set: {path}\ncontact sheet: {sheet}\noverview: {overview}")
+        with err_console.status("calibrating from the calibration images") as status:
+            cal = calibrate_system(path / "calib", line_pattern(), progress=lambda label: status.update(label))
+        save_system(cal.system, out / "system.json")
+        report = write_report(cal, out / "calibration_report")
+        ruler = Ruler(cal.system)
+        # ground truth is read here only to print it next to the measurement
+        rows = []
+        ov_dir = out / "overlays"
+        ov_dir.mkdir(exist_ok=True)
+        for d in sorted((path / "scenes").iterdir()):
+            truth = _json.loads((d / "scene.json").read_text())
+            if not truth.get("polyps"):
+                continue
+            prof = ruler.profile(read_image(d / "pattern.png"), str(d))
+            prop = ruler.polyp(prof)
+            m = ruler.measure(prof, prop.base_from_px, prop.base_to_px) if prop.found else None
+            write_png(ov_dir / f"{d.name}.png", draw_scale(read_image(d / "white.png"), prof, m, prop))
+            rows.append((d.name, truth["polyps"][0]["diameter_mm"], prop))
+        (out / "demo.json").write_text(_json.dumps({"version": 1, "generator": f"endo3d {__version__} demo",
+                                                    "seed": seed}) + "\n")
+    from rich.table import Table
+
+    c = cal.camera
+    err_console.print(f"camera calibrated from its own images: {c.model}, reprojection RMS {c.rms_px:.3f} px; laser: "
+                      + ", ".join(f"{k} {v * 1e3:.0f} um" for k, v in cal.laser.heldout_rms_mm.items())
+                      + f" held-out RMS (default {cal.laser.default_method})")
+    table = Table(title="polyp sizes: measured on the line vs true")
+    for col in ("scene", "true (mm)", "measured (mm)", "1 sigma (mm)", "note"):
+        table.add_column(col)
+    for name, true, p in rows:
+        table.add_row(name, f"{true:g}", f"{p.size_mm:.2f}" if p.found else "-",
+                      f"{p.uncertainty_mm:.2f}" if p.found else "-", "" if p.found else (p.reason or ""))
+    Console(width=160).print(table)
+    err_console.print(f"capture set: {path}\ncontact sheet: {sheet}\noverview: {overview}\n"
+                      f"calibration: {out / 'system.json'} (report {report})\noverlays: {ov_dir}")
 
 
 def _parse_uv(text: str, what: str) -> tuple[float, float]:
