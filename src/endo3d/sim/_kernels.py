@@ -1,4 +1,11 @@
-"""Numba kernels for the per-pixel hot loops of the renderer (one fused pass instead of many numpy temporaries)."""
+"""Numba kernels for the per-pixel hot loops of the simulator (one fused pass instead of many numpy temporaries).
+
+Single-threaded, compiled once and cached on disk. Ray-surface intersections run in float64 with
+numpy's semantics for division by zero (``error_model="numpy"``); radiometry is float32 where that
+is accurate enough. Loops over image rows are written branch-free where possible so that LLVM
+vectorises them; helpers used inside per-pixel loops take scalars only (an array argument costs
+reference counting on every call).
+"""
 
 from __future__ import annotations
 
@@ -6,20 +13,6 @@ import math
 
 import numba
 import numpy as np
-
-
-@numba.njit(cache=True, fastmath=True)
-def solid_noise(X, kdirs, phases, amps):
-    """Sum of plane waves: out[i] = sum_k amps[k] * sin(X[i] . kdirs[k] + phases[k]); all float32."""
-    n = X.shape[0]
-    out = np.empty(n, np.float32)
-    for i in range(n):
-        s = np.float32(0.0)
-        x, y, z = X[i, 0], X[i, 1], X[i, 2]
-        for k in range(kdirs.shape[0]):
-            s += amps[k] * math.sin(x * kdirs[k, 0] + y * kdirs[k, 1] + z * kdirs[k, 2] + phases[k])
-        out[i] = s
-    return out
 
 
 @numba.njit(cache=True)
@@ -69,42 +62,6 @@ def pattern_light(X, normals, R, t, img, a0, da, b0, db, ref_mm):
     return E, I, r_out, ldir
 
 
-@numba.njit(cache=True)
-def shade(X, normals, alb, alb_laser, E, ldir, wet_spec, wet_spec_laser, ref_mm, spec_gain):
-    """White-light radiance (N, 3) and laser radiance (N,) of surface points, float32.
-
-    White light comes from the tip (at the camera centre): albedo * cos / r^2 plus a Blinn-Phong
-    highlight; the laser adds Lambertian albedo * E plus its own highlight. ``wet_spec`` and
-    ``wet_spec_laser`` (N,) are the specular strengths (liquid film, metal).
-    """
-    n = X.shape[0]
-    white = np.zeros((n, 3), np.float32)
-    laser = np.zeros(n, np.float32)
-    for i in range(n):
-        r = math.sqrt(X[i, 0] ** 2 + X[i, 1] ** 2 + X[i, 2] ** 2)
-        ex, ey, ez = -X[i, 0] / r, -X[i, 1] / r, -X[i, 2] / r
-        nx, ny, nz = normals[i, 0], normals[i, 1], normals[i, 2]
-        cos_w = nx * ex + ny * ey + nz * ez
-        if cos_w < 0.0:
-            cos_w = 0.0
-        fall = (ref_mm / r) ** 2
-        spec_w = 0.0
-        if wet_spec[i] > 0.0 and cos_w > 0.0:
-            spec_w = spec_gain * wet_spec[i] * cos_w ** 60.0  # half vector == eye direction
-        for c in range(3):
-            white[i, c] = (alb[i, c] * cos_w + spec_w) * fall
-        lz = alb_laser[i] * E[i]
-        if E[i] > 0.0 and wet_spec_laser[i] > 0.0:
-            hx, hy, hz = ldir[i, 0] + ex, ldir[i, 1] + ey, ldir[i, 2] + ez
-            hn = math.sqrt(hx * hx + hy * hy + hz * hz)
-            if hn > 1e-12:
-                ch = (nx * hx + ny * hy + nz * hz) / hn
-                if ch > 0.0:
-                    lz += spec_gain * wet_spec_laser[i] * E[i] * ch ** 80.0
-        laser[i] = lz
-    return white, laser
-
-
 # ====================================================================== ray-surface intersection (float64)
 # Primitive kinds of :func:`cast_scene`; each primitive is one row of a float64 parameter table.
 KIND_PLANE = 0
@@ -129,20 +86,13 @@ def _plane_t(ox, oy, oz, dx, dy, dz, nx, ny, nz, px, py, pz):
     return _INF
 
 
+# The helpers take scalars only: an array argument costs reference counting on every call.
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P, j, cull):
-    """Entry of a solid ellipsoid: P = centre(3), R row-major(9), 1/radii(3), bounding radius(1)."""
-    cx, cy, cz = P[j, 0], P[j, 1], P[j, 2]
-    if cull:
-        qx, qy, qz = cx - ox, cy - oy, cz - oz
-        dist = math.sqrt(qx * qx + qy * qy + qz * qz)
-        rb = P[j, 15]
-        if not dist <= rb * 1.001:
-            cos_lim = math.sqrt(max(0.0, 1.0 - (rb / dist) ** 2)) - 1e-9
-            if not (dx * (qx / dist) + dy * (qy / dist) + dz * (qz / dist) > cos_lim):
-                return _INF, _NAN, _NAN, _NAN
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = P[j, 3], P[j, 4], P[j, 5], P[j, 6], P[j, 7], P[j, 8], P[j, 9], P[j, 10], P[j, 11]
-    ix, iy, iz = P[j, 12], P[j, 13], P[j, 14]
+def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, cx, cy, cz, r00, r01, r02, r10, r11, r12, r20, r21, r22,
+                   ix, iy, iz, rb, cull):
+    """Entry of a solid ellipsoid: centre c, rotation R (columns: semi-axes), 1/radii, bounding radius."""
+    if cull and not _cull_sphere(ox, oy, oz, dx, dy, dz, cx, cy, cz, rb):
+        return _INF, _NAN, _NAN, _NAN
     ex, ey, ez = ox - cx, oy - cy, oz - cz
     o0 = (ex * r00 + ey * r10 + ez * r20) * ix
     o1 = (ex * r01 + ey * r11 + ez * r21) * iy
@@ -168,16 +118,23 @@ def _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P, j, cull):
     ny = r10 * g0 + r11 * g1 + r12 * g2
     nz = r20 * g0 + r21 * g1 + r22 * g2
     nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-    if nn > 0.0:
-        return ts, nx / nn, ny / nn, nz / nn
-    return ts, _NAN, _NAN, _NAN
+    return ts, nx / nn, ny / nn, nz / nn
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _hit_lumen(ox, oy, oz, dx, dy, dz, P, j):
-    """Entry into the tissue outside a cylinder: P = unit axis(3), axis point(3), radius."""
-    ax, ay, az = P[j, 0], P[j, 1], P[j, 2]
-    px, py, pz = P[j, 3], P[j, 4], P[j, 5]
+def _cull_sphere(ox, oy, oz, dx, dy, dz, cx, cy, cz, rb):
+    """False when the unit ray from o along d certainly passes outside the ball (c, rb)."""
+    qx, qy, qz = cx - ox, cy - oy, cz - oz
+    dist = math.sqrt(qx * qx + qy * qy + qz * qz)
+    if dist <= rb * 1.001:
+        return True
+    cos_lim = math.sqrt(max(0.0, 1.0 - (rb / dist) ** 2)) - 1e-9
+    return dx * (qx / dist) + dy * (qy / dist) + dz * (qz / dist) > cos_lim
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _hit_lumen(ox, oy, oz, dx, dy, dz, ax, ay, az, px, py, pz, radius):
+    """Entry into the tissue outside a cylinder: unit axis a through p, radius."""
     qx, qy, qz = ox - px, oy - py, oz - pz
     qa = qx * ax + qy * ay + qz * az
     qx, qy, qz = qx - qa * ax, qy - qa * ay, qz - qa * az
@@ -185,7 +142,7 @@ def _hit_lumen(ox, oy, oz, dx, dy, dz, P, j):
     ux, uy, uz = dx - da * ax, dy - da * ay, dz - da * az
     A = ux * ux + uy * uy + uz * uz
     B = ux * qx + uy * qy + uz * qz
-    C = qx * qx + qy * qy + qz * qz - P[j, 6] * P[j, 6]
+    C = qx * qx + qy * qy + qz * qz - radius * radius
     disc = B * B - A * C
     t = _INF
     if disc > 0.0 and A > 1e-15:
@@ -197,20 +154,14 @@ def _hit_lumen(ox, oy, oz, dx, dy, dz, P, j):
     ra = rx * ax + ry * ay + rz * az
     rx, ry, rz = rx - ra * ax, ry - ra * ay, rz - ra * az
     rn = math.sqrt(rx * rx + ry * ry + rz * rz)
-    if rn > 0.0:
-        return t, -rx / rn, -ry / rn, -rz / rn
-    return t, _NAN, _NAN, _NAN
+    return t, -rx / rn, -ry / rn, -rz / rn
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _hit_step(ox, oy, oz, dx, dy, dz, P, j):
-    """A wall with a raised step: P = unit normal(3), unit step direction(3), point(3), height, raised point(3)."""
-    nx, ny, nz = P[j, 0], P[j, 1], P[j, 2]
-    sx, sy, sz = P[j, 3], P[j, 4], P[j, 5]
-    px, py, pz = P[j, 6], P[j, 7], P[j, 8]
-    h = P[j, 9]
+def _hit_step(ox, oy, oz, dx, dy, dz, nx, ny, nz, sx, sy, sz, px, py, pz, h, qx, qy, qz):
+    """A wall with a raised step: unit normal n, unit step direction s, point p, height h, raised point q."""
     t1 = _plane_t(ox, oy, oz, dx, dy, dz, nx, ny, nz, px, py, pz)
-    t2 = _plane_t(ox, oy, oz, dx, dy, dz, nx, ny, nz, P[j, 10], P[j, 11], P[j, 12])
+    t2 = _plane_t(ox, oy, oz, dx, dy, dz, nx, ny, nz, qx, qy, qz)
     tr = _plane_t(ox, oy, oz, dx, dy, dz, sx, sy, sz, px, py, pz)
     tx = t1 if t1 < _INF else 0.0
     s1 = (ox + tx * dx - px) * sx + (oy + tx * dy - py) * sy + (oz + tx * dz - pz) * sz
@@ -235,21 +186,8 @@ def _hit_step(ox, oy, oz, dx, dy, dz, P, j):
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _hit_capsule(ox, oy, oz, dx, dy, dz, P, j, cull):
-    """A solid capsule: P[j] = p0(3), p1(3), unit axis(3), length, radius, middle(3), -, bounding radius;
-    rows j + 1 and j + 2: ellipsoid parameters of its two end spheres."""
-    if cull:
-        qx, qy, qz = P[j, 11] - ox, P[j, 12] - oy, P[j, 13] - oz
-        dist = math.sqrt(qx * qx + qy * qy + qz * qz)
-        rb = P[j, 15]
-        if not dist <= rb * 1.001:
-            cos_lim = math.sqrt(max(0.0, 1.0 - (rb / dist) ** 2)) - 1e-9
-            if not (dx * (qx / dist) + dy * (qy / dist) + dz * (qz / dist) > cos_lim):
-                return _INF, _NAN, _NAN, _NAN
-    p0x, p0y, p0z = P[j, 0], P[j, 1], P[j, 2]
-    ax, ay, az = P[j, 6], P[j, 7], P[j, 8]
-    L = P[j, 9]
-    rad = P[j, 10]
+def _hit_cylinder(ox, oy, oz, dx, dy, dz, p0x, p0y, p0z, ax, ay, az, L, rad):
+    """The side of a capsule: entry into the cylinder of radius rad around p0 + s a, 0 <= s <= L."""
     qx, qy, qz = ox - p0x, oy - p0y, oz - p0z
     qa = qx * ax + qy * ay + qz * az
     qx, qy, qz = qx - qa * ax, qy - qa * ay, qz - qa * az
@@ -271,22 +209,7 @@ def _hit_capsule(ox, oy, oz, dx, dy, dz, P, j, cull):
         tc = _INF
     ex, ey, ez = ex - s * ax, ey - s * ay, ez - s * az
     en = math.sqrt(ex * ex + ey * ey + ez * ez)
-    if en > 0.0:
-        ncx, ncy, ncz = ex / en, ey / en, ez / en
-    else:
-        ncx, ncy, ncz = _NAN, _NAN, _NAN
-    t0, n0x, n0y, n0z = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P, j + 1, cull)
-    t1, n1x, n1y, n1z = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P, j + 2, cull)
-    t, k = tc, 0
-    if t0 < t:
-        t, k = t0, 1
-    if t1 < t:
-        t, k = t1, 2
-    if k == 1:
-        return t, n0x, n0y, n0z
-    if k == 2:
-        return t, n1x, n1y, n1z
-    return t, ncx, ncy, ncz
+    return tc, ex / en, ey / en, ez / en
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -306,13 +229,30 @@ def entry_prim(O, D, kind, P, cull, t_out, n_out):
             t = _plane_t(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5])
             nx, ny, nz = -P[jr, 0], -P[jr, 1], -P[jr, 2]
         elif kind == KIND_ELLIPSOID:
-            t, nx, ny, nz = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P, jr, cull)
+            t, nx, ny, nz = _hit_ellipsoid(
+                ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5],
+                P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10], P[jr, 11], P[jr, 12], P[jr, 13],
+                P[jr, 14], P[jr, 15], cull)
         elif kind == KIND_LUMEN:
-            t, nx, ny, nz = _hit_lumen(ox, oy, oz, dx, dy, dz, P, jr)
+            t, nx, ny, nz = _hit_lumen(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3],
+                                       P[jr, 4], P[jr, 5], P[jr, 6])
         elif kind == KIND_STEP:
-            t, nx, ny, nz = _hit_step(ox, oy, oz, dx, dy, dz, P, jr)
+            t, nx, ny, nz = _hit_step(
+                ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5],
+                P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10], P[jr, 11], P[jr, 12])
         elif kind == KIND_CAPSULE:
-            t, nx, ny, nz = _hit_capsule(ox, oy, oz, dx, dy, dz, P, jr, cull)
+            if cull and not _cull_sphere(ox, oy, oz, dx, dy, dz, P[jr, 11], P[jr, 12], P[jr, 13], P[jr, 15]):
+                t, nx, ny, nz = _INF, _NAN, _NAN, _NAN
+            else:
+                t, nx, ny, nz = _hit_cylinder(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2],
+                                              P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10])
+                for js in range(jr + 1, jr + 3):  # the end spheres
+                    t1, n1x, n1y, n1z = _hit_ellipsoid(
+                        ox, oy, oz, dx, dy, dz, P[js, 0], P[js, 1], P[js, 2], P[js, 3], P[js, 4], P[js, 5],
+                        P[js, 6], P[js, 7], P[js, 8], P[js, 9], P[js, 10], P[js, 11], P[js, 12], P[js, 13],
+                        P[js, 14], P[js, 15], cull)
+                    if t1 < t:
+                        t, nx, ny, nz = t1, n1x, n1y, n1z
         else:
             k = int(P[jr, 0])
             t, nx, ny, nz = pre_t[k, i], pre_n[k, i, 0], pre_n[k, i, 1], pre_n[k, i, 2]
@@ -349,13 +289,30 @@ def cast_scene(O, D, kinds, rows, P, pre_t, pre_n, t_out, n_out, prim_out):
                     t = _plane_t(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5])
                     nx, ny, nz = -P[jr, 0], -P[jr, 1], -P[jr, 2]
                 elif kind == KIND_ELLIPSOID:
-                    t, nx, ny, nz = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P, jr, cull)
+                    t, nx, ny, nz = _hit_ellipsoid(
+                        ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5],
+                        P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10], P[jr, 11], P[jr, 12], P[jr, 13],
+                        P[jr, 14], P[jr, 15], cull)
                 elif kind == KIND_LUMEN:
-                    t, nx, ny, nz = _hit_lumen(ox, oy, oz, dx, dy, dz, P, jr)
+                    t, nx, ny, nz = _hit_lumen(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3],
+                                               P[jr, 4], P[jr, 5], P[jr, 6])
                 elif kind == KIND_STEP:
-                    t, nx, ny, nz = _hit_step(ox, oy, oz, dx, dy, dz, P, jr)
+                    t, nx, ny, nz = _hit_step(
+                        ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5],
+                        P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10], P[jr, 11], P[jr, 12])
                 elif kind == KIND_CAPSULE:
-                    t, nx, ny, nz = _hit_capsule(ox, oy, oz, dx, dy, dz, P, jr, cull)
+                    if cull and not _cull_sphere(ox, oy, oz, dx, dy, dz, P[jr, 11], P[jr, 12], P[jr, 13], P[jr, 15]):
+                        t, nx, ny, nz = _INF, _NAN, _NAN, _NAN
+                    else:
+                        t, nx, ny, nz = _hit_cylinder(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2],
+                                                      P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10])
+                        for js in range(jr + 1, jr + 3):  # the end spheres
+                            t1, n1x, n1y, n1z = _hit_ellipsoid(
+                                ox, oy, oz, dx, dy, dz, P[js, 0], P[js, 1], P[js, 2], P[js, 3], P[js, 4], P[js, 5],
+                                P[js, 6], P[js, 7], P[js, 8], P[js, 9], P[js, 10], P[js, 11], P[js, 12], P[js, 13],
+                                P[js, 14], P[js, 15], cull)
+                            if t1 < t:
+                                t, nx, ny, nz = t1, n1x, n1y, n1z
                 else:
                     k = int(P[jr, 0])
                     t, nx, ny, nz = pre_t[k, i], pre_n[k, i, 0], pre_n[k, i, 1], pre_n[k, i, 2]
@@ -398,7 +355,10 @@ def _sin32(x):
     return z * (_ONE_32 + z2 * (_S3 + z2 * (_S5 + z2 * (_S7 + z2 * (_S9 + z2 * _S11)))))
 
 
-@numba.njit(cache=True, error_model="numpy")
+_FM = {"nsz", "arcp", "contract", "afn"}  # fast-math without assuming finite values or reassociating sums
+
+
+@numba.njit(cache=True, error_model="numpy", fastmath=_FM)
 def _noise_block(xs, ys, zs, n, kdirs, phases, amps, out):
     """out[:n] = sum_k amps[k] sin(p . kdirs[k] + phases[k]) for float32 points (xs, ys, zs)[:n]."""
     for i in range(n):
@@ -414,7 +374,8 @@ _BLOCK = 2048
 
 @numba.njit(cache=True, error_model="numpy")
 def solid_noise_fast(X, kdirs, phases, amps):
-    """:func:`solid_noise` with the vectorised sine: X (N, 3) float32 -> (N,) float32."""
+    """Sum of plane waves: out[i] = sum_k amps[k] * sin(X[i] . kdirs[k] + phases[k]); X (N, 3) and
+    all else float32."""
     n = X.shape[0]
     out = np.empty(n, np.float32)
     xs = np.empty(_BLOCK, np.float32)
@@ -433,86 +394,123 @@ def solid_noise_fast(X, kdirs, phases, amps):
     return out
 
 
-@numba.njit(cache=True, inline="always", error_model="numpy")
-def _pattern_at(x, y, z, R, t, img, a0, da, b0, db):
-    """Pattern intensity toward a camera-frame point, its distance to the projector and the unit
-    vector from the point to the projector: (I, r, lx, ly, lz); I = 0 outside the pattern grid."""
-    rows, cols = img.shape
-    dx = x - t[0]
-    dy = y - t[1]
-    dz = z - t[2]
-    r = math.sqrt(dx * dx + dy * dy + dz * dz)
-    if r <= 0.0:
-        return 0.0, r, 0.0, 0.0, 0.0
-    lx, ly, lz = -dx / r, -dy / r, -dz / r
-    px = R[0, 0] * dx + R[1, 0] * dy + R[2, 0] * dz
-    py = R[0, 1] * dx + R[1, 1] * dy + R[2, 1] * dz
-    pz = R[0, 2] * dx + R[1, 2] * dy + R[2, 2] * dz
-    if pz <= 0.0:
-        return 0.0, r, lx, ly, lz
-    col = (px / r - a0) / da
-    row = (py / r - b0) / db
-    if not (col >= 0.0 and col <= cols - 1 and row >= 0.0 and row <= rows - 1):
-        return 0.0, r, lx, ly, lz
-    c0 = min(int(col), cols - 2)
-    r0 = min(int(row), rows - 2)
-    fc = col - c0
-    fr = row - r0
-    v = ((img[r0, c0] * (1 - fc) + img[r0, c0 + 1] * fc) * (1 - fr)
-         + (img[r0 + 1, c0] * (1 - fc) + img[r0 + 1, c0 + 1] * fc) * fr)
-    return v, r, lx, ly, lz
-
-
-# ====================================================================== render_pair passes
 @numba.njit(cache=True, error_model="numpy")
-def render_prepass(rays, t, nrm, w_on, kd_w, ph_w, am_w, pat_on, R, tp, img, a0, da, b0, db, ref_mm,
-                   E, on_idx, w_film, depth):
+def render_prepass(rays, t, nrm, w_on, kd_w, ph_w, am_w, pat_on, R, tp, img, colmask, a0, da, b0, db, ref_mm,
+                   E, on_idx, w_film, depth, sig_on, blur_px, defocus_px_mm, focus_mm, sigma, srange):
     """First per-pixel pass: depth, the liquid-film noise field, the pattern irradiance (no shadows).
 
     rays (H, W, 3) float64 unit rays, t (H*W,) hit distances (inf: none), nrm (H*W, 3) normals.
     Writes depth (H*W,) float32 (NaN: none), w_film (H*W,) float32 noise (when ``w_on``), E (H*W,)
     float32 = I cos(inc) (ref/r)^2 where I > 1e-6 (else 0), and the indices of those pixels into
-    on_idx. Returns (their count, the number of pixels that hit a surface).
+    on_idx. When ``sig_on``, also the defocus PSF sigma (as :func:`defocus_sigma`) into sigma, its
+    range into srange. Returns (the count of on pixels, the number of pixels that hit a surface).
+
+    Row by row: branch-free loops over the row (vectorised), then a scalar loop that samples the
+    pattern only where the point lies on the pattern grid.
     """
     H, W = rays.shape[0], rays.shape[1]
+    rows, cols = img.shape
     xs = np.zeros(W, np.float32)
     ys = np.zeros(W, np.float32)
     zs = np.zeros(W, np.float32)
     buf = np.empty(W, np.float32)
+    cb = np.empty(W)
+    rb = np.empty(W)
+    rr = np.empty(W)
+    inside = np.zeros(W, np.bool_)
     n_on = 0
     n_valid = 0
+    s_lo = np.float32(np.inf)
+    s_hi = np.float32(-np.inf)
+    inv_f = 1.0 / focus_mm
+    t0, t1, t2 = tp[0], tp[1], tp[2]
+    r00, r01, r02 = R[0, 0], R[0, 1], R[0, 2]
+    r10, r11, r12 = R[1, 0], R[1, 1], R[1, 2]
+    r20, r21, r22 = R[2, 0], R[2, 1], R[2, 2]
+    cmax = cols - 1.0
+    rmax = rows - 1.0
+    b2 = blur_px * blur_px
+    nan32 = np.float32(np.nan)
     for v in range(H):
+        base = v * W
+        tr = t[base:base + W]
+        ry = rays[v]
+        # hit points (float32 for the noise), depth
         for u in range(W):
-            i = v * W + u
-            tt = t[i]
-            if tt < _INF:
-                n_valid += 1
-                x = rays[v, u, 0] * tt
-                y = rays[v, u, 1] * tt
-                z = rays[v, u, 2] * tt
-                depth[i] = z
-                xs[u] = x
-                ys[u] = y
-                zs[u] = z
-                E[i] = 0.0
-                if pat_on:
-                    I, r, lx, ly, lz = _pattern_at(x, y, z, R, tp, img, a0, da, b0, db)
-                    if I > 1e-6:
-                        cos_i = nrm[i, 0] * lx + nrm[i, 1] * ly + nrm[i, 2] * lz
-                        if cos_i > 0.0:
-                            E[i] = I * cos_i * (ref_mm / r) ** 2
-                        on_idx[n_on] = i
-                        n_on += 1
-            else:
-                depth[i] = np.nan
-                E[i] = 0.0
-                xs[u] = 0.0
-                ys[u] = 0.0
-                zs[u] = 0.0
+            tt = tr[u]
+            tv = tt if tt < _INF else 0.0
+            xs[u] = ry[u, 0] * tv
+            ys[u] = ry[u, 1] * tv
+            zs[u] = ry[u, 2] * tv
+        dr = depth[base:base + W]
+        for u in range(W):
+            dr[u] = zs[u] if tr[u] < _INF else nan32
+        for u in range(W):
+            n_valid += 1 if tr[u] < _INF else 0
+        if sig_on:
+            sr = sigma[base:base + W]
+            for u in range(W):
+                z = np.float64(dr[u])
+                zf = z if tr[u] < _INF else focus_mm
+                df = defocus_px_mm * abs(1.0 / zf - inv_f)
+                sr[u] = np.float32(math.sqrt(b2 + df * df))
+            for u in range(W):
+                s_lo = min(s_lo, sr[u])
+                s_hi = max(s_hi, sr[u])
+        Er = E[base:base + W]
+        for u in range(W):
+            Er[u] = 0.0
+        if pat_on:
+            # grid position of every point in the pattern (vectorised), then sampling where it is on the grid
+            for u in range(W):
+                tt = tr[u]
+                tv = tt if tt < _INF else 0.0
+                dx = ry[u, 0] * tv - t0
+                dy = ry[u, 1] * tv - t1
+                dz = ry[u, 2] * tv - t2
+                r = math.sqrt(dx * dx + dy * dy + dz * dz)
+                px = r00 * dx + r10 * dy + r20 * dz
+                py = r01 * dx + r11 * dy + r21 * dz
+                pz = r02 * dx + r12 * dy + r22 * dz
+                col = (px / r - a0) / da
+                row = (py / r - b0) / db
+                cb[u] = col
+                rb[u] = row
+                rr[u] = r
+                inside[u] = ((tt < _INF) & (r > 0.0) & (pz > 0.0) & (col >= 0.0) & (col <= cmax)
+                             & (row >= 0.0) & (row <= rmax))
+            for u in range(W):
+                if not inside[u]:
+                    continue
+                col = cb[u]
+                c0 = min(int(col), cols - 2)
+                if not (colmask[c0] or colmask[c0 + 1]):
+                    continue
+                row = rb[u]
+                r0 = min(int(row), rows - 2)
+                fc = col - c0
+                fr = row - r0
+                I = ((img[r0, c0] * (1 - fc) + img[r0, c0 + 1] * fc) * (1 - fr)
+                     + (img[r0 + 1, c0] * (1 - fc) + img[r0 + 1, c0 + 1] * fc) * fr)
+                if I > 1e-6:
+                    i = base + u
+                    r = rr[u]
+                    tt = tr[u]
+                    lx = -(ry[u, 0] * tt - t0) / r
+                    ly = -(ry[u, 1] * tt - t1) / r
+                    lz = -(ry[u, 2] * tt - t2) / r
+                    cos_i = nrm[i, 0] * lx + nrm[i, 1] * ly + nrm[i, 2] * lz
+                    if cos_i > 0.0:
+                        Er[u] = I * cos_i * (ref_mm / r) ** 2
+                    on_idx[n_on] = i
+                    n_on += 1
         if w_on:
             _noise_block(xs, ys, zs, W, kd_w, ph_w, am_w, buf)
+            wr = w_film[base:base + W]
             for u in range(W):
-                w_film[v * W + u] = buf[u]
+                wr[u] = buf[u]
+    srange[0] = s_lo
+    srange[1] = s_hi
     return n_on, n_valid
 
 
@@ -609,6 +607,26 @@ def quantile_valid(w, t, q):
     return x0 + (x1 - x0) * frac
 
 
+_LOG2E_32 = np.float32(1.4426950408889634)
+_LN2_HI_32 = np.float32(0.693359375)
+_LN2_LO_32 = np.float32(-2.12194440e-4)
+_POW2_NEG_32 = np.ldexp(np.float32(1.0), -np.arange(128)).astype(np.float32)  # 2^-k, k = 0 .. 127
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _exp_neg32(y):
+    """exp(-y) of a float32 y >= 0 (0 beyond 87), vectorisable: 2^-k from a table times a degree-7
+    polynomial on the reduced argument (relative error ~1e-7)."""
+    x = -min(y, np.float32(87.0))
+    k = np.floor(x * _LOG2E_32 + _HALF_32)
+    r = (x - k * _LN2_HI_32) - k * _LN2_LO_32
+    p = _ONE_32 + r * (_ONE_32 + r * (np.float32(0.5) + r * (np.float32(1.0 / 6.0) + r * (
+        np.float32(1.0 / 24.0) + r * (np.float32(1.0 / 120.0) + r * (np.float32(1.0 / 720.0)
+                                                                      + r * np.float32(1.0 / 5040.0)))))))
+    e = p * _POW2_NEG_32[int(-k)]
+    return e if y < np.float32(87.0) else np.float32(0.0)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def render_shade(rays, t, nrm, prim, metal, E, tp, w_wet, thr_wet, wet_on, w_liq, thr_liq, liq_on,
                  tex_on, kd1, ph1, am1, kd2, ph2, am2, spec_on, spec_gain, lw, tissue, metal_rgb, vessel_rgb,
@@ -620,6 +638,9 @@ def render_shade(rays, t, nrm, prim, metal, E, tp, w_wet, thr_wet, wet_on, w_liq
     cos^60 (the half vector is the eye direction); the laser: albedo at its wavelength (``lw``
     weighs the channels) times E plus a Blinn-Phong lobe ch^80 of the half vector to the projector.
     ``bbox`` gets (row0, row1, col0, col1) of the pixels with laser light (row0 > row1: none).
+
+    Row by row, in branch-free loops over the row (vectorised); the laser's highlight, only where
+    the pattern lights a point, in a scalar loop.
     """
     H, W = rays.shape[0], rays.shape[1]
     xs = np.zeros(W, np.float32)
@@ -627,103 +648,130 @@ def render_shade(rays, t, nrm, prim, metal, E, tp, w_wet, thr_wet, wet_on, w_liq
     zs = np.zeros(W, np.float32)
     tn = np.zeros(W, np.float32)
     vn = np.zeros(W, np.float32)
+    cw = np.empty(W)
+    fl = np.empty(W)
+    ar = np.empty(W, np.float32)
+    ag = np.empty(W, np.float32)
+    ab = np.empty(W, np.float32)
+    sw = np.zeros(W, np.float32)
+    sl = np.zeros(W, np.float32)
     r0, r1, c0, c1 = H, -1, W, -1
+    zero = np.float32(0.0)
+    one = np.float32(1.0)
     f01 = np.float32(0.10)
     f005 = np.float32(0.05)
     f008 = np.float32(0.08)
-    zero = np.float32(0.0)
-    one = np.float32(1.0)
+    t_r, t_g, t_b = tissue[0], tissue[1], tissue[2]
+    m_r, m_g, m_b = metal_rgb[0], metal_rgb[1], metal_rgb[2]
+    v_r, v_g, v_b = vessel_rgb[0], vessel_rgb[1], vessel_rgb[2]
+    l0, l1, l2 = lw[0], lw[1], lw[2]
+    tp0, tp1, tp2 = tp[0], tp[1], tp[2]
+    n_prim = metal.shape[0]
     for v in range(H):
+        base = v * W
+        tr = t[base:base + W]
+        ry = rays[v]
+        nr = nrm[base:base + W]
+        pr = prim[base:base + W]
+        # geometry of the white light
+        for u in range(W):
+            tt = tr[u]
+            ok = tt < _INF
+            tv = tt if ok else 0.0
+            x = ry[u, 0] * tv
+            y = ry[u, 1] * tv
+            z = ry[u, 2] * tv
+            r = math.sqrt(x * x + y * y + z * z)
+            rs = r if ok else 1.0
+            ex, ey, ez = -x / rs, -y / rs, -z / rs
+            cos_w = np.float64(nr[u, 0]) * ex + np.float64(nr[u, 1]) * ey + np.float64(nr[u, 2]) * ez
+            cw[u] = max(cos_w, 0.0)
+            fl[u] = (ref_mm / rs) ** 2
+            xs[u] = x
+            ys[u] = y
+            zs[u] = z
+        # albedo: tissue with texture and vessels, or metal
         if tex_on:
-            for u in range(W):
-                i = v * W + u
-                tt = t[i]
-                if tt < _INF:
-                    xs[u] = rays[v, u, 0] * tt
-                    ys[u] = rays[v, u, 1] * tt
-                    zs[u] = rays[v, u, 2] * tt
-                else:
-                    xs[u] = 0.0
-                    ys[u] = 0.0
-                    zs[u] = 0.0
             _noise_block(xs, ys, zs, W, kd1, ph1, am1, tn)
             _noise_block(xs, ys, zs, W, kd2, ph2, am2, vn)
+            for u in range(W):
+                f = one + f01 * tn[u]
+                q = vn[u] / f005
+                ves = _exp_neg32(q * q)
+                ar[u] = t_r * f * (one - ves * v_r)
+                ag[u] = t_g * f * (one - ves * v_g)
+                ab[u] = t_b * f * (one - ves * v_b)
+        else:
+            for u in range(W):
+                ar[u] = t_r
+                ag[u] = t_g
+                ab[u] = t_b
         for u in range(W):
-            i = v * W + u
-            tt = t[i]
-            if not tt < _INF:
-                white_out[0, v, u] = 0.0
-                white_out[1, v, u] = 0.0
-                white_out[2, v, u] = 0.0
-                laser_out[v, u] = 0.0
+            p = pr[u]
+            if p >= 0 and p < n_prim and metal[p]:
+                ar[u] = m_r
+                ag[u] = m_g
+                ab[u] = m_b
+        # specular strengths: liquid film, metal, liquid blobs
+        if spec_on:
+            for u in range(W):
+                p = pr[u]
+                mf = one if (p >= 0 and p < n_prim and metal[p]) else zero
+                wet = min(max((w_wet[base + u] - thr_wet) / f008, zero), one) if wet_on else zero
+                liq = min(max((w_liq[base + u] - thr_liq) / f008, zero), one) if liq_on else zero
+                sw[u] = np.float32(0.6) * wet + np.float32(0.35) * mf + np.float32(6.0) * liq
+                sl[u] = np.float32(2.5) * wet + np.float32(1.5) * mf + np.float32(25.0) * liq
+        # white light
+        w0 = white_out[0, v]
+        w1 = white_out[1, v]
+        w2 = white_out[2, v]
+        for u in range(W):
+            c = cw[u]
+            c2 = c * c
+            c4 = c2 * c2
+            c8 = c4 * c4
+            c16 = c8 * c8
+            c32 = c16 * c16
+            spec = spec_gain * sw[u] * (c32 * c16 * c8 * c4)  # cos^60 (zero without a film)
+            fall = fl[u]
+            ok = tr[u] < _INF
+            w0[u] = np.float32(np.float32((ar[u] * c + spec) * fall) * white_scale) * snr if ok else zero
+            w1[u] = np.float32(np.float32((ag[u] * c + spec) * fall) * white_scale) * snr if ok else zero
+            w2[u] = np.float32(np.float32((ab[u] * c + spec) * fall) * white_scale) * snr if ok else zero
+        # laser: Lambertian part everywhere, the highlight where the pattern lights a specular point
+        lo = laser_out[v]
+        Er = E[base:base + W]
+        for u in range(W):
+            a_l = np.float32(ar[u] * l0 + ag[u] * l1 + ab[u] * l2)
+            lz = a_l * np.float64(Er[u])
+            lo[u] = np.float32(np.float32(lz) * laser_scale) * snr if tr[u] < _INF else zero
+        for u in range(W):
+            e_i = np.float64(Er[u])
+            if not (e_i > 0.0 and tr[u] < _INF):
                 continue
-            is_metal = metal[prim[i]]
-            if is_metal:
-                a_r, a_g, a_b = metal_rgb[0], metal_rgb[1], metal_rgb[2]
-            else:
-                a_r, a_g, a_b = tissue[0], tissue[1], tissue[2]
-                if tex_on:
-                    f = one + f01 * tn[u]
-                    a_r, a_g, a_b = a_r * f, a_g * f, a_b * f
-                    q = vn[u] / f005
-                    ves = np.float32(math.exp(-(q * q)))
-                    a_r = a_r * (one - ves * vessel_rgb[0])
-                    a_g = a_g * (one - ves * vessel_rgb[1])
-                    a_b = a_b * (one - ves * vessel_rgb[2])
-            sw = zero
-            sl = zero
-            if spec_on:
-                wet = zero
-                if wet_on:
-                    wet = min(max((w_wet[i] - thr_wet) / f008, zero), one)
-                liq = zero
-                if liq_on:
-                    liq = min(max((w_liq[i] - thr_liq) / f008, zero), one)
-                mf = one if is_metal else zero
-                sw = np.float32(0.6) * wet + np.float32(0.35) * mf + np.float32(6.0) * liq
-                sl = np.float32(2.5) * wet + np.float32(1.5) * mf + np.float32(25.0) * liq
-            a_l = np.float32(a_r * lw[0] + a_g * lw[1] + a_b * lw[2])
-            x = rays[v, u, 0] * tt
-            y = rays[v, u, 1] * tt
-            z = rays[v, u, 2] * tt
-            r = math.sqrt(x * x + y * y + z * z)
-            ex, ey, ez = -x / r, -y / r, -z / r
-            nx, ny, nz = np.float64(nrm[i, 0]), np.float64(nrm[i, 1]), np.float64(nrm[i, 2])
-            cos_w = nx * ex + ny * ey + nz * ez
-            if cos_w < 0.0:
-                cos_w = 0.0
-            fall = (ref_mm / r) ** 2
-            spec_w = 0.0
-            if sw > 0.0 and cos_w > 0.0:
-                c2 = cos_w * cos_w
-                c4 = c2 * c2
-                c8 = c4 * c4
-                c16 = c8 * c8
-                c32 = c16 * c16
-                spec_w = spec_gain * sw * (c32 * c16 * c8 * c4)  # cos^60
-            white_out[0, v, u] = np.float32(np.float32((a_r * cos_w + spec_w) * fall) * white_scale) * snr
-            white_out[1, v, u] = np.float32(np.float32((a_g * cos_w + spec_w) * fall) * white_scale) * snr
-            white_out[2, v, u] = np.float32(np.float32((a_b * cos_w + spec_w) * fall) * white_scale) * snr
-            e_i = np.float64(E[i])
-            lz = a_l * e_i
-            if e_i > 0.0 and sl > 0.0:
-                dx, dy, dz = tp[0] - x, tp[1] - y, tp[2] - z
+            if sl[u] > 0.0:
+                tt = tr[u]
+                x, y, z = ry[u, 0] * tt, ry[u, 1] * tt, ry[u, 2] * tt
+                r = math.sqrt(x * x + y * y + z * z)
+                ex, ey, ez = -x / r, -y / r, -z / r
+                dx, dy, dz = tp0 - x, tp1 - y, tp2 - z
                 rp = math.sqrt(dx * dx + dy * dy + dz * dz)
                 hx, hy, hz = dx / rp + ex, dy / rp + ey, dz / rp + ez
                 hn = math.sqrt(hx * hx + hy * hy + hz * hz)
                 if hn > 1e-12:
+                    nx, ny, nz = np.float64(nr[u, 0]), np.float64(nr[u, 1]), np.float64(nr[u, 2])
                     ch = (nx * hx + ny * hy + nz * hz) / hn
                     if ch > 0.0:
+                        a_l = np.float32(ar[u] * l0 + ag[u] * l1 + ab[u] * l2)
                         c2 = ch * ch
                         c4 = c2 * c2
                         c8 = c4 * c4
                         c16 = c8 * c8
                         c32 = c16 * c16
                         c64 = c32 * c32
-                        lz += spec_gain * sl * e_i * (c64 * c16)  # ch^80
-            lv = np.float32(np.float32(lz) * laser_scale) * snr
-            laser_out[v, u] = lv
-            if lv > 0.0:
+                        lz = a_l * e_i + spec_gain * sl[u] * e_i * (c64 * c16)  # ch^80
+                        lo[u] = np.float32(np.float32(lz) * laser_scale) * snr
+            if lo[u] > 0.0:
                 if v < r0:
                     r0 = v
                 if v > r1:
@@ -850,52 +898,72 @@ def defocus_sigma(depth, blur_px, defocus_px_mm, focus_mm, out):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def blur_positions(sigma, levels, out, use):
-    """np.interp(sigma, levels, arange(len(levels))) as float32 (levels increasing); use[k] is set
-    when some pixel gives level k a positive weight (|pos - k| < 1)."""
-    s = sigma.ravel()
-    o = out.ravel()
-    nl = levels.shape[0]
-    for k in range(nl):
-        use[k] = False
-    for i in range(s.shape[0]):
-        x = np.float64(s[i])
-        if x <= levels[0]:
-            p = 0.0
-        elif x >= levels[nl - 1]:
-            p = nl - 1.0
-        else:
-            k = 0
-            while x >= levels[k + 1]:
-                k += 1
-            p = k + (x - levels[k]) / (levels[k + 1] - levels[k])
-        p32 = np.float32(p)
-        o[i] = p32
-        k0 = min(int(math.floor(p32)), nl - 1)
-        use[k0] = True
-        if k0 + 1 < nl and p32 > k0:
-            use[k0 + 1] = True
+def blur_positions(sigma, levels, out, boxes):
+    """np.interp(sigma, levels, [0, 1, 2, 3]) as float32 (sigma (H, W), 4 increasing levels), and
+    per level the box (row0, row1, col0, col1, inclusive; row0 > row1: none) of the pixels that
+    give it a positive weight (|pos - k| < 1)."""
+    H, W = sigma.shape
+    l0, l1, l2, l3 = levels[0], levels[1], levels[2], levels[3]
+    for k in range(4):
+        boxes[k, 0] = H
+        boxes[k, 1] = -1
+        boxes[k, 2] = W
+        boxes[k, 3] = -1
+    lo_c = np.empty(4, np.int64)
+    hi_c = np.empty(4, np.int64)
+    for v in range(H):
+        for k in range(4):
+            lo_c[k] = W
+            hi_c[k] = -1
+        for u in range(W):
+            x = np.float64(sigma[v, u])
+            if x <= l0:
+                p = 0.0
+            elif x >= l3:
+                p = 3.0
+            elif x < l1:
+                p = (x - l0) / (l1 - l0)
+            elif x < l2:
+                p = 1.0 + (x - l1) / (l2 - l1)
+            else:
+                p = 2.0 + (x - l2) / (l3 - l2)
+            p32 = np.float32(p)
+            out[v, u] = p32
+            k0 = min(int(p32), 3)
+            if u < lo_c[k0]:
+                lo_c[k0] = u
+            if u > hi_c[k0]:
+                hi_c[k0] = u
+            if k0 < 3 and p32 > k0:
+                if u < lo_c[k0 + 1]:
+                    lo_c[k0 + 1] = u
+                if u > hi_c[k0 + 1]:
+                    hi_c[k0 + 1] = u
+        for k in range(4):
+            if hi_c[k] >= 0:
+                if v < boxes[k, 0]:
+                    boxes[k, 0] = v
+                boxes[k, 1] = v
+                if lo_c[k] < boxes[k, 2]:
+                    boxes[k, 2] = lo_c[k]
+                if hi_c[k] > boxes[k, 3]:
+                    boxes[k, 3] = hi_c[k]
 
 
 @numba.njit(cache=True, error_model="numpy")
-def blend_levels(b0, b1, b2, b3, pos, out):
-    """out = sum_k max(1 - |pos - k|, 0) * b_k (2D float32, k = 0..3, added in this order).
-
-    A level that no pixel weighs may be passed as any other level's array (its terms are exact zeros).
-    """
+def add_level(out, b, pos, k, first):
+    """out (+)= max(1 - |pos - k|, 0) * b over 2D float32 views of one shape (``first``: out = ...)."""
     H, W = out.shape
-    zero = np.float32(0.0)
+    kf = np.float32(k)
     one = np.float32(1.0)
-    two = np.float32(2.0)
-    three = np.float32(3.0)
+    zero = np.float32(0.0)
     for v in range(H):
         for u in range(W):
-            p = pos[v, u]
-            acc = b0[v, u] * max(one - abs(p), zero)
-            acc += b1[v, u] * max(one - abs(p - one), zero)
-            acc += b2[v, u] * max(one - abs(p - two), zero)
-            acc += b3[v, u] * max(one - abs(p - three), zero)
-            out[v, u] = acc
+            w = max(one - abs(pos[v, u] - kf), zero)
+            if first:
+                out[v, u] = b[v, u] * w
+            else:
+                out[v, u] = out[v, u] + b[v, u] * w
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
@@ -1055,7 +1123,7 @@ def multiply_speckle(laser, S, r0, c0):
 
 # ====================================================================== calibration boards
 @numba.njit(cache=True, error_model="numpy")
-def board_pass(rays, R, t, pat_on, PR, pt, img, a0, da, b0, db, ref_mm, xb, yb, depth, wl, E):
+def board_pass(rays, R, t, pat_on, PR, pt, img, colmask, a0, da, b0, db, ref_mm, xb, yb, depth, wl, E):
     """Board plane (X = R X_b + t, normal R[:, 2]) seen by every pixel ray (H, W, 3).
 
     Writes board coordinates xb, yb (H, W) float64 (NaN: not on the plane), depth (float32, NaN),
@@ -1063,156 +1131,215 @@ def board_pass(rays, R, t, pat_on, PR, pt, img, a0, da, b0, db, ref_mm, xb, yb, 
     ``pat_on``, the pattern irradiance E (float32) of the projector (PR, pt) without shadows.
     """
     H, W = rays.shape[0], rays.shape[1]
+    rows, cols = img.shape
     nx, ny, nz = R[0, 2], R[1, 2], R[2, 2]
-    tn = t[0] * nx + t[1] * ny + t[2] * nz
+    r00, r01, r10, r11, r20, r21 = R[0, 0], R[0, 1], R[1, 0], R[1, 1], R[2, 0], R[2, 1]
+    t0, t1, t2 = t[0], t[1], t[2]
+    tn = t0 * nx + t1 * ny + t2 * nz
+    p00, p01, p02, p10, p11, p12, p20, p21, p22 = (PR[0, 0], PR[0, 1], PR[0, 2], PR[1, 0], PR[1, 1], PR[1, 2],
+                                                   PR[2, 0], PR[2, 1], PR[2, 2])
+    q0, q1, q2 = pt[0], pt[1], pt[2]
+    cmax = cols - 1.0
+    rmax = rows - 1.0
+    nan = np.nan
     for v in range(H):
+        ry = rays[v]
+        xr = xb[v]
+        yr = yb[v]
+        dr = depth[v]
+        wr = wl[v]
         for u in range(W):
-            dx, dy, dz = rays[v, u, 0], rays[v, u, 1], rays[v, u, 2]
+            dx, dy, dz = ry[u, 0], ry[u, 1], ry[u, 2]
             nd = dx * nx + dy * ny + dz * nz
-            tt = tn / nd if nd != 0.0 else np.nan
-            if nd > 1e-9 and tt > 0:
-                x, y, z = dx * tt, dy * tt, dz * tt
-                qx, qy, qz = x - t[0], y - t[1], z - t[2]
-                xb[v, u] = qx * R[0, 0] + qy * R[1, 0] + qz * R[2, 0]
-                yb[v, u] = qx * R[0, 1] + qy * R[1, 1] + qz * R[2, 1]
-                depth[v, u] = z
-                r = math.sqrt(x * x + y * y + z * z)
-                cos_w = min(nd, 1.0)
-                wl[v, u] = cos_w * (ref_mm / r) ** 2
-                if pat_on:
-                    I, rp, lx, ly, lz = _pattern_at(x, y, z, PR, pt, img, a0, da, b0, db)
-                    e = 0.0
-                    cos_i = -(nx * lx + ny * ly + nz * lz)
-                    if cos_i > 0.0 and rp > 0.0:
-                        e = I * cos_i * (ref_mm / rp) ** 2
-                    E[v, u] = e
-            else:
-                xb[v, u] = np.nan
-                yb[v, u] = np.nan
-                depth[v, u] = np.nan
-                wl[v, u] = 0.0
-                if pat_on:
-                    E[v, u] = 0.0
-
-
-@numba.njit(cache=True, inline="always", error_model="numpy")
-def _grad(f, v, u, H, W):
-    """np.gradient of a 2D array at (v, u) along rows and along columns (edge_order 1)."""
-    if H < 2:
-        gr = 0.0
-    elif v == 0:
-        gr = f[1, u] - f[0, u]
-    elif v == H - 1:
-        gr = f[H - 1, u] - f[H - 2, u]
-    else:
-        gr = (f[v + 1, u] - f[v - 1, u]) / 2.0
-    if W < 2:
-        gc = 0.0
-    elif u == 0:
-        gc = f[v, 1] - f[v, 0]
-    elif u == W - 1:
-        gc = f[v, W - 1] - f[v, W - 2]
-    else:
-        gc = (f[v, u + 1] - f[v, u - 1]) / 2.0
-    return gr, gc
+            tt = tn / nd
+            ok = (nd > 1e-9) & (tt > 0)
+            x, y, z = dx * tt, dy * tt, dz * tt
+            qx, qy, qz = x - t0, y - t1, z - t2
+            r = math.sqrt(x * x + y * y + z * z)
+            xr[u] = (qx * r00 + qy * r10 + qz * r20) if ok else nan
+            yr[u] = (qx * r01 + qy * r11 + qz * r21) if ok else nan
+            dr[u] = z if ok else nan
+            wr[u] = (min(nd, 1.0) * (ref_mm / r) ** 2) if ok else 0.0
+        if pat_on:
+            er = E[v]
+            for u in range(W):
+                er[u] = 0.0
+                if not math.isfinite(xr[u]):
+                    continue
+                dx, dy, dz = ry[u, 0], ry[u, 1], ry[u, 2]
+                tt = tn / (dx * nx + dy * ny + dz * nz)
+                ex, ey, ez = dx * tt - q0, dy * tt - q1, dz * tt - q2
+                r = math.sqrt(ex * ex + ey * ey + ez * ez)
+                if not r > 0.0:
+                    continue
+                pz = p02 * ex + p12 * ey + p22 * ez
+                if pz <= 0.0:
+                    continue
+                col = ((p00 * ex + p10 * ey + p20 * ez) / r - a0) / da
+                row = ((p01 * ex + p11 * ey + p21 * ez) / r - b0) / db
+                if not (col >= 0.0 and col <= cmax and row >= 0.0 and row <= rmax):
+                    continue
+                c0 = min(int(col), cols - 2)
+                if not (colmask[c0] or colmask[c0 + 1]):
+                    continue
+                r0 = min(int(row), rows - 2)
+                fc = col - c0
+                fr = row - r0
+                I = ((img[r0, c0] * (1 - fc) + img[r0, c0 + 1] * fc) * (1 - fr)
+                     + (img[r0 + 1, c0] * (1 - fc) + img[r0 + 1, c0 + 1] * fc) * fr)
+                cos_i = (nx * ex + ny * ey + nz * ez) / r  # normal -n, direction to the projector -e / r
+                if cos_i > 0.0:
+                    er[u] = I * cos_i * (ref_mm / r) ** 2
 
 
 @numba.njit(cache=True, error_model="numpy")
 def board_footprint(xb, yb, foot):
-    """Pixel footprint on the board: max over xb, yb of the board-coordinate change across one pixel
-    (np.hypot of the gradients); 1.0 where undefined. Returns the largest footprint where xb is finite."""
+    """Pixel footprint on the board: max over xb, yb of the length of np.gradient (the board-coordinate
+    change across one pixel); 1.0 where undefined. Returns the largest footprint where xb is finite."""
     H, W = xb.shape
     fmax = -np.inf
+    gxr = np.empty(W)
+    gxc = np.empty(W)
+    gyr = np.empty(W)
+    gyc = np.empty(W)
     for v in range(H):
+        # along the rows (np.gradient's axis 0)
+        v0, v1, dv = (0, 1, 1.0) if v == 0 else ((H - 2, H - 1, 1.0) if v == H - 1 else (v - 1, v + 1, 2.0))
+        if H < 2:
+            for u in range(W):
+                gxr[u] = 0.0
+                gyr[u] = 0.0
+        else:
+            for u in range(W):
+                gxr[u] = (xb[v1, u] - xb[v0, u]) / dv
+                gyr[u] = (yb[v1, u] - yb[v0, u]) / dv
+        # along the columns (axis 1)
+        if W < 2:
+            for u in range(W):
+                gxc[u] = 0.0
+                gyc[u] = 0.0
+        else:
+            xr = xb[v]
+            yr = yb[v]
+            gxc[0] = xr[1] - xr[0]
+            gyc[0] = yr[1] - yr[0]
+            for u in range(1, W - 1):
+                gxc[u] = (xr[u + 1] - xr[u - 1]) / 2.0
+                gyc[u] = (yr[u + 1] - yr[u - 1]) / 2.0
+            gxc[W - 1] = xr[W - 1] - xr[W - 2]
+            gyc[W - 1] = yr[W - 1] - yr[W - 2]
+        fr = foot[v]
+        xr = xb[v]
         for u in range(W):
-            a, b = _grad(xb, v, u, H, W)
-            gx = math.hypot(a, b)
-            a, b = _grad(yb, v, u, H, W)
-            gy = math.hypot(a, b)
-            if math.isnan(gx) or math.isnan(gy):
-                f = 1.0
-            else:
-                f = max(gx, gy)
-            foot[v, u] = f
-            if math.isfinite(xb[v, u]) and f > fmax:
-                fmax = f
+            gx = math.sqrt(gxr[u] * gxr[u] + gxc[u] * gxc[u])
+            gy = math.sqrt(gyr[u] * gyr[u] + gyc[u] * gyc[u])
+            f = max(gx, gy)
+            f = 1.0 if (math.isnan(gx) or math.isnan(gy)) else f
+            fr[u] = f
+            if math.isfinite(xr[u]):
+                fmax = max(fmax, f)
     return fmax
 
 
-@numba.njit(cache=True, inline="always", error_model="numpy")
-def _bilinear_border(L, x, y, border):
-    """Bilinear sample of a 2D float32 array at (x = column, y = row), texels outside = border."""
-    h, w = L.shape
-    x0f = math.floor(x)
-    y0f = math.floor(y)
-    fx = x - x0f
-    fy = y - y0f
-    if x0f < -1.0 or y0f < -1.0 or x0f > w or y0f > h:
-        return border
-    x0 = int(x0f)
-    y0 = int(y0f)
-    v00 = L[y0, x0] if (0 <= x0 < w and 0 <= y0 < h) else border
-    v01 = L[y0, x0 + 1] if (0 <= x0 + 1 < w and 0 <= y0 < h) else border
-    v10 = L[y0 + 1, x0] if (0 <= x0 < w and 0 <= y0 + 1 < h) else border
-    v11 = L[y0 + 1, x0 + 1] if (0 <= x0 + 1 < w and 0 <= y0 + 1 < h) else border
-    return (v00 * (1.0 - fx) + v01 * fx) * (1.0 - fy) + (v10 * (1.0 - fx) + v11 * fx) * fy
-
-
-@numba.njit(cache=True, inline="always", error_model="numpy")
-def _sample_mip(levels, x_mm, y_mm, foot_mm, margin_mm, tpm, border):
-    """Trilinear mip-map sample of the board albedo at board coordinates (mm)."""
-    nl = len(levels)
-    lvl = math.log2(max(foot_mm * tpm, 1e-6))
-    lvl = np.float32(min(max(lvl, 0.0), nl - 1.0))
-    k0 = int(math.floor(lvl))
-    acc = np.float32(0.0)
-    bx = (x_mm + margin_mm) * tpm - 0.5
-    by = (y_mm + margin_mm) * tpm - 0.5
-    for k in range(max(k0, 0), min(k0 + 2, nl)):
-        w = np.float32(1.0) - abs(lvl - np.float32(k))
-        if w > 0.0:
-            sc = 2.0 ** k
-            mu = np.float32(bx / sc)
-            mv = np.float32(by / sc)
-            s = _bilinear_border(levels[k], np.float64(mu), np.float64(mv), np.float64(border))
-            acc += min(w, np.float32(1.0)) * np.float32(s)
-    return acc
+@numba.njit(cache=True, error_model="numpy")
+def _sample_points(tex, offs, hs, ws, xs, ys, fs, n, margin_mm, tpm, border, out):
+    """Trilinear mip-map samples of the board albedo at board coordinates (xs, ys)[:n] (mm) with
+    footprints fs (mm): bilinear within a level (texels outside the level = border), linear between
+    the two levels nearest to log2 of the footprint in texels. Level k is the (hs[k], ws[k]) array
+    at tex[offs[k]:]; its texel i sits at level-0 position 2^k i + 0.5."""
+    nl = offs.shape[0]
+    one = np.float32(1.0)
+    for j in range(n):
+        lvl = math.log2(max(fs[j] * tpm, 1e-6))
+        lvl = np.float32(min(max(lvl, 0.0), nl - 1.0))
+        k0 = int(math.floor(lvl))
+        acc = np.float32(0.0)
+        bx = (xs[j] + margin_mm) * tpm - 0.5
+        by = (ys[j] + margin_mm) * tpm - 0.5
+        for k in range(max(k0, 0), min(k0 + 2, nl)):
+            w = one - abs(lvl - np.float32(k))
+            if not w > 0.0:
+                continue
+            inv = 1.0 / np.float64(1 << k)  # exact: x / 2^k == x * 2^-k
+            x = np.float64(np.float32(bx * inv))
+            y = np.float64(np.float32(by * inv))
+            h = hs[k]
+            wd = ws[k]
+            off = offs[k]
+            x0f = math.floor(x)
+            y0f = math.floor(y)
+            if x0f < -1.0 or y0f < -1.0 or x0f > wd or y0f > h:
+                s = border
+            else:
+                fx = x - x0f
+                fy = y - y0f
+                x0 = int(x0f)
+                y0 = int(y0f)
+                if x0 >= 0 and y0 >= 0 and x0 + 1 < wd and y0 + 1 < h:
+                    b = off + y0 * wd + x0
+                    v00, v01, v10, v11 = tex[b], tex[b + 1], tex[b + wd], tex[b + wd + 1]
+                else:
+                    v00 = tex[off + y0 * wd + x0] if (0 <= x0 < wd and 0 <= y0 < h) else border
+                    v01 = tex[off + y0 * wd + x0 + 1] if (0 <= x0 + 1 < wd and 0 <= y0 < h) else border
+                    v10 = tex[off + (y0 + 1) * wd + x0] if (0 <= x0 < wd and 0 <= y0 + 1 < h) else border
+                    v11 = tex[off + (y0 + 1) * wd + x0 + 1] if (0 <= x0 + 1 < wd and 0 <= y0 + 1 < h) else border
+                s = (v00 * (1.0 - fx) + v01 * fx) * (1.0 - fy) + (v10 * (1.0 - fx) + v11 * fx) * fy
+            acc += min(w, one) * np.float32(s)
+        out[j] = acc
 
 
 @numba.njit(cache=True, error_model="numpy")
-def sample_mip(levels, xb, yb, foot, margin_mm, tpm, border, out):
-    """:func:`_sample_mip` on (N,) arrays."""
-    for i in range(xb.shape[0]):
-        out[i] = _sample_mip(levels, xb[i], yb[i], foot[i], margin_mm, tpm, border)
+def sample_mip(tex, offs, hs, ws, xb, yb, foot, margin_mm, tpm, border, out):
+    """:func:`_sample_points` on (N,) arrays."""
+    _sample_points(tex, offs, hs, ws, xb, yb, foot, xb.shape[0], margin_mm, tpm, border, out)
 
 
 @numba.njit(cache=True, error_model="numpy")
-def board_shade(levels, xb, yb, foot, margin_mm, tpm, lim, bw, bh, background, wl, E, pat_on, laser_scale,
-                white_out, laser_out, mask, bbox):
+def board_shade(tex, offs, hs, ws, xb, yb, foot, margin_mm, tpm, lim, bw, bh, background, wl, E, pat_on,
+                laser_scale, white_out, laser_out, mask, bbox):
     """Board albedo (mip-mapped texture on the card, ``background`` off it, 0 off the plane), white
     light wl * albedo and laser E * albedo * laser_scale (float32), and the squares-area mask.
     ``lim`` is the card's extent beyond [0, bw] x [0, bh] where the texture is sampled."""
     H, W = xb.shape
     r0, r1, c0, c1 = H, -1, W, -1
+    bg = np.float32(background)
+    xs = np.empty(W)
+    ys = np.empty(W)
+    fs = np.empty(W)
+    idx = np.empty(W, np.int64)
+    alb = np.empty(W, np.float32)
+    smp = np.empty(W, np.float32)
+    zero = np.float32(0.0)
     for v in range(H):
+        xr = xb[v]
+        yr = yb[v]
+        m = 0
         for u in range(W):
-            x = xb[v, u]
-            y = yb[v, u]
-            if not math.isfinite(x):
-                white_out[0, v, u] = 0.0
-                if pat_on:
-                    laser_out[v, u] = 0.0
-                mask[v, u] = False
-                continue
-            if x > -lim and x < bw + lim and y > -lim and y < bh + lim:
-                a = _sample_mip(levels, x, y, foot[v, u], margin_mm, tpm, background)
-            else:
-                a = np.float32(background)
-            white_out[0, v, u] = wl[v, u] * a
-            if pat_on:
-                lv = E[v, u] * a * laser_scale
-                laser_out[v, u] = lv
-                if lv > 0.0:
+            x = xr[u]
+            y = yr[u]
+            ok = math.isfinite(x)
+            alb[u] = bg if ok else zero
+            mask[v, u] = (x >= 0.0) & (x <= bw) & (y >= 0.0) & (y <= bh)
+            if ok and x > -lim and x < bw + lim and y > -lim and y < bh + lim:
+                xs[m] = x
+                ys[m] = y
+                fs[m] = foot[v, u]
+                idx[m] = u
+                m += 1
+        _sample_points(tex, offs, hs, ws, xs, ys, fs, m, margin_mm, tpm, background, smp)
+        for j in range(m):
+            alb[idx[j]] = smp[j]
+        wo = white_out[0, v]
+        wr = wl[v]
+        for u in range(W):
+            wo[u] = wr[u] * alb[u]
+        if pat_on:
+            lo = laser_out[v]
+            er = E[v]
+            for u in range(W):
+                lo[u] = er[u] * alb[u] * laser_scale
+            for u in range(W):
+                if lo[u] > 0.0:
                     if v < r0:
                         r0 = v
                     if v > r1:
@@ -1221,8 +1348,228 @@ def board_shade(levels, xb, yb, foot, margin_mm, tpm, lim, bw, bh, background, w
                         c0 = u
                     if u > c1:
                         c1 = u
-            mask[v, u] = x >= 0.0 and x <= bw and y >= 0.0 and y <= bh
     bbox[0] = r0
     bbox[1] = r1
     bbox[2] = c0
     bbox[3] = c1
+
+
+# ====================================================================== Gaussian bumps on a wall
+@numba.njit(cache=True, error_model="numpy")
+def _bumpy_eval(px, py, pz, n, host_kind, HP, BP, out):
+    """Implicit function of a bumpy wall (positive inside the tissue) at points (px, py, pz)[:n]: the
+    host's signed distance plus h exp(-|q|^2 / 2 sigma^2) per bump, q the offset along the wall from
+    the bump's centre. HP: host row (plane: unit normal, point; lumen: unit axis, axis point,
+    radius); BP (B, 5): bump centre, height, sigma."""
+    nb = BP.shape[0]
+    if host_kind == KIND_PLANE:
+        nx, ny, nz = HP[0, 0], HP[0, 1], HP[0, 2]
+        hx, hy, hz = HP[0, 3], HP[0, 4], HP[0, 5]
+        for j in range(n):
+            x, y, z = px[j], py[j], pz[j]
+            f = (x - hx) * nx + (y - hy) * ny + (z - hz) * nz
+            for k in range(nb):
+                qx, qy, qz = x - BP[k, 0], y - BP[k, 1], z - BP[k, 2]
+                qn = qx * nx + qy * ny + qz * nz
+                qx, qy, qz = qx - qn * nx, qy - qn * ny, qz - qn * nz
+                s = BP[k, 4]
+                f = f + BP[k, 3] * math.exp(-0.5 * (qx * qx + qy * qy + qz * qz) / (s * s))
+            out[j] = f
+        return
+    ax, ay, az = HP[0, 0], HP[0, 1], HP[0, 2]
+    hx, hy, hz = HP[0, 3], HP[0, 4], HP[0, 5]
+    R = HP[0, 6]
+    for j in range(n):
+        x, y, z = px[j], py[j], pz[j]
+        qx, qy, qz = x - hx, y - hy, z - hz
+        qa = qx * ax + qy * ay + qz * az
+        rx, ry, rz = qx - qa * ax, qy - qa * ay, qz - qa * az
+        rn = math.sqrt(rx * rx + ry * ry + rz * rz)
+        f = rn - R
+        sc = R / max(rn, 1e-12)
+        sx, sy, sz = x - rx + rx * sc, y - ry + ry * sc, z - rz + rz * sc
+        for k in range(nb):
+            qx, qy, qz = sx - BP[k, 0], sy - BP[k, 1], sz - BP[k, 2]
+            s = BP[k, 4]
+            f = f + BP[k, 3] * math.exp(-0.5 * (qx * qx + qy * qy + qz * qz) / (s * s))
+        out[j] = f
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _bumpy_host_eval(px, py, pz, n, host_kind, HP, out):
+    """The host's signed distance alone (as in :func:`_bumpy_eval`)."""
+    if host_kind == KIND_PLANE:
+        for j in range(n):
+            out[j] = (px[j] - HP[0, 3]) * HP[0, 0] + (py[j] - HP[0, 4]) * HP[0, 1] + (pz[j] - HP[0, 5]) * HP[0, 2]
+        return
+    ax, ay, az = HP[0, 0], HP[0, 1], HP[0, 2]
+    for j in range(n):
+        qx, qy, qz = px[j] - HP[0, 3], py[j] - HP[0, 4], pz[j] - HP[0, 5]
+        qa = qx * ax + qy * ay + qz * az
+        rx, ry, rz = qx - qa * ax, qy - qa * ay, qz - qa * az
+        out[j] = math.sqrt(rx * rx + ry * ry + rz * rz) - HP[0, 6]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def bumpy_entry(O, D, host_kind, HP, BP, SP, cull, t_out, n_out):
+    """Entry into a bumpy wall: rays through a bump's bounding sphere (rows SP, radius SP[k, 15]) are
+    sampled at 48 points from the sphere entry to just past the host, the first crossing is refined
+    by 40 bisections, and the normal is the implicit function's central-difference gradient; other
+    rays keep the host's hit.
+
+    Each stage evaluates the implicit function over all the rays that need it at once.
+    """
+    n = D.shape[0]
+    per_ray = O.shape[0] > 1
+    ns = 48
+    step = 1.0 / (ns - 1)
+    eps = 1e-4
+    h_bound = 0.0
+    for k in range(BP.shape[0]):
+        h_bound += max(BP[k, 3], 0.0)
+    h_bound = h_bound * (1.0 + 1e-9) + 1e-9
+    near_idx = np.empty(n, np.int64)
+    t_lo = np.empty(n)
+    t_hi = np.empty(n)
+    n_near = 0
+    # host hits and the bounding spheres of the bumps
+    for i in range(n):
+        r = i if per_ray else 0
+        ox, oy, oz = O[r, 0], O[r, 1], O[r, 2]
+        dx, dy, dz = D[i, 0], D[i, 1], D[i, 2]
+        if host_kind == KIND_PLANE:
+            th = _plane_t(ox, oy, oz, dx, dy, dz, HP[0, 0], HP[0, 1], HP[0, 2], HP[0, 3], HP[0, 4], HP[0, 5])
+            nx, ny, nz = -HP[0, 0], -HP[0, 1], -HP[0, 2]
+        else:
+            th, nx, ny, nz = _hit_lumen(ox, oy, oz, dx, dy, dz, HP[0, 0], HP[0, 1], HP[0, 2], HP[0, 3], HP[0, 4],
+                                        HP[0, 5], HP[0, 6])
+        t_out[i] = th
+        n_out[i, 0] = nx
+        n_out[i, 1] = ny
+        n_out[i, 2] = nz
+        near = False
+        lo = _INF
+        for k in range(SP.shape[0]):
+            tb, _a, _b, _c = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, SP[k, 0], SP[k, 1], SP[k, 2], SP[k, 3], SP[k, 4],
+                                            SP[k, 5], SP[k, 6], SP[k, 7], SP[k, 8], SP[k, 9], SP[k, 10], SP[k, 11],
+                                            SP[k, 12], SP[k, 13], SP[k, 14], SP[k, 15], cull)
+            ex, ey, ez = ox - SP[k, 0], oy - SP[k, 1], oz - SP[k, 2]
+            if math.sqrt(ex * ex + ey * ey + ez * ez) < SP[k, 15]:
+                tb = 0.0  # the ray starts inside the bound: search from its start
+            if tb < _INF:
+                near = True
+                lo = min(lo, tb)
+        if near:
+            hi = (th if th < _INF else lo + 1e3) + 1e-6
+            near_idx[n_near] = i
+            t_lo[n_near] = min(lo, hi)
+            t_hi[n_near] = hi
+            n_near += 1
+    # the first of the 48 samples inside the tissue, for all near rays at once
+    ox_ = np.empty(n_near)
+    oy_ = np.empty(n_near)
+    oz_ = np.empty(n_near)
+    dx_ = np.empty(n_near)
+    dy_ = np.empty(n_near)
+    dz_ = np.empty(n_near)
+    for j in range(n_near):
+        i = near_idx[j]
+        r = i if per_ray else 0
+        ox_[j], oy_[j], oz_[j] = O[r, 0], O[r, 1], O[r, 2]
+        dx_[j], dy_[j], dz_[j] = D[i, 0], D[i, 1], D[i, 2]
+    first = np.full(n_near, -1, np.int64)
+    act = np.empty(n_near, np.int64)  # rays still searching
+    n_act = n_near
+    for j in range(n_near):
+        act[j] = j
+    px = np.empty(n_near)
+    py = np.empty(n_near)
+    pz = np.empty(n_near)
+    fv = np.empty(n_near)
+    cand = np.empty(n_near, np.int64)
+    for s in range(ns):
+        if n_act == 0:
+            break
+        fr = s * step if s < ns - 1 else 1.0
+        for a in range(n_act):
+            j = act[a]
+            ts = t_lo[j] + (t_hi[j] - t_lo[j]) * fr
+            px[a] = ox_[j] + ts * dx_[j]
+            py[a] = oy_[j] + ts * dy_[j]
+            pz[a] = oz_[j] + ts * dz_[j]
+        # the bumps add at most h_bound: farther out than that, a point is certainly outside
+        _bumpy_host_eval(px, py, pz, n_act, host_kind, HP, fv)
+        m = 0
+        for a in range(n_act):
+            if fv[a] >= -h_bound:
+                cand[m] = a
+                px[m] = px[a]
+                py[m] = py[a]
+                pz[m] = pz[a]
+                m += 1
+        _bumpy_eval(px, py, pz, m, host_kind, HP, BP, fv)
+        for c in range(m):
+            if fv[c] > 0:
+                first[act[cand[c]]] = s
+        keep = 0
+        for a in range(n_act):
+            j = act[a]
+            if first[j] < 0:
+                act[keep] = j
+                keep += 1
+        n_act = keep
+    # bisection of the crossings
+    bis = np.empty(n_near, np.int64)
+    lo_ = np.empty(n_near)
+    hi_ = np.empty(n_near)
+    n_bis = 0
+    for j in range(n_near):
+        f0 = first[j]
+        if f0 > 0:
+            bis[n_bis] = j
+            lo_[n_bis] = t_lo[j] + (t_hi[j] - t_lo[j]) * ((f0 - 1) * step)
+            hi_[n_bis] = t_lo[j] + (t_hi[j] - t_lo[j]) * (f0 * step if f0 < ns - 1 else 1.0)
+            n_bis += 1
+    mid = np.empty(n_bis)
+    for _ in range(40):
+        for b in range(n_bis):
+            j = bis[b]
+            m_ = 0.5 * (lo_[b] + hi_[b])
+            mid[b] = m_
+            px[b] = ox_[j] + m_ * dx_[j]
+            py[b] = oy_[j] + m_ * dy_[j]
+            pz[b] = oz_[j] + m_ * dz_[j]
+        _bumpy_eval(px, py, pz, n_bis, host_kind, HP, BP, fv)
+        for b in range(n_bis):
+            inside = fv[b] > 0
+            hi_[b] = mid[b] if inside else hi_[b]
+            lo_[b] = lo_[b] if inside else mid[b]
+    for b in range(n_bis):
+        t_out[near_idx[bis[b]]] = 0.5 * (lo_[b] + hi_[b])
+    # normals of the near rays: central-difference gradient of the implicit function
+    g = np.empty((3, n_near))
+    fm = np.empty(n_near)
+    for c in range(3):
+        for sgn in range(2):
+            e = eps if sgn == 0 else -eps
+            for j in range(n_near):
+                t = t_out[near_idx[j]]
+                tx = t if t < _INF else 0.0
+                px[j] = ox_[j] + tx * dx_[j] + (e if c == 0 else 0.0)
+                py[j] = oy_[j] + tx * dy_[j] + (e if c == 1 else 0.0)
+                pz[j] = oz_[j] + tx * dz_[j] + (e if c == 2 else 0.0)
+            if sgn == 0:
+                _bumpy_eval(px, py, pz, n_near, host_kind, HP, BP, fm)
+            else:
+                _bumpy_eval(px, py, pz, n_near, host_kind, HP, BP, fv)
+                for j in range(n_near):
+                    g[c, j] = (fm[j] - fv[j]) / (2 * eps)
+    for j in range(n_near):
+        i = near_idx[j]
+        gn = math.sqrt(g[0, j] * g[0, j] + g[1, j] * g[1, j] + g[2, j] * g[2, j])
+        n_out[i, 0] = -g[0, j] / gn
+        n_out[i, 1] = -g[1, j] / gn
+        n_out[i, 2] = -g[2, j] / gn
+    for i in range(n):
+        if not t_out[i] > 0:
+            t_out[i] = _INF

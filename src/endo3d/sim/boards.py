@@ -6,6 +6,7 @@ footprint on the board, so corners are rendered without aliasing (sub-pixel cali
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import cv2
@@ -16,8 +17,9 @@ from endo3d.geometry.projector import Projector, rotation_from_rotvec
 from endo3d.io.board import Board
 from endo3d.sim import _kernels as _k
 from endo3d.sim.device import DeviceSpec
-from endo3d.sim.render import (REF_DISTANCE_MM, RenderOptions, albedo_at, apply_blur, channel_response,
-                               defocus_sigma_px, laser_gain, sensor_readout, speckle_field, vignetting_map)
+from endo3d.sim.render import (REF_DISTANCE_MM, RenderOptions, _blur_plan, _crop_box, _defocus_sigma, _frame_readout,
+                               _optics, _optics_pad, _pattern_args, channel_response, laser_gain, speckle_field,
+                               vignetting_map)
 
 PAPER_ALBEDO = 0.85
 INK_ALBEDO = 0.05
@@ -55,21 +57,37 @@ def board_texture(board: Board, texels_per_mm: float = TEXELS_PER_MM) -> BoardTe
     return BoardTexture(tuple(levels), float(s), float(texels_per_mm))
 
 
+_PACKED: dict[int, tuple] = {}
+
+
+def _packed_levels(tex: BoardTexture) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The texture's levels in one flat float32 array, with each level's offset, height and width
+    (kept for as long as the texture lives)."""
+    key = id(tex)
+    hit = _PACKED.get(key)
+    if hit is not None and hit[0]() is tex:
+        return hit[1]
+    levels = [np.ascontiguousarray(L, dtype=np.float32) for L in tex.levels]
+    sizes = [L.size for L in levels]
+    offs = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    packed = (np.concatenate([L.ravel() for L in levels]), offs, np.array([L.shape[0] for L in levels], np.int64),
+              np.array([L.shape[1] for L in levels], np.int64))
+    _PACKED[key] = (weakref.ref(tex, lambda _, k=key: _PACKED.pop(k, None)), packed)
+    return packed
+
+
 def sample_board(tex: BoardTexture, xb: np.ndarray, yb: np.ndarray, footprint_mm: np.ndarray) -> np.ndarray:
-    """Albedo at board coordinates (H, W) mm, filtered to the pixel footprint (H, W) mm (trilinear mip-map)."""
-    lvl = np.log2(np.maximum(footprint_mm * tex.texels_per_mm, 1e-6))
-    lvl = np.clip(lvl, 0.0, len(tex.levels) - 1.0).astype(np.float32)
-    out = np.zeros(xb.shape, np.float32)
-    for k, L in enumerate(tex.levels):
-        w = np.clip(1.0 - np.abs(lvl - k), 0.0, 1.0)
-        if not np.any(w > 0):
-            continue
-        # level-0 texel j is centred at j + 0.5 texels from the corner; pyrDown puts level-k texel i
-        # at level-0 position 2^k i + 0.5
-        mu = (((xb + tex.margin_mm) * tex.texels_per_mm - 0.5) / 2 ** k).astype(np.float32)
-        mv = (((yb + tex.margin_mm) * tex.texels_per_mm - 0.5) / 2 ** k).astype(np.float32)
-        s = cv2.remap(L, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=BACKGROUND_ALBEDO)
-        out += w * s
+    """Albedo at board coordinates (H, W) mm, filtered to the pixel footprint (H, W) mm (trilinear mip-map).
+
+    Bilinear within each level (texels outside the texture are the background albedo), linear
+    between the two levels nearest to log2 of the footprint in texels.
+    """
+    xb = np.asarray(xb, dtype=np.float64)
+    out = np.empty(xb.shape, np.float32)
+    _k.sample_mip(*_packed_levels(tex), np.ascontiguousarray(xb).reshape(-1),
+                  np.ascontiguousarray(yb, dtype=np.float64).reshape(-1),
+                  np.ascontiguousarray(footprint_mm, dtype=np.float64).reshape(-1),
+                  float(tex.margin_mm), float(tex.texels_per_mm), float(BACKGROUND_ALBEDO), out.reshape(-1))
     return out
 
 
@@ -104,61 +122,54 @@ def render_board(device: DeviceSpec, camera: Camera, board: Board, tex: BoardTex
     leaking) or a small value (dimmed).
     """
     H, W = camera.shape
-    rays = camera.pixel_rays.reshape(-1, 3)
+    rays = np.ascontiguousarray(camera.pixel_rays, dtype=np.float64)
     R, t = pose.R, pose.t
-    n = R[:, 2]
-    nd = rays @ n
-    with np.errstate(divide="ignore", invalid="ignore"):
-        tt = (t @ n) / nd
-    valid = (nd > 1e-9) & (tt > 0)
-    tt = np.where(valid, tt, np.nan)
-    X = rays * tt[:, None]
-    Xb = (X - t) @ R
-    xb = Xb[:, 0].reshape(H, W)
-    yb = Xb[:, 1].reshape(H, W)
+    pat = projector.pattern if projector is not None else None
+    pat_on = pat is not None
+    pat_args = _pattern_args(projector)
+    # one pass: board plane hit, board coordinates, depth, white-light factor and pattern irradiance
+    xb = np.empty((H, W))
+    yb = np.empty((H, W))
+    depth = np.empty((H, W), np.float32)
+    wl = np.empty((H, W), np.float32)
+    E = np.empty((H, W) if pat_on else (1, 1), np.float32)
+    _k.board_pass(rays, np.ascontiguousarray(R), np.ascontiguousarray(t), pat_on, *pat_args, REF_DISTANCE_MM,
+                  xb, yb, depth, wl, E)
     # footprint: board-coordinate change across one pixel
-    gx = np.hypot(*np.gradient(xb, axis=(0, 1)))
-    gy = np.hypot(*np.gradient(yb, axis=(0, 1)))
-    foot = np.nan_to_num(np.maximum(gx, gy), nan=1.0)
-    # sample the texture only in the image box of the printed card; the rest is the background
+    foot = np.empty((H, W))
+    fmax = _k.board_footprint(xb, yb, foot)
+    # sample the texture only on the printed card (and a margin); the rest is the background
     bw, bh = board.size_mm
-    m = tex.margin_mm + 2 * float(np.max(foot[np.isfinite(xb)], initial=0.1))
-    on_card = (xb > -m) & (xb < bw + m) & (yb > -m) & (yb < bh + m)
-    alb = np.full((H, W), BACKGROUND_ALBEDO, np.float32)
-    rows, cols = np.nonzero(on_card)
-    if rows.size:
-        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
-        alb[r0:r1, c0:c1] = sample_board(tex, np.nan_to_num(xb[r0:r1, c0:c1], nan=-1e4),
-                                         np.nan_to_num(yb[r0:r1, c0:c1], nan=-1e4), foot[r0:r1, c0:c1])
-    alb = np.where(valid.reshape(H, W), alb, np.float32(0.0))
-    r = np.linalg.norm(X, axis=-1)
-    cos_w = np.clip(nd, 0.0, 1.0)
-    white_lin = (cos_w * (REF_DISTANCE_MM / r) ** 2).reshape(H, W).astype(np.float32)
-    white_lin = np.nan_to_num(white_lin) * alb
+    lim = tex.margin_mm + 2 * max(float(fmax), 0.1)
+    white_lin = np.empty((1, H, W), np.float32)
+    laser = np.empty((H, W) if pat_on else (1, 1), np.float32)
+    mask = np.empty((H, W), np.bool_)
+    bbox = np.empty(4, np.int64)
+    _k.board_shade(*_packed_levels(tex), xb, yb, foot, float(tex.margin_mm), float(tex.texels_per_mm), lim,
+                   float(bw), float(bh), float(BACKGROUND_ALBEDO), wl, E, pat_on, np.float32(laser_gain(device)),
+                   white_lin, laser, mask, bbox)
     # paper is greyish-white under the tip's white light
     tint = np.array([1.0, 0.93, 0.86], np.float32)
-    img = white_lin[..., None] * tint * np.float32(white * device.sensor.white_level)
-    if projector is not None and projector.pattern is not None:
-        Xv = np.nan_to_num(X)
-        normals = np.broadcast_to(-n, Xv.shape).copy()
-        E, I, _, _ = _k.pattern_light(Xv, normals, projector.R_cam_from_proj, projector.t_cam_from_proj,
-                                      projector.pattern.image, projector.pattern.alpha_range[0],
-                                      projector.pattern.dalpha, projector.pattern.beta_range[0],
-                                      projector.pattern.dbeta, REF_DISTANCE_MM)
-        E = np.where(valid, E, 0.0).reshape(H, W).astype(np.float32)
-        lam = projector.pattern.wavelength_nm
-        laser = E * alb * np.float32(laser_gain(device))
+    wcoef = tint * np.float32(white * device.sensor.white_level)
+    plan = None
+    if options.blur:
+        sigma, smin, smax = _defocus_sigma(device, depth)
+        plan = _blur_plan(sigma, smin, smax)
+    box = _crop_box(bbox, _optics_pad(plan, None), H, W) if pat_on else None
+    laser_crop = None
+    if pat_on:
         if options.speckle:
             c = device.laser.speckle_contrast if options.speckle_contrast is None else options.speckle_contrast
-            laser = laser * speckle_field((H, W), device.laser.speckle_grain_px, c, rng)
-        img = img + laser[..., None] * channel_response(lam).astype(np.float32)
-    depth = np.where(valid, X[:, 2], np.nan).reshape(H, W)
-    if options.blur:
-        img = apply_blur(img, defocus_sigma_px(device, depth))
-    if options.vignetting:
-        img = img * vignetting_map(camera, device.optics.vignetting)[..., None]
-    frame = sensor_readout(img, device, rng, options.noise, options.quantize)
-    mask = (xb >= 0) & (xb <= bw) & (yb >= 0) & (yb <= bh)
+            S = speckle_field((H, W), device.laser.speckle_grain_px, c, rng)
+        if box is not None:
+            laser_crop = np.ascontiguousarray(laser[box[0]:box[1], box[2]:box[3]])
+            if options.speckle and c > 0:
+                _k.multiply_speckle(laser_crop, S, box[0], box[2])
+    white_lin, laser_crop = _optics(white_lin, laser_crop, box, plan, None)
+    vig = vignetting_map(camera, device.optics.vignetting) if options.vignetting else None
+    lcoef = channel_response(device.laser.wavelength_nm).astype(np.float32) if pat_on else np.zeros(3, np.float32)
+    frame = _frame_readout(white_lin, wcoef, laser_crop, box, lcoef, vig, device, rng, options.noise,
+                           options.quantize)
     return BoardFrame(frame, mask)
 
 

@@ -181,7 +181,7 @@ def adverse_jobs(projector: Projector) -> list[SceneJob]:
                                  material="metal", name="occluder"))
         upd = dict(name=f"adverse_{name}", description=f"{s.description}; adverse conditions",
                    primitives=tuple(prims), wet=0.35,
-                   motion_blur_px=6.0 if i % 3 == 1 else 0.0, motion_angle_deg=30.0 * i)
+                   motion_blur_px=6.0 if i % 3 == 1 else 0.0, motion_angle_deg=-90.0 + 30.0 * i)
         scene = Scene.model_validate({**s.model_dump(), **upd})
         opts = RenderOptions(speckle_contrast=0.9, specular_gain=3.0, liquid=0.05,
                              snr_scale=0.35 if i % 2 else 0.6)

@@ -13,6 +13,13 @@ Radiometry (linear, in units of the sensor's full well):
 
 Colour: the three channels' spectral responses (smooth models of an RGB sensor's filters) weigh the
 laser wavelength, so a red, green or near-infrared laser lands in the channels it would on a real sensor.
+
+Implementation: the per-pixel work runs in numba kernels (``sim/_kernels.py``), single-threaded, in
+two fused passes over the pixels plus one compose-and-readout pass per frame. Ray parameters and hit
+points are float64, radiometry float32. Blur and motion blur are linear, so the white light and the
+laser (a crop around the lit pixels) are blurred apart and added when a frame is read out. The
+random numbers (speckle phases, sensor noise) are standard normals of a counter-based generator
+seeded from ``rng``: the same seed gives the same frames.
 """
 
 from __future__ import annotations
@@ -248,14 +255,20 @@ class _BlurPlan:
     kind: str  # "none", "single", "levels"
     sigma: float = 0.0
     levels: tuple[float, ...] = ()
-    use: np.ndarray | None = None  # (4,) bool: levels some pixel weighs
+    boxes: np.ndarray | None = None  # (4, 4) per level: rows and columns (inclusive) of the pixels it weighs
     pos: np.ndarray | None = None  # (H, W) float32 position of each pixel's sigma among the levels
 
     @property
     def radius_px(self) -> int:
         """Half-width of the widest kernel that the blur uses (cv2's float kernel: 4 sigma)."""
-        s = self.sigma if self.kind == "single" else (max(self.levels) if self.levels else 0.0)
-        return int(np.ceil(4.0 * s)) + 2 if self.kind != "none" else 0
+        if self.kind == "none":
+            return 0
+        return _kernel_radius(self.sigma if self.kind == "single" else max(self.levels))
+
+
+def _kernel_radius(sigma: float) -> int:
+    """At least the half-width of cv2's Gaussian kernel for float images (ksize = round(8 sigma + 1) | 1)."""
+    return int(np.ceil(4.0 * sigma)) + 2
 
 
 def _blur_plan(sigma_map: np.ndarray, smin: float | None = None, smax: float | None = None) -> _BlurPlan:
@@ -266,20 +279,28 @@ def _blur_plan(sigma_map: np.ndarray, smin: float | None = None, smax: float | N
     if smax - smin < 0.02:
         return _BlurPlan("single", sigma=smax)
     levels = np.geomspace(max(smin, 0.05), smax, 4)
-    pos = np.empty(sigma_map.shape, np.float32)
-    use = np.zeros(len(levels), np.bool_)
-    _k.blur_positions(np.ascontiguousarray(sigma_map, dtype=np.float32), levels, pos, use)
-    return _BlurPlan("levels", levels=tuple(float(x) for x in levels), use=use, pos=pos)
+    sig = np.ascontiguousarray(sigma_map, dtype=np.float32)
+    if sig.ndim != 2:
+        sig = sig.reshape(sig.shape[0], -1)
+    pos = np.empty(sig.shape, np.float32)
+    boxes = np.empty((4, 4), np.int64)
+    _k.blur_positions(sig, levels, pos, boxes)
+    return _BlurPlan("levels", levels=tuple(float(x) for x in levels), boxes=boxes, pos=pos.reshape(sigma_map.shape))
 
 
 def _gauss(img: np.ndarray, s: float) -> np.ndarray:
     return cv2.GaussianBlur(img, (0, 0), sigmaX=float(s), sigmaY=float(s), borderType=cv2.BORDER_REFLECT)
 
 
-def _blur_plane(img: np.ndarray, plan: _BlurPlan, pos: np.ndarray | None = None,
+def _blur_plane(img: np.ndarray, plan: _BlurPlan, origin: tuple[int, int] = (0, 0),
                 out: np.ndarray | None = None) -> np.ndarray:
-    """Blur one float32 plane (H, W) by a plan, into ``out`` if given; ``pos``: the plan's positions
-    for this plane (for a crop)."""
+    """Blur one float32 plane (H, W) by a plan, into ``out`` if given. ``origin``: where the plane's
+    top-left pixel lies in the frame of the plan (the plane may be a crop of it).
+
+    Levels are blurred only over the box of the pixels that weigh them, grown by the kernel's
+    half-width (clamped at the plane's border, where the reflection is the same): the crop's blur
+    equals the whole plane's blur inside the box.
+    """
     if plan.kind == "none":
         if out is None:
             return img
@@ -288,14 +309,25 @@ def _blur_plane(img: np.ndarray, plan: _BlurPlan, pos: np.ndarray | None = None,
     if plan.kind == "single":
         if out is None:
             return _gauss(img, plan.sigma)
-        return cv2.GaussianBlur(img, (0, 0), sigmaX=plan.sigma, sigmaY=plan.sigma, dst=out,
-                                borderType=cv2.BORDER_REFLECT)
-    bs = [_gauss(img, s) if plan.use[k] else None for k, s in enumerate(plan.levels)]
-    first = next(b for b in bs if b is not None)
-    bs = [first if b is None else b for b in bs]  # unused levels weigh exactly zero everywhere
+        cv2.GaussianBlur(img, (0, 0), sigmaX=plan.sigma, sigmaY=plan.sigma, dst=out, borderType=cv2.BORDER_REFLECT)
+        return out
+    h, w = img.shape
+    oy, ox = origin
     if out is None:
-        out = np.empty(img.shape, np.float32)
-    _k.blend_levels(bs[0], bs[1], bs[2], bs[3], plan.pos if pos is None else pos, out)
+        out = np.zeros((h, w), np.float32)
+    else:
+        out[...] = 0.0
+    for k, s in enumerate(plan.levels):
+        r0, r1, c0, c1 = (int(x) for x in plan.boxes[k])
+        # the level's box in plane coordinates, half-open
+        r0, r1, c0, c1 = max(r0 - oy, 0), min(r1 + 1 - oy, h), max(c0 - ox, 0), min(c1 + 1 - ox, w)
+        if r1 <= r0 or c1 <= c0:
+            continue
+        pad = _kernel_radius(s)
+        pr0, pr1, pc0, pc1 = max(r0 - pad, 0), min(r1 + pad, h), max(c0 - pad, 0), min(c1 + pad, w)
+        b = _gauss(np.ascontiguousarray(img[pr0:pr1, pc0:pc1]), s)
+        _k.add_level(out[r0:r1, c0:c1], b[r0 - pr0:r1 - pr0, c0 - pc0:c1 - pc0],
+                     plan.pos[oy + r0:oy + r1, ox + c0:ox + c1], k, False)
     return out
 
 
@@ -310,7 +342,7 @@ def apply_blur(img: np.ndarray, sigma_map: np.ndarray) -> np.ndarray:
         out = np.zeros_like(img)
         for k, s in enumerate(plan.levels):
             w = np.clip(1.0 - np.abs(plan.pos - k), 0.0, 1.0)
-            if plan.use[k]:
+            if plan.boxes[k, 1] >= plan.boxes[k, 0]:
                 out += _gauss(img, s) * (w[..., None] if img.ndim == 3 else w)
         return out
     if img.ndim == 2:
@@ -374,6 +406,27 @@ def speckle_field(shape: tuple[int, int], grain_px: float, contrast: float, rng:
     return out
 
 
+_COLMASKS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _pattern_args(projector: Projector | None):
+    """The kernels' view of a projector's pattern: R, t, image, its non-zero columns, alpha0, dalpha,
+    beta0, dbeta (a dark dummy when there is no pattern)."""
+    pat = projector.pattern if projector is not None else None
+    if pat is None:
+        return (np.eye(3), np.zeros(3), np.zeros((2, 2), np.float32), np.zeros(2, np.bool_), 0.0, 1.0, 0.0, 1.0)
+    img = pat.image
+    hit = _COLMASKS.get(id(img))
+    if hit is None or hit[0] is not img:
+        if len(_COLMASKS) > 8:
+            _COLMASKS.clear()
+        hit = (img, np.ascontiguousarray(np.any(img != 0, axis=0)))
+        _COLMASKS[id(img)] = hit
+    return (np.ascontiguousarray(projector.R_cam_from_proj, dtype=np.float64),
+            np.ascontiguousarray(projector.t_cam_from_proj, dtype=np.float64), img, hit[1],
+            float(pat.alpha_range[0]), float(pat.dalpha), float(pat.beta_range[0]), float(pat.dbeta))
+
+
 def _seed(rng: np.random.Generator) -> np.uint64:
     """A 64-bit seed drawn from the generator, for the kernels' counter-based normals."""
     return np.uint64(rng.integers(0, 2 ** 64, dtype=np.uint64))
@@ -389,7 +442,8 @@ def sensor_readout(signal: np.ndarray, device: DeviceSpec, rng: np.random.Genera
                    noise: bool = True, quantize: bool = True) -> np.ndarray:
     """Linear signal (share of full well, float32 (H, W, 3)) to an 8-bit frame (uint8), or float if not quantised.
 
-    Shot noise (Gaussian approximation of Poisson, exact in mean and variance) plus read noise.
+    Shot noise (Gaussian approximation of Poisson, exact in mean and variance) plus read noise; the
+    normals come from a counter-based generator seeded by one draw from ``rng``.
     """
     sig = np.ascontiguousarray(signal, dtype=np.float32)
     fw, rn2, black, gain = _readout_constants(device)
@@ -439,8 +493,7 @@ def _optics(planes: np.ndarray, laser: np.ndarray | None, box, plan: _BlurPlan |
             _blur_plane(planes[c], plan, out=out[c])
         planes = out
         if laser is not None:
-            pos = None if plan.pos is None else np.ascontiguousarray(plan.pos[box[0]:box[1], box[2]:box[3]])
-            laser = _blur_plane(laser, plan, pos)
+            laser = _blur_plane(laser, plan, (box[0], box[2]))
     if motion is not None:
         out = np.empty_like(planes)
         for c in range(planes.shape[0]):
@@ -499,17 +552,17 @@ def render_pair(device: DeviceSpec, projector: Projector, scene: Scene, rng: np.
     pat = projector.pattern
     need_w = scene.wet > 0 or options.liquid > 0
     kd_w, ph_w, am_w = _noise_params(scene.texture_seed + 7, 2, 5.0)
-    if pat is not None:
-        pat_args = (projector.R_cam_from_proj, projector.t_cam_from_proj, pat.image, pat.alpha_range[0], pat.dalpha,
-                    pat.beta_range[0], pat.dbeta)
-    else:
-        pat_args = (np.eye(3), np.zeros(3), np.zeros((2, 2), np.float32), 0.0, 1.0, 0.0, 1.0)
     E = np.empty(N, np.float32)
     on_idx = np.empty(N, np.int64)
     w_film = np.empty(N if need_w else 1, np.float32)
     depth = np.empty(N, np.float32)
-    n_on, n_valid = _k.render_prepass(rays3, t, nrm, need_w, kd_w, ph_w, am_w, pat is not None, *pat_args,
-                                      REF_DISTANCE_MM, E, on_idx, w_film, depth)
+    o = device.optics
+    sigma = np.empty((H, W) if options.blur else (1, 1), np.float32)
+    srange = np.zeros(2, np.float32)
+    n_on, n_valid = _k.render_prepass(rays3, t, nrm, need_w, kd_w, ph_w, am_w, pat is not None,
+                                      *_pattern_args(projector), REF_DISTANCE_MM, E, on_idx, w_film, depth,
+                                      bool(options.blur), float(o.blur_sigma_px), float(o.defocus_px_mm),
+                                      float(o.focus_mm), sigma.reshape(-1), srange)
     # projector shadows: the pattern reaches a point only if nothing lies between it and the projector
     lit = np.zeros(N, np.bool_)
     if n_on:
@@ -535,7 +588,7 @@ def render_pair(device: DeviceSpec, projector: Projector, scene: Scene, rng: np.
     thr_liq = film_threshold(options.liquid)
 
     # second pass: albedo and shading
-    lam = pat.wavelength_nm if pat is not None else device.laser.wavelength_nm
+    lam = device.laser.wavelength_nm  # the light the laser emits (the pattern only says what it was designed for)
     resp = channel_response(lam)
     metal = np.array([p.material == "metal" for p in scene.primitives], np.bool_)
     kd1, ph1, am1 = _noise_params(scene.texture_seed, 5, 4.0)
@@ -545,7 +598,8 @@ def render_pair(device: DeviceSpec, projector: Projector, scene: Scene, rng: np.
     bbox = np.empty(4, np.int64)
     _k.render_shade(rays3, t, nrm, prim, metal, E, np.ascontiguousarray(projector.t_cam_from_proj, dtype=np.float64),
                     w_film, np.float32(thr_wet), wet_on, w_film, np.float32(thr_liq), liq_on, bool(options.texture),
-                    kd1, ph1, am1, kd2, ph2, am2, bool(options.specular), float(options.specular_gain), resp / resp.sum(),
+                    kd1, ph1, am1, kd2, ph2, am2, bool(options.specular), float(options.specular_gain),
+                    resp / resp.sum(),
                     TISSUE_RGB.astype(np.float32), METAL_RGB.astype(np.float32), VESSEL_RGB.astype(np.float32),
                     REF_DISTANCE_MM, np.float32(device.sensor.white_level / TISSUE_RGB[0]),
                     np.float32(options.snr_scale), np.float32(laser_gain(device)), white, laser, bbox)
@@ -554,8 +608,7 @@ def render_pair(device: DeviceSpec, projector: Projector, scene: Scene, rng: np.
     # optics: defocus and motion blur (linear: the white light and the laser crop are blurred apart)
     plan = motion = None
     if options.blur:
-        sigma, smin, smax = _defocus_sigma(device, depth)
-        plan = _blur_plan(sigma, smin, smax)
+        plan = _blur_plan(sigma, float(srange[0]), float(srange[1]))
         motion = _motion_kernel(scene.motion_blur_px, scene.motion_angle_deg)
     box = _crop_box(bbox, _optics_pad(plan, motion), H, W)
     if options.speckle:

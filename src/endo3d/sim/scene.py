@@ -42,18 +42,6 @@ def _norm(v: np.ndarray) -> np.ndarray:
     return np.sqrt(v[..., 0] * v[..., 0] + v[..., 1] * v[..., 1] + v[..., 2] * v[..., 2])
 
 
-def _cull(o: np.ndarray, d: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
-    """Indices of the unit rays (N, 3) from ``o`` that may pass within ``radius`` of ``centre``."""
-    q = centre - o
-    if q.ndim == 1:
-        dist = float(np.sqrt(q @ q))
-        if dist <= radius * 1.001:
-            return np.arange(d.shape[0])
-        cos_lim = math.sqrt(max(0.0, 1.0 - (radius / dist) ** 2)) - 1e-9
-        return np.nonzero(d @ (q / dist) > cos_lim)[0]
-    return np.arange(d.shape[0])
-
-
 def _rows(*vals) -> np.ndarray:
     """One row of the kernels' parameter table (float64, padded to ``_k.N_PARAMS``)."""
     flat = np.concatenate([np.ravel(np.asarray(v, dtype=np.float64)) for v in vals])
@@ -222,55 +210,16 @@ class BumpyWall(_Prim):
         return f
 
     def entry(self, o: np.ndarray, d: np.ndarray):
-        t_host, n_host = self.host.entry(o, d)
-        t = t_host.copy()
-        n = np.array(n_host, dtype=np.float64)
-        near = np.zeros(t.shape, bool)
-        spans = []
-        for b in self.bumps:
-            c = np.asarray(b.centre)
-            rb = math.sqrt((4.5 * b.sigma_mm) ** 2 + b.height_mm ** 2)
-            tb, _ = Sphere(centre=b.centre, radius_mm=rb).entry(o, d)
-            # rays starting inside the bound: search from the start
-            inside0 = np.linalg.norm(o - c, axis=-1) < rb
-            tb = np.where(inside0, 0.0, tb)
-            hit = np.isfinite(tb)
-            near |= hit
-            spans.append(np.where(hit, tb, np.inf))
-        idx = np.nonzero(near)[0]
-        if idx.size:
-            t_lo = np.min(np.stack(spans, 0)[:, idx], axis=0)
-            oo = o if o.ndim == 1 else o[idx]
-            dd = d[idx]
-            t_hi_host = np.where(np.isfinite(t_host[idx]), t_host[idx], t_lo + 1e3)
-            t_hi = t_hi_host + 1e-6
-            t_lo = np.minimum(t_lo, t_hi)
-            ns = 48
-            ts = t_lo[:, None] + (t_hi - t_lo)[:, None] * np.linspace(0.0, 1.0, ns)[None, :]
-            P = (oo[None, None, :] if oo.ndim == 1 else oo[:, None, :]) + ts[..., None] * dd[:, None, :]
-            f = self._f(P.reshape(-1, 3)).reshape(ts.shape)
-            inside = f > 0
-            first = np.argmax(inside, axis=1)
-            has = inside[np.arange(idx.size), first] & (first > 0)
-            k = np.maximum(first, 1)
-            a = ts[np.arange(idx.size), k - 1]
-            bnd = ts[np.arange(idx.size), k]
-            for _ in range(40):
-                m = 0.5 * (a + bnd)
-                Pm = (oo if oo.ndim == 1 else oo) + m[:, None] * dd
-                fm = self._f(Pm)
-                a = np.where(fm > 0, a, m)
-                bnd = np.where(fm > 0, m, bnd)
-            tr = 0.5 * (a + bnd)
-            # the host hit stays where the sampling found no earlier crossing
-            new_t = np.where(has, tr, t_host[idx])
-            t[idx] = new_t
-            Xh = (oo if oo.ndim == 1 else oo) + np.where(np.isfinite(new_t), new_t, 0.0)[:, None] * dd
-            eps = 1e-4
-            grad = np.stack([(self._f(Xh + eps * e) - self._f(Xh - eps * e)) / (2 * eps) for e in np.eye(3)], -1)
-            with np.errstate(invalid="ignore"):
-                n[idx] = -grad / np.linalg.norm(grad, axis=-1, keepdims=True)
-        t = np.where(t > 0, t, np.inf)
+        host_kind, HP = self.host._kernel_table()
+        BP = np.array([[*b.centre, b.height_mm, b.sigma_mm] for b in self.bumps], np.float64).reshape(-1, 5)
+        SP = np.array([_ellipsoid_row(b.centre, np.eye(3), (math.sqrt((4.5 * b.sigma_mm) ** 2 + b.height_mm ** 2),) * 3)
+                       for b in self.bumps]).reshape(-1, _k.N_PARAMS)
+        O = np.ascontiguousarray(np.asarray(o, dtype=np.float64).reshape(-1, 3))
+        D = np.ascontiguousarray(np.asarray(d, dtype=np.float64).reshape(-1, 3))
+        t = np.empty(D.shape[0])
+        n = np.empty((D.shape[0], 3))
+        if D.shape[0]:
+            _k.bumpy_entry(O, D, host_kind, HP, BP, SP, O.shape[0] == 1, t, n)
         return t, n
 
 
@@ -431,8 +380,14 @@ def scene_from_dict(data: dict, source: str = "scene") -> Scene:
         return Scene.model_validate(data)
     except ValidationError as err:
         first = err.errors()[0]
-        loc = ".".join(str(p) for p in first["loc"]) or "(root)"
-        raise SceneError(f"{source}: {loc}: {first['msg'].removeprefix('Value error, ')}") from None
+        msg = first["msg"].removeprefix("Value error, ")
+        loc = ".".join(str(p) for p in first["loc"])
+        if not loc:
+            # a whole-scene check names its field at the start of its message ("primitives: ...")
+            head = msg.split(":", 1)[0]
+            if head not in Scene.model_fields:
+                loc = "(root)"
+        raise SceneError(f"{source}: {loc}: {msg}" if loc else f"{source}: {msg}") from None
 
 
 def load_scene(path: str | Path) -> Scene:
