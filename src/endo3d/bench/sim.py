@@ -98,15 +98,17 @@ def run_sim_bench(quick: bool = False, progress=None) -> BenchResult:
 
     step("lens round trips")
     cams = {
-        "default fisheye 1920x1080 (119 deg)": cam,
-        "fisheye 140 deg": Camera("fisheye", 1920, 1080, 880.0, 880.0, 960.0, 540.0, (-0.03, 0.01, -0.003, 0.0005)),
-        "radtan strong barrel": Camera("radtan", 1280, 720, 560.0, 560.0, 640.0, 360.0,
-                                       (-0.3, 0.1, 0.001, -0.001, -0.015)),
+        "default device fisheye 1920x1080": cam,
+        "fisheye 1920x1080": Camera("fisheye", 1920, 1080, 929.43, 929.43, 959.5, 539.5,
+                                    (-0.03, 0.01, -0.003, 0.0005)),
+        "radtan strong barrel 1920x1080": Camera("radtan", 1920, 1080, 1089.0, 1089.0, 959.5, 539.5,
+                                                 (-0.3, 0.1, 5e-4, -3e-4, -0.015)),
     }
     for name, c in cams.items():
         e = lens_round_trip_px(c, step=13 if quick else 5)
         fov = np.degrees(c.diagonal_fov_rad())
-        res.add("geometry", f"round trip, {name}, {fov:.0f} deg", e, "px", "< 0.001", e < 1e-3)
+        res.add("geometry", f"round trip over the whole image, {name}, {fov:.0f} deg diagonal", e, "px",
+                "< 0.001", e < 1e-3)
 
     step("line centre vs geometry")
     for z, tilt in ((20.0, 0.0), (30.0, 0.0), (50.0, 0.0), (30.0, 40.0)):
