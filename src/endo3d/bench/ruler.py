@@ -122,8 +122,35 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
         zr = f"{min(map(np.min, z)):.0f}-{max(map(np.max, z)):.0f} mm" if z else ""
         tag = " (default)" if (k == "spline") == (cal.laser.default_method == "spline") and \
             (k == "spline" or k == cal.laser.surface_model) else ""
-        res.add("calibration", f"laser held-out triangulation RMS, {k}{tag}, poses at {zr}", v, "mm", "<= 0.03",
-                v <= 0.03)
+        res.add("calibration", f"laser held-out RMS vs the board-lifted points (board pose error included), "
+                f"{k}{tag}, poses at {zr}", v, "mm")
+    # the same held-out pixels against the simulator's truth (true camera ray on the true board plane)
+    from endo3d.calib.laser import triangulate_spline, triangulate_surface
+    from endo3d.geometry.projector import rotation_from_rotvec
+
+    truth_poses = json.loads((std / "truth_calib.json").read_text())["projector_views"]
+    cam_cal = cal.camera.camera
+    errs_true: dict[str, list] = {"surface": [], "spline": []}
+    for sh in cal.sheets:
+        if sh.name not in cal.laser.heldout_poses:
+            continue
+        tp = truth_poses[int(sh.name)]
+        R = rotation_from_rotvec(np.array(tp["rotvec_rad"]))
+        tt = np.array(tp["t_mm"])
+        ray = cam_true.unproject(sh.uv)
+        n = R[:, 2]
+        X_true = ray * ((n @ tt) / (ray @ n))[:, None]
+        errs_true["surface"].append(np.linalg.norm(triangulate_surface(cam_cal, sh.uv, cal.laser.surface) - X_true, axis=1))
+        if cal.laser.spline is not None:
+            errs_true["spline"].append(np.linalg.norm(triangulate_spline(cam_cal, sh.uv, cal.laser.spline) - X_true,
+                                                      axis=1))
+    for k, v in errs_true.items():
+        if v:
+            e = np.concatenate(v)
+            e = e[np.isfinite(e)]
+            rms = float(np.sqrt(np.mean(e ** 2)))
+            res.add("calibration", f"laser held-out triangulation RMS vs ground truth, {k} "
+                    f"({'plane' if k == 'surface' else 'spline'} model)", rms, "mm", "<= 0.03", rms <= 0.03)
     res.add("calibration", "calibration time (camera + laser)", t_cal, "s")
 
     ruler = Ruler(cal.system)
@@ -145,7 +172,7 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
             fr = render_pair(dev_true, proj_true, sc, rng, opts, camera=cam_true)
             from endo3d.detect.line import detect_line
             det = detect_line(fr.pattern, ruler.weights, ruler.options.detect)
-            v = np.nonzero(det.valid)[0][:: 3 if quick else 1]
+            v = np.nonzero(det.valid())[0][:: 3 if quick else 1]
             for i in v[::4]:
                 u0, v0 = det.uv[i]
                 ut, _ = stripe_point_on_row(cam_true, proj_true, sc, 0.0, float(v0), float(u0))

@@ -71,10 +71,13 @@ def board_pose(camera: Camera, image_points: np.ndarray, object_points: np.ndarr
 
 
 def light_sheet_points(camera: Camera, board: Board, R: np.ndarray, t: np.ndarray, uv: np.ndarray,
-                       margin_mm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-    """Lift line pixels (N, 2) onto the board plane; keep those on the printed squares area.
+                       margin_mm: float = 0.0, line_sigma_px: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """Lift line pixels (N, 2) onto the board plane; keep those on the paper squares of the board.
 
-    Returns (uv (M, 2), points (M, 3) mm camera frame).
+    Where the printed squares change from ink to paper under the line, the line's cross profile is
+    no longer symmetric and its centre is pulled toward the paper: points within 3 line widths of a
+    square edge are left out, and so are points on ink (a twentieth of the light, so noisy). Returns
+    (uv (M, 2), points (M, 3) mm, camera frame).
     """
     rays = camera.unproject(uv)
     n = R[:, 2]
@@ -85,7 +88,17 @@ def light_sheet_points(camera: Camera, board: Board, R: np.ndarray, t: np.ndarra
     w, h = board.size_mm
     inside = (np.isfinite(Xb).all(axis=1) & (s > 0) & (Xb[:, 0] >= margin_mm) & (Xb[:, 0] <= w - margin_mm)
               & (Xb[:, 1] >= margin_mm) & (Xb[:, 1] <= h - margin_mm))
-    return uv[inside], X[inside]
+    sq = board.square_mm
+    with np.errstate(invalid="ignore"):
+        gx, gy = Xb[:, 0] / sq, Xb[:, 1] / sq
+        edge = np.minimum(np.abs(gx - np.round(gx)), np.abs(gy - np.round(gy))) * sq
+        # the line's 1-sigma width on the board, mm: pixel footprint at that distance
+        foot = np.linalg.norm(X, axis=1) / camera.fx / np.clip(np.abs(rays @ n), 0.2, 1.0)
+        keep = inside & (edge > 3.0 * line_sigma_px * foot)
+        if board.type == "chessboard":
+            paper = (np.floor(gx).astype(np.int64) + np.floor(gy).astype(np.int64)) % 2 == 1
+            keep &= paper
+    return uv[keep], X[keep]
 
 
 def _pairs(folder: Path) -> list[tuple[str, Path, Path]]:
@@ -151,7 +164,7 @@ def calibrate_system(calib_dir: str | Path, pattern: Pattern, options: Calibrate
             results.append(PairResult(name, False, "pattern frame: no laser line found"))
             continue
         widths.append(np.nanmedian(det.width_px[v]) / 2.355)  # FWHM -> sigma
-        uv, X = light_sheet_points(cam, board, R, t, det.uv[v])
+        uv, X = light_sheet_points(cam, board, R, t, det.uv[v], line_sigma_px=widths[-1])
         if X.shape[0] < options.laser.min_points_per_pose:
             results.append(PairResult(name, False, f"pattern frame: only {X.shape[0]} line points on the board"))
             continue
