@@ -38,11 +38,11 @@ def _profile_on(surface_fn, n=400, sigma_px=0.1):
 def test_distances_on_a_frontal_plane():
     prof, X = _profile_on(lambda X: np.full(len(X), 30.0))
     assert prof.valid.all()
-    np.testing.assert_allclose(prof.points, X, atol=1e-6)
+    np.testing.assert_allclose(prof.points, X, atol=1e-4)  # rays interpolated between pixel centres
     a, b = prof.uv[50], prof.uv[350]
     m = measure(prof, a + [3.0, 0.0], b - [2.0, 0.0])  # clicked a little off the line: snapped
     assert m.refused is None
-    assert m.distance_mm == pytest.approx(np.linalg.norm(X[350] - X[50]), abs=1e-6)
+    assert m.distance_mm == pytest.approx(np.linalg.norm(X[350] - X[50]), abs=2e-4)
     assert m.along_surface_mm == pytest.approx(m.distance_mm, rel=1e-6)  # a straight profile
     assert m.from_px == pytest.approx(tuple(a)) and m.to_px == pytest.approx(tuple(b))
     # uncertainty from 0.1 px detection noise, compared with the seed's error model at 30 mm

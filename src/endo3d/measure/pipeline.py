@@ -32,6 +32,7 @@ class Ruler:
         det = replace(options.detect, axis=system.laser.line_axis)
         self.options = replace(options, detect=det)
         self.source = source
+        _ = self.model.camera.pixel_rays  # the per-pixel rays, once, at start-up (not on the first frame)
 
     @property
     def image_size(self) -> tuple[int, int]:
