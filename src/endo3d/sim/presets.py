@@ -62,8 +62,24 @@ def _frontal(depth: float, tilt: float = 0.0, axis: float = 0.0, name: str = "wa
     return Plane(point=(0.0, 0.0, depth), normal=tuple(_tilted_normal(tilt, axis)), name=name)
 
 
+def _chord_along_line(projector: Projector, host, sphere: Sphere) -> float:
+    """True extent of a polyp along the line: the chord between the first and last lit wall points inside it.
+
+    On a flat wall this is the base diameter; on the lumen's concave wall the sphere meets the wall
+    in a smaller curve, so the truth is computed, not taken from the flat-wall formula.
+    """
+    a = _stripe_alpha(projector)
+    betas = np.linspace(-0.7, 0.7, 28001)
+    d = projector.rays_cam(np.full(betas.size, a), betas)
+    ok = np.isfinite(d).all(axis=1)
+    h = cast_rays(Scene(name="host", primitives=(host,)), projector.centre_cam, d[ok])
+    X = projector.centre_cam + h.t[:, None] * d[ok]
+    inside = np.nonzero(np.isfinite(h.t) & (np.linalg.norm(X - np.asarray(sphere.centre), axis=1) < sphere.radius_mm))[0]
+    return float(np.linalg.norm(X[inside[-1]] - X[inside[0]])) if inside.size >= 2 else 0.0
+
+
 def _cap_on(host, projector: Projector, beta: float, diameter: float, height_ratio: float, name: str):
-    """A spherical-cap polyp of base ``diameter`` on a host, centred under the line."""
+    """A spherical-cap polyp of nominal base ``diameter`` on a host, centred under the line."""
     p, _ = line_point(projector, host, beta)
     a = diameter / 2
     h = height_ratio * a
@@ -71,8 +87,9 @@ def _cap_on(host, projector: Projector, beta: float, diameter: float, height_rat
     e = rho - h
     n_out = _outward_normal(host, p)
     c = p - e * n_out
-    return Sphere(centre=tuple(c), radius_mm=rho, name=name), Polyp(kind="cap", diameter_mm=diameter, height_mm=h,
-                                                                    base_centre=tuple(p))
+    sphere = Sphere(centre=tuple(c), radius_mm=rho, name=name)
+    true_d = _chord_along_line(projector, host, sphere) if isinstance(host, Lumen) else diameter
+    return sphere, Polyp(kind="cap", diameter_mm=round(true_d, 4), height_mm=h, base_centre=tuple(p))
 
 
 def _outward_normal(host, p: np.ndarray) -> np.ndarray:
@@ -143,8 +160,8 @@ def standard_scenes(projector: Projector) -> list[Scene]:
     bumpy, truth = _bump_on(wall, projector, 0.0, 4.0, 1.0, "wall")
     sc.append(Scene(name="polyp_flat_4mm", description="4 mm flat (Gaussian) lesion on a wall at 22 mm",
                     primitives=(bumpy,), polyps=(truth,), texture_seed=110))
-    polyp, truth = _cap_on(across, projector, 0.1, 11.0, 0.6, "polyp")
-    sc.append(Scene(name="polyp_lumen_11mm", description="11 mm polyp on the lumen wall, seen across the axis",
+    polyp, truth = _cap_on(across, projector, 0.1, 14.0, 0.6, "polyp")
+    sc.append(Scene(name="polyp_lumen_13mm", description="13 mm polyp on the lumen wall, seen across the axis",
                     primitives=(across, polyp), polyps=(truth,), texture_seed=111))
     bumpy, truth = _bump_on(along, projector, 0.0, 7.0, 2.0, "lumen")
     sc.append(Scene(name="polyp_lumen_flat_7mm", description="7 mm flat lesion on the lumen wall, seen along the axis",
@@ -168,7 +185,7 @@ def adverse_jobs(projector: Projector) -> list[SceneJob]:
     jobs: list[SceneJob] = []
     base = {s.name: s for s in standard_scenes(projector)}
     picks = ["plane_30mm", "tilted_60deg", "lumen_along", "polyp_cap_8mm", "polyp_ellipsoid_12mm",
-             "polyp_lumen_11mm", "polyp_flat_4mm", "instrument"]
+             "polyp_lumen_13mm", "polyp_flat_4mm", "instrument"]
     for i, name in enumerate(picks):
         s = base[name]
         prims = list(s.primitives)
