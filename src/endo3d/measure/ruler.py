@@ -71,19 +71,18 @@ def snap(profile: LineProfile, uv: np.ndarray, max_snap_px: float) -> tuple[int 
     return None, f"point ({uv[0]:.0f}, {uv[1]:.0f}) is {d[i]:.1f} px from the laser line (max {max_snap_px:g})"
 
 
-def endpoint_position(profile: LineProfile, i: int, half: int = 4) -> tuple[np.ndarray, bool]:
+def endpoint_position(profile: LineProfile, i: int, half: int = 4) -> np.ndarray:
     """Robust 3D position of profile point ``i``: a local quadratic fit to its valid neighbours along the line.
 
     A single line point can be an outlier the detector did not flag (a neighbour segment at a depth
     edge, a speckle grain): its neighbours within ``half`` scan lines, with outliers (beyond 3 robust
-    sigmas) dropped, give a local quadratic fit evaluated at ``i``. Returns (position (3,), consistent),
-    ``consistent`` False when the point itself was an outlier of its neighbourhood.
+    sigmas) dropped, give a local quadratic fit evaluated at ``i`` (3,), mm.
     """
     lo, hi = max(0, i - half), min(len(profile), i + half + 1)
     idx = np.arange(lo, hi)
     idx = idx[profile.valid[idx]]
     if idx.size < 5:
-        return profile.points[i], True
+        return profile.points[i]
     s = (idx - i).astype(np.float64)
     X = profile.points[idx]
     A = np.c_[np.ones(idx.size), s, s * s]
@@ -96,8 +95,7 @@ def endpoint_position(profile: LineProfile, i: int, half: int = 4) -> tuple[np.n
         if new.sum() < 4 or np.array_equal(new, keep):
             break
         keep = new
-    j = int(np.nonzero(idx == i)[0][0]) if i in idx else None
-    return coef[0], bool(j is None or keep[j])
+    return coef[0]
 
 
 def _sigma_point_along(profile: LineProfile, i: int, e: np.ndarray) -> float:
@@ -124,8 +122,8 @@ def measure(profile: LineProfile, from_uv, to_uv, calib_rms_mm: float = 0.0,
         return _refuse(f"to: {rb}")
     if profile.confidence[ia] < options.min_confidence or profile.confidence[ib] < options.min_confidence:
         return _refuse("detection confidence too low at an endpoint")
-    Xa, ca = endpoint_position(profile, ia)
-    Xb, cb = endpoint_position(profile, ib)
+    Xa = endpoint_position(profile, ia)
+    Xb = endpoint_position(profile, ib)
     fa = (float(profile.uv[ia, 0]), float(profile.uv[ia, 1]))
     fb = (float(profile.uv[ib, 0]), float(profile.uv[ib, 1]))
     d = float(np.linalg.norm(Xb - Xa))
