@@ -14,6 +14,7 @@ import numpy as np
 
 from endo3d.calib.laser import DepthSpline
 from endo3d.geometry.camera import Camera
+from endo3d.geometry.rays import PlaneSurface
 
 #: Reasons a profile point has no 3D position (beyond the detector's own reasons).
 PROFILE_REASONS = {
@@ -78,9 +79,12 @@ class RulerModel:
             out[rest] = self.camera.unproject(uv[rest])
         return out
 
-    def triangulate(self, uv: np.ndarray) -> np.ndarray:
-        """(N, 3) points in mm for pixels (N, 2); NaN where the model gives none."""
-        rays = self.rays(uv)
+    def triangulate(self, uv: np.ndarray, rays: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3) points in mm for pixels (N, 2); NaN where the model gives none.
+
+        ``rays`` (N, 3), when given, are the pixels' rays already computed by :meth:`rays`.
+        """
+        rays = self.rays(uv) if rays is None else rays
         if self.method == "spline" and self.spline is not None:
             with np.errstate(invalid="ignore", divide="ignore"):
                 xy = rays[:, :2] / rays[:, 2:3]
@@ -98,9 +102,21 @@ class RulerModel:
         z = points[:, 2]
         return np.isfinite(z) & (z >= z0 - m) & (z <= z1 + m)
 
-    def jacobian_across(self, uv: np.ndarray, step_px: float = 0.25) -> np.ndarray:
-        """(N, 3) mm/px: derivative of the 3D point with respect to the pixel coordinate that crosses the line."""
+    def jacobian_across(self, uv: np.ndarray, step_px: float = 0.25, rays: np.ndarray | None = None) -> np.ndarray:
+        """(N, 3) mm/px: derivative of the 3D point with respect to the pixel coordinate that crosses the line.
+
+        For a plane light surface it is analytic: with ``X = t r`` and ``t = offset / (n . r)``,
+        ``dX = t dr - t (n . dr) / (n . r) r``; otherwise a central difference.
+        """
         e = np.array([step_px, 0.0]) if self.line_axis == "rows" else np.array([0.0, step_px])
+        if self.method == "surface" and isinstance(self.surface, PlaneSurface):
+            r0 = self.rays(uv) if rays is None else rays
+            dr = (self.rays(uv + e) - r0) / step_px
+            n = self.surface.normal
+            with np.errstate(invalid="ignore", divide="ignore"):
+                nr = r0 @ n
+                t = self.surface.offset / nr
+                return t[:, None] * dr - (t * (dr @ n) / nr)[:, None] * r0
         return (self.triangulate(uv + e) - self.triangulate(uv - e)) / (2 * step_px)
 
 
@@ -154,8 +170,9 @@ def line_profile(uv: np.ndarray, sigma_px: np.ndarray, confidence: np.ndarray, d
     J = np.full((uv.shape[0], 3), np.nan)
     ok = reason == 0
     if ok.any():
-        X[ok] = model.triangulate(uv[ok])
-        J[ok] = model.jacobian_across(uv[ok])
+        rays = model.rays(uv[ok])
+        X[ok] = model.triangulate(uv[ok], rays)
+        J[ok] = model.jacobian_across(uv[ok], rays=rays)
     miss = ok & ~np.isfinite(X).all(axis=1)
     reason[miss] = 11
     out = ok & ~miss & ~model.in_range(np.nan_to_num(X, nan=-1e9))
