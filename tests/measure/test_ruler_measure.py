@@ -9,7 +9,7 @@ from endo3d.geometry.camera import Camera
 from endo3d.geometry.projector import Projector
 from endo3d.measure.overlay import draw_scale, flat_scale_distance_mm, tick_positions
 from endo3d.measure.profile import RulerModel, line_profile
-from endo3d.measure.ruler import MeasureOptions, find_polyp, measure
+from endo3d.measure.ruler import find_polyp, measure
 
 CAM = Camera("radtan", 640, 480, 500.0, 500.0, 319.5, 239.5, (-0.1, 0.01, 0.0, 0.0, 0.0))
 PROJ = Projector.from_rotvec(np.array([0.0, -0.1651, 0.0]), np.array([5.0, 0.0, 0.0]))

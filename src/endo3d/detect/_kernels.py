@@ -678,7 +678,6 @@ def _fine_rows(r0, r1, va, vb, cl, lo, hi, elo, ehi, H, rs_, rr_, rsat, rowsat, 
             uc = 0.5 * (xl + xr)
         # the raw rows' baseline (same columns)
         rbl, rbr = _side_means(rs_[vi], cl, lref, rref, b0, b1, wl, wh)
-        s_fit = line_sigma if clipped else fwhm / 2.3548200450309493
         # the line must be in this row itself (rows v-1..v+1 at the centre), not only in the rows the
         # along-line smoothing reaches (the edge of an occluder)
         ur = int(math.floor(uc + 0.5))

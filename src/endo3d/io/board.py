@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from endo3d.io.errors import InputError, format_validation_error
+from endo3d.io.errors import InputError, format_validation_error, read_json_object
 
 #: ArUco dictionaries endo3d knows by name (OpenCV's predefined ones).
 ARUCO_DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_5X5_100", "DICT_6X6_50", "DICT_6X6_250")
@@ -84,12 +83,7 @@ class Board(BaseModel):
 def load_board(path: str | Path) -> Board:
     """Read and validate ``board.json``; :class:`InputError` naming the file and field."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file (the calibration folder must hold board.json)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: not valid JSON ({err})") from None
+    data = read_json_object(path, missing_hint="the calibration folder must hold board.json")
     try:
         return Board.model_validate(data)
     except ValidationError as err:

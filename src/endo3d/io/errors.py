@@ -24,3 +24,22 @@ def format_validation_error(err: ValidationError, source: str) -> str:
         msg = m.group(2)
     extra = f" (and {err.error_count() - 1} more problems)" if err.error_count() > 1 else ""
     return f"{source}: {loc}: {msg}{extra}"
+
+
+def read_json_object(path, error: type[InputError] = InputError, missing_hint: str = "") -> dict:
+    """Read a JSON file that must hold an object; ``error`` (an InputError type) names the file on failure."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: no such file{f' ({missing_hint})' if missing_hint else ''}") from None
+    except IsADirectoryError:
+        raise error(f"{path}: is a folder, not a JSON file") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise error(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise error(f"{path}: must hold a JSON object")
+    return data

@@ -7,7 +7,6 @@ pattern, is an error, never a guess.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from datetime import datetime, timezone
 from pathlib import Path
@@ -19,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from endo3d import __version__
 from endo3d.geometry.camera import Camera
 from endo3d.geometry.rays import ConeSurface, PlaneSurface
-from endo3d.io.errors import InputError, format_validation_error
+from endo3d.io.errors import InputError, format_validation_error, read_json_object
 from endo3d.patterns.pattern import Pattern
 
 SYSTEM_FILE_VERSION = 1
@@ -164,13 +163,8 @@ def load_system(path: str | Path, pattern: Pattern | None = None) -> SystemFile:
         another pattern; the message names the file and the field.
     """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file (make one with endo3d calibrate)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(f"{path}: not valid JSON ({err})") from None
-    if not isinstance(data, dict) or data.get("kind") != SYSTEM_KIND:
+    data = read_json_object(path, missing_hint="make one with endo3d calibrate")
+    if data.get("kind") != SYSTEM_KIND:
         raise InputError(f"{path}: kind: not an endo3d calibration file")
     if data.get("version") != SYSTEM_FILE_VERSION:
         raise InputError(f"{path}: version: calibration file version {data.get('version')!r} is not supported "

@@ -24,7 +24,7 @@ from endo3d.patterns.pattern import Pattern
 from endo3d.sim.boards import BoardPose, board_texture, camera_views, projector_views, render_board
 from endo3d.sim.device import DeviceSpec, device_to_json
 from endo3d.sim.presets import SceneJob, preset_jobs
-from endo3d.sim.render import RenderOptions, render_pair
+from endo3d.sim.render import render_pair
 
 SET_FILE_VERSION = 1
 DEFAULT_BOARD = Board(type="chessboard", inner_corners=(9, 6), square_mm=2.0)

@@ -6,7 +6,6 @@ It is ground truth: the pipeline never reads it, only the simulator, the tests a
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Literal
@@ -15,7 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from endo3d.geometry.camera import N_DIST, Camera
-from endo3d.io.errors import InputError, format_validation_error
+from endo3d.io.errors import InputError, format_validation_error, read_json_object
 from endo3d.geometry.projector import Projector, rotation_from_rotvec
 
 DEVICE_FILE_VERSION = 1
@@ -182,14 +181,7 @@ def load_device(path: str | Path) -> DeviceSpec:
         When the file is missing, not JSON, or a field is out of range (the message names it).
     """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DeviceError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DeviceError(f"{path}: not valid JSON ({err})") from None
-    if not isinstance(data, dict):
-        raise DeviceError(f"{path}: must hold a JSON object")
+    data = read_json_object(path, DeviceError)
     return device_from_dict(data, str(path))
 
 

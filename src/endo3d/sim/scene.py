@@ -10,7 +10,6 @@ load and documents the truth (a polyp's true base diameter, for example).
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Annotated, Literal, Union
@@ -18,13 +17,14 @@ from typing import Annotated, Literal, Union
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from endo3d.io.errors import InputError, read_json_object
 from endo3d.sim import _kernels as _k
 
 SCENE_FILE_VERSION = 1
 Vec3 = tuple[float, float, float]
 
 
-class SceneError(ValueError):
+class SceneError(InputError):
     """An invalid scene description; the message names the field."""
 
 
@@ -393,10 +393,5 @@ def scene_from_dict(data: dict, source: str = "scene") -> Scene:
 def load_scene(path: str | Path) -> Scene:
     """Read and validate ``scene.json`` (:class:`SceneError` naming the file and field)."""
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise SceneError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise SceneError(f"{path}: not valid JSON ({err})") from None
+    data = read_json_object(path, SceneError)
     return scene_from_dict(data, str(path))
