@@ -98,6 +98,23 @@ def endpoint_position(profile: LineProfile, i: int, half: int = 4) -> np.ndarray
     return coef[0]
 
 
+def at_depth_edge(profile: LineProfile, i: int, half: int = 6) -> bool:
+    """True when profile point ``i`` sits next to a jump of the line in 3D (an occlusion or shadow edge).
+
+    There, a detected point may belong to either side of the edge; a measurement from it would carry
+    an error its detection uncertainty does not describe.
+    """
+    lo, hi = max(0, i - half), min(len(profile), i + half + 1)
+    idx = np.arange(lo, hi)
+    idx = idx[profile.valid[idx]]
+    if idx.size < 3:
+        return False
+    steps = np.linalg.norm(np.diff(profile.points[idx], axis=0), axis=1) / np.maximum(np.diff(idx), 1)
+    all_idx = np.nonzero(profile.valid)[0]
+    typical = np.median(np.linalg.norm(np.diff(profile.points[all_idx], axis=0), axis=1)) if all_idx.size > 3 else 0.05
+    return bool(np.max(steps) > max(0.3, 8.0 * typical))
+
+
 def _sigma_point_along(profile: LineProfile, i: int, e: np.ndarray) -> float:
     """1-sigma of the projection on unit vector e of point i's position error from detection."""
     return float(abs(profile.jac_mm_px[i] @ e) * profile.sigma_px[i])
@@ -122,10 +139,14 @@ def measure(profile: LineProfile, from_uv, to_uv, calib_rms_mm: float = 0.0,
         return _refuse(f"to: {rb}")
     if profile.confidence[ia] < options.min_confidence or profile.confidence[ib] < options.min_confidence:
         return _refuse("detection confidence too low at an endpoint")
-    Xa = endpoint_position(profile, ia)
-    Xb = endpoint_position(profile, ib)
     fa = (float(profile.uv[ia, 0]), float(profile.uv[ia, 1]))
     fb = (float(profile.uv[ib, 0]), float(profile.uv[ib, 1]))
+    for name, i, f in (("from", ia, fa), ("to", ib, fb)):
+        if at_depth_edge(profile, i):
+            return _refuse(f"{name}: the point is at a depth edge of the line (occlusion or shadow); "
+                           "move it a little along the line", fa, fb)
+    Xa = endpoint_position(profile, ia)
+    Xb = endpoint_position(profile, ib)
     d = float(np.linalg.norm(Xb - Xa))
     if ia == ib or d < 1e-9:
         return _refuse("both points snap to the same place on the line", fa, fb)
