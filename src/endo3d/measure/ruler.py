@@ -172,6 +172,9 @@ def measure(profile: LineProfile, from_uv, to_uv, calib_rms_mm: float = 0.0,
 
 
 # ------------------------------------------------------------------------------------ polyps
+#: Systematic uncertainty of a proposed base point, as a share of the polyp's size (see find_polyp).
+BASE_MODEL_REL = 0.04
+
 @dataclass
 class PolypProposal:
     """The bump a polyp makes in the profile, and its extent along the line (the two base points)."""
@@ -282,5 +285,9 @@ def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: Measure
         pa = (float(np.interp(t0, t, uv[:, 0])), float(np.interp(t0, t, uv[:, 1])))
         pb = (float(np.interp(t1, t, uv[:, 0])), float(np.interp(t1, t, uv[:, 1])))
     size = float(np.linalg.norm(Xb - Xa))
-    sig = float(np.sqrt(s0 ** 2 + s1 ** 2 + 2 * calib_rms_mm ** 2))
+    # where a polyp "ends" on the wall is a model choice: on the simulator's caps, ellipsoids and
+    # Gaussian lesions the flank-meets-wall rule lands within about 4 % of the size per base point,
+    # which is stated as a systematic term next to the base localisation and the calibration
+    sys_base = BASE_MODEL_REL * size
+    sig = float(np.sqrt(s0 ** 2 + s1 ** 2 + 2 * sys_base ** 2 + 2 * calib_rms_mm ** 2))
     return PolypProposal(True, None, pa, pb, size, sig, hmax, (float(uv[k, 0]), float(uv[k, 1])))
