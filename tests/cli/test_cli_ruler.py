@@ -55,15 +55,15 @@ def test_measure_a_polyp_and_a_distance(calibrated, tmp_path):
     assert abs(rec["polyp"]["size_mm"] - 8.0) < 0.8
     assert rec["uncertainty_mm"] > 0
     assert list((tmp_path / "ov").glob("*.png"))
-    # a distance between two points on the line
-    u0, v0 = rec["from_px"]
-    u1, v1 = rec["to_px"]
-    r = runner.invoke(app, ["measure", "--system", str(sysj), str(frame), "--from", f"{u0 + 3},{v0}",
-                            "--to", f"{u1},{v1}", "--json"])
+    assert rec["distance_mm"] == pytest.approx(rec["polyp"]["size_mm"])
+    # a distance between two points on the line, clicked a little off it (snapped)
+    r = runner.invoke(app, ["measure", "--system", str(sysj), str(frame), "--from", "510,240", "--to", "508,330",
+                            "--json"])
     assert r.exit_code == 0, r.output
     m = json.loads(r.stdout)
-    assert m["distance_mm"] == pytest.approx(rec["distance_mm"], abs=1e-6)
-    assert m["along_surface_mm"] >= m["distance_mm"]
+    assert m["refused"] is None and 2.0 < m["distance_mm"] < 9.0
+    assert m["along_surface_mm"] >= m["distance_mm"] - 1e-9
+    assert abs(m["from_px"][1] - 240) < 1.5 and abs(m["to_px"][1] - 330) < 1.5
 
 
 def test_several_frames_in_one_call(calibrated):

@@ -162,7 +162,7 @@ def demo(
                 continue
             prof = ruler.profile(read_image(d / "pattern.png"), str(d))
             prop = ruler.polyp(prof)
-            m = ruler.measure(prof, prop.base_from_px, prop.base_to_px) if prop.found else None
+            m = prop.as_measurement() if prop.found else None
             write_png(ov_dir / f"{d.name}.png", draw_scale(read_image(d / "white.png"), prof, m, prop))
             rows.append((d.name, truth["polyps"][0]["diameter_mm"], prop))
         (out / "demo.json").write_text(_json.dumps({"version": 1, "generator": f"endo3d {__version__} demo",
@@ -282,12 +282,7 @@ def measure_cmd(
             prof = ruler.profile(img, str(p))
             prop = ruler.polyp(prof) if polyp else None
             if polyp and (a is None or b is None):
-                if prop is not None and prop.found:
-                    m = ruler.measure(prof, prop.base_from_px, prop.base_to_px)
-                else:
-                    from endo3d.measure.ruler import Measurement
-                    m = Measurement(None, None, None, None, None, None, None, None,
-                                    prop.reason if prop is not None else "no polyp")
+                m = prop.as_measurement()  # the size between the proposed base points
             else:
                 m = ruler.measure(prof, a, b)
             rec = {"frame": str(p), **m.to_json()}

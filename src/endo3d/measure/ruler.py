@@ -187,6 +187,15 @@ class PolypProposal:
     uncertainty_mm: float | None = None
     height_mm: float | None = None
     apex_px: tuple[float, float] | None = None
+    base_from_mm: tuple[float, float, float] | None = None
+    base_to_mm: tuple[float, float, float] | None = None
+
+    def as_measurement(self) -> Measurement:
+        """The proposal as a measurement between its two base points (refused with its reason if none)."""
+        if not self.found:
+            return _refuse(self.reason or "no polyp on the line")
+        return Measurement(self.size_mm, None, self.uncertainty_mm, None, self.base_from_px, self.base_to_px,
+                           self.base_from_mm, self.base_to_mm, None)
 
 
 def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: MeasureOptions = MeasureOptions(),
@@ -290,4 +299,5 @@ def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: Measure
     # which is stated as a systematic term next to the base localisation and the calibration
     sys_base = BASE_MODEL_REL * size
     sig = float(np.sqrt(s0 ** 2 + s1 ** 2 + 2 * sys_base ** 2 + 2 * calib_rms_mm ** 2))
-    return PolypProposal(True, None, pa, pb, size, sig, hmax, (float(uv[k, 0]), float(uv[k, 1])))
+    return PolypProposal(True, None, pa, pb, size, sig, hmax, (float(uv[k, 0]), float(uv[k, 1])),
+                         tuple(map(float, Xa)), tuple(map(float, Xb)))
