@@ -8,12 +8,11 @@ held-out poses.
 from __future__ import annotations
 
 import html
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from endo3d.io.atomic import staged_folder
 
 
 def _plt():
@@ -40,9 +39,7 @@ def write_report(result, out_dir: str | Path) -> Path:
     """Write ``index.html`` and its PNG figures into ``out_dir`` (all or nothing); returns the HTML path."""
     plt = _plt()
     out_dir = Path(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with staged_folder(out_dir) as tmp:
         sysf = result.system
         cam_res = result.camera
         las = result.laser
@@ -155,10 +152,4 @@ def write_report(result, out_dir: str | Path) -> Path:
             page.append(f"<h2>{html.escape(title)}</h2><img src='{f}' alt='{html.escape(title)}'>")
         page.append("</body></html>")
         (tmp / "index.html").write_text("\n".join(page))
-        if out_dir.exists():
-            shutil.rmtree(out_dir)
-        os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out_dir / "index.html"

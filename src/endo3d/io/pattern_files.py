@@ -14,14 +14,12 @@ the first and last pixel centres. Intensity is the PNG value / 65535 (or a float
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from endo3d.io.atomic import staged_folder
 from endo3d.io.errors import InputError, format_validation_error
 from endo3d.io.images import read_image, write_png
 from endo3d.patterns.builtin import BUILTIN, builtin_pattern
@@ -63,18 +61,10 @@ def export_pattern(pattern: Pattern, out_dir: str | Path, overwrite: bool = Fals
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise InputError(f"{out}: folder is not empty (use --overwrite to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with staged_folder(out) as tmp:
         img16 = np.clip(np.rint(pattern.image * 65535.0), 0, 65535).astype(np.uint16)
         write_png(tmp / "pattern.png", img16)
         (tmp / "pattern.json").write_text(pattern_to_file(pattern).model_dump_json(indent=2) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
 
 

@@ -7,9 +7,6 @@ when complete, so a failure never leaves a half-written set.
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -17,6 +14,7 @@ from typing import Callable
 import numpy as np
 
 from endo3d import __version__
+from endo3d.io.atomic import staged_folder
 from endo3d.io.board import Board, board_to_json
 from endo3d.io.errors import InputError
 from endo3d.io.images import write_png
@@ -100,9 +98,7 @@ def simulate_set(out: str | Path, device: DeviceSpec, pattern: Pattern, options:
     if progress:
         progress("start", total)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.part-", dir=out.parent))
-    try:
+    with staged_folder(out) as tmp:
         (tmp / "calib" / "camera").mkdir(parents=True)
         (tmp / "calib" / "projector").mkdir(parents=True)
         (tmp / "scenes").mkdir()
@@ -161,10 +157,4 @@ def simulate_set(out: str | Path, device: DeviceSpec, pattern: Pattern, options:
             "scenes": [j.scene.name for j in jobs],
         }
         (tmp / "set.json").write_text(json.dumps(manifest, indent=2) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out
