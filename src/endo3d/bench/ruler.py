@@ -193,7 +193,7 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
     for d in scene_dirs:
         img = read_image(d / "pattern.png")
         prof = ruler.profile(img, str(d))
-        truth = _truth_points(dev_true, d, prof.uv[:: 1])
+        truth = _truth_points(dev_true, d, prof.uv)
         ok = prof.valid & np.isfinite(truth).all(axis=1)
         if ok.sum() < 10:
             continue

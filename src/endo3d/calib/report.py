@@ -24,6 +24,14 @@ def _plt():
     return plt
 
 
+def _image_axes(ax, W: int, H: int, title: str) -> None:
+    """Axes laid out like the image: u to the right, v down, pixel centres at integers."""
+    ax.set_xlim(-0.5, W - 0.5)
+    ax.set_ylim(H - 0.5, -0.5)
+    ax.set_aspect("equal")
+    ax.set_title(title)
+
+
 def _view_residuals(cam_res):
     """[(name, uv (N,2), residual (N,2))] from the camera calibration result."""
     out = []
@@ -71,10 +79,7 @@ def write_report(result, out_dir: str | Path) -> Path:
                           scale_units="xy", scale=1.0 / 200.0,
                           cmap="viridis", width=0.002)
             fig.colorbar(q, ax=ax, label="residual (px)")
-            ax.set_xlim(-0.5, W - 0.5)
-            ax.set_ylim(H - 0.5, -0.5)
-            ax.set_aspect("equal")
-            ax.set_title("reprojection residuals over the image (arrows x200)")
+            _image_axes(ax, W, H, "reprojection residuals over the image (arrows x200)")
             fig.tight_layout()
             fig.savefig(tmp / "camera_residuals.png", dpi=110)
             plt.close(fig)
@@ -82,10 +87,7 @@ def write_report(result, out_dir: str | Path) -> Path:
             fig, ax = plt.subplots(figsize=(8, 8 * H / W + 0.6))
             for name, p, _ in vr:
                 ax.plot(p[:, 0], p[:, 1], ".", ms=2, label=name)
-            ax.set_xlim(-0.5, W - 0.5)
-            ax.set_ylim(H - 0.5, -0.5)
-            ax.set_aspect("equal")
-            ax.set_title("coverage: board corners of the accepted views")
+            _image_axes(ax, W, H, "coverage: board corners of the accepted views")
             fig.tight_layout()
             fig.savefig(tmp / "camera_coverage.png", dpi=110)
             plt.close(fig)
