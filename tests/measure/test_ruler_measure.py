@@ -101,6 +101,30 @@ def test_polyp_proposal_on_a_cap():
     assert not q.found and "no polyp" in q.reason
 
 
+def test_a_step_in_the_wall_is_not_a_polyp():
+    # a 3 mm step across the line: one level on each side, no bump that returns to the wall
+    prof, _ = _profile_on(lambda X: np.where(X[:, 1] > 0.0, 27.0, 30.0), n=800)
+    p = find_polyp(prof)
+    assert not p.found, p.size_mm
+
+
+def test_polyp_on_one_branch_of_a_line_that_crosses_a_lumen():
+    # two walls (as when the line crosses a lumen seen along its axis), the far middle unseen;
+    # a Gaussian lesion (4 sigma = 4.8 mm, 1.5 mm high) on the upper wall
+    def surf(X):
+        wall = 40.0 - np.abs(X[:, 1])
+        bump = 1.5 * np.sqrt(2.0) * np.exp(-0.5 * ((X[:, 1] + 9.0) / 1.2) ** 2)  # along z: height / cos 45 deg
+        return wall - bump
+
+    prof, X = _profile_on(surf, n=900)
+    keep = np.abs(X[:, 1]) > 4.0  # the middle is out of range: the line falls apart in two branches
+    p2 = line_profile(prof.uv, prof.sigma_px, prof.confidence, np.where(keep, 0, 1), MODEL)
+    p = find_polyp(p2)
+    assert p.found, p.reason
+    assert p.size_mm == pytest.approx(4.8 * np.sqrt(2.0), rel=0.15)  # 4 sigma in y, along a 45 degree wall
+    assert p.base_from_mm[1] < -4.0 and p.base_to_mm[1] < -4.0, (p.base_from_mm, p.base_to_mm)  # on the upper (y < 0) branch
+
+
 def test_scale_ticks_are_one_mm_apart_in_3d():
     prof, X = _profile_on(lambda X: 30.0 + 0.3 * X[:, 1])  # a tilted wall
     ticks = tick_positions(prof)

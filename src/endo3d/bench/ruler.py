@@ -50,12 +50,24 @@ def _ensure_set(work: Path, name: str, preset: str, seed: int, device: DeviceSpe
     if marker.exists():
         meta = json.loads(marker.read_text())
         if meta.get("preset") == preset and meta.get("seed") == seed and meta.get("image_size") == [
-                device.camera.width, device.camera.height]:
+                device.camera.width, device.camera.height] and _scenes_current(out, preset, device):
             return out
     log(f"simulating the {preset} set")
     opts = SimulateOptions(preset=preset, seed=seed, n_camera_views=14 if quick else 18,
                            n_projector_views=10 if quick else 14, overwrite=True)
     return simulate_set(out, device, line_pattern(), opts)
+
+
+def _scenes_current(out: Path, preset: str, device: DeviceSpec) -> bool:
+    """True when the cached set's scene files are the preset's scenes as this version defines them
+    (a changed preset must not be benchmarked on stale frames)."""
+    from endo3d.sim.presets import preset_jobs
+
+    for job in preset_jobs(preset, device.projector_model(line_pattern())):
+        f = out / "scenes" / job.scene.name / "scene.json"
+        if not f.exists() or json.loads(f.read_text()) != json.loads(job.scene.model_dump_json()):
+            return False
+    return True
 
 
 def _truth_points(dev: DeviceSpec, scene_dir: Path, uv: np.ndarray) -> np.ndarray:
@@ -230,9 +242,15 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
     log("polyp sizing")
     wrong = 0
     n_polyps = 0
+    n_free = 0
+    false_props: list[str] = []
     for d in scene_dirs:
         sc = json.loads((d / "scene.json").read_text())
         if not sc.get("polyps"):
+            n_free += 1
+            p = ruler.polyp(ruler.profile(read_image(d / "pattern.png"), str(d)))
+            if p.found:
+                false_props.append(f"{d.name} ({p.size_mm:.1f} mm)")
             continue
         true = sc["polyps"][0]["diameter_mm"]
         prof = ruler.profile(read_image(d / "pattern.png"), str(d))
@@ -246,6 +264,8 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
                 size, "mm", "same class", not bad)
     res.add("polyps", f"misclassified at 5/10/20 mm, clean set ({n_polyps} polyps)", float(wrong), "polyps", "0",
             wrong == 0)
+    res.add("polyps", f"polyps proposed on the {n_free} polyp-free scenes"
+            + (f" [{', '.join(false_props)}]" if false_props else ""), float(len(false_props)), "scenes")
 
     # ---- adverse set: honesty of the stated uncertainty
     log("adverse set")

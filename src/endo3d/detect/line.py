@@ -92,6 +92,48 @@ _FWHM = 2.0 * math.sqrt(2.0 * math.log(2.0))
 _SIGMA_GAIN = {"steger": 1.25, "gaussian": 1.37, "parabolic": 1.35, "cog": 1.55}
 _SIGMA_FLOOR_PX = 0.012
 _SPECKLE_ROWS = 40
+_SCATTER_HALF_ROWS = 40  # half-window of the smooth trace the realised scatter is measured against
+
+
+def realised_scatter_px(u: np.ndarray, ok: np.ndarray, half: int = _SCATTER_HALF_ROWS,
+                        rows: int = _SPECKLE_ROWS) -> np.ndarray:
+    """Local RMS scatter (M,) px of the centres ``u`` (M,) about a smooth trace of the line.
+
+    The detector's own sigma reads the speckle's correlation off the raw rows at short lags; where the
+    error is correlated over longer stretches (motion blur smears the grain along the line, strong
+    speckle at low signal), that model underestimates. The scatter of the centres about a local
+    quadratic trace over +-``half`` rows (Savitzky-Golay) measures those errors directly, averaged
+    over +-``rows`` and corrected for the trace's three degrees of freedom; it is a floor for sigma.
+    A shape that bends faster than the window also shows up as scatter: there, the floor is
+    conservative. Rows that are not ``ok`` get 0.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> u = 100 + 0.01 * np.arange(400.0) + rng.normal(0, 0.3, 400)
+    >>> float(np.median(realised_scatter_px(u, np.ones(400, bool)))).__round__(1)
+    0.3
+    """
+    from scipy.signal import savgol_filter
+
+    M = u.shape[0]
+    out = np.zeros(M)
+    ok = ok & np.isfinite(u)
+    n = int(ok.sum())
+    w = 2 * half + 1
+    if n < w:
+        return out
+    idx = np.arange(M, dtype=np.float64)
+    uf = np.interp(idx, idx[ok], u[ok])
+    r = np.where(ok, u - savgol_filter(uf, w, 2, mode="interp"), 0.0)
+    r2 = np.minimum(r * r, (4.0 * 1.4826 * np.median(np.abs(r[ok]))) ** 2 + 1e-12)
+    c2 = np.r_[0.0, np.cumsum(r2)]
+    cn = np.r_[0.0, np.cumsum(ok.astype(np.float64))]
+    a = np.clip(np.arange(M) - rows, 0, M)
+    b = np.clip(np.arange(M) + rows + 1, 0, M)
+    var = (c2[b] - c2[a]) / np.maximum(cn[b] - cn[a], 1.0)
+    out[ok] = np.sqrt(var[ok] / (1.0 - 3.0 / w))
+    return out
 
 
 @dataclass(frozen=True)
@@ -654,6 +696,7 @@ def detect_line(image: np.ndarray, weights: np.ndarray | None, options: LineDete
               _SIGMA_FLOOR_PX, _SPECKLE_ROWS, bool(opt.continuity), int(opt.continuity_rows), float(opt.outlier_px),
               float(opt.min_peak_snr), float(opt.min_rel_peak), sigma_px, conf)
 
+    sigma_px = np.maximum(sigma_px, realised_scatter_px(u, reason == 0))
     idx = np.arange(M, dtype=float)
     if opt.axis == "rows":
         uv = np.stack([u, idx], axis=1)

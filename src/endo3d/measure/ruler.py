@@ -209,12 +209,62 @@ def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: Measure
     15 % and 60 % of the height, fitted by a line) meets the wall; where the flank disappears behind
     the polyp (the line jumps to the wall), the base lies between the foot of the last point seen on
     the polyp and the first point on the wall: the middle is taken, with half that span as uncertainty.
+
+    A line that crosses a lumen seen along its axis falls apart into branches (the two walls, the far
+    middle unseen or out of range) that no single smooth trace fits: when the whole profile shows no
+    polyp, each branch longer than 20 points is searched on its own and the clearest bump is proposed.
     """
     v = profile.valid
     if v.sum() < 20:
         return PolypProposal(False, "too few line points to look for a polyp")
     P = profile.points[v]
     uv = profile.uv[v]
+    whole = _find_polyp_in(P, uv, calib_rms_mm, options, camera)
+    if whole.found:
+        return whole
+    # branches: split where the line skips more than a tenth of the image along its length
+    step = np.linalg.norm(np.diff(uv, axis=0), axis=1)
+    span = float(np.ptp(uv, axis=0).max())
+    cuts = np.nonzero(step > max(100.0, 0.1 * span))[0]
+    if cuts.size == 0:
+        return whole
+    bounds = np.r_[0, cuts + 1, len(uv)]
+    best: PolypProposal | None = None
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        if b - a < 20:
+            continue
+        prop = _find_polyp_in(P[a:b], uv[a:b], calib_rms_mm, options, camera)
+        if prop.found and (best is None or (prop.height_mm or 0) > (best.height_mm or 0)):
+            best = prop
+    return best if best is not None else whole
+
+
+def _ransac_line_inliers(t: np.ndarray, y: np.ndarray, n_trials: int = 300) -> np.ndarray:
+    """Inliers (N,) bool of the straight trace y = a t + b with the most points within the noise.
+
+    The noise is estimated from second differences of ``y`` (insensitive to the trace's shape);
+    the trials are drawn from a fixed seed, so the same profile gives the same answer.
+    """
+    d2 = np.diff(y, 2)
+    noise = 1.4826 * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0) if d2.size else 0.0
+    thr = max(3.0 * noise, 0.05)
+    rng = np.random.default_rng(0)
+    i, j = rng.integers(0, len(t), size=(2, n_trials))
+    ok = np.abs(t[j] - t[i]) > 1e-6
+    i, j = i[ok], j[ok]
+    if i.size == 0:
+        return np.ones(len(t), bool)
+    a = (y[j] - y[i]) / (t[j] - t[i])
+    b = y[i] - a * t[i]
+    inl = np.abs(y[None, :] - (a[:, None] * t[None, :] + b[:, None])) < thr
+    return inl[int(np.argmax(inl.sum(axis=1)))]
+
+
+def _find_polyp_in(P: np.ndarray, uv: np.ndarray, calib_rms_mm: float, options: MeasureOptions,
+                   camera) -> PolypProposal:
+    """find_polyp on one run of valid line points: P (N, 3) mm, uv (N, 2) px, in line order."""
+    if P.shape[0] < 20:
+        return PolypProposal(False, "too few line points to look for a polyp")
     P0 = P[0]
     chord = P[-1] - P0
     if np.linalg.norm(chord) < 1.0:
@@ -239,14 +289,13 @@ def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: Measure
             keep = new
         return c, h, sd, keep
 
-    # the wall is the lower envelope (a bump only ever raises points): start from the lowest 40 %
-    # with a straight trace (a wall's trace in the light sheet), then allow a curved one (the lumen)
-    # only if it explains the wall points clearly better
-    fits = []
-    for deg in (1, 2):
-        c0 = np.polyfit(t, y, deg)
-        r0 = y - np.polyval(c0, t)
-        fits.append(robust_wall(deg, r0 <= np.quantile(r0, 0.4)))
+    # the wall is the lower envelope (a bump only ever raises points). A least-squares start is pulled
+    # by whatever the line crosses (a step in the wall tilts it through both levels), so the start is
+    # the straight trace with the most points within the noise (RANSAC), refined as a straight trace
+    # (a wall's trace in the light sheet) and as a curved one (the lumen), which is taken only if it
+    # explains the wall points clearly better
+    start = _ransac_line_inliers(t, y)
+    fits = [robust_wall(deg, start.copy()) for deg in (1, 2)]
     c, h, sd, keep = fits[0]
     c2, h2, sd2, keep2 = fits[1]
     if sd2 < 0.7 * sd and keep2.sum() >= 0.5 * keep.sum():

@@ -163,7 +163,7 @@ def standard_scenes(projector: Projector) -> list[Scene]:
     polyp, truth = _cap_on(across, projector, 0.1, 14.0, 0.6, "polyp")
     sc.append(Scene(name="polyp_lumen_13mm", description="13 mm polyp on the lumen wall, seen across the axis",
                     primitives=(across, polyp), polyps=(truth,), texture_seed=111))
-    bumpy, truth = _bump_on(along, projector, 0.0, 7.0, 2.0, "lumen")
+    bumpy, truth = _bump_on(along, projector, -0.3, 7.0, 2.0, "lumen")
     sc.append(Scene(name="polyp_lumen_flat_7mm", description="7 mm flat lesion on the lumen wall, seen along the axis",
                     primitives=(bumpy,), polyps=(truth,), texture_seed=112))
     sc.append(Scene(name="step_edge", description="wall at 32 mm with a 3 mm step across the line",
