@@ -36,6 +36,9 @@ class StripeFile(BaseModel):
     beta_max: float = Field(gt=-1.0, lt=1.0)
     sigma_alpha: float = Field(gt=0.0, lt=0.5)
     code: str = "continuous"
+    period: float = Field(default=0.0, ge=0.0, lt=1.0)
+    duty: float = Field(default=1.0, gt=0.0, le=1.0)
+    phase: float = Field(default=0.0, gt=-1.0, lt=1.0)
 
 
 class PatternFile(BaseModel):

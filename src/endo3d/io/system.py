@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from endo3d import __version__
 from endo3d.geometry.camera import Camera
+from endo3d.geometry.projector import Projector, rotation_from_rotvec
 from endo3d.geometry.rays import ConeSurface, PlaneSurface
 from endo3d.io.errors import InputError, format_validation_error, read_json_object
 from endo3d.patterns.pattern import Pattern
@@ -107,6 +108,34 @@ class StripeEntry(_M):
     heldout_rms_mm: dict[str, float] = {}
 
 
+class ProjectorEntry(_M):
+    """The laser-DOE projector fitted jointly to all stripes (optional; multi-stripe calibrations).
+
+    Pose in the camera frame (``X_cam = R(rotvec_rad) X_proj + t_mm``) and the common scale of the
+    designed alphas. The roll about the projector x axis is not observable from stripes; it is a
+    convention of the fit (see :mod:`endo3d.calib.stripes`).
+    """
+
+    rotvec_rad: tuple[float, float, float]
+    t_mm: tuple[float, float, float]
+    alpha_scale: float = Field(gt=0)
+    rms_mm: float = Field(ge=0)
+    heldout_rms_mm: float | None = Field(None, ge=0)
+    n_points: int = Field(0, ge=0)
+    n_stripes: int = Field(0, ge=0)
+
+    @field_validator("rotvec_rad", "t_mm")
+    @classmethod
+    def _finite(cls, v):
+        if not np.all(np.isfinite(v)):
+            raise ValueError("must be finite")
+        return v
+
+    def to_projector(self) -> Projector:
+        """The pose as a :class:`~endo3d.geometry.projector.Projector` (no pattern)."""
+        return Projector(rotation_from_rotvec(np.array(self.rotvec_rad)), np.array(self.t_mm))
+
+
 class PatternEntry(_M):
     name: str
     n_stripes: int = Field(ge=1)
@@ -123,6 +152,7 @@ class SystemFile(_M):
     laser: LaserEntry
     pattern: PatternEntry
     stripes: list[StripeEntry] = Field(min_length=1)
+    projector: ProjectorEntry | None = None
     depth_range_mm: tuple[float, float]
     quality: dict[str, float | int | str] = {}
     warnings: list[str] = []
@@ -135,6 +165,8 @@ def pattern_fingerprint(pattern: Pattern) -> str:
     h.update(np.round(np.array(pattern.alpha_range + pattern.beta_range), 9).tobytes())
     for s in pattern.stripes:
         h.update(np.round(np.array([s.id, s.alpha, s.beta_min, s.beta_max, s.sigma_alpha]), 9).tobytes())
+        if s.dashed:  # continuous stripes hash as before, so existing calibrations stay valid
+            h.update(np.round(np.array([s.period, s.duty, s.phase]), 9).tobytes())
         h.update(s.code.encode())
     return h.hexdigest()[:16]
 
@@ -177,6 +209,8 @@ def load_system(path: str | Path, pattern: Pattern | None = None) -> SystemFile:
         sf.camera.to_camera()
         for s in sf.stripes:
             s.surface.to_surface()
+        if sf.projector is not None:
+            sf.projector.to_projector()
     except ValueError as err:
         raise InputError(f"{path}: {err}") from None
     if pattern is not None and (sf.pattern.fingerprint != pattern_fingerprint(pattern)):

@@ -6,6 +6,8 @@ of constant alpha (coded ones included) is drawn the same way.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 from endo3d.patterns.pattern import Pattern, Stripe
@@ -16,7 +18,8 @@ DEFAULT_GRID = (1025, 4097)  # rows (beta), cols (alpha)
 
 def render_stripes(stripes: tuple[Stripe, ...], alpha_range: tuple[float, float],
                    beta_range: tuple[float, float], shape: tuple[int, int] = DEFAULT_GRID,
-                   end_softness: float = 0.01) -> np.ndarray:
+                   end_softness: float = 0.01, dash_softness: float = 0.0015, zero_order: float = 0.0,
+                   zero_order_sigma: float = 0.004) -> np.ndarray:
     """Draw Gaussian-profile stripes on the direction-cosine grid.
 
     Parameters
@@ -27,6 +30,11 @@ def render_stripes(stripes: tuple[Stripe, ...], alpha_range: tuple[float, float]
     shape : (rows, cols)
     end_softness : float
         Width in direction cosines of the smooth fall-off at the two ends of each stripe.
+    dash_softness : float
+        Width in direction cosines of the fall-off at the ends of each dash (dashed stripes).
+    zero_order, zero_order_sigma : float
+        Peak (relative to the stripes) and 1-sigma radius of the zero-order spot at alpha = beta = 0
+        (0: none).
 
     Returns
     -------
@@ -37,10 +45,24 @@ def render_stripes(stripes: tuple[Stripe, ...], alpha_range: tuple[float, float]
     beta = np.linspace(beta_range[0], beta_range[1], rows)
     img = np.zeros(shape, np.float64)
     for s in stripes:
-        across = np.exp(-0.5 * ((alpha - s.alpha) / s.sigma_alpha) ** 2)
+        # only the columns within 7 sigma of the stripe (the rest of its profile is below 1e-10)
+        c0 = int(np.searchsorted(alpha, s.alpha - 7 * s.sigma_alpha))
+        c1 = int(np.searchsorted(alpha, s.alpha + 7 * s.sigma_alpha))
+        if c1 <= c0:
+            continue
+        across = np.exp(-0.5 * ((alpha[c0:c1] - s.alpha) / s.sigma_alpha) ** 2)
         along = 0.5 * (np.tanh((beta - s.beta_min) / end_softness) - np.tanh((beta - s.beta_max) / end_softness))
-        img = np.maximum(img, along[:, None] * across[None, :])
-    return (img / max(img.max(), 1e-12)).astype(np.float32)
+        if s.dashed:
+            # dashes with soft edges (a DOE's far field has no hard steps): half-lit at the nominal edge
+            edge = 0.5 * s.duty * s.period - np.abs(s.dash_offset(beta))
+            along = along * 0.5 * (1.0 + np.tanh(edge / dash_softness))
+        img[:, c0:c1] = np.maximum(img[:, c0:c1], along[:, None] * across[None, :])
+    img = img / max(img.max(), 1e-12)
+    if zero_order > 0:
+        # the undiffracted light of a binary-phase DOE: a spot on the optical axis
+        r2 = (alpha[None, :] ** 2 + beta[:, None] ** 2) / zero_order_sigma ** 2
+        img = np.maximum(img, zero_order * np.exp(-0.5 * r2))
+    return img.astype(np.float32)
 
 
 def line_pattern(alpha: float = 0.0, sigma_alpha: float = 1.2e-3, half_length: float = 0.55,
@@ -79,12 +101,27 @@ def stripes_pattern(n: int = 11, spacing: float = 0.06, sigma_alpha: float = 1.2
     return Pattern("stripes", img, a_range, b_range, wavelength_nm, stripes)
 
 
-BUILTIN = {"line": line_pattern, "stripes": stripes_pattern}
+def _coded(name: str):
+    def make() -> Pattern:
+        from endo3d.patterns import coded
+
+        return coded.debruijn_pattern() if name == "debruijn" else coded.direct_pattern()
+    make.__name__ = f"{name}_pattern"
+    return make
 
 
+BUILTIN = {"line": line_pattern, "stripes": stripes_pattern, "debruijn": _coded("debruijn"),
+           "direct": _coded("direct")}
+
+
+@lru_cache(maxsize=None)
 def builtin_pattern(name: str) -> Pattern:
-    """A built-in pattern by name (``line`` or ``stripes``); ValueError naming the choices."""
+    """A built-in pattern by name (``line``, ``stripes``, ``debruijn``, ``direct``); ValueError naming the choices.
+
+    Patterns are immutable, so each is built once per process.
+    """
     try:
-        return BUILTIN[name]()
+        make = BUILTIN[name]
     except KeyError:
         raise ValueError(f"pattern: unknown built-in pattern {name!r}; choose one of {sorted(BUILTIN)}") from None
+    return make()

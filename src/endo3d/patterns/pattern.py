@@ -29,6 +29,12 @@ class Stripe:
         1-sigma half width of the stripe's Gaussian cross profile, direction-cosine units.
     code : str
         Free-form symbol carried by the stripe ("continuous", or a coded pattern's symbol).
+    period : float
+        Dash period along the stripe, direction cosines (0: a continuous stripe).
+    duty : float
+        Share of each period that is lit, in (0, 1] (1: continuous).
+    phase : float
+        Direction cosine ``beta`` of the centre of one dash (dashes at ``phase + n * period``).
     """
 
     id: int
@@ -37,6 +43,41 @@ class Stripe:
     beta_max: float
     sigma_alpha: float
     code: str = "continuous"
+    period: float = 0.0
+    duty: float = 1.0
+    phase: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.period < 0 or not (0.0 < self.duty <= 1.0):
+            raise ValueError(f"stripe {self.id}: period must be >= 0 and duty in (0, 1], got "
+                             f"period={self.period}, duty={self.duty}")
+
+    @property
+    def dashed(self) -> bool:
+        """True for a dashed stripe (a period and a duty below 1)."""
+        return self.period > 0 and self.duty < 1.0
+
+    def lit(self, beta: np.ndarray) -> np.ndarray:
+        """Whether the stripe is lit (bool, same shape) at direction cosines ``beta`` along it.
+
+        Examples
+        --------
+        >>> s = Stripe(0, 0.1, -0.5, 0.5, 1e-3, "d", period=0.1, duty=0.5, phase=0.0)
+        >>> s.lit(np.array([0.0, 0.03, 0.05, 0.08, 0.1, 0.6])).tolist()
+        [True, False, False, True, True, False]
+        """
+        beta = np.asarray(beta, dtype=np.float64)
+        inside = (beta >= self.beta_min) & (beta <= self.beta_max)
+        if not self.dashed:
+            return inside
+        return inside & (np.abs(self.dash_offset(beta)) < 0.5 * self.duty * self.period)
+
+    def dash_offset(self, beta: np.ndarray) -> np.ndarray:
+        """Signed distance (direction cosines) from ``beta`` to the nearest dash centre."""
+        beta = np.asarray(beta, dtype=np.float64)
+        if not self.dashed:
+            return np.zeros_like(beta)
+        return (beta - self.phase + 0.5 * self.period) % self.period - 0.5 * self.period
 
 
 @dataclass(frozen=True, eq=False)
