@@ -123,9 +123,12 @@ def test_calibration_bad_inputs(calibrated, tmp_path):
     r = runner.invoke(app, ["calibrate", str(c), "-o", str(tmp_path / "sys.json")])
     assert r.exit_code == 2 and "capture" in r.output
     assert not (tmp_path / "sys.json").exists()
-    # a stripes pattern is not a ruler calibration
+    # plain stripes carry no code: neither a ruler nor a 3D calibration
     r = runner.invoke(app, ["calibrate", str(s / "calib"), "--pattern", "stripes", "-o", str(tmp_path / "x.json")])
-    assert r.exit_code == 2 and "single-line" in r.output
+    assert r.exit_code == 2 and "no code" in r.output and not (tmp_path / "x.json").exists()
+    # the ruler's frames do not show a coded pattern: no zero order, no stripes to count
+    r = runner.invoke(app, ["calibrate", str(s / "calib"), "--pattern", "direct", "-o", str(tmp_path / "x.json")])
+    assert r.exit_code == 2 and "zero order" in r.output and not (tmp_path / "x.json").exists()
     # a corrupt view is named
     c2 = tmp_path / "calib2"
     shutil.copytree(s / "calib", c2)

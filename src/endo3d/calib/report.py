@@ -50,7 +50,7 @@ def write_report(result, out_dir: str | Path) -> Path:
     with staged_folder(out_dir) as tmp:
         sysf = result.system
         cam_res = result.camera
-        las = result.laser
+        las = getattr(result, "laser", None)
         W, H = sysf.image_size
         figs: list[tuple[str, str]] = []
 
@@ -93,48 +93,16 @@ def write_report(result, out_dir: str | Path) -> Path:
             plt.close(fig)
             figs.append(("camera_coverage.png", "Coverage of the image"))
 
-        # 4. light-sheet residuals per pose
-        surf = las.surface
-        fig, ax = plt.subplots(figsize=(8, 3.4))
-        for s in result.sheets:
-            ax.plot(s.points[:, 2], surf.residual(s.points) * 1e3, ".", ms=2, label=s.name)
-        ax.set_xlabel("depth z (mm)")
-        ax.set_ylabel("distance to the light surface (um)")
-        ax.set_title(f"light-sheet points vs the fitted {las.surface_model} (RMS "
-                     f"{(las.cone.rms_mm if las.surface_model == 'cone' and las.cone else las.plane.rms_mm) * 1e3:.1f} um)")
-        fig.tight_layout()
-        fig.savefig(tmp / "laser_residuals.png", dpi=110)
-        plt.close(fig)
-        figs.append(("laser_residuals.png", "Light-surface residuals"))
-
-        # 5. methods compared on the held-out poses
-        held = [s for s in result.sheets if s.name in las.heldout_poses]
-        if held:
-            fig, ax = plt.subplots(figsize=(8, 3.4))
-            z = np.concatenate([s.points[:, 2] for s in held])
-            for k, e in las.heldout_errors_mm.items():
-                if e.size == z.size:
-                    ax.plot(z, e * 1e3, ".", ms=2, label=f"{k}: RMS {las.heldout_rms_mm[k] * 1e3:.1f} um")
-            ax.set_xlabel("depth z (mm)")
-            ax.set_ylabel("triangulation error (um)")
-            ax.set_title("held-out poses: model-based surfaces vs the cubic-spline calibration")
-            ax.legend()
-            fig.tight_layout()
-            fig.savefig(tmp / "laser_methods.png", dpi=110)
-            plt.close(fig)
-            figs.append(("laser_methods.png", "The two calibration methods on held-out poses"))
-
-        rows = [
+        cam_rows = [
             ("camera model", cam_res.model),
             ("reprojection RMS", f"{cam_res.rms_px:.4f} px"),
             ("held-out reprojection RMS", ", ".join(f"{k}: {v:.4f} px" for k, v in cam_res.heldout_rms_px.items())),
             ("views used / rejected", f"{len(cam_res.accepted)} / {len(cam_res.rejected)}"),
-            ("light surface", las.surface_model),
-            ("laser held-out triangulation RMS", ", ".join(f"{k}: {v * 1e3:.1f} um" for k, v in las.heldout_rms_mm.items())),
-            ("default laser method", las.default_method),
-            ("calibrated depth range", f"{las.depth_range_mm[0]:.1f} - {las.depth_range_mm[1]:.1f} mm"),
-            ("laser pairs used", f"{len(result.sheets)} of {len(result.pairs)}"),
         ]
+        if las is None:
+            rows = cam_rows + _coded_section(plt, result, tmp, figs)
+        else:
+            rows = cam_rows + _laser_section(plt, result, tmp, figs)
         rej = "".join(f"<li>{html.escape(n)}: {html.escape(w)}</li>" for n, w in cam_res.rejected)
         rej += "".join(f"<li>pair {html.escape(p.name)}: {html.escape(p.reason or '')}</li>" for p in result.pairs if not p.ok)
         warn = "".join(f"<li>{html.escape(w)}</li>" for w in sysf.warnings)
@@ -155,3 +123,73 @@ def write_report(result, out_dir: str | Path) -> Path:
         page.append("</body></html>")
         (tmp / "index.html").write_text("\n".join(page))
     return out_dir / "index.html"
+
+
+def _laser_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
+    """The ruler's light sheet: residuals per pose and the methods on held-out poses; table rows."""
+    las = result.laser
+    # 4. light-sheet residuals per pose
+    surf = las.surface
+    fig, ax = plt.subplots(figsize=(8, 3.4))
+    for s in result.sheets:
+        ax.plot(s.points[:, 2], surf.residual(s.points) * 1e3, ".", ms=2, label=s.name)
+    ax.set_xlabel("depth z (mm)")
+    ax.set_ylabel("distance to the light surface (um)")
+    ax.set_title(f"light-sheet points vs the fitted {las.surface_model} (RMS "
+                 f"{(las.cone.rms_mm if las.surface_model == 'cone' and las.cone else las.plane.rms_mm) * 1e3:.1f} um)")
+    fig.tight_layout()
+    fig.savefig(tmp / "laser_residuals.png", dpi=110)
+    plt.close(fig)
+    figs.append(("laser_residuals.png", "Light-surface residuals"))
+
+    # 5. methods compared on the held-out poses
+    held = [s for s in result.sheets if s.name in las.heldout_poses]
+    if held:
+        fig, ax = plt.subplots(figsize=(8, 3.4))
+        z = np.concatenate([s.points[:, 2] for s in held])
+        for k, e in las.heldout_errors_mm.items():
+            if e.size == z.size:
+                ax.plot(z, e * 1e3, ".", ms=2, label=f"{k}: RMS {las.heldout_rms_mm[k] * 1e3:.1f} um")
+        ax.set_xlabel("depth z (mm)")
+        ax.set_ylabel("triangulation error (um)")
+        ax.set_title("held-out poses: model-based surfaces vs the cubic-spline calibration")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(tmp / "laser_methods.png", dpi=110)
+        plt.close(fig)
+        figs.append(("laser_methods.png", "The two calibration methods on held-out poses"))
+
+    return [
+        ("light surface", las.surface_model),
+        ("laser held-out triangulation RMS", ", ".join(f"{k}: {v * 1e3:.1f} um" for k, v in las.heldout_rms_mm.items())),
+        ("default laser method", las.default_method),
+        ("calibrated depth range", f"{las.depth_range_mm[0]:.1f} - {las.depth_range_mm[1]:.1f} mm"),
+        ("laser pairs used", f"{len(result.sheets)} of {len(result.pairs)}"),
+    ]
+
+def _coded_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
+    """Every stripe of a coded pattern: held-out RMS per stripe and method, the projector fit; table rows."""
+    res = result.stripes
+    ids = sorted(res.stripes)
+    fig, ax = plt.subplots(figsize=(9, 3.4))
+    for m, mk in (("projector", "o"), ("surface", "s"), ("spline", "^")):
+        y = [res.stripes[i].heldout_rms_mm.get(m, np.nan) * 1e3 for i in ids]
+        ax.plot(ids, y, mk, ms=4, label=f"{m}: {res.heldout_rms_mm.get(m, np.nan) * 1e3:.1f} um overall")
+    ax.set_xlabel("stripe id")
+    ax.set_ylabel("held-out triangulation RMS (um)")
+    ax.set_title(f"every stripe on held-out poses (default: {res.default_method})")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(tmp / "stripes_heldout.png", dpi=110)
+    plt.close(fig)
+    figs.append(("stripes_heldout.png", "The calibration methods per stripe, on held-out poses"))
+    p = res.projector
+    rows = [("stripes calibrated", f"{len(ids)} of the pattern's"),
+            ("held-out triangulation RMS", ", ".join(f"{k}: {v * 1e3:.1f} um" for k, v in res.heldout_rms_mm.items())),
+            ("default method", str(res.default_method)),
+            ("calibrated depth range", f"{res.depth_range_mm[0]:.1f} - {res.depth_range_mm[1]:.1f} mm"),
+            ("board/pattern pairs used", f"{len(result.poses)} of {len(result.pairs)}")]
+    if p is not None and p.ok:
+        rows.append(("projector (joint DOE fit)", f"centre {np.round(p.projector.centre_cam, 3).tolist()} mm, "
+                     f"alpha scale {p.alpha_scale:.5f}, RMS {p.rms_mm * 1e3:.1f} um"))
+    return rows

@@ -112,17 +112,9 @@ def _pairs(folder: Path) -> list[tuple[str, Path, Path]]:
     return out
 
 
-def calibrate_system(calib_dir: str | Path, pattern: Pattern, options: CalibrateOptions = CalibrateOptions(),
-                     progress=None) -> SystemCalibResult:
-    """Calibrate camera and laser from ``calib_dir`` (``board.json``, ``camera/``, ``projector/``)."""
-    calib_dir = Path(calib_dir)
-    if not calib_dir.is_dir():
-        raise InputError(f"{calib_dir}: no such folder")
-    if len(pattern.stripes) != 1:
-        raise InputError(f"pattern: the ruler calibration takes a single-line pattern, {pattern.name!r} has "
-                         f"{len(pattern.stripes)} stripes")
+def _camera_and_pairs(calib_dir: Path, options: CalibrateOptions, step):
+    """Camera calibration, and the pattern/white pairs of ``projector/`` with the laser's colour weights."""
     board = load_board(calib_dir / "board.json")
-    step = progress or (lambda label: None)
     step("camera calibration")
     views = load_camera_views(calib_dir / "camera")
     cam_res = calibrate_camera(views, board, options.camera)
@@ -144,6 +136,22 @@ def calibrate_system(calib_dir: str | Path, pattern: Pattern, options: Calibrate
     # the laser's colour, as seen by this camera in the calibration pairs (grey frames: equal weights)
     w = np.median(np.array(weights), axis=0) if weights else np.array([1 / 3, 1 / 3, 1 / 3])
     w = w / max(np.sum(np.abs(w)), 1e-12)
+    return cam_res, cam, board, proj_dir, loaded, w
+
+
+def calibrate_system(calib_dir: str | Path, pattern: Pattern, options: CalibrateOptions = CalibrateOptions(),
+                     progress=None) -> SystemCalibResult:
+    """Calibrate camera and laser from ``calib_dir`` (``board.json``, ``camera/``, ``projector/``)."""
+    calib_dir = Path(calib_dir)
+    if not calib_dir.is_dir():
+        raise InputError(f"{calib_dir}: no such folder")
+    if len(pattern.stripes) != 1:
+        from endo3d.calib.coded import calibrate_coded_system
+
+        return calibrate_coded_system(calib_dir, pattern, options, progress)
+    step = progress or (lambda label: None)
+    cam_res, cam, board, proj_dir, loaded, w = _camera_and_pairs(calib_dir, options, step)
+    pairs = loaded
     results: list[PairResult] = []
     sheets: list[PoseSheet] = []
     widths = []

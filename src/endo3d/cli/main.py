@@ -221,10 +221,17 @@ def calibrate(
                       f"{len(res.camera.accepted)} views" + (f" ({len(res.camera.rejected)} rejected)" if res.camera.rejected else ""))
     for name, why in res.camera.rejected:
         err_console.print(f"  rejected view {name}: {why}")
-    held = ", ".join(f"{k} {v:.4f} mm" for k, v in res.laser.heldout_rms_mm.items())
-    err_console.print(f"laser: {q['laser_pairs_used']}/{q['laser_pairs']} pairs, held-out triangulation RMS: {held}; "
-                      f"default {res.laser.default_method} ({res.laser.surface_model} surface); depth range "
-                      f"{res.laser.depth_range_mm[0]:.1f}-{res.laser.depth_range_mm[1]:.1f} mm")
+    if hasattr(res, "laser"):
+        held = ", ".join(f"{k} {v:.4f} mm" for k, v in res.laser.heldout_rms_mm.items())
+        err_console.print(f"laser: {q['laser_pairs_used']}/{q['laser_pairs']} pairs, held-out triangulation RMS: "
+                          f"{held}; default {res.laser.default_method} ({res.laser.surface_model} surface); depth "
+                          f"range {res.laser.depth_range_mm[0]:.1f}-{res.laser.depth_range_mm[1]:.1f} mm")
+    else:
+        st = res.stripes
+        held = ", ".join(f"{k} {v:.4f} mm" for k, v in st.heldout_rms_mm.items())
+        err_console.print(f"stripes: {len(st.stripes)} calibrated from {q['stripe_pairs_used']}/{q['stripe_pairs']} "
+                          f"pairs, held-out triangulation RMS: {held}; default {st.default_method}; depth range "
+                          f"{st.depth_range_mm[0]:.1f}-{st.depth_range_mm[1]:.1f} mm")
     for w in res.system.warnings:
         err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
     err_console.print(f"wrote {out} and {rep}")

@@ -93,7 +93,7 @@ def _dashed(i: int, alpha: float, sym: tuple[int, int], phase_share: float, sigm
 
 
 def debruijn_pattern(n_half: int = 36, spacing: float = 0.02, sigma_alpha: float = 1.2e-3,
-                     half_length: float = 0.55, wavelength_nm: float = 650.0, zero_order: float = 0.6) -> Pattern:
+                     half_length: float = 0.55, wavelength_nm: float = 650.0, zero_order: float = 2.5) -> Pattern:
     """Spatial-neighbourhood coding: continuous lines alternating with De Bruijn-coded dashed lines.
 
     Lines sit at ``alpha = j * spacing`` for j = -n_half..n_half; even j are dashed (symbol
@@ -157,7 +157,7 @@ def code_distance(a: Stripe, b: Stripe, window: float | None = None, step: float
 
 def direct_pattern(n_half: int = 18, spacing: float = 0.04, sigma_alpha: float = 1.2e-3, half_length: float = 0.55,
                    max_baseline_mm: float = 6.0, depth_range_mm: tuple[float, float] = (15.0, 60.0),
-                   wavelength_nm: float = 650.0, zero_order: float = 0.6) -> Pattern:
+                   wavelength_nm: float = 650.0, zero_order: float = 2.5) -> Pattern:
     """Direct coding: every stripe dashed, its code unique among the stripes that can compete with it.
 
     Stripes at ``alpha = k * spacing``, k = -n_half..n_half. From the centre out, each stripe k > 0

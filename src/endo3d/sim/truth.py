@@ -88,3 +88,36 @@ def stripe_point_on_row(camera: Camera, projector: Projector, scene, alpha: floa
                 return nan
             return u, X_of(u)
     return nan
+
+
+def stripe_index_at_pixels(camera, projector, depth_mm: np.ndarray, uv: np.ndarray,
+                           max_offset: float = 0.25) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth for decoding: the pattern stripe (index into ``projector.pattern.stripes``) lit at pixels.
+
+    Parameters
+    ----------
+    camera, projector : the true device (the projector with its pattern)
+    depth_mm : (H, W) true depth (``depth.npy``)
+    uv : (P, 2) px — detected stripe points
+
+    Returns
+    -------
+    index : (P,) int — nearest stripe by projector direction cosine, -1 where the pixel is more than
+        ``max_offset`` of the local stripe spacing away from every stripe, or has no depth
+    points : (P, 3) mm — the true surface point at each pixel (camera frame)
+    """
+    H, W = depth_mm.shape
+    ui = np.clip(np.round(uv[:, 0]).astype(int), 0, W - 1)
+    vi = np.clip(np.round(uv[:, 1]).astype(int), 0, H - 1)
+    rays = camera.unproject(uv)
+    z = depth_mm[vi, ui].astype(np.float64)
+    X = rays * (z / rays[:, 2])[:, None]
+    alpha = projector.dircos_from_cam(X)[:, 0]
+    al = np.array([s.alpha for s in projector.pattern.stripes])
+    order = np.argsort(al)
+    j = np.clip(np.searchsorted(al[order], alpha), 1, len(al) - 1)
+    lo, hi = order[j - 1], order[j]
+    near = np.where(np.abs(alpha - al[lo]) < np.abs(alpha - al[hi]), lo, hi)
+    spacing = np.abs(al[hi] - al[lo])
+    ok = np.isfinite(alpha) & (np.abs(alpha - al[near]) <= max_offset * spacing)
+    return np.where(ok, near, -1), X

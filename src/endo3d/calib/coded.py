@@ -1,0 +1,295 @@
+"""``endo3d calibrate`` for a coded stripe pattern: the camera, then every stripe and the projector.
+
+For each ``NN_white`` / ``NN_pattern`` pair the board pose comes from the white frame and the
+stripes from the pattern frame (:func:`endo3d.detect.stripes.detect_stripes`). On a board, which is
+a plane, the stripes appear in the order of the pattern and none is skipped; the zero-order spot
+(the projector's axis, at alpha = 0) anchors the count: the track through it is the central stripe,
+its neighbours along the rows the next ones out. Each stripe's points are lifted onto the board
+plane and :func:`endo3d.calib.stripes.calibrate_stripes` fits the projector jointly (DOE cones), each
+stripe on its own, and the depth splines, compared on held-out poses.
+
+The stripes fix the projector's centre and its x axis but not its roll about that axis; the roll
+matters for reading the dash codes (they are read in the projector's ``beta``). The zero-order spots
+lifted onto the boards lie on the projector's z axis: their mean direction from the centre, made
+perpendicular to x, fixes the roll.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from endo3d import __version__
+from endo3d.calib.camera import detect_board
+from endo3d.calib.laser import PoseSheet
+from endo3d.calib.stripes import StripesCalibOptions, calibrate_stripes, projector_entry, to_stripe_entries
+from endo3d.detect.stripes import StripeDetectOptions, detect_stripes, find_zero_order
+from endo3d.geometry.projector import rotvec_from_rotation
+from endo3d.io.errors import InputError
+from endo3d.io.system import (SYSTEM_FILE_VERSION, CameraEntry, LaserEntry, PatternEntry, SystemFile, now_iso,
+                              pattern_fingerprint)
+from endo3d.patterns.pattern import Pattern
+
+
+@dataclass
+class CodedPairResult:
+    name: str
+    ok: bool
+    reason: str | None
+    n_stripes: int = 0
+    n_points: int = 0
+    depth_mm: float | None = None
+
+
+@dataclass
+class CodedCalibResult:
+    system: SystemFile
+    camera: object
+    stripes: object
+    pairs: list[CodedPairResult]
+    poses: list[dict[int, PoseSheet]]
+
+
+def label_board_tracks(det, zero_uv: tuple[float, float], centre_index: int, n_stripes: int, camera,
+                       R: np.ndarray, t: np.ndarray, min_rows: int = 20) -> dict[int, int]:
+    """Stripe index of each track of a board view, counted along the rows from the central track.
+
+    Neighbouring tracks along a row are lifted onto the board plane; their distance there, divided
+    by the range and multiplied by the cosine of incidence, is the angle between them as the camera
+    sees it, about the pattern's stripe spacing times the number of steps between them (a stripe
+    lost on an ink square makes a step of 2). The steps link the tracks into patches (strongest
+    links first); a track's index is the central index plus its position from the track through
+    the zero order.
+    """
+    from endo3d.decode.stripes import _neighbour_pairs_rows, _patches, _track_samples
+
+    n = R[:, 2]
+    off = float(n @ t)
+
+    class _T:
+        pass
+
+    tracks = {}
+    for k, idx in enumerate(det.track_indices()):
+        if idx.size < min_rows:
+            continue
+        tr = _T()
+        tr.rows, tr.u, _ = _track_samples(det, idx, 2, 0.0)
+        rays = camera.unproject(np.c_[tr.u, tr.rows])
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tr.X = rays * (off / (rays @ n))[:, None]
+        tracks[k] = tr
+    if not tracks:
+        return {}
+    pairs = _neighbour_pairs_rows(tracks)
+    ang = {}
+    for (a, b), rows in pairs.items():
+        if rows.size < 6:
+            continue
+        ta, tb = tracks[a], tracks[b]
+        ia = np.clip(np.searchsorted(ta.rows, rows), 0, ta.rows.size - 1)
+        ib = np.clip(np.searchsorted(tb.rows, rows), 0, tb.rows.size - 1)
+        Xa, Xb = ta.X[ia], tb.X[ib]
+        r = np.linalg.norm(Xa, axis=1)
+        cosi = np.abs((Xa / r[:, None]) @ n)
+        ang[(a, b)] = (float(np.nanmedian(np.linalg.norm(Xb - Xa, axis=1) * cosi / r)), int(rows.size))
+    if not ang:
+        return {}
+    unit = float(np.median([v for v, _ in ang.values()]))
+    links = []
+    for (a, b), (v, nr) in ang.items():
+        d = v / unit
+        k = int(round(d))
+        if 1 <= k <= 3 and abs(d - k) < 0.3:
+            links.append((a, b, k, nr))
+    comp, pos = _patches(list(tracks), links)
+    # the central track: the one that passes closest to the zero order (in its rows, or interpolated)
+    u0, v0 = zero_uv
+    best, bd = None, 4.0
+    for k, tr in tracks.items():
+        if tr.rows[0] - 40 <= v0 <= tr.rows[-1] + 40:
+            d = abs(float(np.interp(v0, tr.rows, tr.u)) - u0)
+            if d < bd:
+                best, bd = k, d
+    if best is None:
+        return {}
+    out = {}
+    for k in tracks:
+        if comp[k] == comp[best]:
+            i = centre_index + pos[k] - pos[best]
+            if 0 <= i < n_stripes:
+                out[k] = i
+    return out
+
+
+def bootstrap_projector(zero_pts: list[np.ndarray], central_pts: list[np.ndarray], track_pts: list[np.ndarray],
+                        alphas: np.ndarray, search_mm: float = 25.0):
+    """A first projector pose from the boards alone, to label the stripes; (R_cam_from_proj, centre) or None.
+
+    The zero-order spots (3D, on the boards) lie on the projector's z axis; the central stripe's
+    points and the spots lie in its plane alpha = 0, whose normal is the x axis. The centre lies on
+    the z axis: it is the point where the direction cosines of all the stripe points cluster best
+    on the pattern's alphas (a 1D search along the axis).
+    """
+    Z = np.array(zero_pts)
+    C = np.concatenate(central_pts + [Z])
+    if Z.shape[0] < 2 or C.shape[0] < 20:
+        return None
+    m = C.mean(axis=0)
+    _, _, vt = np.linalg.svd(C - m, full_matrices=False)
+    x = vt[-1]
+    zm = Z.mean(axis=0)
+    _, _, vz = np.linalg.svd(Z - zm, full_matrices=False)
+    z = vz[0] - (vz[0] @ x) * x
+    z /= np.linalg.norm(z)
+    if z @ zm < 0:
+        z = -z  # toward the boards
+    y = np.cross(z, x)
+    P = np.concatenate(track_pts)
+    lam0 = -float(zm @ z)  # the point of the axis nearest to the camera
+    spacing = float(np.median(np.diff(np.sort(alphas))))
+    best = None
+    for lam in np.linspace(lam0 - search_mm, lam0 + search_mm, 401):
+        c = zm + lam * z
+        V = P - c
+        a = (V @ x) / np.linalg.norm(V, axis=1)
+        r = np.min(np.abs(a[:, None] - alphas[None, :]), axis=1)
+        cost = float(np.mean(np.minimum(r, 0.5 * spacing) ** 2))
+        if best is None or cost < best[0]:
+            best = (cost, c)
+    c = best[1]
+    # a centrosymmetric pattern looks the same turned by 180 degrees about its axis: by convention the
+    # x axis points from the camera toward the projector's side (stripe ids then follow the design
+    # when the projector sits at +x of the camera)
+    if x @ c < 0:
+        x, y = -x, -y
+    return np.stack([x, y, z], axis=1), c
+
+
+def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) -> CodedCalibResult:
+    """Calibrate camera and every stripe of a coded pattern from ``calib_dir`` (see the module docstring)."""
+    from endo3d.calib.system import _camera_and_pairs, board_pose, light_sheet_points
+
+    if not any(s.dashed for s in pattern.stripes):
+        raise InputError(f"pattern: {pattern.name!r} has {len(pattern.stripes)} stripes and no code: it cannot be "
+                         "decoded; calibrate a coded pattern (debruijn, direct) or the single-line ruler (line)")
+    step = progress or (lambda label: None)
+    cam_res, cam, board, proj_dir, loaded, w = _camera_and_pairs(calib_dir, options, step)
+    al = np.array([s.alpha for s in pattern.stripes])
+    centre = int(np.argmin(np.abs(al)))
+    if abs(al[centre]) > 1e-9:
+        raise InputError(f"pattern: {pattern.name!r} has no stripe at alpha = 0 to anchor the count on the boards")
+    results: list[CodedPairResult] = []
+    poses: list[dict[int, PoseSheet]] = []
+    zero_pts = []
+    found = []
+    sopt = StripeDetectOptions()
+    for name, white, pat in loaded:
+        step(f"stripe pair {name}")
+        det_b = detect_board(white, board, options.camera)
+        if not det_b.ok:
+            results.append(CodedPairResult(name, False, f"white frame: {det_b.reason}"))
+            continue
+        try:
+            R, t = board_pose(cam, det_b.image_points, det_b.object_points)
+        except ValueError as err:
+            results.append(CodedPairResult(name, False, f"white frame: {err}"))
+            continue
+        zo = find_zero_order(pat, w, min_ratio=1.5)
+        if not zo.found:
+            results.append(CodedPairResult(name, False, f"pattern frame: {zo.reason}"))
+            continue
+        det = detect_stripes(pat, w, sopt)
+        tri = det.track_indices()
+        lifted = {}
+        for tr, idx in enumerate(tri):
+            if idx.size < 20:
+                continue
+            uv, X = light_sheet_points(cam, board, R, t, det.uv[idx], line_sigma_px=sopt.line_sigma_px)
+            if X.shape[0] >= 10:
+                lifted[tr] = (uv, X)
+        # the central track: through the zero order
+        u0, v0 = zo.uv
+        cen, bd = None, 4.0
+        for tr, idx in enumerate(tri):
+            if tr in lifted:
+                v = det.uv[idx, 1]
+                if v[0] - 40 <= v0 <= v[-1] + 40:
+                    d = abs(float(np.interp(v0, v, det.uv[idx, 0])) - u0)
+                    if d < bd:
+                        cen, bd = tr, d
+        _, Xz = light_sheet_points(cam, board, R, t, np.array([zo.uv]), line_sigma_px=0.0)
+        if cen is None or Xz.shape[0] == 0:
+            results.append(CodedPairResult(name, False, "pattern frame: the central stripe or the zero order is "
+                                                        "not on the board's paper"))
+            continue
+        zero_pts.append(Xz[0])
+        found.append((name, lifted, cen))
+    rp = bootstrap_projector(zero_pts, [f[1][f[2]][1] for f in found],
+                             [X for f in found for (_, X) in f[1].values()], al)
+    if rp is None:
+        raise InputError(f"{proj_dir}: the zero order and the central stripe were found on fewer than 2 boards: "
+                         "capture the board with the pattern's centre on it at 2 or more distances")
+    R0, c0 = rp
+    spacing = float(np.median(np.diff(np.sort(al))))
+    for name, lifted, _ in found:
+        sheets: dict[int, PoseSheet] = {}
+        for uv, X in lifted.values():
+            V = X - c0
+            a = np.median((V @ R0[:, 0]) / np.linalg.norm(V, axis=1))
+            k = int(np.argmin(np.abs(al - a)))
+            if abs(al[k] - a) > 0.25 * spacing:
+                continue  # between two stripes: not trusted
+            sid = pattern.stripes[k].id
+            if sid in sheets:  # two tracks of one stripe (broken on an ink square)
+                sheets[sid] = PoseSheet(name, np.r_[sheets[sid].uv, uv], np.r_[sheets[sid].points, X])
+            else:
+                sheets[sid] = PoseSheet(name, uv, X)
+        if len(sheets) < 3:
+            results.append(CodedPairResult(name, False, "pattern frame: fewer than 3 stripes identified on the board"))
+            continue
+        poses.append(sheets)
+        n = sum(sh.points.shape[0] for sh in sheets.values())
+        zmed = float(np.median(np.concatenate([sh.points[:, 2] for sh in sheets.values()])))
+        results.append(CodedPairResult(name, True, None, len(sheets), n, zmed))
+    try:
+        res = calibrate_stripes(cam, poses, {s.id: s.alpha for s in pattern.stripes}, StripesCalibOptions())
+    except ValueError as err:
+        bad = "; ".join(f"{r.name}: {r.reason}" for r in results if not r.ok)
+        raise InputError(f"{proj_dir}: {err}" + (f" (rejected: {bad})" if bad else "")) from None
+    pe = projector_entry(res)
+    warnings = list(cam_res.warnings) + list(res.warnings) + [f"pair {r.name} skipped: {r.reason}"
+                                                               for r in results if not r.ok]
+    if pe is not None:
+        if len(zero_pts) >= 2:
+            P = pe.to_projector()
+            x = P.R_cam_from_proj[:, 0]
+            d = np.array(zero_pts) - P.centre_cam
+            d /= np.linalg.norm(d, axis=1, keepdims=True)
+            z = d.mean(axis=0)
+            z -= (z @ x) * x
+            z /= np.linalg.norm(z)
+            Rn = np.stack([x, np.cross(z, x), z], axis=1)
+            pe = pe.model_copy(update={"rotvec_rad": tuple(map(float, rotvec_from_rotation(Rn)))})
+        else:
+            warnings.append("the zero order was found on fewer than 2 boards: the projector's roll is a guess, "
+                            "dash codes may not read")
+    sysf = SystemFile(
+        version=SYSTEM_FILE_VERSION, generator=f"endo3d {__version__} calibrate", created=now_iso(),
+        image_size=cam.size,
+        camera=CameraEntry.from_camera(cam, cam_res.rms_px, {k: float(v) for k, v in cam_res.heldout_rms_px.items()},
+                                       len(cam_res.accepted)),
+        laser=LaserEntry(wavelength_nm=pattern.wavelength_nm, channel_weights=tuple(map(float, w)), line_axis="rows",
+                         line_sigma_px=sopt.line_sigma_px),
+        pattern=PatternEntry(name=pattern.name, n_stripes=len(pattern.stripes), fingerprint=pattern_fingerprint(pattern)),
+        stripes=to_stripe_entries(res),
+        projector=pe,
+        depth_range_mm=res.depth_range_mm,
+        quality={"camera_rms_px": float(cam_res.rms_px), "camera_model": cam_res.model,
+                 "stripe_points": int(res.n_points), "stripe_pairs_used": len(poses), "stripe_pairs": len(loaded),
+                 "stripes_default_method": str(res.default_method),
+                 **{f"stripes_heldout_rms_mm_{k}": float(v) for k, v in res.heldout_rms_mm.items()}},
+        warnings=warnings,
+    )
+    return CodedCalibResult(sysf, cam_res, res, results, poses)

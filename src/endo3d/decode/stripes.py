@@ -1,0 +1,392 @@
+"""Identify the stripes of a coded pattern: which stripe of the pattern each track of the frame is.
+
+For each track (:mod:`endo3d.detect.stripes`) the **epipolar constraint** leaves only the stripes
+whose light surface the track's rays meet within the calibrated depth range. For each of those
+candidates the track is triangulated and the projector's direction cosine ``beta`` of every row is
+computed: there the candidate predicts whether the stripe is lit (a dash) or dark (a gap). Read in
+``beta``, the dash code is the same at any depth and tilt. The **code score** of a candidate is the
+share of the track's rows where prediction and observation agree (rows within ``edge_tol_beta`` of
+a predicted dash end are not counted).
+
+Neighbouring tracks then constrain each other (the **neighbourhood constraint**): the right-hand
+neighbour of stripe k in an image row is stripe k + 1 on a continuous surface (k + 2 or k + 3 when
+stripes are hidden), at a similar depth. Each track's code evidence and its neighbours' are combined
+by max-sum message passing on the graph of neighbouring tracks; for the De Bruijn pattern, this is
+where the window of two dashed lines identifies a line, and where a continuous line gets its
+identity from the dashed lines beside it. A track is identified when its best label is clearly
+better than the second (``min_posterior``) and its own code agrees with it (``min_score``);
+otherwise it is left out, not guessed. A last check drops tracks whose identity contradicts a
+confidently identified neighbour.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from endo3d.detect.stripes import StripeDetection
+from endo3d.geometry.camera import Camera
+from endo3d.geometry.projector import Projector
+from endo3d.geometry.rays import intersect_ray_cone
+from endo3d.patterns.pattern import Pattern
+
+#: Why a detected point has no identity (``Decoded.reason``).
+DECODE_REASONS = {
+    0: "identified",
+    1: "track too short to read its code",
+    2: "no stripe of the pattern fits within the calibrated depth range",
+    3: "ambiguous: two or more stripes fit about as well",
+    4: "the code read along the track does not match its best stripe",
+    5: "contradicts a confidently identified neighbour",
+    6: "not on a track (segment too short)",
+}
+
+
+@dataclass(frozen=True)
+class DecodeOptions:
+    """Settings of :func:`decode_stripes`."""
+
+    min_track_rows: int = 20  # shorter tracks are not identified
+    depth_margin: float = 0.1  # share of the calibrated depth range still accepted outside it
+    row_step: int = 2  # rows sampled along a track for the code score
+    rel_lit: float = 0.35  # a row is lit if its peak is at least this share of the track's running median
+    edge_tol_beta: float = 0.0035  # width (direction cosines) of the soft step at a predicted dash end
+    error_rate: float = 0.08  # share of rows expected to disagree on the right stripe (noise, texture)
+    rows_per_observation: float = 6.0  # correlated rows that count as one independent observation
+    min_score: float = 0.8
+    min_posterior: float = 0.95
+    neighbour_depth_rel: float = 0.15  # largest relative depth change between neighbouring tracks
+    skip_penalty: float = 3.0  # log-odds cost of a hidden stripe between two neighbours
+    n_sweeps: int = 4
+
+
+@dataclass(frozen=True)
+class CodedModel:
+    """What decoding needs of a calibrated system: camera, projector pose, the pattern and depth range."""
+
+    camera: Camera
+    projector: Projector
+    pattern: Pattern
+    alpha_scale: float
+    depth_range_mm: tuple[float, float]
+
+    @property
+    def alphas(self) -> np.ndarray:
+        return np.array([s.alpha for s in self.pattern.stripes]) * self.alpha_scale
+
+    def cone_points(self, rays: np.ndarray, stripe_index: np.ndarray) -> np.ndarray:
+        """(N, 3) points where camera rays (N, 3) meet the cones of stripes (N,) (pattern order); NaN if none."""
+        P = self.projector
+        axis = P.R_cam_from_proj[:, 0]
+        front = P.R_cam_from_proj[:, 2]
+        t = intersect_ray_cone(np.zeros(3), rays, P.centre_cam, axis, self.alphas[stripe_index], front=front)
+        return rays * t[:, None]
+
+
+@dataclass
+class Decoded:
+    """Stripe identities of a frame's detected points.
+
+    Attributes
+    ----------
+    stripe : (P,) int32 — index into ``pattern.stripes`` of each detected point, -1 if not identified
+    stripe_id : (P,) int32 — the stripe's ``id`` (-1 if not identified)
+    confidence : (P,) float64 — posterior probability of the identity, times the code score
+    reason : (P,) int8 — DECODE_REASONS code
+    track_label : (T,) int32 — per track, the stripe index or -1
+    track_score : (T,) float64 — code score of the chosen (or best) stripe
+    """
+
+    stripe: np.ndarray
+    stripe_id: np.ndarray
+    confidence: np.ndarray
+    reason: np.ndarray
+    track_label: np.ndarray
+    track_score: np.ndarray
+    track_posterior: np.ndarray
+    track_reason: np.ndarray
+    track_best: np.ndarray  # per track, the most probable stripe index (even if not accepted), -1 if none
+
+    @property
+    def n_identified_tracks(self) -> int:
+        return int((self.track_label >= 0).sum())
+
+
+@dataclass
+class _Track:
+    idx: np.ndarray  # peak indices
+    rows: np.ndarray  # sampled rows
+    u: np.ndarray  # u at sampled rows (interpolated in gaps)
+    lit: np.ndarray  # observed lit at sampled rows
+    cand: np.ndarray  # candidate stripe indices
+    logl: np.ndarray  # log-likelihood per candidate
+    score: np.ndarray  # code score per candidate
+    depth: np.ndarray  # median depth per candidate
+    row_depth: np.ndarray  # (n_cand, n_rows) depth per sampled row
+
+
+def _track_samples(det: StripeDetection, idx: np.ndarray, step: int, rel_lit: float):
+    """Sampled rows of a track, its u there (interpolated across gaps) and whether each row is lit.
+
+    A row is lit when the track has a peak there of at least ``rel_lit`` times the running median
+    amplitude of the track: blur and defocus leave a faint remnant in a short dash gap, which the
+    noise threshold alone would count as lit.
+    """
+    from scipy.ndimage import median_filter
+
+    v = det.uv[idx, 1]
+    u = det.uv[idx, 0]
+    amp = det.amplitude[idx].astype(np.float64)
+    ref = median_filter(amp, size=min(41, 2 * (amp.size // 2) + 1), mode="nearest")
+    strong = amp >= rel_lit * ref
+    r0, r1 = int(v[0]), int(v[-1])
+    # rows on a grid shared by all tracks, so that neighbours are compared in the same rows
+    rows = np.arange(-(-r0 // step) * step, r1 + 1, step, dtype=np.float64)
+    uu = np.interp(rows, v, u)
+    have = np.zeros(r1 - r0 + 1, bool)
+    have[(v[strong] - r0).astype(int)] = True
+    lit = have[(rows - r0).astype(int)]
+    return rows, uu, lit
+
+
+def _candidates(model: CodedModel, rays_mid: np.ndarray, zlo: float, zhi: float) -> np.ndarray:
+    """Stripes whose cone the ray (3,) meets within [zlo, zhi]."""
+    n = len(model.pattern.stripes)
+    X = model.cone_points(np.repeat(rays_mid[None, :], n, axis=0), np.arange(n))
+    z = X[:, 2]
+    return np.nonzero(np.isfinite(z) & (z >= zlo) & (z <= zhi))[0]
+
+
+def _score_track(model: CodedModel, rows, u, lit, cand, opt: DecodeOptions, zlo: float = 0.0,
+                 zhi: float = np.inf):
+    cam = model.camera
+    rays = cam.unproject(np.c_[u, rows])
+    m, k = rows.size, cand.size
+    X = model.cone_points(np.tile(rays, (k, 1)), np.repeat(cand, m))
+    d = model.projector.dircos_from_cam(X)
+    beta = d[:, 1].reshape(k, m)
+    z = X[:, 2].reshape(k, m)
+    score = np.zeros(k)
+    logl = np.full(k, -np.inf)
+    stripes = model.pattern.stripes
+    e = opt.error_rate
+    w_obs = opt.row_step / opt.rows_per_observation
+    for i, c in enumerate(cand):
+        s = stripes[c]
+        b = beta[i]
+        ok = np.isfinite(b) & (z[i] >= zlo) & (z[i] <= zhi)  # rows this stripe would put out of range say nothing
+        if int(ok.sum()) < 5:
+            continue
+        # predicted probability of a lit row: 1 inside a dash, 0 in a gap, a soft step of width
+        # edge_tol_beta at the dash ends (blur, and the calibration's error in beta)
+        inside = np.where(s.lit(b[ok]) & ~s.dashed, 1.0, 0.0) if not s.dashed else None
+        if s.dashed:
+            d = 0.5 * s.duty * s.period - np.abs(s.dash_offset(b[ok]))
+            inside = 1.0 / (1.0 + np.exp(-d / (0.5 * opt.edge_tol_beta)))
+            inside = np.where((b[ok] >= s.beta_min) & (b[ok] <= s.beta_max), inside, 0.0)
+        obs = lit[ok]
+        agree = np.where(obs, inside, 1.0 - inside)
+        score[i] = float(agree.mean())
+        pr = e + (1 - 2 * e) * agree
+        logl[i] = w_obs * float(np.log(pr).sum())
+    depth = np.nanmedian(np.where(np.isfinite(z), z, np.nan), axis=1) if m else np.full(k, np.nan)
+    return score, logl, depth, z
+
+
+def _links(tracks: dict[int, _Track], opt: DecodeOptions) -> list[tuple[int, int, int, int]]:
+    """(left, right, stripe step, shared rows) for tracks that are immediate neighbours along rows.
+
+    The step is the one (1 to 3) under which the two tracks' depths agree best in their shared rows
+    (a continuous surface); a pair whose depths agree under no step is not linked (a depth edge).
+    """
+    pairs = _neighbour_pairs_rows(tracks)
+    out = []
+    for (a, b), rows in pairs.items():
+        if rows.size < 8:
+            continue
+        ta, tb = tracks[a], tracks[b]
+        ia = int(np.argmax(ta.logl))
+        ka = int(ta.cand[ia])
+        za = _depth_at(ta, ia, rows)
+        best = None
+        for d in (1, 2, 3):
+            jb = np.nonzero(tb.cand == ka + d)[0]
+            if jb.size == 0:
+                continue
+            zb = _depth_at(tb, int(jb[0]), rows)
+            rel = float(np.nanmedian(np.abs(za - zb) / np.minimum(za, zb)))
+            if np.isfinite(rel) and (best is None or rel < best[0]):
+                best = (rel, d)
+        if best is None:
+            continue
+        # the depth step of one stripe at this depth: the tolerance is a third of it
+        jn = np.nonzero(tb.cand == ka + best[1] + 1)[0]
+        if jn.size:
+            step = float(np.nanmedian(np.abs(_depth_at(tb, int(jn[0]), rows) - za) / za))
+            tol = min(opt.neighbour_depth_rel, max(step / 3, 0.005))
+        else:
+            tol = opt.neighbour_depth_rel / 3
+        if best[0] <= tol:
+            out.append((a, b, best[1], int(rows.size)))
+    return out
+
+
+def _depth_at(tr: _Track, i: int, rows: np.ndarray) -> np.ndarray:
+    j = np.searchsorted(tr.rows, rows)
+    j = np.clip(j, 0, tr.rows.size - 1)
+    return tr.row_depth[i, j]
+
+
+def _neighbour_pairs_rows(tracks: dict[int, _Track]) -> dict[tuple[int, int], np.ndarray]:
+    """Shared rows of each pair (left, right) of tracks that are immediate neighbours in those rows."""
+    if not tracks:
+        return {}
+    A = np.concatenate([np.c_[tr.rows, tr.u, np.full(tr.rows.size, t)] for t, tr in tracks.items()])
+    A = A[np.lexsort((A[:, 1], A[:, 0]))]
+    same = A[1:, 0] == A[:-1, 0]
+    left = A[:-1, 2][same].astype(np.int64)
+    right = A[1:, 2][same].astype(np.int64)
+    rows = A[1:, 0][same]
+    key = left * 1_000_000 + right
+    order = np.argsort(key, kind="stable")
+    key, rows = key[order], rows[order]
+    uniq, start = np.unique(key, return_index=True)
+    ends = np.r_[start[1:], key.size]
+    return {(int(k // 1_000_000), int(k % 1_000_000)): rows[s:e] for k, s, e in zip(uniq, start, ends)}
+
+
+def _patches(track_ids: list[int], links: list[tuple[int, int, int, int]]):
+    """Patch label and stripe position of each track: a union-find with offsets, strongest links first;
+    a link that contradicts the positions already fixed is not used."""
+    parent = {t: t for t in track_ids}
+    off = {t: 0 for t in track_ids}  # position of t minus position of parent[t]
+
+    def find(t: int) -> tuple[int, int]:
+        """(root, position of t relative to the root), compressing the path."""
+        path = []
+        while parent[t] != t:
+            path.append(t)
+            t = parent[t]
+        root, acc = t, 0
+        for x in reversed(path):  # nearest to the root first
+            acc += off[x]
+            off[x] = acc
+            parent[x] = root
+        return root, (off[path[0]] if path else 0)
+
+    for a, b, d, _n in sorted(links, key=lambda x: -x[3]):
+        (ra, pa), (rb, pb) = find(a), find(b)
+        if ra != rb:  # position(b) = position(a) + d; a link within a patch is already decided
+            parent[rb] = ra
+            off[rb] = pa + d - pb
+    comp, pos = {}, {}
+    for t in track_ids:
+        comp[t], pos[t] = find(t)
+    return comp, pos
+
+
+def _identify_patch(members, pos, tracks, n_stripes, opt, track_label, track_score, track_post, track_reason,
+                    track_best):
+    """One offset for the whole patch: label(t) = offset + pos(t), scored by the sum of code evidence."""
+    p = np.array([pos[t] for t in members])
+    lo = min(int(tracks[t].cand.min()) - pos[t] for t in members)
+    hi = max(int(tracks[t].cand.max()) - pos[t] for t in members)
+    offsets = np.arange(lo, hi + 1)
+    total = np.zeros(offsets.size)
+    for t, pt in zip(members, p):
+        tr = tracks[t]
+        lab = offsets + pt
+        j = np.searchsorted(tr.cand, lab)
+        jc = np.clip(j, 0, tr.cand.size - 1)
+        hit = tr.cand[jc] == lab
+        # a label outside the track's depth candidates counts as its worst candidate, no better
+        total += np.where(hit, tr.logl[jc], tr.logl.min() - opt.skip_penalty)
+    pr = np.exp(total - total.max())
+    pr /= pr.sum()
+    i = int(np.argmax(pr))
+    for t, pt in zip(members, p):
+        tr = tracks[t]
+        lab = int(offsets[i] + pt)
+        jj = np.nonzero(tr.cand == lab)[0]
+        track_post[t] = float(pr[i])
+        track_best[t] = lab if 0 <= lab < n_stripes else -1
+        if jj.size == 0:
+            track_reason[t] = 5
+            continue
+        track_score[t] = float(tr.score[jj[0]])
+        if pr[i] < opt.min_posterior:
+            track_reason[t] = 3
+        elif tr.score[jj[0]] < opt.min_score:
+            track_reason[t] = 4
+        else:
+            track_label[t] = lab
+            track_reason[t] = 0
+
+
+def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptions = DecodeOptions()) -> Decoded:
+    """Identify every track of a stripe detection with a stripe of the pattern (or leave it out).
+
+    Parameters
+    ----------
+    det : StripeDetection
+    model : CodedModel
+    options : DecodeOptions
+
+    Returns
+    -------
+    Decoded
+    """
+    opt = options
+    P = det.uv.shape[0]
+    z0, z1 = model.depth_range_mm
+    span = z1 - z0
+    zlo, zhi = z0 - opt.depth_margin * span, z1 + opt.depth_margin * span
+    T = det.n_tracks
+    track_label = np.full(T, -1, np.int32)
+    track_score = np.zeros(T)
+    track_post = np.zeros(T)
+    track_reason = np.full(T, 1, np.int8)
+    track_best = np.full(T, -1, np.int32)
+    tracks: dict[int, _Track] = {}
+    for t, idx in enumerate(det.track_indices()):
+        if idx.size == 0:
+            continue
+        v = det.uv[idx, 1]
+        if v[-1] - v[0] + 1 < opt.min_track_rows or idx.size < opt.min_track_rows // 2:
+            continue
+        rows, u, lit = _track_samples(det, idx, opt.row_step, opt.rel_lit)
+        # the epipolar constraint at three points along the track (a long track can leave the range)
+        q = det.uv[idx[[idx.size // 4, idx.size // 2, (3 * idx.size) // 4]]]
+        cand = np.unique(np.concatenate([_candidates(model, r, zlo, zhi) for r in model.camera.unproject(q)]))
+        if cand.size == 0:
+            track_reason[t] = 2
+            continue
+        score, logl, depth, zrow = _score_track(model, rows, u, lit, cand, opt, zlo, zhi)
+        keep = np.isfinite(logl)
+        if not keep.any():
+            track_reason[t] = 2
+            continue
+        tracks[t] = _Track(idx, rows, u, lit, cand[keep], logl[keep], score[keep], depth[keep], zrow[keep])
+
+    # neighbourhood: link tracks that are neighbours along image rows into patches of surface, with
+    # the stripe step between them; a patch is then identified as a whole (one offset for all its
+    # tracks), from the sum of its tracks' code evidence
+    links = _links(tracks, opt)
+    comp, pos = _patches(list(tracks), links)
+    for c in np.unique(list(comp.values())) if comp else []:
+        members = [t for t in tracks if comp[t] == c]
+        _identify_patch(members, pos, tracks, len(model.pattern.stripes), opt, track_label, track_score,
+                        track_post, track_reason, track_best)
+
+    stripe = np.full(P, -1, np.int32)
+    conf = np.zeros(P)
+    reason = np.full(P, 6, np.int8)
+    for t, idx in enumerate(det.track_indices()):
+        reason[idx] = track_reason[t]
+        if track_label[t] >= 0:
+            stripe[idx] = track_label[t]
+            conf[idx] = track_post[t] * track_score[t]
+    ids = np.array([s.id for s in model.pattern.stripes], np.int32)
+    stripe_id = np.where(stripe >= 0, ids[np.maximum(stripe, 0)], -1).astype(np.int32)
+    return Decoded(stripe, stripe_id, conf, reason, track_label, track_score, track_post, track_reason, track_best)

@@ -1,0 +1,166 @@
+"""One pattern frame of a coded pattern to a 3D point cloud (and, on request, a dense depth map).
+
+pattern frame -> stripe centres and tracks (:mod:`endo3d.detect.stripes`) -> stripe identities
+(:mod:`endo3d.decode`) -> each identified point triangulated on its stripe's calibrated light surface
+(or its depth spline, whichever the calibration chose for that stripe) -> points with stripe id,
+confidence and the depth uncertainty propagated from the detection (``sigma_z_mm``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from endo3d.calib.laser import DepthSpline, triangulate_spline
+from endo3d.decode.stripes import CodedModel, DecodeOptions, decode_stripes
+from endo3d.detect.stripes import StripeDetectOptions, detect_stripes
+from endo3d.io.errors import InputError
+from endo3d.io.system import SystemFile, pattern_fingerprint
+from endo3d.patterns.pattern import Pattern
+from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
+
+
+@dataclass(frozen=True)
+class ReconstructOptions:
+    """Options of ``endo3d reconstruct`` (detection, decoding and densification stages)."""
+
+    detect: StripeDetectOptions = field(default_factory=StripeDetectOptions)
+    decode: DecodeOptions = field(default_factory=DecodeOptions)
+    dense: DenseOptions = field(default_factory=DenseOptions)
+    min_confidence: float = 0.5  # points below are dropped from the cloud
+    min_identified_share: float = 0.05  # fewer identified points than this share of the detected: refused
+
+
+@dataclass
+class Reconstruction:
+    """The 3D points of one pattern frame.
+
+    Attributes
+    ----------
+    points : (N, 3) float64, mm, camera frame
+    uv : (N, 2) float64, px
+    stripe_id : (N,) int32
+    confidence : (N,) float64 in [0, 1]
+    sigma_z_mm : (N,) float64 — depth uncertainty from the detection
+    n_detected : int — stripe points detected in the frame
+    reasons : dict[str, int] — why the other detected points gave no 3D point
+    refused : str or None — why the frame gave no result at all
+    """
+
+    points: np.ndarray
+    uv: np.ndarray
+    stripe_id: np.ndarray
+    confidence: np.ndarray
+    sigma_z_mm: np.ndarray
+    n_detected: int
+    reasons: dict[str, int]
+    refused: str | None = None
+
+    def summary(self) -> dict:
+        return {"n_points": int(self.points.shape[0]), "n_detected": int(self.n_detected),
+                "identified_share": float(self.points.shape[0] / max(self.n_detected, 1)),
+                "n_stripes": int(np.unique(self.stripe_id).size), "refused": self.refused,
+                "depth_mm": (None if self.points.shape[0] == 0 else
+                             [float(np.min(self.points[:, 2])), float(np.max(self.points[:, 2]))]),
+                "left_out": self.reasons}
+
+
+class Reconstructor:
+    """A calibrated 3D endoscope: everything needed to reconstruct pattern frames of one device."""
+
+    def __init__(self, system: SystemFile, pattern: Pattern, options: ReconstructOptions = ReconstructOptions(),
+                 source: str = "system.json"):
+        if system.pattern.fingerprint != pattern_fingerprint(pattern):
+            raise InputError(f"{source}: pattern: this calibration was made for pattern {system.pattern.name!r}, "
+                             f"not for {pattern.name!r}")
+        if system.pattern.n_stripes < 2:
+            raise InputError(f"{source}: pattern: a single-line (ruler) calibration; use endo3d measure")
+        if system.projector is None:
+            raise InputError(f"{source}: projector: the calibration has no projector pose (needed to decode)")
+        self.system = system
+        self.pattern = pattern
+        self.options = options
+        self.source = source
+        self.camera = system.camera.to_camera()
+        self.weights = np.asarray(system.laser.channel_weights, float)
+        pe = system.projector
+        self.model = CodedModel(self.camera, pe.to_projector(), pattern, float(pe.alpha_scale),
+                                tuple(system.depth_range_mm))
+        by_id = {s.id: s for s in system.stripes}
+        self._surfaces = []
+        self._splines = []
+        for st in pattern.stripes:
+            e = by_id.get(st.id)
+            self._surfaces.append(e.surface.to_surface() if e is not None else None)
+            sp = None
+            if e is not None and e.spline is not None and e.default_method == "spline":
+                s = e.spline
+                sp = DepthSpline(np.array(s.tx), np.array(s.ty), np.array(s.coeffs), s.kx, s.ky, tuple(s.bbox),
+                                 s.rms_mm)
+            self._splines.append(sp)
+        _ = self.camera.pixel_rays
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        return tuple(self.system.image_size)  # type: ignore[return-value]
+
+    def check_frame(self, image: np.ndarray, name: str = "frame") -> None:
+        h, w = image.shape[:2]
+        if (w, h) != self.image_size:
+            raise InputError(f"{name}: image is {w}x{h}, the calibration ({self.source}) is for "
+                             f"{self.image_size[0]}x{self.image_size[1]}")
+
+    def reconstruct(self, image: np.ndarray, name: str = "frame") -> Reconstruction:
+        """Points of one pattern frame (refused with the reason when nothing could be decoded)."""
+        from endo3d.decode.stripes import DECODE_REASONS
+
+        self.check_frame(image, name)
+        opt = self.options
+        det = detect_stripes(image, self.weights, opt.detect)
+        dec = decode_stripes(det, self.model, opt.decode)
+        P = det.uv.shape[0]
+        pts = np.full((P, 3), np.nan)
+        sel = (dec.stripe >= 0) & (dec.confidence >= opt.min_confidence)
+        for k in np.unique(dec.stripe[sel]):
+            m = sel & (dec.stripe == k)
+            sp = self._splines[k]
+            if sp is not None:
+                pts[m] = triangulate_spline(self.camera, det.uv[m], sp)
+            elif self._surfaces[k] is not None:
+                rays = self.camera.unproject(det.uv[m])
+                t = self._surfaces[k].intersect(np.zeros(3), rays)
+                pts[m] = rays * t[:, None]
+        z0, z1 = self.system.depth_range_mm
+        span = z1 - z0
+        ok = sel & np.isfinite(pts).all(axis=1) & (pts[:, 2] >= z0 - 0.1 * span) & (pts[:, 2] <= z1 + 0.1 * span)
+        reasons: dict[str, int] = {}
+        for code, txt in DECODE_REASONS.items():
+            n = int(((dec.reason == code) & ~ok).sum()) if code else 0
+            if n:
+                reasons[txt] = n
+        n_range = int((sel & ~ok).sum())
+        if n_range:
+            reasons["outside the calibrated depth range or no light-surface hit"] = n_range
+        n_low = int(((dec.stripe >= 0) & ~sel).sum())
+        if n_low:
+            reasons["confidence below the minimum"] = n_low
+        # depth uncertainty: the stripe spacing in depth per pixel of disparity, times sigma_px
+        z = pts[ok, 2]
+        b = float(np.linalg.norm(self.model.projector.centre_cam))
+        sig_z = z * z / (b * self.camera.fx) * det.sigma_px[ok] if z.size else np.zeros(0)
+        refused = None
+        if P == 0:
+            refused = "no stripe found in the frame"
+        elif ok.sum() < opt.min_identified_share * P:
+            refused = (f"no stripe decoded: {int(ok.sum())} of {P} stripe points identified "
+                       "(a frame of another pattern, or the scene outside the calibrated range)")
+        if refused:
+            return Reconstruction(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int32), np.zeros(0),
+                                  np.zeros(0), P, reasons, refused)
+        return Reconstruction(pts[ok], det.uv[ok], dec.stripe_id[ok], dec.confidence[ok], sig_z, P, reasons, None)
+
+    def dense(self, rec: Reconstruction) -> DenseDepth:
+        """Dense depth map (H, W) between the stripes, with the measured/interpolated masks."""
+        w, h = self.image_size
+        return dense_depth(rec.uv, rec.points[:, 2], (h, w), self.options.dense)
