@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -309,6 +310,89 @@ def measure_cmd(
                 white = p.with_name("white" + p.suffix) if p.stem == "pattern" else None
                 base = read_image(white) if white is not None and white.exists() else img
                 write_png(overlay / f"{p.parent.name}_{p.stem}_overlay.png", draw_scale(base, prof, m, prop))
+    if refused_any:
+        raise typer.Exit(1)
+
+
+def _white_next_to(p: Path) -> Path | None:
+    """The white-light frame next to a pattern frame (``pattern.png`` -> ``white.png``, ``NN_pattern`` -> ``NN_white``)."""
+    if p.stem == "pattern":
+        q = p.with_name("white" + p.suffix)
+    elif p.stem.endswith("_pattern"):
+        q = p.with_name(p.stem[: -len("pattern")] + "white" + p.suffix)
+    else:
+        return None
+    return q if q.exists() else None
+
+
+@app.command()
+def reconstruct(
+    frames: list[Path] = typer.Argument(..., help="pattern frames (PNG/JPEG) or folders of them"),
+    system: Path = typer.Option(..., "--system", help="system.json of a coded pattern (endo3d calibrate)"),
+    pattern: Optional[str] = typer.Option(None, "--pattern", help="built-in pattern name or pattern folder "
+                                          "(default: the calibration's pattern, if built in)"),
+    out: Path = typer.Option(Path("reconstruction"), "-o", "--out", help="output folder (replaced as a whole)"),
+    dense: bool = typer.Option(True, "--dense/--no-dense", help="dense depth map between the stripes"),
+    mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="surface mesh textured with the white frame"),
+    as_json: bool = typer.Option(False, "--json", help="one JSON summary line per frame on stdout"),
+) -> None:
+    """3D point clouds (PLY with stripe id and confidence), dense depth maps and meshes of pattern frames."""
+    import json as _json
+
+    from endo3d.io.atomic import staged_folder
+    from endo3d.io.images import read_image, write_png
+    from endo3d.io.pattern_files import resolve_pattern
+    from endo3d.io.ply import write_mesh_ply, write_point_cloud_ply
+    from endo3d.io.system import load_system
+    from endo3d.reconstruct.dense import depth_picture, mesh_from_depth
+    from endo3d.reconstruct.pipeline import Reconstructor
+
+    refused_any = False
+    with _errors():
+        sysf = load_system(system)
+        pat = resolve_pattern(pattern or sysf.pattern.name)
+        rec = Reconstructor(sysf, pat, source=str(system))
+        paths = _frames(frames)
+        images = [(p, read_image(p)) for p in paths]  # read all first: a bad file stops before any output
+        for p, img in images:
+            rec.check_frame(img, str(p))
+        names = [p.parent.name if p.stem == "pattern" else p.stem for p in paths]
+        if len(set(names)) != len(names):
+            names = [f"{i:03d}_{n}" for i, n in enumerate(names)]
+        with staged_folder(out) as tmp, Progress(console=err_console, transient=True) as prog:
+            task = prog.add_task("reconstructing", total=len(images))
+            for (p, img), name in zip(images, names):
+                r = rec.reconstruct(img, str(p))
+                d = tmp / name
+                d.mkdir()
+                summary = {"frame": str(p), **r.summary()}
+                if r.refused is None:
+                    write_point_cloud_ply(d / "points.ply", r.points, stripe_id=r.stripe_id, confidence=r.confidence)
+                    wp = _white_next_to(p)
+                    white = read_image(wp) if wp is not None else None
+                    if dense:
+                        dd = rec.dense(r)
+                        np.save(d / "depth.npy", dd.depth_mm)
+                        write_png(d / "depth.png", depth_picture(dd.depth_mm, tuple(sysf.depth_range_mm),
+                                                                 dd.measured))
+                        summary["dense_share"] = float(np.isfinite(dd.depth_mm).mean())
+                        if mesh:
+                            m = mesh_from_depth(rec.camera, dd.depth_mm, white)
+                            write_mesh_ply(d / "mesh.ply", m.vertices, m.faces, m.colors)
+                            summary["mesh_faces"] = int(m.faces.shape[0])
+                else:
+                    refused_any = True
+                (d / "result.json").write_text(_json.dumps(summary, indent=2) + "\n")
+                if as_json:
+                    print(_json.dumps(summary))
+                elif r.refused is None:
+                    print(f"{p}: {summary['n_points']} points on {summary['n_stripes']} stripes "
+                          f"({100 * summary['identified_share']:.0f} % of the stripe points), depth "
+                          f"{summary['depth_mm'][0]:.1f}-{summary['depth_mm'][1]:.1f} mm")
+                else:
+                    err_console.print(f"{p}: refused: {r.refused}", highlight=False)
+                prog.advance(task)
+        err_console.print(f"wrote {out}")
     if refused_any:
         raise typer.Exit(1)
 

@@ -324,6 +324,38 @@ def _identify_patch(members, pos, tracks, n_stripes, opt, track_label, track_sco
             track_reason[t] = 0
 
 
+def _check_links(links, pattern: Pattern, track_label: np.ndarray, track_reason: np.ndarray) -> None:
+    """Leave out tracks whose identity the neighbourhood does not support (in place).
+
+    A link between two identified tracks whose labels differ by another step than the link's says
+    that one of them is wrong, and nothing tells which: both are left out. A continuous stripe has no
+    code of its own: it keeps its identity only next to an identified dashed stripe one step away.
+    """
+    bad = set()
+    for a, b, d, _n in links:
+        la, lb = track_label[a], track_label[b]
+        if la >= 0 and lb >= 0 and lb - la != d:
+            bad.update((a, b))
+    for t in bad:
+        track_label[t] = -1
+        track_reason[t] = 5
+    dashed = np.array([s.dashed for s in pattern.stripes])
+    if dashed.all():
+        return
+    supported = set()
+    for a, b, d, _n in links:
+        la, lb = track_label[a], track_label[b]
+        if d == 1 and la >= 0 and lb == la + 1:
+            if dashed[la]:
+                supported.add(b)
+            if dashed[lb]:
+                supported.add(a)
+    for t in np.nonzero(track_label >= 0)[0]:
+        if not dashed[track_label[t]] and t not in supported:
+            track_label[t] = -1
+            track_reason[t] = 5
+
+
 def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptions = DecodeOptions()) -> Decoded:
     """Identify every track of a stripe detection with a stripe of the pattern (or leave it out).
 
@@ -378,6 +410,8 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
         members = [t for t in tracks if comp[t] == c]
         _identify_patch(members, pos, tracks, len(model.pattern.stripes), opt, track_label, track_score,
                         track_post, track_reason, track_best)
+
+    _check_links(links, model.pattern, track_label, track_reason)
 
     stripe = np.full(P, -1, np.int32)
     conf = np.zeros(P)
