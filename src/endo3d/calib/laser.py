@@ -13,6 +13,7 @@ board poses:
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -168,13 +169,18 @@ def fit_depth_spline(xy: np.ndarray, z: np.ndarray, options: LaserCalibOptions =
     tx = np.quantile(xy[:, 0], np.linspace(0, 1, nx + 2)[1:-1])
     ty = np.quantile(xy[:, 1], np.linspace(0, 1, ny + 2)[1:-1])
     try:
-        corr = LSQBivariateSpline(xy[:, 0], xy[:, 1], resid, tx, ty, bbox=[x0, x1, y0, y1], kx=k, ky=k)
+        with warnings.catch_warnings():
+            # a rank-deficient fit (the poses leave a direction unconstrained) is a failure, not a warning
+            warnings.simplefilter("error")
+            corr = LSQBivariateSpline(xy[:, 0], xy[:, 1], resid, tx, ty, bbox=[x0, x1, y0, y1], kx=k, ky=k)
         # one spline for the sum: the B-spline basis reproduces affine functions exactly, so a fit
         # to the sum on a dense grid with the same knots represents it without loss
         gx, gy = np.meshgrid(np.linspace(x0, x1, 60), np.linspace(y0, y1, 60))
         gx, gy = gx.ravel(), gy.ravel()
         total = corr.ev(gx, gy) + aff[0] * gx + aff[1] * gy + aff[2]
         spl = LSQBivariateSpline(gx, gy, total, tx, ty, bbox=[x0, x1, y0, y1], kx=k, ky=k)
+    except UserWarning:
+        return "the poses do not constrain the spline in every direction (rank deficient): capture more distances"
     except (ValueError, RuntimeError) as err:
         return f"spline fit failed: {err}"
     tck_tx, tck_ty = spl.get_knots()

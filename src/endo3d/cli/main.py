@@ -399,7 +399,7 @@ def reconstruct(
 
 @app.command()
 def bench(
-    what: str = typer.Argument("all", help="which bench: all, sim (geometry and simulator) or ruler"),
+    what: str = typer.Argument("all", help="which bench: all, sim (geometry and simulator), ruler or 3d"),
     quick: bool = typer.Option(False, "--quick", help="fewer runs, views and pairs (what CI runs)"),
     work: Path = typer.Option(Path("endo3d-bench"), "--work", help="folder for the simulated sets (reused)"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the results as JSON"),
@@ -413,8 +413,8 @@ def bench(
     from endo3d.bench.sim import BenchResult, run_sim_bench
 
     with _errors():
-        if what not in ("all", "sim", "ruler"):
-            raise CliError(f"bench: unknown bench {what!r}; choose all, sim or ruler")
+        if what not in ("all", "sim", "ruler", "3d"):
+            raise CliError(f"bench: unknown bench {what!r}; choose all, sim, ruler or 3d")
         res = BenchResult()
         with err_console.status("benchmarking") as status:
             def log(label: str) -> None:
@@ -422,6 +422,9 @@ def bench(
             if what in ("all", "ruler"):
                 from endo3d.bench.ruler import run_ruler_bench
                 res.rows += run_ruler_bench(work, quick=quick, progress=log).rows
+            if what in ("all", "3d"):
+                from endo3d.bench.threed import run_3d_bench
+                res.rows += run_3d_bench(work, quick=quick, progress=log).rows
             if what in ("all", "sim"):
                 res.rows += run_sim_bench(quick=quick, progress=log).rows
     table = Table(title=f"endo3d bench {what} ({'quick' if quick else 'full'})")

@@ -54,7 +54,8 @@ class DecodeOptions:
     edge_tol_beta: float = 0.0035  # width (direction cosines) of the soft step at a predicted dash end
     error_rate: float = 0.08  # share of rows expected to disagree on the right stripe (noise, texture)
     rows_per_observation: float = 6.0  # correlated rows that count as one independent observation
-    min_score: float = 0.8
+    min_score: float = 0.85
+    min_periods: float = 1.5  # a track must span this many of the longest dash periods (in beta) to be read
     min_posterior: float = 0.95
     neighbour_depth_rel: float = 0.15  # largest relative depth change between neighbouring tracks
     skip_penalty: float = 3.0  # log-odds cost of a hidden stripe between two neighbours
@@ -158,10 +159,26 @@ def _candidates(model: CodedModel, rays_mid: np.ndarray, zlo: float, zhi: float)
     return np.nonzero(np.isfinite(z) & (z >= zlo) & (z <= zhi))[0]
 
 
+def _all_candidates(det: StripeDetection, model: CodedModel, zlo: float, zhi: float) -> list[np.ndarray]:
+    """Per track, the stripes whose cone its rays meet within [zlo, zhi] at a quarter, half and three
+    quarters of its length (one batched intersection for the whole frame)."""
+    tri = det.track_indices()
+    q = np.array([[idx[idx.size // 4], idx[idx.size // 2], idx[(3 * idx.size) // 4]] if idx.size else [0, 0, 0]
+                  for idx in tri], dtype=np.int64).reshape(-1)
+    n = len(model.pattern.stripes)
+    if q.size == 0:
+        return []
+    rays = model.camera.rays_at(det.uv[q])
+    X = model.cone_points(np.repeat(rays, n, axis=0), np.tile(np.arange(n), q.size))
+    z = X[:, 2].reshape(len(tri), 3, n)
+    ok = (np.isfinite(z) & (z >= zlo) & (z <= zhi)).any(axis=1)
+    return [np.nonzero(ok[t])[0] for t in range(len(tri))]
+
+
 def _score_track(model: CodedModel, rows, u, lit, cand, opt: DecodeOptions, zlo: float = 0.0,
                  zhi: float = np.inf):
     cam = model.camera
-    rays = cam.unproject(np.c_[u, rows])
+    rays = cam.rays_at(np.c_[u, rows])
     m, k = rows.size, cand.size
     X = model.cone_points(np.tile(rays, (k, 1)), np.repeat(cand, m))
     d = model.projector.dircos_from_cam(X)
@@ -172,6 +189,8 @@ def _score_track(model: CodedModel, rows, u, lit, cand, opt: DecodeOptions, zlo:
     stripes = model.pattern.stripes
     e = opt.error_rate
     w_obs = opt.row_step / opt.rows_per_observation
+    periods = [p.period for p in stripes if p.dashed]
+    need = opt.min_periods * (max(periods) if periods else 0.0)
     for i, c in enumerate(cand):
         s = stripes[c]
         b = beta[i]
@@ -185,12 +204,20 @@ def _score_track(model: CodedModel, rows, u, lit, cand, opt: DecodeOptions, zlo:
             d = 0.5 * s.duty * s.period - np.abs(s.dash_offset(b[ok]))
             inside = 1.0 / (1.0 + np.exp(-d / (0.5 * opt.edge_tol_beta)))
             inside = np.where((b[ok] >= s.beta_min) & (b[ok] <= s.beta_max), inside, 0.0)
+        # the code needs about two of the longest periods to read: a shorter fragment fits several codes
+        bo = b[ok]
+        if float(bo.max() - bo.min()) < need:
+            continue
         obs = lit[ok]
         agree = np.where(obs, inside, 1.0 - inside)
-        score[i] = float(agree.mean())
+        # relative to what a perfect observation would score (rows at a soft dash end count half)
+        score[i] = float(agree.mean() / np.maximum(inside, 1.0 - inside).mean())
         pr = e + (1 - 2 * e) * agree
         logl[i] = w_obs * float(np.log(pr).sum())
-    depth = np.nanmedian(np.where(np.isfinite(z), z, np.nan), axis=1) if m else np.full(k, np.nan)
+    with np.errstate(invalid="ignore"):
+        fin = np.isfinite(z)
+        depth = np.where(fin, z, 0.0).sum(axis=1) / np.maximum(fin.sum(axis=1), 1)  # mean depth per candidate
+    depth[~fin.any(axis=1)] = np.nan
     return score, logl, depth, z
 
 
@@ -215,7 +242,7 @@ def _links(tracks: dict[int, _Track], opt: DecodeOptions) -> list[tuple[int, int
             if jb.size == 0:
                 continue
             zb = _depth_at(tb, int(jb[0]), rows)
-            rel = float(np.nanmedian(np.abs(za - zb) / np.minimum(za, zb)))
+            rel = _finite_median(np.abs(za - zb) / np.minimum(za, zb))
             if np.isfinite(rel) and (best is None or rel < best[0]):
                 best = (rel, d)
         if best is None:
@@ -223,13 +250,18 @@ def _links(tracks: dict[int, _Track], opt: DecodeOptions) -> list[tuple[int, int
         # the depth step of one stripe at this depth: the tolerance is a third of it
         jn = np.nonzero(tb.cand == ka + best[1] + 1)[0]
         if jn.size:
-            step = float(np.nanmedian(np.abs(_depth_at(tb, int(jn[0]), rows) - za) / za))
+            step = _finite_median(np.abs(_depth_at(tb, int(jn[0]), rows) - za) / za)
             tol = min(opt.neighbour_depth_rel, max(step / 3, 0.005))
         else:
             tol = opt.neighbour_depth_rel / 3
         if best[0] <= tol:
             out.append((a, b, best[1], int(rows.size)))
     return out
+
+
+def _finite_median(x: np.ndarray) -> float:
+    x = x[np.isfinite(x)]
+    return float(np.median(x)) if x.size else float("nan")
 
 
 def _depth_at(tr: _Track, i: int, rows: np.ndarray) -> np.ndarray:
@@ -381,6 +413,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     track_reason = np.full(T, 1, np.int8)
     track_best = np.full(T, -1, np.int32)
     tracks: dict[int, _Track] = {}
+    cands = _all_candidates(det, model, zlo, zhi)
     for t, idx in enumerate(det.track_indices()):
         if idx.size == 0:
             continue
@@ -389,8 +422,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
             continue
         rows, u, lit = _track_samples(det, idx, opt.row_step, opt.rel_lit)
         # the epipolar constraint at three points along the track (a long track can leave the range)
-        q = det.uv[idx[[idx.size // 4, idx.size // 2, (3 * idx.size) // 4]]]
-        cand = np.unique(np.concatenate([_candidates(model, r, zlo, zhi) for r in model.camera.unproject(q)]))
+        cand = cands[t]
         if cand.size == 0:
             track_reason[t] = 2
             continue

@@ -429,6 +429,33 @@ class Camera:
         v, u = np.mgrid[0:self.height, 0:self.width]
         return np.stack([u.ravel(), v.ravel()], axis=-1).astype(np.float64)
 
+    def rays_at(self, uv: np.ndarray) -> np.ndarray:
+        """(N, 3) unit rays of pixels, interpolated from the camera's per-pixel rays (computed once).
+
+        Bilinear interpolation between pixel centres is exact to ~1e-7 rad for lens distortions of
+        endoscopes (the rays' second derivative across one pixel), far below the detection noise,
+        and much faster than inverting the lens model for every frame.
+        """
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        lut = self.pixel_rays
+        H, W = lut.shape[:2]
+        u, v = uv[:, 0], uv[:, 1]
+        ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        out = np.full((uv.shape[0], 3), np.nan)
+        if ok.any():
+            uu, vv = u[ok], v[ok]
+            u0 = np.minimum(uu.astype(np.int64), W - 2)
+            v0 = np.minimum(vv.astype(np.int64), H - 2)
+            fu = (uu - u0)[:, None]
+            fv = (vv - v0)[:, None]
+            r = ((lut[v0, u0] * (1 - fu) + lut[v0, u0 + 1] * fu) * (1 - fv)
+                 + (lut[v0 + 1, u0] * (1 - fu) + lut[v0 + 1, u0 + 1] * fu) * fv)
+            out[ok] = r / np.linalg.norm(r, axis=1, keepdims=True)
+        rest = ~ok & np.isfinite(uv).all(axis=1)
+        if rest.any():  # the outer half pixel: invert the lens
+            out[rest] = self.unproject(uv[rest])
+        return out
+
     @cached_property
     def pixel_rays(self) -> np.ndarray:
         """(H, W, 3) float64 unit rays of every pixel centre (computed once, read-only)."""

@@ -128,7 +128,7 @@ class Reconstructor:
             if sp is not None:
                 pts[m] = triangulate_spline(self.camera, det.uv[m], sp)
             elif self._surfaces[k] is not None:
-                rays = self.camera.unproject(det.uv[m])
+                rays = self.camera.rays_at(det.uv[m])
                 t = self._surfaces[k].intersect(np.zeros(3), rays)
                 pts[m] = rays * t[:, None]
         z0, z1 = self.system.depth_range_mm
