@@ -167,6 +167,30 @@ def bootstrap_projector(zero_pts: list[np.ndarray], central_pts: list[np.ndarray
     return np.stack([x, y, z], axis=1), c
 
 
+def _label_poses(found, pattern: Pattern, al: np.ndarray, R: np.ndarray, c: np.ndarray, scale: float):
+    """Stripe sheets of every board view: each track labelled with the stripe whose alpha (times
+    ``scale``) is nearest to its points' direction cosine from a projector pose (R_cam_from_proj, centre)."""
+    spacing = float(np.median(np.diff(np.sort(al))))
+    poses, ok_pairs = [], []
+    for name, lifted, _ in found:
+        sheets: dict[int, PoseSheet] = {}
+        for uv, X in lifted.values():
+            V = X - c
+            a = np.median((V @ R[:, 0]) / np.linalg.norm(V, axis=1))
+            k = int(np.argmin(np.abs(al * scale - a)))
+            if abs(al[k] * scale - a) > 0.25 * spacing:
+                continue  # between two stripes: not trusted
+            sid = pattern.stripes[k].id
+            if sid in sheets:  # two tracks of one stripe (broken on an ink square)
+                sheets[sid] = PoseSheet(name, np.r_[sheets[sid].uv, uv], np.r_[sheets[sid].points, X])
+            else:
+                sheets[sid] = PoseSheet(name, uv, X)
+        if len(sheets) >= 3:
+            poses.append(sheets)
+            ok_pairs.append((name, sheets))
+    return poses, ok_pairs
+
+
 def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) -> CodedCalibResult:
     """Calibrate camera and every stripe of a coded pattern from ``calib_dir`` (see the module docstring)."""
     from endo3d.calib.system import _camera_and_pairs, board_pose, light_sheet_points
@@ -232,32 +256,31 @@ def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) 
         raise InputError(f"{proj_dir}: the zero order and the central stripe were found on fewer than 2 boards: "
                          "capture the board with the pattern's centre on it at 2 or more distances")
     R0, c0 = rp
-    spacing = float(np.median(np.diff(np.sort(al))))
-    for name, lifted, _ in found:
-        sheets: dict[int, PoseSheet] = {}
-        for uv, X in lifted.values():
-            V = X - c0
-            a = np.median((V @ R0[:, 0]) / np.linalg.norm(V, axis=1))
-            k = int(np.argmin(np.abs(al - a)))
-            if abs(al[k] - a) > 0.25 * spacing:
-                continue  # between two stripes: not trusted
-            sid = pattern.stripes[k].id
-            if sid in sheets:  # two tracks of one stripe (broken on an ink square)
-                sheets[sid] = PoseSheet(name, np.r_[sheets[sid].uv, uv], np.r_[sheets[sid].points, X])
-            else:
-                sheets[sid] = PoseSheet(name, uv, X)
-        if len(sheets) < 3:
+    poses, ok_pairs = _label_poses(found, pattern, al, R0, c0, 1.0)
+    labelled = {n for n, _ in ok_pairs}
+    for name, _, _ in found:
+        if name not in labelled:
             results.append(CodedPairResult(name, False, "pattern frame: fewer than 3 stripes identified on the board"))
-            continue
-        poses.append(sheets)
-        n = sum(sh.points.shape[0] for sh in sheets.values())
-        zmed = float(np.median(np.concatenate([sh.points[:, 2] for sh in sheets.values()])))
-        results.append(CodedPairResult(name, True, None, len(sheets), n, zmed))
+    alphas = {s.id: s.alpha for s in pattern.stripes}
     try:
-        res = calibrate_stripes(cam, poses, {s.id: s.alpha for s in pattern.stripes}, StripesCalibOptions())
+        res = calibrate_stripes(cam, poses, alphas, StripesCalibOptions())
+        # the first labels came from the bootstrap pose: label again with the fitted projector (its
+        # direction cosines are exact to a small share of the spacing) and fit once more
+        if res.projector is not None and res.projector.ok:
+            Pf = res.projector.projector
+            poses2, ok2 = _label_poses(found, pattern, al, Pf.R_cam_from_proj, Pf.centre_cam,
+                                       float(res.projector.alpha_scale))
+            if len(poses2) >= len(poses):
+                res2 = calibrate_stripes(cam, poses2, alphas, StripesCalibOptions())
+                if res2.projector is not None and res2.projector.ok:
+                    res, poses, ok_pairs = res2, poses2, ok2
     except ValueError as err:
         bad = "; ".join(f"{r.name}: {r.reason}" for r in results if not r.ok)
         raise InputError(f"{proj_dir}: {err}" + (f" (rejected: {bad})" if bad else "")) from None
+    for name, sheets in ok_pairs:
+        n = sum(sh.points.shape[0] for sh in sheets.values())
+        zmed = float(np.median(np.concatenate([sh.points[:, 2] for sh in sheets.values()])))
+        results.append(CodedPairResult(name, True, None, len(sheets), n, zmed))
     pe = projector_entry(res)
     warnings = list(cam_res.warnings) + list(res.warnings) + [f"pair {r.name} skipped: {r.reason}"
                                                                for r in results if not r.ok]

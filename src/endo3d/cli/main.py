@@ -166,6 +166,7 @@ def demo(
             m = prop.as_measurement() if prop.found else None
             write_png(ov_dir / f"{d.name}.png", draw_scale(read_image(d / "white.png"), prof, m, prop))
             rows.append((d.name, truth["polyps"][0]["diameter_mm"], prop))
+        three_d = _demo_3d(out, seed, width)
         (out / "demo.json").write_text(_json.dumps({"version": 1, "generator": f"endo3d {__version__} demo",
                                                     "seed": seed}) + "\n")
     from rich.table import Table
@@ -183,6 +184,49 @@ def demo(
     Console(width=160).print(table)
     err_console.print(f"capture set: {path}\ncontact sheet: {sheet}\noverview: {overview}\n"
                       f"calibration: {out / 'system.json'} (report {report})\noverlays: {ov_dir}")
+    err_console.print(three_d, highlight=False)
+
+
+def _demo_3d(out: Path, seed: int, width: int) -> str:
+    """The 3D endoscope's part of the demo: a colon with a polyp, reconstructed from one pattern frame."""
+    from endo3d.calib.report import write_report
+    from endo3d.calib.system import calibrate_system
+    from endo3d.io.images import read_image
+    from endo3d.io.ply import write_mesh_ply, write_point_cloud_ply
+    from endo3d.io.system import save_system
+    from endo3d.patterns import builtin_pattern
+    from endo3d.patterns.coded import DEFAULT_3D_PATTERN
+    from endo3d.reconstruct.dense import depth_figure, mesh_from_depth
+    from endo3d.reconstruct.pipeline import Reconstructor
+    from endo3d.sim.dataset import is_capture_set
+
+    data = out / "data_3d"
+    pat = builtin_pattern(DEFAULT_3D_PATTERN)
+    path = _simulate(data, DEFAULT_3D_PATTERN, "standard", seed, None, [], is_capture_set(data), 16, 20, 0,
+                     ["polyp_lumen_13mm"], width)
+    with err_console.status("calibrating every stripe of the 3D pattern") as status:
+        cal = calibrate_system(path / "calib", pat, progress=lambda label: status.update(label))
+    save_system(cal.system, out / "system_3d.json")
+    write_report(cal, out / "calibration_report_3d")
+    rec = Reconstructor(cal.system, pat)
+    d = path / "scenes" / "polyp_lumen_13mm"
+    r = rec.reconstruct(read_image(d / "pattern.png"), str(d))
+    o = out / "reconstruction"
+    o.mkdir(exist_ok=True)
+    if r.refused:
+        return f"3D: the colon frame was refused: {r.refused}"
+    write_point_cloud_ply(o / "points.ply", r.points, stripe_id=r.stripe_id, confidence=r.confidence)
+    dd = rec.dense(r)
+    white = read_image(d / "white.png")
+    m = mesh_from_depth(rec.camera, dd.depth_mm, white)
+    write_mesh_ply(o / "mesh.ply", m.vertices, m.faces, m.colors)
+    depth_figure(o / "depth.png", dd.depth_mm, tuple(cal.system.depth_range_mm), dd.measured,
+                 title="colon with a 13 mm polyp: depth from one pattern frame (mm)")
+    held = ", ".join(f"{k} {v * 1e3:.0f} um" for k, v in cal.stripes.heldout_rms_mm.items())
+    return (f"3D ({pat.name} pattern): {len(cal.stripes.stripes)} stripes calibrated (held-out RMS {held}); "
+            f"{r.points.shape[0]} points on {np.unique(r.stripe_id).size} stripes from one frame, "
+            f"{100 * np.isfinite(dd.depth_mm).mean():.0f} % of the image in the dense depth map\n"
+            f"point cloud: {o / 'points.ply'}\nmesh: {o / 'mesh.ply'}\ndepth picture: {o / 'depth.png'}")
 
 
 def _parse_uv(text: str, what: str) -> tuple[float, float]:

@@ -54,9 +54,9 @@ class DecodeOptions:
     edge_tol_beta: float = 0.0035  # width (direction cosines) of the soft step at a predicted dash end
     error_rate: float = 0.08  # share of rows expected to disagree on the right stripe (noise, texture)
     rows_per_observation: float = 6.0  # correlated rows that count as one independent observation
-    min_score: float = 0.85
+    min_score: float = 0.9  # code agreement (normalised) below this: the track is left out
     min_periods: float = 1.5  # a track must span this many of the longest dash periods (in beta) to be read
-    min_posterior: float = 0.95
+    min_posterior: float = 0.99
     neighbour_depth_rel: float = 0.15  # largest relative depth change between neighbouring tracks
     skip_penalty: float = 3.0  # log-odds cost of a hidden stripe between two neighbours
     n_sweeps: int = 4

@@ -225,3 +225,6 @@ def check_centrosymmetric(pattern: Pattern, tol: float = 1e-3) -> bool:
         return False
     img = pattern.image
     return bool(np.max(np.abs(img - img[::-1, ::-1])) <= tol)
+
+#: The 3D endoscope's default pattern (see docs/patterns.md for the comparison behind the choice).
+DEFAULT_3D_PATTERN = "direct"
