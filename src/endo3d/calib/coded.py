@@ -24,7 +24,7 @@ from endo3d import __version__
 from endo3d.calib.camera import detect_board
 from endo3d.calib.laser import PoseSheet
 from endo3d.calib.stripes import StripesCalibOptions, calibrate_stripes, projector_entry, to_stripe_entries
-from endo3d.detect.stripes import StripeDetectOptions, detect_stripes, find_zero_order
+from endo3d.detect.stripes import StripeDetectOptions, detect_stripes, find_zero_order, relative_amplitude
 from endo3d.geometry.projector import rotvec_from_rotation
 from endo3d.io.errors import InputError
 from endo3d.io.system import (SYSTEM_FILE_VERSION, CameraEntry, LaserEntry, PatternEntry, SystemFile, now_iso,
@@ -176,10 +176,17 @@ def _label_poses(found, pattern: Pattern, al: np.ndarray, R: np.ndarray, c: np.n
         sheets: dict[int, PoseSheet] = {}
         for uv, X in lifted.values():
             V = X - c
-            a = np.median((V @ R[:, 0]) / np.linalg.norm(V, axis=1))
+            ap = (V @ R[:, 0]) / np.linalg.norm(V, axis=1)
+            a = np.median(ap)
             k = int(np.argmin(np.abs(al * scale - a)))
             if abs(al[k] * scale - a) > 0.25 * spacing:
                 continue  # between two stripes: not trusted
+            # only the points of the track that lie on that stripe (a track can have picked up a
+            # piece of its neighbour where ink squares broke the stripes)
+            keep = np.abs(ap - al[k] * scale) <= 0.25 * spacing
+            if keep.sum() < 10:
+                continue
+            uv, X = uv[keep], X[keep]
             sid = pattern.stripes[k].id
             if sid in sheets:  # two tracks of one stripe (broken on an ink square)
                 sheets[sid] = PoseSheet(name, np.r_[sheets[sid].uv, uv], np.r_[sheets[sid].points, X])
@@ -226,10 +233,12 @@ def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) 
             continue
         det = detect_stripes(pat, w, sopt)
         tri = det.track_indices()
+        strong = relative_amplitude(det) >= 0.35  # not the faint ends of dashes
         lifted = {}
         for tr, idx in enumerate(tri):
             if idx.size < 20:
                 continue
+            idx = idx[strong[idx]]
             uv, X = light_sheet_points(cam, board, R, t, det.uv[idx], line_sigma_px=sopt.line_sigma_px)
             if X.shape[0] >= 10:
                 lifted[tr] = (uv, X)
@@ -262,6 +271,7 @@ def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) 
         if name not in labelled:
             results.append(CodedPairResult(name, False, "pattern frame: fewer than 3 stripes identified on the board"))
     alphas = {s.id: s.alpha for s in pattern.stripes}
+    warnings: list[str] = []
     try:
         res = calibrate_stripes(cam, poses, alphas, StripesCalibOptions())
         # the first labels came from the bootstrap pose: label again with the fitted projector (its
@@ -270,7 +280,19 @@ def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) 
             Pf = res.projector.projector
             poses2, ok2 = _label_poses(found, pattern, al, Pf.R_cam_from_proj, Pf.centre_cam,
                                        float(res.projector.alpha_scale))
-            if len(poses2) >= len(poses):
+            # a board whose pose is off (a poor white frame) puts all its stripes off the cones: drop
+            # the views whose median distance to the fitted cones is far above the others'
+            med = np.array([np.median(np.concatenate([np.abs(res.projector.surface(
+                pattern.stripe(sid).alpha).residual(sh.points)) for sid, sh in pz.items()])) for pz in poses2])
+            lim = max(4.0 * float(np.median(med)), 0.02)
+            keep = med <= lim
+            for (nm, _), m_, k_ in zip(ok2, med, keep):
+                if not k_:
+                    warnings.append(f"pair {nm} left out: its stripes lie {m_ * 1e3:.0f} um from the fitted "
+                                    f"cones (the others' median {np.median(med) * 1e3:.0f} um): a poor board pose")
+            poses2 = [p_ for p_, k_ in zip(poses2, keep) if k_]
+            ok2 = [o_ for o_, k_ in zip(ok2, keep) if k_]
+            if len(poses2) >= StripesCalibOptions().min_poses:
                 res2 = calibrate_stripes(cam, poses2, alphas, StripesCalibOptions())
                 if res2.projector is not None and res2.projector.ok:
                     res, poses, ok_pairs = res2, poses2, ok2
@@ -282,8 +304,8 @@ def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) 
         zmed = float(np.median(np.concatenate([sh.points[:, 2] for sh in sheets.values()])))
         results.append(CodedPairResult(name, True, None, len(sheets), n, zmed))
     pe = projector_entry(res)
-    warnings = list(cam_res.warnings) + list(res.warnings) + [f"pair {r.name} skipped: {r.reason}"
-                                                               for r in results if not r.ok]
+    warnings = list(cam_res.warnings) + list(res.warnings) + warnings + [f"pair {r.name} skipped: {r.reason}"
+                                                                         for r in results if not r.ok]
     if pe is not None:
         if len(zero_pts) >= 2:
             P = pe.to_projector()

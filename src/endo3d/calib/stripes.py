@@ -427,8 +427,9 @@ class StripesCalibOptions:
     min_points_per_sheet: int = 10  # a stripe's points in one pose below this are dropped
     min_poses_per_stripe: int = 3  # fewer: the stripe gets the projector model only
     fit_alpha_scale: bool = True
-    f_scale_mm: float = 0.05  # soft-l1 scale of the joint fit
-    outlier_mm: float = 0.5  # points farther from their surface are outliers
+    f_scale_mm: float = 0.02  # soft-l1 scale of the joint fit
+    outlier_mm: float = 0.1  # points farther from their surface are outliers (good ones lie within ~20 um)
+    heldout_outlier_mm: float = 0.5  # held-out points no method brings this close are bad data, not a method's error
     method_min_gain: float = 0.05  # a more flexible method must lower the held-out RMS by 5 % to be chosen
     cone_min_gain: float = 0.05  # a stripe's own cone replaces its own plane only if held-out RMS drops by 5 %
     spline_knots: tuple[int, int] = (1, 1)
@@ -654,7 +655,7 @@ def calibrate_stripes(camera: Camera, poses: Sequence[Mapping[int, PoseSheet]], 
             # a held-out point that no method brings within outlier_mm is bad data (a stray detection, a
             # board-pose error), not a model error: it would only blur the comparison
             best = np.min(np.where(np.isfinite(np.stack(list(e.values()))), np.stack(list(e.values())), np.inf), axis=0)
-            good = best <= options.outlier_mm
+            good = best <= options.heldout_outlier_mm
             n_bad += int((~good).sum())
             for m, v in e.items():
                 err[m].setdefault(sid, []).append(v[good])
@@ -688,7 +689,7 @@ def calibrate_stripes(camera: Camera, poses: Sequence[Mapping[int, PoseSheet]], 
     surface_method = _choose(common, METHODS[:2], gain) or _choose(heldout, METHODS[:2], gain) or fallback
 
     if n_bad:
-        warnings.append(f"{n_bad} held-out point(s) no method brings within {options.outlier_mm} mm of the board "
+        warnings.append(f"{n_bad} held-out point(s) no method brings within {options.heldout_outlier_mm} mm of the board "
                         "were left out of the comparison")
 
     # ---- refit on all poses

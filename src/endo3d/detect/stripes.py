@@ -459,3 +459,21 @@ def find_zero_order(image: np.ndarray, weights: np.ndarray | None, box_px: int =
     m = patch.sum()
     du, dv = (float((patch * xx).sum() / m), float((patch * yy).sum() / m)) if m > 0 else (0.0, 0.0)
     return ZeroOrder(True, None, (u0 + du, v0 + dv), best, ratio)
+
+
+def relative_amplitude(det: StripeDetection, window: int = 41) -> np.ndarray:
+    """(P,) each peak's amplitude over the running median amplitude of its track (1 for peaks on no track).
+
+    Blur leaves faint light at the ends of a dash, and in a short gap; those peaks are few photons
+    and their centres are noisy: a share well below 1 marks them.
+    """
+    from scipy.ndimage import median_filter
+
+    out = np.ones(det.uv.shape[0])
+    for idx in det.track_indices():
+        if idx.size == 0:
+            continue
+        a = det.amplitude[idx].astype(np.float64)
+        ref = median_filter(a, size=min(window, 2 * (a.size // 2) + 1), mode="nearest")
+        out[idx] = a / np.maximum(ref, 1e-12)
+    return out

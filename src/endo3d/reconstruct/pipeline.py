@@ -14,7 +14,7 @@ import numpy as np
 
 from endo3d.calib.laser import DepthSpline, triangulate_spline
 from endo3d.decode.stripes import CodedModel, DecodeOptions, decode_stripes
-from endo3d.detect.stripes import StripeDetectOptions, detect_stripes
+from endo3d.detect.stripes import StripeDetectOptions, detect_stripes, relative_amplitude
 from endo3d.io.errors import InputError
 from endo3d.io.system import SystemFile, pattern_fingerprint
 from endo3d.patterns.pattern import Pattern
@@ -29,6 +29,7 @@ class ReconstructOptions:
     decode: DecodeOptions = field(default_factory=DecodeOptions)
     dense: DenseOptions = field(default_factory=DenseOptions)
     min_confidence: float = 0.5  # points below are dropped from the cloud
+    min_rel_amplitude: float = 0.35  # faint peaks at dash ends (share of their track's running median) are dropped
     min_identified_share: float = 0.05  # fewer identified points than this share of the detected: refused
 
 
@@ -121,7 +122,8 @@ class Reconstructor:
         dec = decode_stripes(det, self.model, opt.decode)
         P = det.uv.shape[0]
         pts = np.full((P, 3), np.nan)
-        sel = (dec.stripe >= 0) & (dec.confidence >= opt.min_confidence)
+        strong = relative_amplitude(det) >= opt.min_rel_amplitude
+        sel = (dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & strong
         for k in np.unique(dec.stripe[sel]):
             m = sel & (dec.stripe == k)
             sp = self._splines[k]
@@ -142,9 +144,12 @@ class Reconstructor:
         n_range = int((sel & ~ok).sum())
         if n_range:
             reasons["outside the calibrated depth range or no light-surface hit"] = n_range
-        n_low = int(((dec.stripe >= 0) & ~sel).sum())
+        n_low = int(((dec.stripe >= 0) & (dec.confidence < opt.min_confidence)).sum())
         if n_low:
             reasons["confidence below the minimum"] = n_low
+        n_faint = int(((dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & ~strong).sum())
+        if n_faint:
+            reasons["faint peak at the end of a dash"] = n_faint
         # depth uncertainty: the stripe spacing in depth per pixel of disparity, times sigma_px
         z = pts[ok, 2]
         b = float(np.linalg.norm(self.model.projector.centre_cam))
