@@ -178,12 +178,24 @@ def _all_candidates(det: StripeDetection, model: CodedModel, zlo: float, zhi: fl
 def _score_track(model: CodedModel, rows, u, lit, cand, opt: DecodeOptions, zlo: float = 0.0,
                  zhi: float = np.inf):
     cam = model.camera
-    rays = cam.rays_at(np.c_[u, rows])
     m, k = rows.size, cand.size
-    X = model.cone_points(np.tile(rays, (k, 1)), np.repeat(cand, m))
+    # beta and depth vary smoothly along a track: intersect every 8th sample, interpolate between
+    sub = np.unique(np.r_[np.arange(0, m, 8), m - 1])
+    rays = cam.rays_at(np.c_[u[sub], rows[sub]])
+    X = model.cone_points(np.tile(rays, (k, 1)), np.repeat(cand, sub.size))
     d = model.projector.dircos_from_cam(X)
-    beta = d[:, 1].reshape(k, m)
-    z = X[:, 2].reshape(k, m)
+    bs = d[:, 1].reshape(k, sub.size)
+    zs = X[:, 2].reshape(k, sub.size)
+    beta = np.empty((k, m))
+    z = np.empty((k, m))
+    for i in range(k):
+        fb = np.isfinite(bs[i])
+        if fb.sum() >= 2:
+            beta[i] = np.interp(rows, rows[sub][fb], bs[i][fb], left=np.nan, right=np.nan)
+            z[i] = np.interp(rows, rows[sub][fb], zs[i][fb], left=np.nan, right=np.nan)
+        else:
+            beta[i] = np.nan
+            z[i] = np.nan
     score = np.zeros(k)
     logl = np.full(k, -np.inf)
     stripes = model.pattern.stripes

@@ -29,7 +29,7 @@ class ReconstructOptions:
     decode: DecodeOptions = field(default_factory=DecodeOptions)
     dense: DenseOptions = field(default_factory=DenseOptions)
     min_confidence: float = 0.5  # points below are dropped from the cloud
-    min_rel_amplitude: float = 0.35  # faint peaks at dash ends (share of their track's running median) are dropped
+    min_rel_amplitude: float = 0.15  # faint peaks at dash ends (share of their track's running median) are dropped
     min_identified_share: float = 0.05  # fewer identified points than this share of the detected: refused
 
 
