@@ -174,6 +174,9 @@ def test_demo_small(tmp_path):
     assert (out / "system.json").exists() and (out / "calibration_report" / "index.html").exists()
     assert (out / "overlays" / "polyp_cap_8mm.png").exists()
     assert "polyp sizes" in r.output
+    # the 3D part: a colon with a polyp from one pattern frame (at 1280 px: the dashes need the pixels)
+    assert (out / "reconstruction" / "points.ply").exists() and (out / "reconstruction" / "mesh.ply").exists()
+    assert (out / "reconstruction" / "depth.png").exists() and "3D (direct pattern)" in r.output
     # running it again works (the demo owns its folder)
     assert _run(["demo", "--out", str(out), "--width", "480"]).exit_code == 0
     # but it will not write into a foreign folder

@@ -233,7 +233,8 @@ def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) 
             continue
         det = detect_stripes(pat, w, sopt)
         tri = det.track_indices()
-        strong = relative_amplitude(det) >= 0.35  # not the faint ends of dashes
+        # not the faint ends of dashes, nor uncertain centres
+        strong = (relative_amplitude(det) >= 0.35) & (det.sigma_px <= 0.2)
         lifted = {}
         for tr, idx in enumerate(tri):
             if idx.size < 20:

@@ -202,8 +202,10 @@ def _demo_3d(out: Path, seed: int, width: int) -> str:
 
     data = out / "data_3d"
     pat = builtin_pattern(DEFAULT_3D_PATTERN)
+    # the dashes must span a few pixels: below 1280 px across they are too short to read
+    w3 = 0 if width == 0 else max(width, 1280)
     path = _simulate(data, DEFAULT_3D_PATTERN, "standard", seed, None, [], is_capture_set(data), 16, 20, 0,
-                     ["polyp_lumen_13mm"], width)
+                     ["polyp_lumen_13mm"], w3)
     with err_console.status("calibrating every stripe of the 3D pattern") as status:
         cal = calibrate_system(path / "calib", pat, progress=lambda label: status.update(label))
     save_system(cal.system, out / "system_3d.json")

@@ -14,7 +14,7 @@ import numpy as np
 
 from endo3d.calib.laser import DepthSpline, triangulate_spline
 from endo3d.decode.stripes import CodedModel, DecodeOptions, decode_stripes
-from endo3d.detect.stripes import StripeDetectOptions, detect_stripes, relative_amplitude
+from endo3d.detect.stripes import StripeDetectOptions, detect_stripes
 from endo3d.io.errors import InputError
 from endo3d.io.system import SystemFile, pattern_fingerprint
 from endo3d.patterns.pattern import Pattern
@@ -29,7 +29,7 @@ class ReconstructOptions:
     decode: DecodeOptions = field(default_factory=DecodeOptions)
     dense: DenseOptions = field(default_factory=DenseOptions)
     min_confidence: float = 0.5  # points below are dropped from the cloud
-    min_rel_amplitude: float = 0.15  # faint peaks at dash ends (share of their track's running median) are dropped
+    max_sigma_px: float = 0.25  # peaks whose centre is this uncertain (faint light at dash ends, dark tissue) are dropped
     min_identified_share: float = 0.05  # fewer identified points than this share of the detected: refused
 
 
@@ -122,7 +122,7 @@ class Reconstructor:
         dec = decode_stripes(det, self.model, opt.decode)
         P = det.uv.shape[0]
         pts = np.full((P, 3), np.nan)
-        strong = relative_amplitude(det) >= opt.min_rel_amplitude
+        strong = det.sigma_px <= opt.max_sigma_px
         sel = (dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & strong
         for k in np.unique(dec.stripe[sel]):
             m = sel & (dec.stripe == k)
@@ -149,7 +149,7 @@ class Reconstructor:
             reasons["confidence below the minimum"] = n_low
         n_faint = int(((dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & ~strong).sum())
         if n_faint:
-            reasons["faint peak at the end of a dash"] = n_faint
+            reasons[f"centre uncertainty above {opt.max_sigma_px:g} px (faint light)"] = n_faint
         # depth uncertainty: the stripe spacing in depth per pixel of disparity, times sigma_px
         z = pts[ok, 2]
         b = float(np.linalg.norm(self.model.projector.centre_cam))
