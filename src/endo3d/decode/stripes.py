@@ -236,38 +236,50 @@ def _score_track(model: CodedModel, rows, u, lit, cand, opt: DecodeOptions, zlo:
 def _links(tracks: dict[int, _Track], opt: DecodeOptions) -> list[tuple[int, int, int, int]]:
     """(left, right, stripe step, shared rows) for tracks that are immediate neighbours along rows.
 
-    The step is the one (1 to 3) under which the two tracks' depths agree best in their shared rows
-    (a continuous surface); a pair whose depths agree under no step is not linked (a depth edge).
+    The step comes from the image: the gap between the two tracks over the gap between neighbouring
+    stripes around them (the 30th percentile of the neighbour gaps within 250 px: most neighbours are
+    one stripe apart, and the spacing changes smoothly over a surface). A step that is not close to a
+    whole number (1 to 3) is no link. The two tracks' depths must then agree under that step (a
+    continuous surface): a depth edge between them is no link either.
     """
-    pairs = _neighbour_pairs_rows(tracks)
+    pairs = [(k, r) for k, r in _neighbour_pairs_rows(tracks).items() if r.size >= 8]
+    if not pairs:
+        return []
+    info = []
+    for (a, b), rows in pairs:
+        ta, tb = tracks[a], tracks[b]
+        ia = np.clip(np.searchsorted(ta.rows, rows), 0, ta.rows.size - 1)
+        ib = np.clip(np.searchsorted(tb.rows, rows), 0, tb.rows.size - 1)
+        g = float(np.median(tb.u[ib] - ta.u[ia]))
+        info.append((float(np.median(rows)), float(np.median(ta.u[ia])), g))
+    I = np.array(info)
     out = []
-    for (a, b), rows in pairs.items():
-        if rows.size < 8:
+    for ((a, b), rows), (r0, u0, g) in zip(pairs, I):
+        near = (np.abs(I[:, 0] - r0) < 250) & (np.abs(I[:, 1] - u0) < 250)
+        typ = float(np.percentile(I[near, 2], 30))
+        if typ <= 0:
+            continue
+        q = g / typ
+        d = int(round(q))
+        if not (1 <= d <= 3) or abs(q - d) > 0.3:
             continue
         ta, tb = tracks[a], tracks[b]
         ia = int(np.argmax(ta.logl))
         ka = int(ta.cand[ia])
-        za = _depth_at(ta, ia, rows)
-        best = None
-        for d in (1, 2, 3):
-            jb = np.nonzero(tb.cand == ka + d)[0]
-            if jb.size == 0:
-                continue
-            zb = _depth_at(tb, int(jb[0]), rows)
-            rel = _finite_median(np.abs(za - zb) / np.minimum(za, zb))
-            if np.isfinite(rel) and (best is None or rel < best[0]):
-                best = (rel, d)
-        if best is None:
+        jb = np.nonzero(tb.cand == ka + d)[0]
+        if jb.size == 0:
             continue
-        # the depth step of one stripe at this depth: the tolerance is a third of it
-        jn = np.nonzero(tb.cand == ka + best[1] + 1)[0]
+        za = _depth_at(ta, ia, rows)
+        rel = _finite_median(np.abs(za - _depth_at(tb, int(jb[0]), rows)) / za)
+        # the tolerance: a third of the depth step that one stripe more would make
+        jn = np.nonzero(tb.cand == ka + d + 1)[0]
         if jn.size:
             step = _finite_median(np.abs(_depth_at(tb, int(jn[0]), rows) - za) / za)
             tol = min(opt.neighbour_depth_rel, max(step / 3, 0.005))
         else:
             tol = opt.neighbour_depth_rel / 3
-        if best[0] <= tol:
-            out.append((a, b, best[1], int(rows.size)))
+        if np.isfinite(rel) and rel <= tol:
+            out.append((a, b, d, int(rows.size)))
     return out
 
 
