@@ -49,6 +49,10 @@ class DecodeOptions:
 
     min_track_rows: int = 20  # shorter tracks are not identified
     depth_margin: float = 0.1  # share of the calibrated depth range still accepted outside it
+    # stripes are also considered as hypotheses this far beyond the calibrated range (nearer: times
+    # the first, farther: times the second), so that a surface out of range is recognised as such and
+    # not taken for another stripe in range; such points are identified but left out of the 3D result
+    hypothesis_range: tuple[float, float] = (0.6, 1.4)
     row_step: int = 2  # rows sampled along a track for the code score
     rel_lit: float = 0.35  # a row is lit if its peak is at least this share of the track's running median
     edge_tol_beta: float = 0.0035  # width (direction cosines) of the soft step at a predicted dash end
@@ -429,7 +433,8 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     P = det.uv.shape[0]
     z0, z1 = model.depth_range_mm
     span = z1 - z0
-    zlo, zhi = z0 - opt.depth_margin * span, z1 + opt.depth_margin * span
+    zlo = min(z0 - opt.depth_margin * span, opt.hypothesis_range[0] * z0)
+    zhi = max(z1 + opt.depth_margin * span, opt.hypothesis_range[1] * z1)
     T = det.n_tracks
     track_label = np.full(T, -1, np.int32)
     track_score = np.zeros(T)
