@@ -52,7 +52,7 @@ class DecodeOptions:
     # stripes are also considered as hypotheses this far beyond the calibrated range (nearer: times
     # the first, farther: times the second), so that a surface out of range is recognised as such and
     # not taken for another stripe in range; such points are identified but left out of the 3D result
-    hypothesis_range: tuple[float, float] = (0.6, 1.4)
+    hypothesis_range: tuple[float, float] = (0.5, 1.4)
     row_step: int = 2  # rows sampled along a track for the code score
     rel_lit: float = 0.35  # a row is lit if its peak is at least this share of the track's running median
     edge_tol_beta: float = 0.0035  # width (direction cosines) of the soft step at a predicted dash end
