@@ -136,14 +136,18 @@ class Reconstructor:
         z0, z1 = self.system.depth_range_mm
         span = z1 - z0
         ok = sel & np.isfinite(pts).all(axis=1) & (pts[:, 2] >= z0 - 0.1 * span) & (pts[:, 2] <= z1 + 0.1 * span)
+        jump = _depth_jumps(det, pts, ok)
+        ok &= ~jump
         reasons: dict[str, int] = {}
         for code, txt in DECODE_REASONS.items():
             n = int(((dec.reason == code) & ~ok).sum()) if code else 0
             if n:
                 reasons[txt] = n
-        n_range = int((sel & ~ok).sum())
+        n_range = int((sel & ~ok & ~jump).sum())
         if n_range:
             reasons["outside the calibrated depth range or no light-surface hit"] = n_range
+        if jump.any():
+            reasons["off its track's depth trend (an occlusion edge)"] = int(jump.sum())
         n_low = int(((dec.stripe >= 0) & (dec.confidence < opt.min_confidence)).sum())
         if n_low:
             reasons["confidence below the minimum"] = n_low
@@ -169,3 +173,19 @@ class Reconstructor:
         """Dense depth map (H, W) between the stripes, with the measured/interpolated masks."""
         w, h = self.image_size
         return dense_depth(rec.uv, rec.points[:, 2], (h, w), self.options.dense)
+
+
+def _depth_jumps(det, pts: np.ndarray, ok: np.ndarray, window: int = 9) -> np.ndarray:
+    """(P,) True for points whose depth leaves their track's running median by more than 0.3 mm or
+    2 % (a peak of another surface picked up at an occlusion edge, a specular glint on the stripe)."""
+    from scipy.ndimage import median_filter
+
+    out = np.zeros(pts.shape[0], bool)
+    for idx in det.track_indices():
+        idx = idx[ok[idx]]
+        if idx.size < window:
+            continue
+        z = pts[idx, 2]
+        med = median_filter(z, size=window, mode="nearest")
+        out[idx] = np.abs(z - med) > np.maximum(0.3, 0.02 * med)
+    return out
