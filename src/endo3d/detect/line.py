@@ -95,6 +95,14 @@ _SPECKLE_ROWS = 40
 _SCATTER_HALF_ROWS = 40  # half-window of the smooth trace the realised scatter is measured against
 
 
+@lru_cache(maxsize=8)
+def _savgol_taps(window: int) -> np.ndarray:
+    """Savitzky-Golay smoothing taps (local quadratic) of an odd window, computed once."""
+    from scipy.signal import savgol_coeffs
+
+    return savgol_coeffs(window, 2)
+
+
 def realised_scatter_px(u: np.ndarray, ok: np.ndarray, half: int = _SCATTER_HALF_ROWS,
                         rows: int = _SPECKLE_ROWS) -> np.ndarray:
     """Local RMS scatter (M,) px of the centres ``u`` (M,) about a smooth trace of the line.
@@ -114,7 +122,7 @@ def realised_scatter_px(u: np.ndarray, ok: np.ndarray, half: int = _SCATTER_HALF
     >>> float(np.median(realised_scatter_px(u, np.ones(400, bool)))).__round__(1)
     0.3
     """
-    from scipy.signal import savgol_filter
+    from scipy.ndimage import convolve1d
 
     M = u.shape[0]
     out = np.zeros(M)
@@ -125,8 +133,9 @@ def realised_scatter_px(u: np.ndarray, ok: np.ndarray, half: int = _SCATTER_HALF
         return out
     idx = np.arange(M, dtype=np.float64)
     uf = np.interp(idx, idx[ok], u[ok])
-    r = np.where(ok, u - savgol_filter(uf, w, 2, mode="interp"), 0.0)
-    r2 = np.minimum(r * r, (4.0 * 1.4826 * np.median(np.abs(r[ok]))) ** 2 + 1e-12)
+    r = np.where(ok, u - convolve1d(uf, _savgol_taps(w), mode="nearest"), 0.0)
+    # robust clip at 4 sigmas (a quantile is cheaper than the median of |r| and as robust here)
+    r2 = np.minimum(r * r, (4.0 * 1.4826 * np.partition(np.abs(r[ok]), n // 2)[n // 2]) ** 2 + 1e-12)
     c2 = np.r_[0.0, np.cumsum(r2)]
     cn = np.r_[0.0, np.cumsum(ok.astype(np.float64))]
     a = np.clip(np.arange(M) - rows, 0, M)
