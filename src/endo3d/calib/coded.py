@@ -21,7 +21,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from endo3d import __version__
-from endo3d.calib.camera import detect_board
 from endo3d.calib.laser import PoseSheet
 from endo3d.calib.stripes import StripesCalibOptions, calibrate_stripes, projector_entry, to_stripe_entries
 from endo3d.detect.stripes import StripeDetectOptions, detect_stripes, find_zero_order, relative_amplitude
@@ -200,7 +199,7 @@ def _label_poses(found, pattern: Pattern, al: np.ndarray, R: np.ndarray, c: np.n
 
 def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) -> CodedCalibResult:
     """Calibrate camera and every stripe of a coded pattern from ``calib_dir`` (see the module docstring)."""
-    from endo3d.calib.system import _camera_and_pairs, board_pose, light_sheet_points
+    from endo3d.calib.system import _camera_and_pairs, light_sheet_points, white_board_pose
 
     if not any(s.dashed for s in pattern.stripes):
         raise InputError(f"pattern: {pattern.name!r} has {len(pattern.stripes)} stripes and no code: it cannot be "
@@ -218,15 +217,11 @@ def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) 
     sopt = StripeDetectOptions()
     for name, white, pat in loaded:
         step(f"stripe pair {name}")
-        det_b = detect_board(white, board, options.camera)
-        if not det_b.ok:
-            results.append(CodedPairResult(name, False, f"white frame: {det_b.reason}"))
+        pose = white_board_pose(white, board, cam, options)
+        if isinstance(pose, str):
+            results.append(CodedPairResult(name, False, pose))
             continue
-        try:
-            R, t = board_pose(cam, det_b.image_points, det_b.object_points)
-        except ValueError as err:
-            results.append(CodedPairResult(name, False, f"white frame: {err}"))
-            continue
+        R, t = pose
         zo = find_zero_order(pat, w, min_ratio=1.5)
         if not zo.found:
             results.append(CodedPairResult(name, False, f"pattern frame: {zo.reason}"))

@@ -70,6 +70,17 @@ def board_pose(camera: Camera, image_points: np.ndarray, object_points: np.ndarr
     return R, tvec.ravel()
 
 
+def white_board_pose(white: np.ndarray, board: Board, camera: Camera, options: CalibrateOptions):
+    """(R_cam_from_board, t_cam_from_board) from the white frame of a pair, or the reason (str) it failed."""
+    det_b = detect_board(white, board, options.camera)
+    if not det_b.ok:
+        return f"white frame: {det_b.reason}"
+    try:
+        return board_pose(camera, det_b.image_points, det_b.object_points)
+    except ValueError as err:
+        return f"white frame: {err}"
+
+
 def light_sheet_points(camera: Camera, board: Board, R: np.ndarray, t: np.ndarray, uv: np.ndarray,
                        margin_mm: float = 0.0, line_sigma_px: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
     """Lift line pixels (N, 2) onto the board plane; keep those on the paper squares of the board.
@@ -157,15 +168,11 @@ def calibrate_system(calib_dir: str | Path, pattern: Pattern, options: Calibrate
     widths = []
     for name, white, pat in loaded:
         step(f"laser pair {name}")
-        det_b = detect_board(white, board, options.camera)
-        if not det_b.ok:
-            results.append(PairResult(name, False, f"white frame: {det_b.reason}"))
+        pose = white_board_pose(white, board, cam, options)
+        if isinstance(pose, str):
+            results.append(PairResult(name, False, pose))
             continue
-        try:
-            R, t = board_pose(cam, det_b.image_points, det_b.object_points)
-        except ValueError as err:
-            results.append(PairResult(name, False, f"white frame: {err}"))
-            continue
+        R, t = pose
         det = detect_line(pat, w, options.detect)
         v = det.valid()
         if v.sum() == 0:

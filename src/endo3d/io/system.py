@@ -217,3 +217,11 @@ def load_system(path: str | Path, pattern: Pattern | None = None) -> SystemFile:
         raise InputError(f"{path}: pattern: this calibration was made for pattern {sf.pattern.name!r} "
                          f"({sf.pattern.fingerprint}), not for {pattern.name!r} ({pattern_fingerprint(pattern)})")
     return sf
+
+
+def check_frame_size(image: np.ndarray, system: SystemFile, source: str = "system.json", name: str = "frame") -> None:
+    """InputError naming the frame when its size differs from the calibration's (``image``: (H, W[, C]))."""
+    h, w = image.shape[:2]
+    W, H = system.image_size
+    if (w, h) != (W, H):
+        raise InputError(f"{name}: image is {w}x{h}, the calibration ({source}) is for {W}x{H}")

@@ -8,7 +8,7 @@ import numpy as np
 
 from endo3d.detect.line import LineDetectOptions, detect_line
 from endo3d.io.errors import InputError
-from endo3d.io.system import SystemFile
+from endo3d.io.system import SystemFile, check_frame_size
 from endo3d.measure.profile import LineProfile, RulerModel, line_profile
 from endo3d.measure.ruler import MeasureOptions, Measurement, PolypProposal, find_polyp, measure
 
@@ -39,10 +39,7 @@ class Ruler:
         return tuple(self.system.image_size)  # type: ignore[return-value]
 
     def check_frame(self, image: np.ndarray, name: str = "frame") -> None:
-        h, w = image.shape[:2]
-        if (w, h) != self.image_size:
-            raise InputError(f"{name}: image is {w}x{h}, the calibration ({self.source}) is for "
-                             f"{self.image_size[0]}x{self.image_size[1]}")
+        check_frame_size(image, self.system, self.source, name)
 
     def profile(self, image: np.ndarray, name: str = "frame") -> LineProfile:
         """The 3D line profile of a pattern frame (checks the frame's size against the calibration)."""

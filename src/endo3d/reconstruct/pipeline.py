@@ -16,7 +16,7 @@ from endo3d.calib.laser import DepthSpline, triangulate_spline
 from endo3d.decode.stripes import CodedModel, DecodeOptions, decode_stripes
 from endo3d.detect.stripes import StripeDetectOptions, detect_stripes
 from endo3d.io.errors import InputError
-from endo3d.io.system import SystemFile, pattern_fingerprint
+from endo3d.io.system import SystemFile, check_frame_size, pattern_fingerprint
 from endo3d.patterns.pattern import Pattern
 from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
 
@@ -107,10 +107,7 @@ class Reconstructor:
         return tuple(self.system.image_size)  # type: ignore[return-value]
 
     def check_frame(self, image: np.ndarray, name: str = "frame") -> None:
-        h, w = image.shape[:2]
-        if (w, h) != self.image_size:
-            raise InputError(f"{name}: image is {w}x{h}, the calibration ({self.source}) is for "
-                             f"{self.image_size[0]}x{self.image_size[1]}")
+        check_frame_size(image, self.system, self.source, name)
 
     def reconstruct(self, image: np.ndarray, name: str = "frame") -> Reconstruction:
         """Points of one pattern frame (refused with the reason when nothing could be decoded)."""
