@@ -224,8 +224,11 @@ def _demo_3d(out: Path, seed: int, width: int) -> str:
     write_mesh_ply(o / "mesh.ply", m.vertices, m.faces, m.colors)
     depth_figure(o / "depth.png", dd.depth_mm, tuple(cal.system.depth_range_mm), dd.measured,
                  title="colon with a 13 mm polyp: depth from one pattern frame (mm)")
-    held = ", ".join(f"{k} {v * 1e3:.0f} um" for k, v in cal.stripes.heldout_rms_mm.items())
-    return (f"3D ({pat.name} pattern): {len(cal.stripes.stripes)} stripes calibrated (held-out RMS {held}); "
+    st = cal.stripes
+    e = st.heldout_errors_mm.get(st.default_method)
+    med = f"median {np.median(e) * 1e3:.0f} um, " if e is not None and len(e) else ""
+    held = f"{st.default_method} model: {med}RMS {st.heldout_rms_mm[st.default_method] * 1e3:.0f} um"
+    return (f"3D ({pat.name} pattern): {len(st.stripes)} stripes calibrated (held-out error, {held}); "
             f"{r.points.shape[0]} points on {np.unique(r.stripe_id).size} stripes from one frame, "
             f"{100 * np.isfinite(dd.depth_mm).mean():.0f} % of the image in the dense depth map\n"
             f"point cloud: {o / 'points.ply'}\nmesh: {o / 'mesh.ply'}\ndepth picture: {o / 'depth.png'}")
