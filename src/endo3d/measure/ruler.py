@@ -294,12 +294,31 @@ def _find_polyp_in(P: np.ndarray, uv: np.ndarray, calib_rms_mm: float, options: 
     # the straight trace with the most points within the noise (RANSAC), refined as a straight trace
     # (a wall's trace in the light sheet) and as a curved one (the lumen), which is taken only if it
     # explains the wall points clearly better
-    start = _ransac_line_inliers(t, y)
-    fits = [robust_wall(deg, start.copy()) for deg in (1, 2)]
-    c, h, sd, keep = fits[0]
-    c2, h2, sd2, keep2 = fits[1]
-    if sd2 < 0.7 * sd and keep2.sum() >= 0.5 * keep.sum():
-        c, h, sd, keep = c2, h2, sd2, keep2
+    # the least-squares start (the lowest 40 % of points around a fitted trace) is kept as a second
+    # start: on a strongly curved wall the straight RANSAC inliers are a short stretch
+    starts = [_ransac_line_inliers(t, y)]
+    best: dict[int, tuple] = {}
+
+    def offer(deg: int, f: tuple) -> None:
+        if f[3].sum() >= 0.3 * len(t) and (deg not in best or f[2] < best[deg][2]):
+            best[deg] = f
+
+    # the RANSAC trace itself (before the envelope iteration, which a step in the wall drags across
+    # both levels) is a candidate too
+    ci = np.polyfit(t[starts[0]], y[starts[0]], 1)
+    hi = y - np.polyval(ci, t)
+    offer(1, (ci, hi, 1.4826 * np.median(np.abs(hi[starts[0]])) + 1e-6, starts[0]))
+    for deg in (1, 2):
+        r0 = y - np.polyval(np.polyfit(t, y, deg), t)
+        for st in starts + [r0 <= np.quantile(r0, 0.4)]:
+            offer(deg, robust_wall(deg, st.copy()))
+    if not best:
+        return PolypProposal(False, "no wall trace fits the line (too little of it is wall)")
+    c, h, sd, keep = best.get(1, best.get(2))
+    if 2 in best and 1 in best:
+        c2, h2, sd2, keep2 = best[2]
+        if sd2 < 0.7 * sd and keep2.sum() >= 0.5 * keep.sum():
+            c, h, sd, keep = c2, h2, sd2, keep2
     k = int(np.argmax(h))
     hmax = float(h[k])
     if hmax < max(options.min_polyp_height_mm, 5 * sd):
