@@ -22,6 +22,7 @@ confidently identified neighbour.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -179,57 +180,63 @@ def _all_candidates(det: StripeDetection, model: CodedModel, zlo: float, zhi: fl
     return [np.nonzero(ok[t])[0] for t in range(len(tri))]
 
 
-def _score_track(model: CodedModel, rows, u, lit, cand, opt: DecodeOptions, zlo: float = 0.0,
+@lru_cache(maxsize=8)
+def _stripe_params_cached(pattern_id: int, pattern: Pattern) -> np.ndarray:
+    return np.array([[st.period, st.duty, st.phase, float(st.dashed), st.beta_min, st.beta_max]
+                     for st in pattern.stripes])
+
+
+def _stripe_params(pattern: Pattern) -> np.ndarray:
+    """(n_stripes, 6) period, duty, phase, dashed, beta_min, beta_max of a pattern's stripes (cached)."""
+    return _stripe_params_cached(id(pattern), pattern)
+
+
+def _score_track(model: CodedModel, rows, lit, cand, sub, bs, zs, opt: DecodeOptions, zlo: float = 0.0,
                  zhi: float = np.inf):
-    cam = model.camera
+    """Code score and log-likelihood of each candidate stripe of one track.
+
+    ``bs``, ``zs`` (n_cand, len(sub)): the projector's beta and the depth of the track's sampled rows
+    ``rows[sub]`` under each candidate. Returns (score, logl, mean depth) per candidate and the
+    depth (n_cand, len(rows)) per sampled row.
+    """
     m, k = rows.size, cand.size
-    # beta and depth vary smoothly along a track: intersect every 8th sample, interpolate between
-    sub = np.unique(np.r_[np.arange(0, m, 8), m - 1])
-    rays = cam.rays_at(np.c_[u[sub], rows[sub]])
-    X = model.cone_points(np.tile(rays, (k, 1)), np.repeat(cand, sub.size))
-    d = model.projector.dircos_from_cam(X)
-    bs = d[:, 1].reshape(k, sub.size)
-    zs = X[:, 2].reshape(k, sub.size)
-    beta = np.empty((k, m))
-    z = np.empty((k, m))
-    for i in range(k):
-        fb = np.isfinite(bs[i])
-        if fb.sum() >= 2:
-            beta[i] = np.interp(rows, rows[sub][fb], bs[i][fb], left=np.nan, right=np.nan)
-            z[i] = np.interp(rows, rows[sub][fb], zs[i][fb], left=np.nan, right=np.nan)
-        else:
-            beta[i] = np.nan
-            z[i] = np.nan
-    score = np.zeros(k)
-    logl = np.full(k, -np.inf)
+    # linear interpolation on the common sub-grid (one set of weights for all candidates)
+    rs = rows[sub]
+    if sub.size >= 2:
+        j = np.clip(np.searchsorted(rs, rows, side="right") - 1, 0, sub.size - 2)
+        f = (rows - rs[j]) / (rs[j + 1] - rs[j])
+        beta = bs[:, j] * (1 - f) + bs[:, j + 1] * f
+        z = zs[:, j] * (1 - f) + zs[:, j + 1] * f
+    else:
+        beta = np.repeat(bs, m, axis=1)
+        z = np.repeat(zs, m, axis=1)
     stripes = model.pattern.stripes
     e = opt.error_rate
     w_obs = opt.row_step / opt.rows_per_observation
+    prm = _stripe_params(model.pattern)[cand]  # (k, 6): period, duty, phase, dashed, beta_min, beta_max
+    per, duty, phase, dashed, bmin, bmax = (prm[:, i:i + 1] for i in range(6))
     periods = [p.period for p in stripes if p.dashed]
     need = opt.min_periods * (max(periods) if periods else 0.0)
-    for i, c in enumerate(cand):
-        s = stripes[c]
-        b = beta[i]
-        ok = np.isfinite(b) & (z[i] >= zlo) & (z[i] <= zhi)  # rows this stripe would put out of range say nothing
-        if int(ok.sum()) < 5:
-            continue
+    with np.errstate(invalid="ignore", over="ignore"):
+        # rows this stripe would put out of range say nothing
+        ok = np.isfinite(beta) & (z >= zlo) & (z <= zhi)
+        bz = np.where(ok, beta, 0.0)
         # predicted probability of a lit row: 1 inside a dash, 0 in a gap, a soft step of width
         # edge_tol_beta at the dash ends (blur, and the calibration's error in beta)
-        inside = np.where(s.lit(b[ok]) & ~s.dashed, 1.0, 0.0) if not s.dashed else None
-        if s.dashed:
-            d = 0.5 * s.duty * s.period - np.abs(s.dash_offset(b[ok]))
-            inside = 1.0 / (1.0 + np.exp(-d / (0.5 * opt.edge_tol_beta)))
-            inside = np.where((b[ok] >= s.beta_min) & (b[ok] <= s.beta_max), inside, 0.0)
+        pp = np.where(dashed > 0, per, 1.0)
+        off = (bz - phase + 0.5 * pp) % pp - 0.5 * pp
+        dd = 0.5 * duty * pp - np.abs(off)
+        inside = np.where(dashed > 0, 1.0 / (1.0 + np.exp(-dd / (0.5 * opt.edge_tol_beta))), 1.0)
+        inside = np.where((bz >= bmin) & (bz <= bmax), inside, 0.0)
+        agree = np.where(lit[None, :], inside, 1.0 - inside)
+        n = ok.sum(axis=1)
         # the code needs about two of the longest periods to read: a shorter fragment fits several codes
-        bo = b[ok]
-        if float(bo.max() - bo.min()) < need:
-            continue
-        obs = lit[ok]
-        agree = np.where(obs, inside, 1.0 - inside)
+        ext = np.where(ok, beta, -np.inf).max(axis=1) - np.where(ok, beta, np.inf).min(axis=1)
+        good = (n >= 5) & (ext >= need)
         # relative to what a perfect observation would score (rows at a soft dash end count half)
-        score[i] = float(agree.mean() / np.maximum(inside, 1.0 - inside).mean())
-        pr = e + (1 - 2 * e) * agree
-        logl[i] = w_obs * float(np.log(pr).sum())
+        perfect = (np.maximum(inside, 1.0 - inside) * ok).sum(axis=1)
+        score = np.where(good, (agree * ok).sum(axis=1) / np.maximum(perfect, 1e-12), 0.0)
+        logl = np.where(good, w_obs * (np.log(e + (1 - 2 * e) * agree) * ok).sum(axis=1), -np.inf)
     with np.errstate(invalid="ignore"):
         fin = np.isfinite(z)
         depth = np.where(fin, z, 0.0).sum(axis=1) / np.maximum(fin.sum(axis=1), 1)  # mean depth per candidate
@@ -246,7 +253,8 @@ def _links(tracks: dict[int, _Track], opt: DecodeOptions) -> list[tuple[int, int
     whole number (1 to 3) is no link. The two tracks' depths must then agree under that step (a
     continuous surface): a depth edge between them is no link either.
     """
-    pairs = [(k, r) for k, r in _neighbour_pairs_rows(tracks).items() if r.size >= 8]
+    # every other shared row is plenty for medians of gaps and depths (and halves the work)
+    pairs = [(k, r[::2] if r.size > 40 else r) for k, r in _neighbour_pairs_rows(tracks).items() if r.size >= 8]
     if not pairs:
         return []
     info = []
@@ -443,24 +451,44 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     track_best = np.full(T, -1, np.int32)
     tracks: dict[int, _Track] = {}
     cands = _all_candidates(det, model, zlo, zhi)
+    todo = []
     for t, idx in enumerate(det.track_indices()):
         if idx.size == 0:
             continue
         v = det.uv[idx, 1]
         if v[-1] - v[0] + 1 < opt.min_track_rows or idx.size < opt.min_track_rows // 2:
             continue
-        rows, u, lit = _track_samples(det, idx, opt.row_step, opt.rel_lit)
         # the epipolar constraint at three points along the track (a long track can leave the range)
         cand = cands[t]
         if cand.size == 0:
             track_reason[t] = 2
             continue
-        score, logl, depth, zrow = _score_track(model, rows, u, lit, cand, opt, zlo, zhi)
-        keep = np.isfinite(logl)
-        if not keep.any():
-            track_reason[t] = 2
-            continue
-        tracks[t] = _Track(idx, rows, u, lit, cand[keep], logl[keep], score[keep], depth[keep], zrow[keep])
+        rows, u, lit = _track_samples(det, idx, opt.row_step, opt.rel_lit)
+        # beta and depth vary smoothly along a track: intersect every 8th sample, interpolate between
+        sub = np.unique(np.r_[np.arange(0, rows.size, 8), rows.size - 1])
+        todo.append((t, idx, rows, u, lit, cand, sub))
+    # one batched ray-cone intersection for all tracks and all their candidates
+    if todo:
+        rays = model.camera.rays_at(np.concatenate([np.c_[u[sub], rows[sub]] for _, _, rows, u, _, _, sub in todo]))
+        starts = np.cumsum([0] + [sub.size for *_, sub in todo])
+        ray_i = np.concatenate([np.tile(np.arange(a, b), c.size) for (*_, c, _), a, b
+                                in zip(todo, starts[:-1], starts[1:])])
+        str_i = np.concatenate([np.repeat(c, sub.size) for *_, c, sub in todo])
+        X = model.cone_points(rays[ray_i], str_i)
+        B = model.projector.dircos_from_cam(X)[:, 1]
+        Z = X[:, 2]
+        pos = 0
+        for t, idx, rows, u, lit, cand, sub in todo:
+            n = cand.size * sub.size
+            bs = B[pos:pos + n].reshape(cand.size, sub.size)
+            zs = Z[pos:pos + n].reshape(cand.size, sub.size)
+            pos += n
+            score, logl, depth, zrow = _score_track(model, rows, lit, cand, sub, bs, zs, opt, zlo, zhi)
+            keep = np.isfinite(logl)
+            if not keep.any():
+                track_reason[t] = 2
+                continue
+            tracks[t] = _Track(idx, rows, u, lit, cand[keep], logl[keep], score[keep], depth[keep], zrow[keep])
 
     # neighbourhood: link tracks that are neighbours along image rows into patches of surface, with
     # the stripe step between them; a patch is then identified as a whole (one offset for all its
