@@ -15,6 +15,7 @@ import numpy as np
 from endo3d.calib.laser import DepthSpline, triangulate_spline
 from endo3d.decode.stripes import CodedModel, DecodeOptions, decode_stripes
 from endo3d.detect.stripes import StripeDetectOptions, detect_stripes
+from endo3d.geometry.rays import ConeSurface, intersect_ray_cone
 from endo3d.io.errors import InputError
 from endo3d.io.system import SystemFile, check_frame_size, pattern_fingerprint
 from endo3d.patterns.pattern import Pattern
@@ -100,6 +101,18 @@ class Reconstructor:
                 sp = DepthSpline(np.array(s.tx), np.array(s.ty), np.array(s.coeffs), s.kx, s.ky, tuple(s.bbox),
                                  s.rms_mm)
             self._splines.append(sp)
+        # the cones that share the projector's apex and axis (within 1 um / 1e-9): one batched intersection
+        P = self.model.projector
+        apex, axis = P.centre_cam, P.R_cam_from_proj[:, 0]
+        self._cone_common = (apex, axis, P.R_cam_from_proj[:, 2])
+        self._cone_group = []
+        self._cone_alpha = np.zeros(len(pattern.stripes))
+        for k, (surf, sp) in enumerate(zip(self._surfaces, self._splines)):
+            same = (sp is None and isinstance(surf, ConeSurface) and np.linalg.norm(surf.apex - apex) < 1e-3
+                    and np.linalg.norm(surf.axis - axis) < 1e-9)
+            self._cone_group.append(bool(same))
+            if same:
+                self._cone_alpha[k] = surf.alpha
         _ = self.camera.pixel_rays
 
     @property
@@ -121,15 +134,25 @@ class Reconstructor:
         pts = np.full((P, 3), np.nan)
         strong = det.sigma_px <= opt.max_sigma_px
         sel = (dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & strong
-        for k in np.unique(dec.stripe[sel]):
-            m = sel & (dec.stripe == k)
+        # stripes whose surfaces are cones of one apex and axis (the fitted projector's) are
+        # triangulated in one batched intersection; the others (own surfaces, splines) one by one
+        rays_all = self.camera.rays_at(det.uv[sel]) if sel.any() else np.zeros((0, 3))
+        sel_i = np.nonzero(sel)[0]
+        lab = dec.stripe[sel]
+        shared = np.array([self._cone_group[k] for k in lab], bool) if lab.size else np.zeros(0, bool)
+        if shared.any():
+            apex, axis, front = self._cone_common
+            t = intersect_ray_cone(np.zeros(3), rays_all[shared], apex, axis, self._cone_alpha[lab[shared]],
+                                   front=front)
+            pts[sel_i[shared]] = rays_all[shared] * t[:, None]
+        for k in np.unique(lab[~shared]):
+            m = ~shared & (lab == k)
             sp = self._splines[k]
             if sp is not None:
-                pts[m] = triangulate_spline(self.camera, det.uv[m], sp)
+                pts[sel_i[m]] = triangulate_spline(self.camera, det.uv[sel_i[m]], sp)
             elif self._surfaces[k] is not None:
-                rays = self.camera.rays_at(det.uv[m])
-                t = self._surfaces[k].intersect(np.zeros(3), rays)
-                pts[m] = rays * t[:, None]
+                t = self._surfaces[k].intersect(np.zeros(3), rays_all[m])
+                pts[sel_i[m]] = rays_all[m] * t[:, None]
         z0, z1 = self.system.depth_range_mm
         span = z1 - z0
         ok = sel & np.isfinite(pts).all(axis=1) & (pts[:, 2] >= z0 - 0.1 * span) & (pts[:, 2] <= z1 + 0.1 * span)
