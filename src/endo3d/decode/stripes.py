@@ -130,6 +130,7 @@ class _Track:
     score: np.ndarray  # code score per candidate
     depth: np.ndarray  # median depth per candidate
     row_depth: np.ndarray  # (n_cand, n_rows) depth per sampled row
+    row_beta: np.ndarray | None = None  # (n_cand, n_rows) projector beta per sampled row
 
 
 def _track_samples(det: StripeDetection, idx: np.ndarray, step: int, rel_lit: float):
@@ -241,7 +242,7 @@ def _score_track(model: CodedModel, rows, lit, cand, sub, bs, zs, opt: DecodeOpt
         fin = np.isfinite(z)
         depth = np.where(fin, z, 0.0).sum(axis=1) / np.maximum(fin.sum(axis=1), 1)  # mean depth per candidate
     depth[~fin.any(axis=1)] = np.nan
-    return score, logl, depth, z
+    return score, logl, depth, z, beta
 
 
 def _links(tracks: dict[int, _Track], opt: DecodeOptions) -> list[tuple[int, int, int, int]]:
@@ -392,6 +393,32 @@ def _identify_patch(members, pos, tracks, n_stripes, opt, track_label, track_sco
             track_reason[t] = 0
 
 
+def _segment_agreement(det: StripeDetection, tracks: dict, track_label: np.ndarray, pattern: Pattern,
+                       opt: DecodeOptions) -> np.ndarray:
+    """(P,) per peak, how well its segment (its dash) agrees with the identified stripe's code, in [0, 1].
+
+    The mean predicted probability of being lit over the segment's peaks, relative to the best a
+    dash can score under the soft dash ends; 1 for continuous stripes and unidentified tracks. A
+    piece of another stripe's light linked into a track across an occlusion scores low: it lowers
+    the confidence of those points only, not of the whole track.
+    """
+    out = np.ones(det.uv.shape[0])
+    for t, tr in tracks.items():
+        k = track_label[t]
+        if k < 0 or tr.row_beta is None or not pattern.stripes[k].dashed:
+            continue
+        st = pattern.stripes[k]
+        j = int(np.nonzero(tr.cand == k)[0][0])
+        b = np.interp(det.uv[tr.idx, 1], tr.rows, tr.row_beta[j])
+        d = 0.5 * st.duty * st.period - np.abs(st.dash_offset(b))
+        p_lit = 1.0 / (1.0 + np.exp(-d / (0.5 * opt.edge_tol_beta)))
+        seg = det.segment[tr.idx]
+        uniq, inv = np.unique(seg, return_inverse=True)
+        mean = np.bincount(inv, p_lit) / np.bincount(inv)
+        out[tr.idx] = np.clip(mean[inv] / 0.9, 0.0, 1.0)  # a correct dash scores about 0.9 or more
+    return out
+
+
 def _check_links(links, pattern: Pattern, track_label: np.ndarray, track_reason: np.ndarray) -> None:
     """Leave out tracks whose identity the neighbourhood does not support (in place).
 
@@ -483,12 +510,13 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
             bs = B[pos:pos + n].reshape(cand.size, sub.size)
             zs = Z[pos:pos + n].reshape(cand.size, sub.size)
             pos += n
-            score, logl, depth, zrow = _score_track(model, rows, lit, cand, sub, bs, zs, opt, zlo, zhi)
+            score, logl, depth, zrow, brow = _score_track(model, rows, lit, cand, sub, bs, zs, opt, zlo, zhi)
             keep = np.isfinite(logl)
             if not keep.any():
                 track_reason[t] = 2
                 continue
-            tracks[t] = _Track(idx, rows, u, lit, cand[keep], logl[keep], score[keep], depth[keep], zrow[keep])
+            tracks[t] = _Track(idx, rows, u, lit, cand[keep], logl[keep], score[keep], depth[keep], zrow[keep],
+                               brow[keep])
 
     # neighbourhood: link tracks that are neighbours along image rows into patches of surface, with
     # the stripe step between them; a patch is then identified as a whole (one offset for all its
@@ -501,6 +529,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
                         track_post, track_reason, track_best)
 
     _check_links(links, model.pattern, track_label, track_reason)
+    seg_agree = _segment_agreement(det, tracks, track_label, model.pattern, opt)
 
     stripe = np.full(P, -1, np.int32)
     conf = np.zeros(P)
@@ -509,7 +538,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
         reason[idx] = track_reason[t]
         if track_label[t] >= 0:
             stripe[idx] = track_label[t]
-            conf[idx] = track_post[t] * track_score[t]
+            conf[idx] = track_post[t] * track_score[t] * seg_agree[idx]
     ids = np.array([s.id for s in model.pattern.stripes], np.int32)
     stripe_id = np.where(stripe >= 0, ids[np.maximum(stripe, 0)], -1).astype(np.int32)
     return Decoded(stripe, stripe_id, conf, reason, track_label, track_score, track_post, track_reason, track_best)
