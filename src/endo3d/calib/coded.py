@@ -1,12 +1,14 @@
 """``endo3d calibrate`` for a coded stripe pattern: the camera, then every stripe and the projector.
 
 For each ``NN_white`` / ``NN_pattern`` pair the board pose comes from the white frame and the
-stripes from the pattern frame (:func:`endo3d.detect.stripes.detect_stripes`). On a board, which is
-a plane, the stripes appear in the order of the pattern and none is skipped; the zero-order spot
-(the projector's axis, at alpha = 0) anchors the count: the track through it is the central stripe,
-its neighbours along the rows the next ones out. Each stripe's points are lifted onto the board
-plane and :func:`endo3d.calib.stripes.calibrate_stripes` fits the projector jointly (DOE cones), each
-stripe on its own, and the depth splines, compared on held-out poses.
+stripes from the pattern frame (:func:`endo3d.detect.stripes.detect_stripes`), lifted onto the
+board's paper. The zero-order spots (on the projector's z axis) and the stripe through them (the
+plane alpha = 0) give a first projector pose (:func:`bootstrap_projector`); each track is labelled
+with the stripe whose alpha is nearest to its points' direction cosine from that pose, and
+:func:`endo3d.calib.stripes.calibrate_stripes` fits the projector jointly (DOE cones), each stripe
+on its own, and the depth splines, compared on held-out poses. The boards are then labelled again
+with the fitted projector (views whose stripes lie far from its cones are left out) and fitted once
+more.
 
 The stripes fix the projector's centre and its x axis but not its roll about that axis; the roll
 matters for reading the dash codes (they are read in the projector's ``beta``). The zero-order spots
@@ -48,78 +50,6 @@ class CodedCalibResult:
     stripes: object
     pairs: list[CodedPairResult]
     poses: list[dict[int, PoseSheet]]
-
-
-def label_board_tracks(det, zero_uv: tuple[float, float], centre_index: int, n_stripes: int, camera,
-                       R: np.ndarray, t: np.ndarray, min_rows: int = 20) -> dict[int, int]:
-    """Stripe index of each track of a board view, counted along the rows from the central track.
-
-    Neighbouring tracks along a row are lifted onto the board plane; their distance there, divided
-    by the range and multiplied by the cosine of incidence, is the angle between them as the camera
-    sees it, about the pattern's stripe spacing times the number of steps between them (a stripe
-    lost on an ink square makes a step of 2). The steps link the tracks into patches (strongest
-    links first); a track's index is the central index plus its position from the track through
-    the zero order.
-    """
-    from endo3d.decode.stripes import _neighbour_pairs_rows, _patches, _track_samples
-
-    n = R[:, 2]
-    off = float(n @ t)
-
-    class _T:
-        pass
-
-    tracks = {}
-    for k, idx in enumerate(det.track_indices()):
-        if idx.size < min_rows:
-            continue
-        tr = _T()
-        tr.rows, tr.u, _ = _track_samples(det, idx, 2, 0.0)
-        rays = camera.unproject(np.c_[tr.u, tr.rows])
-        with np.errstate(invalid="ignore", divide="ignore"):
-            tr.X = rays * (off / (rays @ n))[:, None]
-        tracks[k] = tr
-    if not tracks:
-        return {}
-    pairs = _neighbour_pairs_rows(tracks)
-    ang = {}
-    for (a, b), rows in pairs.items():
-        if rows.size < 6:
-            continue
-        ta, tb = tracks[a], tracks[b]
-        ia = np.clip(np.searchsorted(ta.rows, rows), 0, ta.rows.size - 1)
-        ib = np.clip(np.searchsorted(tb.rows, rows), 0, tb.rows.size - 1)
-        Xa, Xb = ta.X[ia], tb.X[ib]
-        r = np.linalg.norm(Xa, axis=1)
-        cosi = np.abs((Xa / r[:, None]) @ n)
-        ang[(a, b)] = (float(np.nanmedian(np.linalg.norm(Xb - Xa, axis=1) * cosi / r)), int(rows.size))
-    if not ang:
-        return {}
-    unit = float(np.median([v for v, _ in ang.values()]))
-    links = []
-    for (a, b), (v, nr) in ang.items():
-        d = v / unit
-        k = int(round(d))
-        if 1 <= k <= 3 and abs(d - k) < 0.3:
-            links.append((a, b, k, nr))
-    comp, pos = _patches(list(tracks), links)
-    # the central track: the one that passes closest to the zero order (in its rows, or interpolated)
-    u0, v0 = zero_uv
-    best, bd = None, 4.0
-    for k, tr in tracks.items():
-        if tr.rows[0] - 40 <= v0 <= tr.rows[-1] + 40:
-            d = abs(float(np.interp(v0, tr.rows, tr.u)) - u0)
-            if d < bd:
-                best, bd = k, d
-    if best is None:
-        return {}
-    out = {}
-    for k in tracks:
-        if comp[k] == comp[best]:
-            i = centre_index + pos[k] - pos[best]
-            if 0 <= i < n_stripes:
-                out[k] = i
-    return out
 
 
 def bootstrap_projector(zero_pts: list[np.ndarray], central_pts: list[np.ndarray], track_pts: list[np.ndarray],

@@ -5,18 +5,18 @@ whose light surface the track's rays meet within the calibrated depth range. For
 candidates the track is triangulated and the projector's direction cosine ``beta`` of every row is
 computed: there the candidate predicts whether the stripe is lit (a dash) or dark (a gap). Read in
 ``beta``, the dash code is the same at any depth and tilt. The **code score** of a candidate is the
-share of the track's rows where prediction and observation agree (rows within ``edge_tol_beta`` of
-a predicted dash end are not counted).
+share of the track's rows where prediction and observation agree (with soft steps at the predicted
+dash ends), normalised by what a perfect observation would score.
 
-Neighbouring tracks then constrain each other (the **neighbourhood constraint**): the right-hand
-neighbour of stripe k in an image row is stripe k + 1 on a continuous surface (k + 2 or k + 3 when
-stripes are hidden), at a similar depth. Each track's code evidence and its neighbours' are combined
-by max-sum message passing on the graph of neighbouring tracks; for the De Bruijn pattern, this is
-where the window of two dashed lines identifies a line, and where a continuous line gets its
-identity from the dashed lines beside it. A track is identified when its best label is clearly
-better than the second (``min_posterior``) and its own code agrees with it (``min_score``);
-otherwise it is left out, not guessed. A last check drops tracks whose identity contradicts a
-confidently identified neighbour.
+Neighbouring tracks then constrain each other (the **neighbourhood constraint**): tracks that are
+immediate neighbours along image rows are linked with the stripe step read from the image spacing,
+if their depths agree under it. Linked tracks form patches of surface with known relative positions,
+and each patch is identified as a whole, by the offset that maximises the sum of its tracks' code
+evidence; for the De Bruijn pattern, this is where the window of two dashed lines identifies a line,
+and where a continuous line gets its identity from the dashed lines beside it. A track is identified
+when its patch's best offset is clearly better than the others (``min_posterior``) and its own code
+agrees with it (``min_score``); otherwise it is left out, not guessed. Last checks drop tracks whose
+identity contradicts a linked neighbour's, and continuous lines not next to an identified dashed one.
 """
 
 from __future__ import annotations
@@ -64,7 +64,6 @@ class DecodeOptions:
     min_posterior: float = 0.99
     neighbour_depth_rel: float = 0.15  # largest relative depth change between neighbouring tracks
     skip_penalty: float = 3.0  # log-odds cost of a hidden stripe between two neighbours
-    n_sweeps: int = 4
 
 
 @dataclass(frozen=True)
@@ -128,7 +127,6 @@ class _Track:
     cand: np.ndarray  # candidate stripe indices
     logl: np.ndarray  # log-likelihood per candidate
     score: np.ndarray  # code score per candidate
-    depth: np.ndarray  # median depth per candidate
     row_depth: np.ndarray  # (n_cand, n_rows) depth per sampled row
     row_beta: np.ndarray | None = None  # (n_cand, n_rows) projector beta per sampled row
 
@@ -157,14 +155,6 @@ def _track_samples(det: StripeDetection, idx: np.ndarray, step: int, rel_lit: fl
     return rows, uu, lit
 
 
-def _candidates(model: CodedModel, rays_mid: np.ndarray, zlo: float, zhi: float) -> np.ndarray:
-    """Stripes whose cone the ray (3,) meets within [zlo, zhi]."""
-    n = len(model.pattern.stripes)
-    X = model.cone_points(np.repeat(rays_mid[None, :], n, axis=0), np.arange(n))
-    z = X[:, 2]
-    return np.nonzero(np.isfinite(z) & (z >= zlo) & (z <= zhi))[0]
-
-
 def _all_candidates(det: StripeDetection, model: CodedModel, zlo: float, zhi: float) -> list[np.ndarray]:
     """Per track, the stripes whose cone its rays meet within [zlo, zhi] at a quarter, half and three
     quarters of its length (one batched intersection for the whole frame)."""
@@ -182,14 +172,11 @@ def _all_candidates(det: StripeDetection, model: CodedModel, zlo: float, zhi: fl
 
 
 @lru_cache(maxsize=8)
-def _stripe_params_cached(pattern_id: int, pattern: Pattern) -> np.ndarray:
+def _stripe_params(pattern: Pattern) -> np.ndarray:
+    """(n_stripes, 6) period, duty, phase, dashed, beta_min, beta_max of a pattern's stripes (cached;
+    patterns are immutable and hash by identity)."""
     return np.array([[st.period, st.duty, st.phase, float(st.dashed), st.beta_min, st.beta_max]
                      for st in pattern.stripes])
-
-
-def _stripe_params(pattern: Pattern) -> np.ndarray:
-    """(n_stripes, 6) period, duty, phase, dashed, beta_min, beta_max of a pattern's stripes (cached)."""
-    return _stripe_params_cached(id(pattern), pattern)
 
 
 def _score_track(model: CodedModel, rows, lit, cand, sub, bs, zs, opt: DecodeOptions, zlo: float = 0.0,
@@ -197,10 +184,10 @@ def _score_track(model: CodedModel, rows, lit, cand, sub, bs, zs, opt: DecodeOpt
     """Code score and log-likelihood of each candidate stripe of one track.
 
     ``bs``, ``zs`` (n_cand, len(sub)): the projector's beta and the depth of the track's sampled rows
-    ``rows[sub]`` under each candidate. Returns (score, logl, mean depth) per candidate and the
-    depth (n_cand, len(rows)) per sampled row.
+    ``rows[sub]`` under each candidate. Returns (score, logl) per candidate, and the depth and the
+    beta (n_cand, len(rows)) per sampled row.
     """
-    m, k = rows.size, cand.size
+    m = rows.size
     # linear interpolation on the common sub-grid (one set of weights for all candidates)
     rs = rows[sub]
     if sub.size >= 2:
@@ -238,11 +225,7 @@ def _score_track(model: CodedModel, rows, lit, cand, sub, bs, zs, opt: DecodeOpt
         perfect = (np.maximum(inside, 1.0 - inside) * ok).sum(axis=1)
         score = np.where(good, (agree * ok).sum(axis=1) / np.maximum(perfect, 1e-12), 0.0)
         logl = np.where(good, w_obs * (np.log(e + (1 - 2 * e) * agree) * ok).sum(axis=1), -np.inf)
-    with np.errstate(invalid="ignore"):
-        fin = np.isfinite(z)
-        depth = np.where(fin, z, 0.0).sum(axis=1) / np.maximum(fin.sum(axis=1), 1)  # mean depth per candidate
-    depth[~fin.any(axis=1)] = np.nan
-    return score, logl, depth, z, beta
+    return score, logl, z, beta
 
 
 def _links(tracks: dict[int, _Track], opt: DecodeOptions) -> list[tuple[int, int, int, int]]:
@@ -510,12 +493,12 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
             bs = B[pos:pos + n].reshape(cand.size, sub.size)
             zs = Z[pos:pos + n].reshape(cand.size, sub.size)
             pos += n
-            score, logl, depth, zrow, brow = _score_track(model, rows, lit, cand, sub, bs, zs, opt, zlo, zhi)
+            score, logl, zrow, brow = _score_track(model, rows, lit, cand, sub, bs, zs, opt, zlo, zhi)
             keep = np.isfinite(logl)
             if not keep.any():
                 track_reason[t] = 2
                 continue
-            tracks[t] = _Track(idx, rows, u, lit, cand[keep], logl[keep], score[keep], depth[keep], zrow[keep],
+            tracks[t] = _Track(idx, rows, u, lit, cand[keep], logl[keep], score[keep], zrow[keep],
                                brow[keep])
 
     # neighbourhood: link tracks that are neighbours along image rows into patches of surface, with

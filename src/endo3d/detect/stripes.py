@@ -74,13 +74,17 @@ class StripeDetection:
     noise: float
     n_tracks: int
     diag: dict = field(default_factory=dict)
+    _tracks: list | None = field(default=None, repr=False, compare=False)
 
     def track_indices(self) -> list[np.ndarray]:
-        """Peak indices (sorted by row) of each track."""
-        order = np.argsort(self.track, kind="stable")
-        t = self.track[order]
-        cuts = np.searchsorted(t, np.arange(self.n_tracks + 1))
-        return [order[cuts[i]:cuts[i + 1]] for i in range(self.n_tracks)]
+        """Peak indices (sorted by row) of each track (computed once; detection, decoding and
+        reconstruction all walk the tracks)."""
+        if self._tracks is None:
+            order = np.argsort(self.track, kind="stable")
+            t = self.track[order]
+            cuts = np.searchsorted(t, np.arange(self.n_tracks + 1))
+            self._tracks = [order[cuts[i]:cuts[i + 1]] for i in range(self.n_tracks)]
+        return self._tracks
 
 
 @numba.njit(cache=True)
