@@ -650,3 +650,18 @@ def test_pixel_rays(cam):
         uv, ok = cam.project(rays[v, u][None])
         assert ok[0]
         np.testing.assert_allclose(uv[0], [u, v], atol=1e-9)
+
+
+def test_rays_at_interpolates_the_per_pixel_rays():
+    cam = fisheye_with_fov(120.0, FISHEYE_120_DIST, 160, 90)
+    rng = np.random.default_rng(11)
+    uv = np.c_[rng.uniform(-0.5, 159.5, 400), rng.uniform(-0.5, 89.5, 400)]
+    uv[:3] = [[0.0, 0.0], [159.0, 89.0], [-0.4, 40.0]]  # the last centre, and the outer half pixel
+    uv[3] = np.nan
+    rays = cam.rays_at(uv)
+    ref = cam.unproject(uv)
+    assert np.all(np.isnan(rays[3]))
+    good = np.isfinite(uv).all(axis=1)
+    np.testing.assert_allclose(np.linalg.norm(rays[good], axis=1), 1.0, atol=1e-12)
+    # bilinear between pixel centres: the rays' curvature across one pixel, ~1e-6 rad at this size
+    assert np.degrees(np.arccos(np.clip((rays[good] * ref[good]).sum(axis=1), -1, 1))).max() < 1e-3

@@ -19,12 +19,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import cv2
 import numba
 import numpy as np
 
-from endo3d.detect.line import laser_signal
+from endo3d.detect.line import laser_signal, signal_coefficients
 
 
 @dataclass(frozen=True)
@@ -40,13 +41,12 @@ class StripeDetectOptions:
     min_segment_rows: int = 3
     max_gap_rows: int = 110  # longest gap bridged between two segments of one track
     gap_tol_px: float = 2.0  # bridging tolerance at the end of the gap (plus 2 % of the gap)
-    saturation: float | None = None  # raw level at which a pixel counts as clipped (None: 250 for uint8)
 
     def __post_init__(self) -> None:
         if self.line_sigma_px <= 0 or self.min_snr <= 0 or self.link_px <= 0:
             raise ValueError("line_sigma_px, min_snr, link_px: must be > 0")
-        if self.background_px < 3:
-            raise ValueError("background_px: must be >= 3")
+        if not 3 <= self.background_px <= 31:
+            raise ValueError("background_px: must be within [3, 31]")
 
 
 @dataclass
@@ -56,13 +56,16 @@ class StripeDetection:
     Attributes
     ----------
     uv : (P, 2) float64, px — peak centres (u sub-pixel, v the row)
-    sigma_px : (P,) float64 — 1-sigma uncertainty of u
+    sigma_px : (P,) float64 — 1-sigma uncertainty of u from the noise (white-noise model)
     amplitude : (P,) float32 — peak height above the background (signal units)
     width_px : (P,) float32 — RMS width of the peak across the stripe
     segment : (P,) int32 — segment index of each peak
     track : (P,) int32 — track index of each peak (-1: its segment was too short)
     noise : float — robust noise sigma of the signal
     n_tracks : int
+    scatter_px : (P,) float64 — realised scatter of u about its track's local trace
+        (:func:`track_scatter_px`; 0 off tracks): errors correlated along the stripe (texture,
+        speckle, faint light) that ``sigma_px`` does not see
     """
 
     uv: np.ndarray
@@ -73,6 +76,7 @@ class StripeDetection:
     track: np.ndarray
     noise: float
     n_tracks: int
+    scatter_px: np.ndarray | None = None
     diag: dict = field(default_factory=dict)
     _tracks: list | None = field(default=None, repr=False, compare=False)
 
@@ -80,58 +84,246 @@ class StripeDetection:
         """Peak indices (sorted by row) of each track (computed once; detection, decoding and
         reconstruction all walk the tracks)."""
         if self._tracks is None:
-            order = np.argsort(self.track, kind="stable")
-            t = self.track[order]
-            cuts = np.searchsorted(t, np.arange(self.n_tracks + 1))
+            order, cuts = group_by_label(self.track, self.n_tracks)
             self._tracks = [order[cuts[i]:cuts[i + 1]] for i in range(self.n_tracks)]
         return self._tracks
 
 
+@numba.njit(cache=True, fastmath=True)
+def _window_min(dst, pad, b1, b2, width):
+    """dst[u] = min(pad[u:u + width]) for u < len(dst) (width <= 31), by doubling spans: a window of
+    ``width`` is two overlapping windows of the largest power of two in it. The shifts of the
+    doubling passes are literals and the buffers distinct, so that every pass vectorises."""
+    n = pad.shape[0]
+    span = 1
+    if width >= 2:
+        for u in range(n - 1):
+            b1[u] = min(pad[u], pad[u + 1])
+        span = 2
+    if width >= 4:
+        for u in range(n - 3):
+            b2[u] = min(b1[u], b1[u + 2])
+        span = 4
+    if width >= 8:
+        for u in range(n - 7):
+            b1[u] = min(b2[u], b2[u + 4])
+        span = 8
+    if width >= 16:
+        for u in range(n - 15):
+            b2[u] = min(b1[u], b1[u + 8])
+        span = 16
+    rest = width - span
+    m = dst.shape[0]
+    if span == 1:
+        for u in range(m):
+            dst[u] = pad[u]
+    elif span == 2 or span == 8:
+        for u in range(m):
+            dst[u] = min(b1[u], b1[u + rest])
+    else:
+        for u in range(m):
+            dst[u] = min(b2[u], b2[u + rest])
+
+
+@numba.njit(cache=True, fastmath=True)
+def _fill_row(img, r, lut, p, out):
+    """out (W,) = laser signal of image row r: a table per channel for 8-bit frames, else products."""
+    W = img.shape[1]
+    C = img.shape[2]
+    if lut.shape[1] > 0:
+        if C == 3:
+            for u in range(W):
+                # int(): the same code compiles for other pixel types, which never take this branch
+                out[u] = lut[0, int(img[r, u, 0])] + lut[1, int(img[r, u, 1])] + lut[2, int(img[r, u, 2])]
+        else:
+            for u in range(W):
+                out[u] = lut[0, int(img[r, u, 0])]
+    elif C == 3:
+        for u in range(W):
+            out[u] = (p[0] * np.float32(img[r, u, 0]) + p[1] * np.float32(img[r, u, 1])
+                      + p[2] * np.float32(img[r, u, 2]))
+    else:
+        for u in range(W):
+            out[u] = p[0] * np.float32(img[r, u, 0])
+
+
+@numba.njit(cache=True, fastmath=True)
+def _stripe_signal(img, lut, p, taps, bh):
+    """(H, W) float32: laser signal, smoothed along the columns (``taps``, rows replicated at the
+    borders), minus its grey opening along the rows (flat element of 2 bh + 1, clipped at the edges).
+
+    One pass over the frame with a ring of ``len(taps)`` signal rows, so each pixel is read once;
+    every inner loop runs over a whole row between distinct buffers, so that it vectorises.
+    """
+    H, W = img.shape[0], img.shape[1]
+    K = taps.shape[0]
+    R = K // 2
+    w = 2 * bh + 1
+    ring = np.empty((K, W), np.float32)
+    sig = np.empty((H, W), np.float32)
+    row = np.empty(W, np.float32)
+    pad = np.empty(W + 2 * bh, np.float32)
+    b1 = np.empty(W + 2 * bh, np.float32)
+    b2 = np.empty(W + 2 * bh, np.float32)
+    ero = np.empty(W, np.float32)
+    filled = -1  # the last image row in the ring (row i sits in slot i % K)
+    for r in range(H):
+        top = min(r + R, H - 1)
+        while filled < top:
+            filled += 1
+            _fill_row(img, filled, lut, p, ring[filled % K])
+        for u in range(W):
+            row[u] = 0.0
+        for k in range(K):
+            t = taps[k]
+            src = ring[min(max(r + k - R, 0), H - 1) % K]
+            for u in range(W):
+                row[u] += t * src[u]
+        # opening = dilation of the erosion, the dilation as minus the erosion of minus; beyond the
+        # row ends counts as absent (+inf in both erosions)
+        for u in range(bh):
+            pad[u] = np.inf
+            pad[W + bh + u] = np.inf
+        for u in range(W):
+            pad[bh + u] = row[u]
+        _window_min(ero, pad, b1, b2, w)
+        for u in range(W):
+            pad[bh + u] = -ero[u]
+        out = sig[r]
+        _window_min(out, pad, b1, b2, w)
+        for u in range(W):
+            out[u] = row[u] + out[u]
+    return sig
+
+
 @numba.njit(cache=True)
-def _row_peaks(s, v, thr, half, max_w2, out_u, out_a, out_w, out_s, noise, n0):
-    """Peaks of one row of the background-free signal ``s`` (W,): COG centre, RMS width, sigma."""
+def _abs_second_differences(sig, row_step):
+    """|s[u + 2] - 2 s[u + 1] + s[u]| along every ``row_step``-th row, flattened."""
+    H, W = sig.shape
+    n_rows = (H + row_step - 1) // row_step
+    m = max(W - 2, 0)
+    d = np.empty(n_rows * m, np.float32)
+    n = 0
+    for r in range(0, H, row_step):
+        s = sig[r]
+        for u in range(m):
+            d[n + u] = abs(s[u + 2] - 2.0 * s[u + 1] + s[u])
+        n += m
+    return d
+
+
+def _median(x: np.ndarray) -> float:
+    """Median by partition (np.median sorts more than it needs to for large arrays)."""
+    n = x.size
+    k = n // 2
+    part = np.partition(x, k)
+    return float(part[k]) if n % 2 else 0.5 * float(part[:k].max() + part[k])
+
+
+def noise_sigma(sig: np.ndarray, row_step: int = 8) -> float:
+    """Robust noise sigma of a background-free signal (H, W): the MAD of horizontal second
+    differences in every ``row_step``-th row, leaving out those beyond 5 times their median (stripe
+    flanks), divided by sqrt(6) (the second difference of white noise has 6 times its variance)."""
+    d = _abs_second_differences(sig, int(row_step))
+    if d.size == 0:
+        return 1e-6
+    d = d[d < 5 * (_median(d) + 1e-6)]
+    return (1.4826 * _median(d) / math.sqrt(6.0) if d.size else 0.0) + 1e-6
+
+
+def stripe_signal(image: np.ndarray, weights: np.ndarray | None, options: "StripeDetectOptions") -> np.ndarray:
+    """(H, W) float32 background-free laser signal of a pattern frame, the input of the peak search.
+
+    The ruler's colour unmixing (:func:`endo3d.detect.line.signal_coefficients`), a Gaussian of
+    ``smooth_along_px`` along the stripes, minus the grey opening of ``background_px`` across them
+    (what is narrower than the opening is stripe light; the rest is background).
+    """
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.ndim != 3 or img.shape[2] not in (1, 3):
+        raise ValueError(f"image: must be (H, W) or (H, W, 3), got shape {image.shape}")
+    if img.shape[2] == 3:
+        if weights is None:
+            raise ValueError("weights: a colour frame needs the laser colour weights")
+        p = signal_coefficients(np.asarray(weights, float))[0].astype(np.float32)
+    else:
+        p = np.ones(1, np.float32)
+    if img.dtype == np.uint8:
+        lut = (p[:, None] * np.arange(256, dtype=np.float32)[None, :]).astype(np.float32)
+    else:
+        lut = np.zeros((p.size, 0), np.float32)
+        if img.dtype not in (np.uint16, np.float32):
+            img = img.astype(np.float32)
+    img = np.ascontiguousarray(img)
+    taps = _along_taps(float(options.smooth_along_px))
+    return _stripe_signal(img, lut, p, taps, int(options.background_px) // 2)
+
+
+@lru_cache(maxsize=8)
+def _along_taps(sigma: float) -> np.ndarray:
+    if sigma <= 0:
+        return np.ones(1, np.float32)
+    k = int(2 * np.ceil(3 * sigma) + 1)
+    return cv2.getGaussianKernel(k, sigma).ravel().astype(np.float32)
+
+
+@numba.njit(cache=True)
+def _row_peaks(s, thr, half, max_w2, out_u, out_a, out_w, out_s, noise, n0):
+    """Peaks of one row of the background-free signal ``s`` (W,): COG centre, RMS width, sigma.
+
+    Blocks of 16 pixels whose maximum is below ``thr`` are skipped after one vectorised max: few
+    pixels are stripe tops.
+    """
     W = s.shape[0]
     n = n0
-    for u in range(half + 1, W - half - 1):
-        x = s[u]
-        if x < thr or x < s[u - 1] or x <= s[u + 1]:
+    lo = half + 1
+    hi = W - half - 1
+    for b0 in range(lo, hi, 16):
+        b1 = min(b0 + 16, hi)
+        m = s[b0]
+        for u in range(b0 + 1, b1):
+            m = max(m, s[u])
+        if m < thr:
             continue
-        # the highest within +-half (noise and speckle split a stripe's top into two local maxima)
-        top = True
-        for k in range(2, half + 1):
-            if s[u - k] > x or s[u + k] >= x:
-                top = False
-                break
-        if not top:
-            continue
-        m0 = 0.0
-        m1 = 0.0
-        for k in range(-half, half + 1):
-            y = s[u + k]
-            if y > 0:
+        for u in range(b0, b1):
+            x = s[u]
+            if x < thr or x < s[u - 1] or x <= s[u + 1]:
+                continue
+            x = s[u]
+            # the highest within +-half (noise and speckle split a stripe's top into two local maxima)
+            top = True
+            for k in range(2, half + 1):
+                if s[u - k] > x or s[u + k] >= x:
+                    top = False
+                    break
+            if not top:
+                continue
+            # centre of gravity of the positive signal over +-half; the second moments in closed form
+            # (one branch-free loop: the tops are few but their data-dependent branches are not cheap)
+            m0 = 0.0
+            m1 = 0.0
+            s2 = 0.0
+            for k in range(-half, half + 1):
+                y = max(s[u + k], 0.0)
                 m0 += y
                 m1 += y * k
-        if m0 <= 0:
-            continue
-        c = m1 / m0
-        m2 = 0.0
-        e2 = 0.0
-        for k in range(-half, half + 1):
-            y = s[u + k]
-            d = k - c
-            if y > 0:
-                m2 += y * d * d
-            e2 += d * d
-        w2 = m2 / m0
-        if w2 > max_w2:
-            continue
-        if n >= out_u.shape[0]:
-            return n
-        out_u[n] = u + c
-        out_a[n] = x
-        out_w[n] = math.sqrt(w2) if w2 > 0 else 0.0
-        out_s[n] = noise * math.sqrt(e2) / m0
-        n += 1
+                s2 += y * k * k
+            if m0 <= 0:
+                continue
+            c = m1 / m0
+            m2 = max(s2 - c * m1, 0.0)  # sum y (k - c)^2
+            e2 = half * (half + 1) * (2 * half + 1) / 3.0 + (2 * half + 1) * c * c  # sum (k - c)^2
+            w2 = m2 / m0
+            if w2 > max_w2:
+                continue
+            if n >= out_u.shape[0]:
+                return n
+            out_u[n] = u + c
+            out_a[n] = x
+            out_w[n] = math.sqrt(w2) if w2 > 0 else 0.0
+            out_s[n] = noise * math.sqrt(e2) / m0
+            n += 1
     return n
 
 
@@ -145,7 +337,7 @@ def _all_peaks(sig, thr, half, max_w2, noise, cap):
     v = np.empty(cap, np.int32)
     n = 0
     for r in range(H):
-        m = _row_peaks(sig[r], r, thr, half, max_w2, u, a, w, sg, noise, n)
+        m = _row_peaks(sig[r], thr, half, max_w2, u, a, w, sg, noise, n)
         for i in range(n, m):
             v[i] = r
         n = m
@@ -155,12 +347,30 @@ def _all_peaks(sig, thr, half, max_w2, noise, cap):
 
 
 @numba.njit(cache=True)
+def _nearest_in(u, lo, hi, x):
+    """Index in [lo, hi) of the value of the sorted u[lo:hi] nearest to x (-1 if the range is empty)."""
+    if hi <= lo:
+        return -1
+    a, b = lo, hi
+    while b - a > 1:  # u[a] <= x < u[b] (or the ends)
+        m = (a + b) // 2
+        if u[m] <= x:
+            a = m
+        else:
+            b = m
+    if a + 1 < hi and abs(u[a + 1] - x) < abs(u[a] - x):
+        return a + 1
+    return a
+
+
+@numba.njit(cache=True)
 def _segments(u, v, link_px):
-    """Segment label of each peak (peaks sorted by row, then u): mutual nearest in the previous row."""
+    """Segment label of each peak (peaks sorted by row, then u): a peak continues the segment of its
+    nearest peak in the previous row when that is within ``link_px`` and has no nearer peak in this
+    row (mutual nearest); else it starts a new segment."""
     P = u.shape[0]
     seg = np.full(P, -1, np.int32)
     n_seg = 0
-    # start index of each row's peaks
     prev_lo, prev_hi = 0, 0
     i = 0
     last_row = -10
@@ -172,22 +382,12 @@ def _segments(u, v, link_px):
         if r != last_row + 1:
             prev_lo, prev_hi = i, i  # no previous row
         for k in range(i, j):
-            # nearest in the previous row
-            best = -1
-            bd = link_px
-            for q in range(prev_lo, prev_hi):
-                d = abs(u[q] - u[k])
-                if d <= bd:
-                    bd = d
-                    best = q
+            best = _nearest_in(u, prev_lo, prev_hi, u[k])
             if best >= 0:
-                # mutual: no other peak of this row nearer to ``best``
-                ok = True
-                for k2 in range(i, j):
-                    if k2 != k and abs(u[k2] - u[best]) < bd:
-                        ok = False
-                        break
-                if ok and seg[best] >= 0:
+                bd = abs(u[best] - u[k])
+                # mutual: the peak of this row nearest to ``best`` is k itself (or as near)
+                q = _nearest_in(u, i, j, u[best])
+                if bd <= link_px and abs(u[q] - u[best]) >= bd and seg[best] >= 0:
                     seg[k] = seg[best]
                     continue
             seg[k] = n_seg
@@ -196,6 +396,181 @@ def _segments(u, v, link_px):
         last_row = r
         i = j
     return seg, n_seg
+
+
+@numba.njit(cache=True)
+def group_by_label(labels, n):
+    """(order, cuts): a stable counting sort of ``labels`` (P,) in [-1, n); the indices with label
+    i are order[cuts[i]:cuts[i + 1]], in their original order (label -1 is left out)."""
+    counts = np.zeros(n + 1, np.int64)
+    for x in labels:
+        if x >= 0:
+            counts[x + 1] += 1
+    cuts = np.cumsum(counts)
+    fill = cuts[:-1].copy()
+    order = np.empty(cuts[-1], np.int64)
+    for i in range(labels.shape[0]):
+        x = labels[i]
+        if x >= 0:
+            order[fill[x]] = i
+            fill[x] += 1
+    return order, cuts
+
+
+@numba.njit(cache=True)
+def running_median(x, order, cuts, window, shift_ends=False):
+    """(P,) median of ``x`` (finite) over a window of ``window`` (odd) samples along each group:
+    the samples order[cuts[g]:cuts[g + 1]] of group g, in that order.
+
+    The window is centred, with the ends repeated (scipy.ndimage.median_filter, mode "nearest"),
+    and a group of n < window samples uses a window of 2 (n // 2) + 1; or, with ``shift_ends``, the
+    window is shifted inwards at the ends so that it always holds ``window`` samples of the group
+    (all of it when it is shorter; the lower middle sample for an even count): a reference that
+    the last few samples cannot take over.
+    Samples in no group keep NaN.
+    """
+    out = np.full(x.shape[0], np.nan)
+    buf = np.empty(window)  # the window's samples, sorted; slid by one removal and one insertion
+    for g in range(cuts.shape[0] - 1):
+        lo, hi = cuts[g], cuts[g + 1]
+        n = hi - lo
+        if n == 0:
+            continue
+        if shift_ends:
+            w = min(window, n)
+        else:
+            w = min(window, 2 * (n // 2) + 1)
+        h = w // 2
+        first = 0 if shift_ends else -h  # start of the window of sample 0
+        for k in range(w):
+            buf[k] = x[order[lo + min(max(first + k, 0), n - 1)]]
+        buf[:w].sort()
+        start = first
+        for i in range(n):
+            want = min(max(i - h, 0), n - w) if shift_ends else i - h
+            if want != start:  # slide by one: drop the first sample, take the next one in
+                gone = x[order[lo + min(max(start, 0), n - 1)]]
+                new = x[order[lo + min(max(start + w, 0), n - 1)]]
+                start += 1
+                k = 0
+                while k < w - 1 and buf[k] != gone:
+                    k += 1
+                while k < w - 1 and buf[k + 1] < new:
+                    buf[k] = buf[k + 1]
+                    k += 1
+                while k > 0 and buf[k - 1] > new:
+                    buf[k] = buf[k - 1]
+                    k -= 1
+                buf[k] = new
+            out[order[lo + i]] = buf[(w - 1) // 2] if shift_ends and w % 2 == 0 else buf[h]
+    return out
+
+
+@numba.njit(cache=True)
+def _local_quadratic_residuals(u, v, order, cuts, half):
+    """(P,) residual of each grouped peak's u about the least-squares quadratic u(v) through the
+    peaks of its group within +-``half`` rows (NaN where fewer than 5 peaks are there)."""
+    out = np.full(u.shape[0], np.nan)
+    for g in range(cuts.shape[0] - 1):
+        lo, hi = cuts[g], cuts[g + 1]
+        a = lo
+        b = lo
+        for i in range(lo, hi):
+            pi = order[i]
+            v0 = v[pi]
+            while v[order[a]] < v0 - half:
+                a += 1
+            while b < hi and v[order[b]] <= v0 + half:
+                b += 1
+            if b - a < 5:
+                continue
+            # normal equations in centred, scaled rows (x in [-1, 1]) for conditioning
+            s0 = s1 = s2 = s3 = s4 = t0 = t1 = t2 = 0.0
+            for j in range(a, b):
+                x = (v[order[j]] - v0) / half
+                y = u[order[j]] - u[pi]
+                x2 = x * x
+                s0 += 1.0
+                s1 += x
+                s2 += x2
+                s3 += x2 * x
+                s4 += x2 * x2
+                t0 += y
+                t1 += y * x
+                t2 += y * x2
+            # the fit's value at x = 0 (Cramer's rule on the 3 x 3 system)
+            det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
+            if abs(det) < 1e-12:
+                continue
+            c0 = (t0 * (s2 * s4 - s3 * s3) - s1 * (t1 * s4 - s3 * t2) + s2 * (t1 * s3 - s2 * t2)) / det
+            out[pi] = -c0
+    return out
+
+
+@numba.njit(cache=True)
+def _windowed_rms(r2, v, order, cuts, rows):
+    """(P,) mean of ``r2`` over the grouped peaks within +-``rows`` rows (NaN entries left out)."""
+    out = np.full(r2.shape[0], np.nan)
+    for g in range(cuts.shape[0] - 1):
+        lo, hi = cuts[g], cuts[g + 1]
+        a = lo
+        b = lo
+        acc = 0.0
+        cnt = 0
+        for i in range(lo, hi):
+            v0 = v[order[i]]
+            while b < hi and v[order[b]] <= v0 + rows:
+                x = r2[order[b]]
+                if x == x:
+                    acc += x
+                    cnt += 1
+                b += 1
+            while v[order[a]] < v0 - rows:
+                x = r2[order[a]]
+                if x == x:
+                    acc -= x
+                    cnt -= 1
+                a += 1
+            if cnt > 0:
+                out[order[i]] = max(acc, 0.0) / cnt
+    return out
+
+
+def track_scatter_px(u: np.ndarray, v: np.ndarray, track: np.ndarray, n_tracks: int, half: int = 20,
+                     rows: int = 20) -> np.ndarray:
+    """Local RMS scatter (P,) px of the peak centres about a smooth trace of their track.
+
+    The stripe version of :func:`endo3d.detect.line.realised_scatter_px`: the detector's sigma
+    models white noise, but faint light in a dark corner, speckle and blur give errors correlated
+    over many rows that it does not see. The residuals about a local quadratic through the track's
+    peaks within +-``half`` rows measure them directly; clipped at 4 robust sigmas, averaged over
+    +-``rows`` rows and corrected for the fit's three degrees of freedom, they are a floor for
+    sigma. Peaks on no track, or with too few neighbours, get 0.
+    """
+    order, cuts = group_by_label(track, n_tracks)
+    r = _local_quadratic_residuals(u, v.astype(np.float64), order, cuts, float(half))
+    ok = np.isfinite(r)
+    out = np.zeros(u.shape[0])
+    if not ok.any():
+        return out
+    a = np.abs(r[ok])
+    clip = 4.0 * 1.4826 * float(np.partition(a, a.size // 2)[a.size // 2]) + 1e-9
+    r2 = np.where(ok, np.minimum(r * r, clip * clip), np.nan)
+    var = _windowed_rms(r2, v.astype(np.float64), order, cuts, float(rows))
+    good = np.isfinite(var)
+    out[good] = np.sqrt(var[good] / (1.0 - 3.0 / (2 * half + 1)))
+    return out
+
+
+@numba.njit(cache=True)
+def _cell_medians(cell, value, n_cells):
+    """(n_cells,) median of ``value`` per cell index (NaN for empty cells)."""
+    order, cuts = group_by_label(cell, n_cells)
+    out = np.full(n_cells, np.nan)
+    for c in range(n_cells):
+        if cuts[c + 1] > cuts[c]:
+            out[c] = np.median(value[order[cuts[c]:cuts[c + 1]]])
+    return out
 
 
 @numba.njit(cache=True)
@@ -324,12 +699,9 @@ def _slope_field(ends: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         vm = 0.5 * (ends[long_, 0] + ends[long_, 3])
         um = 0.5 * (ends[long_, 1] + ends[long_, 4])
         sl = (ends[long_, 4] - ends[long_, 1]) / np.maximum(ends[long_, 3] - ends[long_, 0], 1.0)
-        ci = np.clip((vm // _FIELD_CELL).astype(int), 0, gh - 1) * gw + np.clip((um // _FIELD_CELL).astype(int), 0, gw - 1)
-        order = np.argsort(ci)
-        ci, sl = ci[order], sl[order]
-        cells, start = np.unique(ci, return_index=True)
-        for c, a, b in zip(cells, start, np.r_[start[1:], ci.size]):
-            f.flat[c] = np.median(sl[a:b])
+        ci = np.clip((vm // _FIELD_CELL).astype(np.int64), 0, gh - 1) * gw + \
+            np.clip((um // _FIELD_CELL).astype(np.int64), 0, gw - 1)
+        f = _cell_medians(ci, sl, gh * gw).reshape(gh, gw)
     if np.isnan(f).all():
         return np.zeros((gh, gw))
     if np.isnan(f).any():
@@ -363,31 +735,18 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
     StripeDetection
     """
     opt = options
-    if image.ndim == 3 and weights is None:
-        raise ValueError("weights: a colour frame needs the laser colour weights")
-    w = np.asarray(weights if weights is not None else (1.0, 1.0, 1.0), float)
-    sig = laser_signal(image, w) if image.ndim == 3 else image.astype(np.float32)
-    if opt.smooth_along_px > 0:
-        k = int(2 * np.ceil(3 * opt.smooth_along_px) + 1)
-        sig = cv2.GaussianBlur(sig, (1, k), 0, sigmaY=opt.smooth_along_px, borderType=cv2.BORDER_REPLICATE)
-    bk = int(opt.background_px) | 1
-    bg = cv2.morphologyEx(sig, cv2.MORPH_OPEN, np.ones((1, bk), np.uint8))
-    sig = np.ascontiguousarray(sig - bg, dtype=np.float32)
-    # noise: robust sigma of horizontal second differences where there is no stripe
-    sub = sig[::8]
-    d2 = (sub[:, 2:] - 2 * sub[:, 1:-1] + sub[:, :-2]).ravel()
-    d2 = d2[np.abs(d2) < 5 * (np.median(np.abs(d2)) + 1e-6)]
-    noise = float(1.4826 * np.median(np.abs(d2)) / np.sqrt(6.0)) + 1e-6
+    sig = stripe_signal(image, weights, opt)
+    noise = noise_sigma(sig, 8)
     half = max(2, int(round(2 * opt.line_sigma_px)))
     max_w2 = (opt.max_width_factor * opt.line_sigma_px) ** 2
     H, W = sig.shape
     cap = H * max(W // 6, 1)
-    u, v, amp, wid, sgm = _all_peaks(sig, float(opt.min_snr * noise), half, float(max_w2), noise, cap)
+    # the threshold in the signal's float32: a float64 one would widen every pixel compared with it
+    u, v, amp, wid, sgm = _all_peaks(sig, np.float32(opt.min_snr * noise), half, float(max_w2), noise, cap)
     sgm = np.sqrt(sgm ** 2 + 0.02 ** 2)  # a floor: the sub-pixel estimator's own bias
     seg, n_seg = _segments(u, v, float(opt.link_px))
     if n_seg:
-        order = np.argsort(seg, kind="stable")  # peaks are in row order, so each segment stays in row order
-        cuts = np.searchsorted(seg[order], np.arange(n_seg + 1))
+        order, cuts = group_by_label(seg, n_seg)  # peaks are in row order, so each segment stays in row order
         ends = _segment_ends(v[order].astype(np.float64), u[order], cuts, 12)
         seg_ok = ends[:, 6] >= opt.min_segment_rows
         # across a gap, follow the local direction of the stripes (from the long segments around),
@@ -403,12 +762,14 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
                                        float(opt.gap_tol_px), 0.02)
         seg_track, n_tracks = _chain(n_seg, seg_ok, cost, ca, cb)
         track = seg_track[seg]
+        scatter = track_scatter_px(u, v, track, int(n_tracks))
     else:
         track = np.zeros(0, np.int32)
         n_tracks = 0
+        scatter = np.zeros(0)
     return StripeDetection(uv=np.c_[u, v.astype(np.float64)], sigma_px=sgm, amplitude=amp, width_px=wid,
                            segment=seg, track=track.astype(np.int32), noise=noise, n_tracks=int(n_tracks),
-                           diag={"signal": sig})
+                           scatter_px=scatter, diag={"signal": sig})
 
 
 @dataclass
@@ -465,19 +826,14 @@ def find_zero_order(image: np.ndarray, weights: np.ndarray | None, box_px: int =
     return ZeroOrder(True, None, (u0 + du, v0 + dv), best, ratio)
 
 
-def relative_amplitude(det: StripeDetection, window: int = 41) -> np.ndarray:
+def relative_amplitude(det: StripeDetection, window: int = 41, shift_ends: bool = False) -> np.ndarray:
     """(P,) each peak's amplitude over the running median amplitude of its track (1 for peaks on no track).
 
     Blur leaves faint light at the ends of a dash, and in a short gap; those peaks are few photons
-    and their centres are noisy: a share well below 1 marks them.
+    and their centres are noisy: a share well below 1 marks them. ``shift_ends``: see
+    :func:`running_median` (the faint tail of a track is then compared with the track, not with itself).
     """
-    from scipy.ndimage import median_filter
-
-    out = np.ones(det.uv.shape[0])
-    for idx in det.track_indices():
-        if idx.size == 0:
-            continue
-        a = det.amplitude[idx].astype(np.float64)
-        ref = median_filter(a, size=min(window, 2 * (a.size // 2) + 1), mode="nearest")
-        out[idx] = a / np.maximum(ref, 1e-12)
-    return out
+    order, cuts = group_by_label(det.track, det.n_tracks)
+    a = det.amplitude.astype(np.float64)
+    ref = running_median(a, order, cuts, window, shift_ends)
+    return np.where(np.isfinite(ref), a / np.maximum(ref, 1e-12), 1.0)

@@ -17,6 +17,8 @@ from typing import Literal
 
 import numpy as np
 
+from endo3d.geometry._kernels import bilinear_rays
+
 CameraModelName = Literal["radtan", "fisheye"]
 
 #: Number of distortion coefficients of each model, in OpenCV's order.
@@ -436,22 +438,10 @@ class Camera:
         endoscopes (the rays' second derivative across one pixel), far below the detection noise,
         and much faster than inverting the lens model for every frame.
         """
-        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
-        lut = self.pixel_rays
-        H, W = lut.shape[:2]
-        u, v = uv[:, 0], uv[:, 1]
-        ok = np.isfinite(u) & np.isfinite(v) & (u >= 0) & (u <= W - 1) & (v >= 0) & (v <= H - 1)
+        uv = np.ascontiguousarray(np.asarray(uv, dtype=np.float64).reshape(-1, 2))
         out = np.full((uv.shape[0], 3), np.nan)
-        if ok.any():
-            uu, vv = u[ok], v[ok]
-            u0 = np.minimum(uu.astype(np.int64), W - 2)
-            v0 = np.minimum(vv.astype(np.int64), H - 2)
-            fu = (uu - u0)[:, None]
-            fv = (vv - v0)[:, None]
-            r = ((lut[v0, u0] * (1 - fu) + lut[v0, u0 + 1] * fu) * (1 - fv)
-                 + (lut[v0 + 1, u0] * (1 - fu) + lut[v0 + 1, u0 + 1] * fu) * fv)
-            out[ok] = r / np.linalg.norm(r, axis=1, keepdims=True)
-        rest = ~ok & np.isfinite(uv).all(axis=1)
+        outside = bilinear_rays(self.pixel_rays, uv, out)
+        rest = outside & np.isfinite(uv).all(axis=1)
         if rest.any():  # the outer half pixel: invert the lens
             out[rest] = self.unproject(uv[rest])
         return out

@@ -1,6 +1,6 @@
 """Rays and light surfaces: intersections and two-ray triangulation.
 
-Everything here is pure, vectorised numpy. Units are millimetres, frames are whatever frame the
+Everything here is pure computation (numpy; the per-ray loop of the cone intersection in Numba). Units are millimetres, frames are whatever frame the
 caller works in (usually the camera frame: x right, y down, z forward). A ray is an origin ``o``
 (3,) or (N, 3) and a direction ``d`` (N, 3), not necessarily unit; points on it are
 ``X = o + t d`` with the ray parameter ``t`` (so ``t`` is in units of ``|d|``; it is in mm when
@@ -26,6 +26,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from endo3d.geometry._kernels import ray_cone_t
 
 __all__ = [
     "ConeSurface",
@@ -217,52 +219,10 @@ def intersect_ray_cone(
     if np.any(np.abs(al) >= 1):
         raise ValueError("alpha: a stripe direction cosine must satisfy |alpha| < 1")
 
-    w = o - p
-    wa = w @ a
-    da = d @ a
-    al2 = al * al
-    w_norm = np.linalg.norm(w, axis=1)
-    d_norm = np.linalg.norm(d, axis=1)
-    # Factored forms keep the small differences accurate.
-    A = (da - al * d_norm) * (da + al * d_norm)
-    c = (wa - al * w_norm) * (wa + al * w_norm)
-    b = wa * da - al2 * _dot(w, d)
-    # b^2 - A c = alpha^2 ((1 - alpha^2) |m|^2 - (a.m)^2) with the moment m = w x d; this form
-    # has no cancellation between the O(1) terms, so near-planar cones keep both roots apart.
-    m = np.cross(w, d)
-    m2 = _dot(m, m)
-    am = m @ a
-    inner = (1.0 - al2) * m2 - am * am
-    # A tangent ray gives inner ~ 0; tolerate rounding below zero.
-    inner = np.where((inner < 0) & (inner > -1e-14 * m2), 0.0, inner)
-    has_root = inner >= 0
-    sqrt_disc = np.abs(al) * np.sqrt(np.where(has_root, inner, 0.0))
-    sign_b = np.where(b >= 0, 1.0, -1.0)
-    q = -(b + sign_b * sqrt_disc)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        roots = np.stack([q / A, c / q], axis=1)  # (N, 2)
-    roots = np.where(has_root[:, None] & np.isfinite(roots), roots, np.nan)
-
-    # Validate each candidate: strictly in front of the origin, right nappe, in front.
-    X = o[:, None, :] + roots[:, :, None] * d[:, None, :]  # (N, 2, 3)
-    v = X - p
-    valid = roots > 0
-    valid &= al[:, None] * (v @ a) > 0
-    if fr is not None:
-        valid &= v @ fr > 0
-    roots = np.where(valid, roots, np.inf)
-    t_cone = roots.min(axis=1)
-    t_cone = np.where(np.isfinite(t_cone), t_cone, np.nan)
-
-    planar = np.abs(al) < ALPHA_PLANE_TOL
-    if np.any(planar):
-        t_plane = intersect_ray_plane(o[planar], d[planar], a, float(a @ p))
-        if fr is not None:
-            Xp = o[planar] + t_plane[:, None] * d[planar]
-            t_plane = np.where((Xp - p) @ fr > 0, t_plane, np.nan)
-        t_cone = t_cone.copy()
-        t_cone[planar] = t_plane
-    return t_cone
+    t = ray_cone_t(np.ascontiguousarray(o[:1] if np.ndim(origins) == 1 else o), np.ascontiguousarray(d), p, a,
+                   np.ascontiguousarray(al, dtype=np.float64), fr if fr is not None else np.zeros(3),
+                   fr is not None, PARALLEL_TOL, ALPHA_PLANE_TOL)
+    return t
 
 
 # --------------------------------------------------------------------------------------------

@@ -11,10 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.special import erf
 
 from endo3d.calib.laser import DepthSpline, triangulate_spline
 from endo3d.decode.stripes import CodedModel, DecodeOptions, decode_stripes
-from endo3d.detect.stripes import StripeDetectOptions, detect_stripes
+from endo3d.detect.stripes import (StripeDetectOptions, detect_stripes, group_by_label, relative_amplitude,
+                                   running_median)
 from endo3d.geometry.rays import ConeSurface, intersect_ray_cone
 from endo3d.io.errors import InputError
 from endo3d.io.system import SystemFile, check_frame_size, pattern_fingerprint
@@ -29,8 +31,13 @@ class ReconstructOptions:
     detect: StripeDetectOptions = field(default_factory=StripeDetectOptions)
     decode: DecodeOptions = field(default_factory=DecodeOptions)
     dense: DenseOptions = field(default_factory=DenseOptions)
-    min_confidence: float = 0.5  # points below are dropped from the cloud
+    min_confidence: float = 0.5  # points below (see Reconstruction.confidence) are dropped from the cloud
     max_sigma_px: float = 0.25  # peaks whose centre is this uncertain (faint light at dash ends, dark tissue) are dropped
+    # segments (runs of peaks) whose brightest peak is this much fainter than their track's running
+    # median are dropped too: light leaking past an occluder, a remnant in a dash gap (the faint
+    # ends of a bright dash stay)
+    min_relative_amplitude: float = 0.1
+    position_tol_mm: float = 0.5  # the confidence is the probability of being within this of the surface
     min_identified_share: float = 0.05  # fewer identified points than this share of the detected: refused
 
 
@@ -43,8 +50,9 @@ class Reconstruction:
     points : (N, 3) float64, mm, camera frame
     uv : (N, 2) float64, px
     stripe_id : (N,) int32
-    confidence : (N,) float64 in [0, 1]
-    sigma_z_mm : (N,) float64 — depth uncertainty from the detection
+    confidence : (N,) float64 in [0, 1] — probability that the point's stripe identity is right and
+        that it lies within ``position_tol_mm`` of the surface (given its position uncertainty)
+    sigma_z_mm : (N,) float64 — 1-sigma depth uncertainty from the stripe centre's
     n_detected : int — stripe points detected in the frame
     reasons : dict[str, int] — why the other detected points gave no 3D point
     refused : str or None — why the frame gave no result at all
@@ -105,14 +113,15 @@ class Reconstructor:
         P = self.model.projector
         apex, axis = P.centre_cam, P.R_cam_from_proj[:, 0]
         self._cone_common = (apex, axis, P.R_cam_from_proj[:, 2])
-        self._cone_group = []
+        group = []
         self._cone_alpha = np.zeros(len(pattern.stripes))
         for k, (surf, sp) in enumerate(zip(self._surfaces, self._splines)):
             same = (sp is None and isinstance(surf, ConeSurface) and np.linalg.norm(surf.apex - apex) < 1e-3
                     and np.linalg.norm(surf.axis - axis) < 1e-9)
-            self._cone_group.append(bool(same))
+            group.append(bool(same))
             if same:
                 self._cone_alpha[k] = surf.alpha
+        self._cone_group = np.array(group, bool)
         _ = self.camera.pixel_rays
 
     @property
@@ -133,51 +142,54 @@ class Reconstructor:
         P = det.uv.shape[0]
         pts = np.full((P, 3), np.nan)
         strong = det.sigma_px <= opt.max_sigma_px
+        if opt.min_relative_amplitude > 0 and P:
+            strong &= ~_faint_segments(det, opt.min_relative_amplitude)
         sel = (dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & strong
-        # stripes whose surfaces are cones of one apex and axis (the fitted projector's) are
-        # triangulated in one batched intersection; the others (own surfaces, splines) one by one
-        rays_all = self.camera.rays_at(det.uv[sel]) if sel.any() else np.zeros((0, 3))
         sel_i = np.nonzero(sel)[0]
         lab = dec.stripe[sel]
-        shared = np.array([self._cone_group[k] for k in lab], bool) if lab.size else np.zeros(0, bool)
-        if shared.any():
-            apex, axis, front = self._cone_common
-            t = intersect_ray_cone(np.zeros(3), rays_all[shared], apex, axis, self._cone_alpha[lab[shared]],
-                                   front=front)
-            pts[sel_i[shared]] = rays_all[shared] * t[:, None]
-        for k in np.unique(lab[~shared]):
-            m = ~shared & (lab == k)
-            sp = self._splines[k]
-            if sp is not None:
-                pts[sel_i[m]] = triangulate_spline(self.camera, det.uv[sel_i[m]], sp)
-            elif self._surfaces[k] is not None:
-                t = self._surfaces[k].intersect(np.zeros(3), rays_all[m])
-                pts[sel_i[m]] = rays_all[m] * t[:, None]
+        pts[sel_i] = self._triangulate(det.uv[sel_i], lab)
+        # the position's sensitivity to the stripe centre, from the point half a pixel along the row
+        # (across the stripe): at the edge of a wide-angle view it is several times the centre's
+        X1 = self._triangulate(det.uv[sel_i] + np.array([0.5, 0.0]), lab)
+        miss = ~np.isfinite(X1).all(axis=1)
+        if miss.any():  # the ray half a pixel on leaves the surface: the other side
+            X1[miss] = 2 * pts[sel_i[miss]] - self._triangulate(det.uv[sel_i[miss]] - np.array([0.5, 0.0]), lab[miss])
+        dX_du = np.full((P, 3), np.nan)
+        dX_du[sel_i] = (X1 - pts[sel_i]) / 0.5
         z0, z1 = self.system.depth_range_mm
         span = z1 - z0
         ok = sel & np.isfinite(pts).all(axis=1) & (pts[:, 2] >= z0 - 0.1 * span) & (pts[:, 2] <= z1 + 0.1 * span)
+        ok &= np.isfinite(dX_du).all(axis=1)
         jump = _depth_jumps(det, pts, ok)
         ok &= ~jump
+        # uncertainty: the position's derivative along the row times the centre's sigma (the larger
+        # of the noise model's and the scatter realised along the track)
+        sig_px = det.sigma_px if det.scatter_px is None else np.maximum(det.sigma_px, det.scatter_px)
+        sig_pos = np.linalg.norm(dX_du, axis=1) * sig_px
+        # confidence: the identity's, times the probability that the point is within position_tol_mm
+        # of the surface given its uncertainty (the seed's "well-positioned" measure)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            conf = dec.confidence * erf(opt.position_tol_mm / (np.sqrt(2.0) * sig_pos))
+        vague = ok & (conf < opt.min_confidence)
+        ok &= ~vague
         reasons: dict[str, int] = {}
         for code, txt in DECODE_REASONS.items():
             n = int(((dec.reason == code) & ~ok).sum()) if code else 0
             if n:
                 reasons[txt] = n
-        n_range = int((sel & ~ok & ~jump).sum())
+        n_range = int((sel & ~ok & ~jump & ~vague).sum())
         if n_range:
             reasons["outside the calibrated depth range or no light-surface hit"] = n_range
         if jump.any():
             reasons["off its track's depth trend (an occlusion edge)"] = int(jump.sum())
-        n_low = int(((dec.stripe >= 0) & (dec.confidence < opt.min_confidence)).sum())
+        n_low = int(((dec.stripe >= 0) & (dec.confidence < opt.min_confidence)).sum() + vague.sum())
         if n_low:
             reasons["confidence below the minimum"] = n_low
         n_faint = int(((dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & ~strong).sum())
         if n_faint:
-            reasons[f"centre uncertainty above {opt.max_sigma_px:g} px (faint light)"] = n_faint
-        # depth uncertainty: the stripe spacing in depth per pixel of disparity, times sigma_px
-        z = pts[ok, 2]
-        b = float(np.linalg.norm(self.model.projector.centre_cam))
-        sig_z = z * z / (b * self.camera.fx) * det.sigma_px[ok] if z.size else np.zeros(0)
+            reasons[f"faint light: centre uncertainty above {opt.max_sigma_px:g} px, or below "
+                    f"{opt.min_relative_amplitude:g} of its track's amplitude"] = n_faint
+        sig_z = np.abs(dX_du[ok, 2]) * sig_px[ok]
         refused = None
         if P == 0:
             refused = "no stripe found in the frame"
@@ -187,7 +199,31 @@ class Reconstructor:
         if refused:
             return Reconstruction(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int32), np.zeros(0),
                                   np.zeros(0), P, reasons, refused)
-        return Reconstruction(pts[ok], det.uv[ok], dec.stripe_id[ok], dec.confidence[ok], sig_z, P, reasons, None)
+        return Reconstruction(pts[ok], det.uv[ok], dec.stripe_id[ok], conf[ok], sig_z, P, reasons, None)
+
+    def _triangulate(self, uv: np.ndarray, lab: np.ndarray) -> np.ndarray:
+        """(N, 3) points, mm: the camera rays of ``uv`` (N, 2) on the light surfaces of stripes ``lab``
+        (N,) (pattern order); NaN where the ray misses. Stripes whose surfaces are cones of one apex
+        and axis (the fitted projector's) go through one batched intersection, the others (own
+        surfaces, splines) stripe by stripe."""
+        out = np.full((uv.shape[0], 3), np.nan)
+        if uv.shape[0] == 0:
+            return out
+        rays = self.camera.rays_at(uv)
+        shared = self._cone_group[lab]
+        if shared.any():
+            apex, axis, front = self._cone_common
+            t = intersect_ray_cone(np.zeros(3), rays[shared], apex, axis, self._cone_alpha[lab[shared]], front=front)
+            out[shared] = rays[shared] * t[:, None]
+        for k in np.unique(lab[~shared]):
+            m = ~shared & (lab == k)
+            sp = self._splines[k]
+            if sp is not None:
+                out[m] = triangulate_spline(self.camera, uv[m], sp)
+            elif self._surfaces[k] is not None:
+                t = self._surfaces[k].intersect(np.zeros(3), rays[m])
+                out[m] = rays[m] * t[:, None]
+        return out
 
     def dense(self, rec: Reconstruction) -> DenseDepth:
         """Dense depth map (H, W) between the stripes, with the measured/interpolated masks."""
@@ -195,17 +231,34 @@ class Reconstructor:
         return dense_depth(rec.uv, rec.points[:, 2], (h, w), self.options.dense)
 
 
+def _faint_segments(det, min_share: float) -> np.ndarray:
+    """(P,) True for the peaks of segments whose brightest peak is below ``min_share`` of its
+    track's running median amplitude (the median's window shifted inwards at the track ends, so
+    that a faint tail is compared with the track)."""
+    rel = relative_amplitude(det, shift_ends=True)
+    n_seg = int(det.segment.max()) + 1 if det.segment.size else 0
+    order, cuts = group_by_label(det.segment, n_seg)
+    if order.size == 0:
+        return np.zeros(det.uv.shape[0], bool)
+    nonempty = cuts[1:] > cuts[:-1]
+    best = np.full(n_seg, np.inf)
+    best[nonempty] = np.maximum.reduceat(rel[order], cuts[:-1][nonempty])
+    return best[np.maximum(det.segment, 0)] < min_share
+
+
 def _depth_jumps(det, pts: np.ndarray, ok: np.ndarray, window: int = 9) -> np.ndarray:
     """(P,) True for points whose depth leaves their track's running median by more than 0.3 mm or
-    2 % (a peak of another surface picked up at an occlusion edge, a specular glint on the stripe)."""
-    from scipy.ndimage import median_filter
-
-    out = np.zeros(pts.shape[0], bool)
-    for idx in det.track_indices():
-        idx = idx[ok[idx]]
-        if idx.size < window:
-            continue
-        z = pts[idx, 2]
-        med = median_filter(z, size=window, mode="nearest")
-        out[idx] = np.abs(z - med) > np.maximum(0.3, 0.02 * med)
-    return out
+    2 % (a peak of another surface picked up at an occlusion edge, a specular glint on the stripe).
+    The window is shifted inwards at the track ends: repeating the last samples there (a centred
+    window) would let the few points past a depth step, light of the other side, set the median.
+    Tracks with fewer than ``window`` valid points are not judged."""
+    lab = np.where(ok, det.track, -1).astype(np.int64)
+    order, cuts = group_by_label(lab, det.n_tracks)
+    short = np.diff(cuts) < window
+    if short.any():  # leave those tracks out
+        lab[np.isin(lab, np.nonzero(short)[0])] = -1
+        order, cuts = group_by_label(lab, det.n_tracks)
+    z = np.ascontiguousarray(pts[:, 2])
+    med = running_median(z, order, cuts, window, True)
+    with np.errstate(invalid="ignore"):
+        return np.abs(z - med) > np.maximum(0.3, 0.02 * med)

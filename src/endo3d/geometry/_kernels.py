@@ -1,0 +1,119 @@
+"""Numba kernels of the geometry module: the per-point loops of ray-cone intersections and of the
+camera's ray look-up, for the hundreds of thousands of points of a coded pattern frame.
+
+The public functions (:func:`endo3d.geometry.rays.intersect_ray_cone`,
+:meth:`endo3d.geometry.camera.Camera.rays_at`) validate their inputs and call these.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def ray_cone_t(o, d, apex, axis, alpha, front, use_front, parallel_tol, plane_tol):
+    """(N,) smallest positive ray parameter of the hit of each ray with its stripe cone, NaN if none.
+
+    o : (N, 3) or (1, 3) origins (one row: shared), d : (N, 3) directions, apex (3,), axis (3,) unit,
+    alpha (N,) with |alpha| < 1, front (3,) unit (used when ``use_front``). The mathematics and
+    the root selection are those documented in :func:`endo3d.geometry.rays.intersect_ray_cone`.
+    """
+    N = d.shape[0]
+    out = np.empty(N)
+    shared = o.shape[0] == 1
+    a0, a1, a2 = axis[0], axis[1], axis[2]
+    for i in range(N):
+        j = 0 if shared else i
+        w0 = o[j, 0] - apex[0]
+        w1 = o[j, 1] - apex[1]
+        w2 = o[j, 2] - apex[2]
+        d0, d1, d2 = d[i, 0], d[i, 1], d[i, 2]
+        al = alpha[i]
+        best = np.inf
+        if abs(al) < plane_tol:
+            # the plane through the apex with normal ``axis``
+            nd = d0 * a0 + d1 * a1 + d2 * a2
+            dn = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if abs(nd) >= parallel_tol * dn:
+                t = -(w0 * a0 + w1 * a1 + w2 * a2) / nd
+                if t > 0:
+                    best = t
+        else:
+            wa = w0 * a0 + w1 * a1 + w2 * a2
+            da = d0 * a0 + d1 * a1 + d2 * a2
+            al2 = al * al
+            wn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+            dn = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            A = (da - al * dn) * (da + al * dn)
+            c = (wa - al * wn) * (wa + al * wn)
+            b = wa * da - al2 * (w0 * d0 + w1 * d1 + w2 * d2)
+            m0 = w1 * d2 - w2 * d1
+            m1 = w2 * d0 - w0 * d2
+            m2 = w0 * d1 - w1 * d0
+            mm = m0 * m0 + m1 * m1 + m2 * m2
+            am = m0 * a0 + m1 * a1 + m2 * a2
+            inner = (1.0 - al2) * mm - am * am
+            if inner < 0 and inner > -1e-14 * mm:
+                inner = 0.0
+            if inner >= 0:
+                sq = abs(al) * math.sqrt(inner)
+                q = -(b + (sq if b >= 0 else -sq))
+                for k in range(2):
+                    if k == 0:
+                        t = q / A if A != 0 else np.nan
+                    else:
+                        t = c / q if q != 0 else np.nan
+                    if not (t > 0) or not math.isfinite(t):
+                        continue
+                    v0 = w0 + t * d0
+                    v1 = w1 + t * d1
+                    v2 = w2 + t * d2
+                    if not al * (v0 * a0 + v1 * a1 + v2 * a2) > 0:
+                        continue
+                    if use_front and not (v0 * front[0] + v1 * front[1] + v2 * front[2]) > 0:
+                        continue
+                    if t < best:
+                        best = t
+                out[i] = best if best < np.inf else np.nan
+                continue
+        if best < np.inf and use_front:
+            v0 = w0 + best * d0
+            v1 = w1 + best * d1
+            v2 = w2 + best * d2
+            if not (v0 * front[0] + v1 * front[1] + v2 * front[2]) > 0:
+                best = np.inf
+        out[i] = best if best < np.inf else np.nan
+    return out
+
+
+@numba.njit(cache=True)
+def bilinear_rays(lut, uv, out):
+    """Unit rays (N, 3) into ``out`` by bilinear interpolation of the per-pixel rays ``lut`` (H, W, 3)
+    at ``uv`` (N, 2) between pixel centres; returns (N,) bool: True where ``uv`` is outside the
+    centres' hull (or not finite) and ``out`` was left untouched."""
+    H, W = lut.shape[0], lut.shape[1]
+    N = uv.shape[0]
+    rest = np.zeros(N, np.bool_)
+    for i in range(N):
+        u = uv[i, 0]
+        v = uv[i, 1]
+        if not (u >= 0 and u <= W - 1 and v >= 0 and v <= H - 1):
+            rest[i] = True
+            continue
+        u0 = min(int(u), W - 2)
+        v0 = min(int(v), H - 2)
+        fu = u - u0
+        fv = v - v0
+        n2 = 0.0
+        for k in range(3):
+            r = ((lut[v0, u0, k] * (1 - fu) + lut[v0, u0 + 1, k] * fu) * (1 - fv)
+                 + (lut[v0 + 1, u0, k] * (1 - fu) + lut[v0 + 1, u0 + 1, k] * fu) * fv)
+            out[i, k] = r
+            n2 += r * r
+        s = 1.0 / math.sqrt(n2)
+        for k in range(3):
+            out[i, k] *= s
+    return rest

@@ -1,0 +1,141 @@
+"""The stripe detector's kernels against OpenCV / SciPy / NumPy, and its peaks on synthetic stripes."""
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.ndimage import median_filter, minimum_filter1d
+
+from endo3d.detect.line import laser_signal
+from endo3d.detect.stripes import (StripeDetectOptions, _window_min, detect_stripes, group_by_label,
+                                   noise_sigma, running_median, stripe_signal)
+
+
+def _opencv_signal(img, weights, opt):
+    """The detector's signal the OpenCV way: unmixing, Gaussian along the columns, minus the opening."""
+    sig = laser_signal(img, weights) if img.ndim == 3 else img.astype(np.float32)
+    k = int(2 * np.ceil(3 * opt.smooth_along_px) + 1)
+    sig = cv2.GaussianBlur(sig, (1, k), 0, sigmaY=opt.smooth_along_px, borderType=cv2.BORDER_REPLICATE)
+    bk = int(opt.background_px) | 1
+    return sig - cv2.morphologyEx(sig, cv2.MORPH_OPEN, np.ones((1, bk), np.uint8))
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
+@pytest.mark.parametrize("background_px", [3, 9, 17])
+def test_signal_matches_opencv(dtype, background_px):
+    rng = np.random.default_rng(3)
+    top = 255 if dtype == np.uint8 else 4000
+    img = rng.integers(0, top, (37, 61, 3)).astype(dtype)
+    w = np.array([0.1, 0.3, 1.0])
+    opt = StripeDetectOptions(background_px=background_px)
+    ref = _opencv_signal(img, w, opt)
+    got = stripe_signal(img, w, opt)
+    assert got.shape == ref.shape and got.dtype == np.float32
+    np.testing.assert_allclose(got, ref, atol=2e-6 * top, rtol=0)
+
+
+def test_signal_of_a_grey_frame_matches_opencv():
+    img = np.random.default_rng(4).integers(0, 255, (20, 33)).astype(np.uint8)
+    opt = StripeDetectOptions()
+    np.testing.assert_allclose(stripe_signal(img, None, opt), _opencv_signal(img, None, opt), atol=1e-3)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 31), st.integers(1, 40), st.integers(0, 2**31 - 1))
+def test_window_min_is_scipy_minimum_filter(width, n, seed):
+    x = np.random.default_rng(seed).normal(size=n).astype(np.float32)
+    left, right = width // 2, width - 1 - width // 2
+    pad = np.r_[np.full(left, np.inf), x, np.full(right, np.inf)].astype(np.float32)
+    out = np.empty(n, np.float32)
+    _window_min(out, pad, np.empty_like(pad), np.empty_like(pad), width)
+    np.testing.assert_array_equal(out, np.array([pad[i:i + width].min() for i in range(n)]))
+    if width % 2:  # centred windows: SciPy's minimum filter with the outside ignored
+        np.testing.assert_array_equal(out, minimum_filter1d(x, width, mode="constant", cval=np.inf))
+
+
+@settings(deadline=None)
+@given(st.lists(st.integers(-1, 6), max_size=60))
+def test_group_by_label_is_a_stable_sort(labels):
+    lab = np.array(labels, np.int32)
+    order, cuts = group_by_label(lab, 7)
+    keep = np.nonzero(lab >= 0)[0]
+    ref = keep[np.argsort(lab[keep], kind="stable")]
+    np.testing.assert_array_equal(order, ref)
+    np.testing.assert_array_equal(cuts, np.searchsorted(lab[ref], np.arange(8)))
+
+
+def test_noise_sigma_of_white_noise():
+    sig = np.random.default_rng(5).normal(0, 0.7, (400, 300)).astype(np.float32)
+    assert noise_sigma(sig, 4) == pytest.approx(0.7, rel=0.03)
+
+
+def _stripes_frame(centres, sigma=1.5, amp=120.0, noise=1.0, shape=(120, 160), seed=0):
+    """A grey frame with vertical Gaussian stripes at ``centres`` (px) on a sloping background."""
+    H, W = shape
+    u = np.arange(W, dtype=float)
+    row = 20.0 + 0.05 * u + sum(amp * np.exp(-0.5 * ((u - c) / sigma) ** 2) for c in centres)
+    img = np.repeat(row[None, :], H, axis=0) + np.random.default_rng(seed).normal(0, noise, (H, W))
+    return np.clip(img, 0, 255).astype(np.float32)
+
+
+def test_detects_each_stripe_on_every_row_at_its_centre():
+    centres = [20.3, 57.8, 95.5, 131.1]
+    det = detect_stripes(_stripes_frame(centres), None)
+    assert det.n_tracks == len(centres)
+    for idx, c in zip(sorted(det.track_indices(), key=lambda i: det.uv[i[0], 0]), centres):
+        assert idx.size == 120  # every row
+        err = det.uv[idx, 0] - c
+        assert np.abs(err).max() < 0.1  # the centre of gravity over +-2 sigma: a bias of ~0.05 px
+        assert np.all(det.sigma_px[idx] < 0.05)
+
+
+def test_a_dash_gap_is_bridged_into_one_track():
+    img = _stripes_frame([40.2, 100.7])
+    img[50:70, 35:46] = img[50:70, 30:31]  # a gap in the first stripe (the background there)
+    det = detect_stripes(img, None)
+    assert det.n_tracks == 2
+    first = min(det.track_indices(), key=lambda i: det.uv[i[0], 0])
+    # the vertical smoothing lights the gap's first and last rows a little
+    assert 100 <= first.size <= 104 and np.unique(det.segment[first]).size == 2
+
+
+def test_no_stripes_no_tracks():
+    det = detect_stripes(_stripes_frame([]), None)
+    # the tallest noise tops pass 6 sigmas now and then, but never for three rows in a row
+    assert det.uv.shape[0] < 10 and det.n_tracks == 0 and np.all(det.track == -1)
+
+
+def test_options_are_checked():
+    with pytest.raises(ValueError, match="background_px"):
+        StripeDetectOptions(background_px=41)
+    with pytest.raises(ValueError, match="weights"):
+        detect_stripes(np.zeros((8, 8, 3), np.uint8), None)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.integers(0, 40), min_size=1, max_size=6), st.sampled_from([1, 3, 9, 41]),
+       st.integers(0, 2**31 - 1))
+def test_running_median_is_scipy_median_filter_per_group(sizes, window, seed):
+    rng = np.random.default_rng(seed)
+    lab = np.repeat(np.arange(len(sizes)), sizes)
+    rng.shuffle(lab)
+    x = rng.integers(0, 6, lab.size).astype(float)  # ties on purpose
+    order, cuts = group_by_label(lab, len(sizes))
+    got = running_median(x, order, cuts, window)
+    for g, n in enumerate(sizes):
+        idx = order[cuts[g]:cuts[g + 1]]
+        if n:
+            ref = median_filter(x[idx], size=min(window, 2 * (n // 2) + 1), mode="nearest")
+            np.testing.assert_array_equal(got[idx], ref)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 60), st.sampled_from([1, 5, 9, 41]), st.integers(0, 2**31 - 1))
+def test_running_median_with_shifted_ends_always_holds_a_full_window(n, window, seed):
+    x = np.random.default_rng(seed).integers(0, 9, n).astype(float)
+    got = running_median(x, np.arange(n), np.array([0, n]), window, True)
+    w = min(window, n)
+    for i in range(n):
+        s = min(max(i - w // 2, 0), n - w)
+        assert got[i] == np.sort(x[s:s + w])[(w - 1) // 2]
