@@ -1,9 +1,13 @@
-"""Shared fixtures: small simulated devices (the size does not matter for most checks)."""
+"""Shared fixtures: small simulated devices (the size does not matter for most checks), and two
+systems calibrated from their simulated images (the ruler's line and the direct-coded stripes), made
+once per test session."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from typer.testing import CliRunner
 
 from endo3d.sim.device import DeviceSpec, default_device, device_from_dict
 
@@ -35,3 +39,30 @@ def other_device() -> DeviceSpec:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)
+
+
+def _simulate_and_calibrate(root, pattern: str, width: int, projector_views: int, seed: int):
+    from endo3d.cli.main import app
+
+    runner = CliRunner()
+    s = root / "S"
+    r = runner.invoke(app, ["simulate", "--out", str(s), "--pattern", pattern, "--width", str(width),
+                            "--camera-views", "12", "--projector-views", str(projector_views), "--seed", str(seed),
+                            "--only", "plane_30mm", "--only", "polyp_cap_8mm"])
+    assert r.exit_code == 0, r.output
+    sysj = root / "system.json"
+    r = runner.invoke(app, ["calibrate", str(s / "calib"), "--pattern", pattern, "-o", str(sysj)])
+    assert r.exit_code == 0, r.output
+    return root, s, sysj, r.output
+
+
+@pytest.fixture(scope="session")
+def ruler_calibration(tmp_path_factory):
+    """(root, capture set, system.json, calibrate's output) of the ruler at 960x540."""
+    return _simulate_and_calibrate(tmp_path_factory.mktemp("ruler"), "line", 960, 9, 5)
+
+
+@pytest.fixture(scope="session")
+def coded_calibration(tmp_path_factory):
+    """(root, capture set, system.json, calibrate's output) of the direct-coded pattern at 1280x720."""
+    return _simulate_and_calibrate(tmp_path_factory.mktemp("threed"), "direct", 1280, 16, 3)

@@ -18,16 +18,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def calibrated(tmp_path_factory):
-    root = tmp_path_factory.mktemp("threed")
-    s = root / "S"
-    r = runner.invoke(app, ["simulate", "--out", str(s), "--pattern", "direct", "--width", "1280", "--camera-views",
-                            "12", "--projector-views", "16", "--seed", "3", "--only", "plane_30mm", "--only",
-                            "polyp_cap_8mm"])
-    assert r.exit_code == 0, r.output
-    sysj = root / "system.json"
-    r = runner.invoke(app, ["calibrate", str(s / "calib"), "--pattern", "direct", "-o", str(sysj)])
-    assert r.exit_code == 0, r.output
+def calibrated(coded_calibration):
+    root, s, sysj, _ = coded_calibration
     return root, s, sysj
 
 

@@ -16,16 +16,9 @@ runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def calibrated(tmp_path_factory):
-    root = tmp_path_factory.mktemp("ruler")
-    s = root / "S"
-    r = runner.invoke(app, ["simulate", "--out", str(s), "--width", "960", "--camera-views", "12",
-                            "--projector-views", "9", "--seed", "5", "--only", "polyp_cap_8mm", "--only", "plane_30mm"])
-    assert r.exit_code == 0, r.output
-    sysj = root / "system.json"
-    r = runner.invoke(app, ["calibrate", str(s / "calib"), "--pattern", "line", "-o", str(sysj)])
-    assert r.exit_code == 0, r.output
-    return s, sysj, r.output
+def calibrated(ruler_calibration):
+    root, s, sysj, out = ruler_calibration
+    return s, sysj, out
 
 
 def test_calibrate_writes_system_and_report(calibrated):

@@ -446,6 +446,77 @@ def reconstruct(
         raise typer.Exit(1)
 
 
+@app.command("run")
+def run_cmd(
+    system: Path = typer.Option(..., "--system", help="system.json (endo3d calibrate): the ruler or a coded pattern"),
+    source: str = typer.Option(..., "--source", help="video file (mp4/avi/mkv), capture device (0, /dev/video0), "
+                               "folder of frames, or the simulator: sim or sim:fps=30,poses=8,drop=0.02,..."),
+    out: Optional[Path] = typer.Option(Path("endo3d-run"), "-o", "--out", help="folder for results.jsonl, the "
+                                       "annotated video and clouds/"),
+    pattern: Optional[str] = typer.Option(None, "--pattern", help="coded pattern (default: the calibration's)"),
+    phase: str = typer.Option("auto", "--phase", help="pattern frames: auto (laser energy), even or odd slots"),
+    fps: Optional[float] = typer.Option(None, "--fps", min=1.0, max=240.0,
+                                        help="frame rate of a folder, the simulator or a file without one"),
+    pace: bool = typer.Option(True, "--pace/--no-pace", help="play files, folders and the simulator in real "
+                              "time; --no-pace: as fast as possible, nothing dropped (offline)"),
+    max_frames: int = typer.Option(0, "--max-frames", min=0, help="stop after this many frames (0: the end; "
+                                   "the simulator and devices never end by themselves)"),
+    video: bool = typer.Option(True, "--video/--no-video", help="write the annotated white-light video"),
+    video_name: str = typer.Option("annotated.mp4", "--video-name", help="annotated.mp4, .mkv or .avi"),
+    window: bool = typer.Option(False, "--window", help="show the annotated stream in a window"),
+    clouds_every: int = typer.Option(0, "--clouds-every", min=0, help="write the points of every N-th "
+                                     "processed pattern frame as PLY (0: none)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an earlier run's results in --out"),
+    sim_cache: Optional[Path] = typer.Option(None, "--sim-cache", help="keep the simulator's rendered "
+                                             "camera path here (reused)"),
+) -> None:
+    """Live pipeline: pattern frames processed, white-light frames passed through with the overlays."""
+    from endo3d.io.pattern_files import resolve_pattern
+    from endo3d.io.system import load_system
+    from endo3d.video.alternation import AlternationOptions
+    from endo3d.video.pipeline import LivePipeline, RunOptions
+    from endo3d.video.process import make_processor
+    from endo3d.video.sources import SourceOptions, open_source
+
+    with _errors():
+        sysf = load_system(system)
+        opts = RunOptions(out=out, video=video, video_name=video_name, window=window, clouds_every=clouds_every,
+                          max_frames=max_frames, lossless=not pace, overwrite=overwrite,
+                          alternation=AlternationOptions(phase=phase))
+        pat = resolve_pattern(pattern) if pattern else None
+        processor = make_processor(sysf, pat, source=str(system))
+        sopt = SourceOptions(fps=fps, pace=pace, size=(sysf.camera.width, sysf.camera.height),
+                             pattern=pattern or sysf.pattern.name, cache_dir=sim_cache)
+        with _progress() as prog:
+            task = prog.add_task("rendering the simulator's path", total=None)
+
+            def rendered(done: int, total: int) -> None:
+                prog.update(task, completed=done, total=total)
+            src = open_source(source, sopt, progress=rendered)
+            prog.remove_task(task)
+        pipe = LivePipeline(processor, opts, system_source=str(system))
+        from rich.live import Live
+
+        def line(st) -> str:
+            p = st.processing.percentile(50)
+            return (f"{st.frames_in} frames in, {st.white_out} shown, {st.pattern_processed} pattern frames "
+                    f"processed ({st.pattern_dropped} dropped, {st.held_back} held back)"
+                    + (f", {p * 1e3:.1f} ms each" if p is not None else ""))
+        with Live("starting", console=err_console, transient=True, refresh_per_second=4) as live:
+            res = pipe.run(src, progress=lambda st: live.update(line(st)))
+        err_console.print(line(res.stats), highlight=False)
+    for note in pipe.notes:
+        err_console.print(f"note: {note}", highlight=False)
+    s = res.stats.summary()
+    pt = s["passthrough_ms"]["median"]
+    err_console.print(f"{res.reason}; passthrough {pt:.2f} ms median" if pt is not None else res.reason,
+                      highlight=False)
+    for k, v in res.outputs.items():
+        err_console.print(f"{k}: {v}", highlight=False)
+    if not res.ok:
+        raise typer.Exit(1)
+
+
 @app.command()
 def bench(
     what: str = typer.Argument("all", help="which bench: all, sim (geometry and simulator), ruler or 3d"),

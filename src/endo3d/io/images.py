@@ -62,3 +62,19 @@ def write_png(path: str | Path, img: np.ndarray) -> None:
     tmp = path.with_name(path.name + ".part")
     buf.tofile(str(tmp))
     os.replace(tmp, path)
+
+
+def as_rgb8(image: np.ndarray) -> np.ndarray:
+    """A frame as (H, W, 3) uint8: grey is repeated, 16-bit is cut to its 8 high bits, alpha dropped."""
+    img = np.asarray(image)
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise ValueError(f"image: 8- or 16-bit frames only, got {img.dtype}")
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., :3]
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"image: expected (H, W) or (H, W, 3), got shape {img.shape}")
+    return np.ascontiguousarray(img)

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from endo3d.geometry.camera import Camera
+from endo3d.io.images import as_rgb8
 from endo3d.reconstruct import _kernels as _k
 
 __all__ = ["DenseDepth", "DenseOptions", "Mesh", "dense_depth", "depth_figure", "depth_picture",
@@ -206,13 +207,9 @@ def _texture_rgb8(texture: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
     tex = np.asarray(texture)
     if tex.shape[:2] != shape or tex.ndim not in (2, 3) or (tex.ndim == 3 and tex.shape[2] != 3):
         raise ValueError(f"texture_rgb: must be (H, W, 3) or (H, W) with (H, W) = {shape}, got {tex.shape}")
-    if tex.dtype == np.uint16:
-        tex = (tex >> 8).astype(np.uint8)
-    elif tex.dtype != np.uint8:
+    if tex.dtype not in (np.uint8, np.uint16):
         raise ValueError(f"texture_rgb: must be an 8- or 16-bit image, got {tex.dtype}")
-    if tex.ndim == 2:
-        tex = np.repeat(tex[..., None], 3, axis=2)
-    return tex
+    return as_rgb8(tex)
 
 
 def mesh_from_depth(camera: Camera, depth_mm: np.ndarray, texture_rgb: np.ndarray | None = None,

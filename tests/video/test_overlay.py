@@ -1,0 +1,61 @@
+"""Sparse overlays: compositing the pre-rendered pixels gives what drawing on the frame gives."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from endo3d.video.overlay import SparseOverlay, contour_mask, depth_overlay, overlay_from_drawing
+
+
+def _draw(canvas: np.ndarray) -> np.ndarray:
+    cv2.line(canvas, (3, 5), (150, 70), (80, 255, 120), 2, cv2.LINE_AA)
+    cv2.circle(canvas, (60, 40), 12, (255, 230, 60), 1, cv2.LINE_AA)
+    cv2.putText(canvas, "12.0 mm", (90, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (90, 200, 255), 1, cv2.LINE_AA)
+    return canvas
+
+
+def test_composite_equals_drawing_on_the_frame(rng):
+    frame = rng.integers(0, 256, (80, 160, 3), dtype=np.uint8)
+    ov = overlay_from_drawing(_draw, frame.shape[:2])
+    direct = _draw(frame.copy())
+    got = ov.composite(frame.copy())
+    assert 0 < ov.n_pixels < frame.shape[0] * frame.shape[1] // 4
+    diff = np.abs(got.astype(int) - direct.astype(int)).reshape(-1, 3)[ov.index]
+    # OpenCV rounds each primitive's blend to 8 bits: where primitives overlap, a few levels apart
+    assert diff.max() <= 3 and (diff <= 1).mean() > 0.99
+    # pixels the overlay does not touch stay as they were
+    untouched = np.ones(frame.shape[:2], bool).reshape(-1)
+    untouched[ov.index] = False
+    assert np.array_equal(got.reshape(-1, 3)[untouched], frame.reshape(-1, 3)[untouched])
+
+
+def test_empty_overlay_and_wrong_frames():
+    ov = SparseOverlay.empty((10, 20))
+    img = np.full((10, 20, 3), 7, np.uint8)
+    assert ov.composite(img) is img and (img == 7).all()
+    assert overlay_from_drawing(lambda c: c, (10, 20)).n_pixels == 0
+    with pytest.raises(ValueError, match="image"):
+        overlay_from_drawing(_draw, (80, 160)).composite(np.zeros((80, 161, 3), np.uint8))
+
+
+def test_contours_of_a_depth_ramp():
+    depth = np.tile(np.linspace(20.0, 30.0, 101), (5, 1))
+    depth[:, :10] = np.nan
+    mask, lev = contour_mask(depth, 2.0)
+    cols = np.nonzero(mask[2])[0]
+    assert lev[2, cols].tolist() == [22.0, 24.0, 26.0, 28.0, 30.0]
+    assert np.allclose(depth[2, cols], lev[2, cols], atol=0.1)
+    with pytest.raises(ValueError, match="step_mm"):
+        contour_mask(depth, 0.0)
+
+
+def test_depth_overlay_draws_contours_bar_and_label():
+    depth = np.tile(np.linspace(20.0, 40.0, 320), (180, 1))
+    ov = depth_overlay(depth, (15.0, 50.0), 5.0, "3D: test")
+    frame = np.full((180, 320, 3), 100, np.uint8)
+    out = ov.composite(frame.copy())
+    changed = (out != 100).any(axis=2)
+    assert changed[:, 200:].any() and changed[:30].any()  # contours to the right, the label at the top
+    assert changed.mean() < 0.25
