@@ -48,8 +48,8 @@ def test_phase_is_learned_and_frames_follow_it():
     kinds = ["white", "pattern"] * 20
     tr = AlternationTracker()
     got = [tr.decide(i, i / 25, s).kind for i, s in enumerate(_stream(kinds, rng))]
-    assert got[0] == "unknown"  # one frame says nothing: held back, never shown
-    assert got[1:] == kinds[1:]
+    assert got[:3] == ["unknown"] * 3  # too few frames to tell: held back, never shown
+    assert got[3:] == kinds[3:]
     assert tr.phase == 1 and tr.flips == 0
 
 
@@ -68,7 +68,7 @@ def test_a_phase_flip_is_relocked_and_counted():
     tr = AlternationTracker()
     got = [tr.decide(i, i / 25, s) for i, s in enumerate(_stream(kinds, rng))]
     assert tr.flips == 1
-    assert all(d.kind == k for d, k in zip(got[1:], kinds[1:]))
+    assert all(d.kind == k for d, k in zip(got[3:], kinds[3:]))
 
 
 def test_lost_frames_are_counted_in_the_slots():
@@ -93,7 +93,7 @@ def test_options_are_validated():
         AlternationTracker().update(0, 0.0, np.zeros((4, 4, 3), np.uint8))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=300, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), flip_every=st.one_of(st.just(0), st.integers(6, 40)), drop=st.floats(0.0, 0.3),
        phase=st.sampled_from(["auto", "even", "odd"]))
 def test_a_pattern_frame_is_never_shown(seed, flip_every, drop, phase):

@@ -59,3 +59,19 @@ def test_depth_overlay_draws_contours_bar_and_label():
     changed = (out != 100).any(axis=2)
     assert changed[:, 200:].any() and changed[:30].any()  # contours to the right, the label at the top
     assert changed.mean() < 0.25
+
+
+def test_contour_kernel_matches_its_definition(rng):
+    depth = rng.uniform(20.0, 30.0, (40, 50)).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.2] = np.nan
+    mask, lev = contour_mask(depth, 1.5)
+    known = np.isfinite(depth)
+    level = np.floor(np.where(known, depth, 0.0) / np.float32(1.5))
+    want = np.full(depth.shape, np.nan, np.float32)
+    for r in range(depth.shape[0]):
+        for c in range(depth.shape[1]):
+            for rr, cc in ((r, c - 1), (r - 1, c)):  # the upper neighbour wins where both cross
+                if rr >= 0 and cc >= 0 and known[r, c] and known[rr, cc] and level[r, c] != level[rr, cc]:
+                    want[r, c] = max(level[r, c], level[rr, cc]) * 1.5
+    assert np.array_equal(mask, np.isfinite(want))
+    assert np.allclose(lev[mask], want[mask])

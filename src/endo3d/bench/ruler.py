@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from endo3d.bench.sim import BenchResult, single_core
+from endo3d.bench.sim import BenchResult, cores
 from endo3d.geometry.error_model import depth_error_mm
 from endo3d.io.images import read_image
 from endo3d.patterns import line_pattern
@@ -225,10 +225,17 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
     res.add("distances", "relative accuracy (mean of 1 - |error| / distance)", float(100 * np.mean(rel)), "%",
             ">= 98", float(100 * np.mean(rel)) >= 98)
     res.add("distances", "refused on the standard set", float(len(samples) - len(meas)), "pairs")
+    depth_series = res.series.setdefault("ruler_depth", [])
     for name, vals in sorted(per_depth.items(), key=lambda kv: kv[1][0][0]):
         z, rms = vals[0]
         theory = float(depth_error_mm(z, baseline, f_px, 0.1))
         res.add("depth", f"{name}: depth RMS at {z:.0f} mm (seed eq. 2.12 with 0.1 px: {theory:.3f} mm)", rms, "mm")
+        depth_series.append({"scene": name, "depth_mm": z, "rms_mm": rms})
+    zz = np.linspace(10.0, 60.0, 51)
+    res.series["ruler_theory"] = [{"depth_mm": float(z), "sigma_mm": float(depth_error_mm(z, baseline, f_px, 0.1))}
+                                  for z in zz]
+    res.series["ruler_pairs"] = [{"scene": q.scene, "depth_mm": q.depth_mm, "true_mm": q.true_mm,
+                                  "measured_mm": q.measured_mm, "sigma_mm": q.sigma_mm} for q in meas]
     tilt = [s for s in meas if "tilted" in s.scene or "lumen" in s.scene]
     if tilt:
         e3 = np.array([abs(s.measured_mm - s.true_mm) / s.true_mm for s in tilt])
@@ -262,6 +269,8 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
         wrong += int(bad)
         res.add("polyps", f"{d.name}: proposed size (true {true:g} mm)" + ("" if p.found else f" [{p.reason}]"),
                 size, "mm", "same class", not bad)
+        res.series.setdefault("polyps", []).append({"scene": d.name, "true_mm": true, "measured_mm": p.size_mm if p.found
+                                                    else None, "sigma_mm": p.uncertainty_mm if p.found else None})
     res.add("polyps", f"misclassified at 5/10/20 mm, clean set ({n_polyps} polyps)", float(wrong), "polyps", "0",
             wrong == 0)
     res.add("polyps", f"polyps proposed on the {n_free} polyp-free scenes"
@@ -288,14 +297,14 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
 
     # ---- speed: HD pattern frame to 3D profile, one core
     log("speed")
-    single_core()
     img = read_image(std / "scenes" / "polyp_cap_8mm" / "pattern.png")
-    ruler.profile(img)
     times = []
-    for _ in range(10 if quick else 30):
-        t0 = time.perf_counter()
+    with cores(1):
         ruler.profile(img)
-        times.append(time.perf_counter() - t0)
+        for _ in range(10 if quick else 30):
+            t0 = time.perf_counter()
+            ruler.profile(img)
+            times.append(time.perf_counter() - t0)
     t_ms = 1e3 * float(np.median(times))
     res.add("speed", "HD pattern frame to 3D profile (median, one core)", t_ms, "ms", "<= 3", t_ms <= 3.0)
     return res

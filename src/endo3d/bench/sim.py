@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -38,20 +40,36 @@ class BenchRow:
 
 @dataclass
 class BenchResult:
+    """The rows of a bench table, and the data behind its plots (JSON-ready lists of dicts by name)."""
+
     rows: list[BenchRow] = field(default_factory=list)
+    series: dict[str, list] = field(default_factory=dict)
+
+    def extend(self, other: BenchResult) -> None:
+        self.rows += other.rows
+        self.series.update(other.series)
 
     def add(self, *a, **k) -> None:
         self.rows.append(BenchRow(*a, **k))
 
 
-def single_core() -> None:
-    """Pin the process to one CPU and OpenCV to one thread (for speed figures 'on one core')."""
+@contextmanager
+def cores(n: int) -> Iterator[None]:
+    """Run the block on ``n`` CPUs (the first ones this process may use) with OpenCV on ``n`` threads,
+    then restore both; for speed figures "on one core" (the numba kernels are single-threaded)."""
     import cv2
 
-    cv2.setNumThreads(1)
-    if hasattr(os, "sched_setaffinity"):
-        cpus = sorted(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpus[0]})
+    threads = cv2.getNumThreads()
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    cv2.setNumThreads(n)
+    if allowed is not None:
+        os.sched_setaffinity(0, set(allowed[:n]))
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(threads)
+        if allowed is not None:
+            os.sched_setaffinity(0, set(allowed))
 
 
 def lens_round_trip_px(cam: Camera, step: int = 7) -> float:
@@ -117,21 +135,21 @@ def run_sim_bench(quick: bool = False, progress=None) -> BenchResult:
                 rms, "px", "<= 0.05", rms <= 0.05)
 
     step("render speed")
-    single_core()
-    t0 = time.perf_counter()
-    _ = Camera(cam.model, cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.dist).pixel_rays
-    res.add("speed", "pixel rays of an HD camera (once per camera)", time.perf_counter() - t0, "s")
-    proj = dev.projector_model(line_pattern())
-    scenes = {s.name: s for s in standard_scenes(proj)}
-    runs = 2 if quick else 5
-    names = ["plane_30mm", "polyp_cap_8mm"] if quick else ["plane_30mm", "polyp_cap_8mm", "lumen_along",
-                                                            "polyp_flat_4mm", "instrument"]
-    rng = np.random.default_rng(0)
-    for name in names:
-        t = _median_time(lambda: render_pair(dev, proj, scenes[name], rng, camera=cam), runs) / 2
-        res.add("speed", f"HD frame, {name} (pattern + white pair / 2)", t, "s", "<= 1.0", t <= 1.0)
-    tex = board_texture(DEFAULT_BOARD)
-    pose = camera_views(cam, DEFAULT_BOARD, 1, np.random.default_rng(1))[0]
-    t = _median_time(lambda: render_board(dev, cam, DEFAULT_BOARD, tex, pose, rng), runs)
-    res.add("speed", "HD calibration board view", t, "s", "<= 1.0", t <= 1.0)
+    with cores(1):
+        t0 = time.perf_counter()
+        _ = Camera(cam.model, cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy, cam.dist).pixel_rays
+        res.add("speed", "pixel rays of an HD camera (once per camera)", time.perf_counter() - t0, "s")
+        proj = dev.projector_model(line_pattern())
+        scenes = {s.name: s for s in standard_scenes(proj)}
+        runs = 2 if quick else 5
+        names = ["plane_30mm", "polyp_cap_8mm"] if quick else ["plane_30mm", "polyp_cap_8mm", "lumen_along",
+                                                                "polyp_flat_4mm", "instrument"]
+        rng = np.random.default_rng(0)
+        for name in names:
+            t = _median_time(lambda: render_pair(dev, proj, scenes[name], rng, camera=cam), runs) / 2
+            res.add("speed", f"HD frame, {name} (pattern + white pair / 2)", t, "s", "<= 1.0", t <= 1.0)
+        tex = board_texture(DEFAULT_BOARD)
+        pose = camera_views(cam, DEFAULT_BOARD, 1, np.random.default_rng(1))[0]
+        t = _median_time(lambda: render_board(dev, cam, DEFAULT_BOARD, tex, pose, rng), runs)
+        res.add("speed", "HD calibration board view", t, "s", "<= 1.0", t <= 1.0)
     return res

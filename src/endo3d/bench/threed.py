@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from endo3d.bench.sim import BenchResult, single_core
+from endo3d.bench.sim import BenchResult, cores
 from endo3d.io.images import read_image
 from endo3d.patterns import builtin_pattern
 from endo3d.sim.device import default_device, load_device
@@ -175,6 +175,9 @@ def run_3d_bench(work: Path, quick: bool = False, progress=None, patterns=PATTER
         refused = [r["scene"] for r in rows["standard"] if r["refused"]]
         res.add(sec, "clean scenes refused" + (f" ({', '.join(refused)})" if refused else ""), float(len(refused)),
                 "scenes")
+        res.series.setdefault("3d_scenes", []).extend(
+            {"pattern": pname, "scene": r["scene"], "within": r["within"], "coverage": r["coverage"],
+             "wrong_points": r["wrong_points"]} for r in rows["standard"] if not r["refused"])
         for r in rows["standard"]:
             if not r["refused"]:
                 res.add(sec, f"  {r['scene']}: within 0.5 mm / coverage / wrong points", 100 * r["within"], "%",
@@ -189,19 +192,19 @@ def run_3d_bench(work: Path, quick: bool = False, progress=None, patterns=PATTER
                 hc == 0)
         # speed, one core
         log(f"{pname}: speed")
-        single_core()
         img = read_image(std / "scenes" / "polyp_cap_8mm" / "pattern.png")
-        rec.reconstruct(img)
         n = 3 if quick else 7
         ts, td = [], []
-        for _ in range(n):
-            t0 = time.perf_counter()
-            r = rec.reconstruct(img)
-            t1 = time.perf_counter()
-            rec.dense(r)
-            t2 = time.perf_counter()
-            ts.append(t1 - t0)
-            td.append(t2 - t0)
+        with cores(1):
+            rec.reconstruct(img)
+            for _ in range(n):
+                t0 = time.perf_counter()
+                r = rec.reconstruct(img)
+                t1 = time.perf_counter()
+                rec.dense(r)
+                t2 = time.perf_counter()
+                ts.append(t1 - t0)
+                td.append(t2 - t0)
         res.add(sec, "HD pattern frame to point cloud (median, one core)", 1e3 * float(np.median(ts)), "ms", "<= 10",
                 float(np.median(ts)) <= 0.010)
         res.add(sec, "with the dense depth map (median, one core)", 1e3 * float(np.median(td)), "ms", "<= 20",

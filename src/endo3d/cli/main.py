@@ -519,44 +519,52 @@ def run_cmd(
 
 @app.command()
 def bench(
-    what: str = typer.Argument("all", help="which bench: all, sim (geometry and simulator), ruler or 3d"),
-    quick: bool = typer.Option(False, "--quick", help="fewer runs, views and pairs (what CI runs)"),
+    what: str = typer.Argument("all", help="which bench: all, sim (geometry and simulator), ruler, 3d or live"),
+    quick: bool = typer.Option(False, "--quick", help="fewer runs, views, pairs and sizes (what CI runs)"),
     work: Path = typer.Option(Path("endo3d-bench"), "--work", help="folder for the simulated sets (reused)"),
+    report: Optional[Path] = typer.Option(None, "--report", help="folder of the HTML report "
+                                          "(default: WORK/report)"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="also write the results as JSON"),
 ) -> None:
-    """Accuracy, robustness and speed figures against the targets, as a table."""
+    """Accuracy, robustness and speed figures against the targets: one table, one HTML report."""
     import json as _json
-    from dataclasses import asdict
 
     from rich.table import Table
 
+    from endo3d.bench.report import bench_json, write_bench_report
     from endo3d.bench.sim import BenchResult, run_sim_bench
 
+    benches = ("ruler", "3d", "live", "sim")
     with _errors():
-        if what not in ("all", "sim", "ruler", "3d"):
-            raise CliError(f"bench: unknown bench {what!r}; choose all, sim, ruler or 3d")
+        if what not in ("all", *benches):
+            raise CliError(f"bench: unknown bench {what!r}; choose all, {', '.join(benches)}")
         res = BenchResult()
         with err_console.status("benchmarking") as status:
             def log(label: str) -> None:
                 status.update(f"bench: {label}")
             if what in ("all", "ruler"):
                 from endo3d.bench.ruler import run_ruler_bench
-                res.rows += run_ruler_bench(work, quick=quick, progress=log).rows
+                res.extend(run_ruler_bench(work, quick=quick, progress=log))
             if what in ("all", "3d"):
                 from endo3d.bench.threed import run_3d_bench
-                res.rows += run_3d_bench(work, quick=quick, progress=log).rows
+                res.extend(run_3d_bench(work, quick=quick, progress=log))
+            if what in ("all", "live"):
+                from endo3d.bench.live import run_live_bench
+                res.extend(run_live_bench(work, quick=quick, progress=log))
             if what in ("all", "sim"):
-                res.rows += run_sim_bench(quick=quick, progress=log).rows
-    table = Table(title=f"endo3d bench {what} ({'quick' if quick else 'full'})")
+                res.extend(run_sim_bench(quick=quick, progress=log))
+        title = f"endo3d bench {what} ({'quick' if quick else 'full'})"
+        page = write_bench_report(res, report or work / "report", title)
+    table = Table(title=title)
     for col in ("section", "what", "value", "unit", "target", "ok"):
         table.add_column(col)
     for r in res.rows:
         ok = "" if r.ok is None else ("yes" if r.ok else "NO")
         table.add_row(r.section, r.what, f"{r.value:.4g}", r.unit, r.target, ok)
     Console(width=200).print(table)
+    err_console.print(f"report: {page}", highlight=False)
     if json_out:
-        json_out.write_text(_json.dumps({"version": 1, "bench": what, "quick": quick,
-                                         "rows": [asdict(r) for r in res.rows]}, indent=2) + "\n")
+        json_out.write_text(_json.dumps(bench_json(res, bench=what, quick=quick), indent=2, allow_nan=False) + "\n")
 
 
 @app.command()

@@ -41,7 +41,11 @@ class AlternationOptions:
         Recent frames the two clusters of scores are taken from.
     min_separation : float
         The clusters' centres must differ by this much for the energy to decide (log contrast: a
-        factor e; white-light and pattern frames typically differ by 3 or more).
+        factor e^2; white-light and pattern frames typically differ by 3 or more, while the spread
+        of one kind stays well below 2).
+    min_frames : int
+        Scores needed before the energy decides: at the start of a stream, drops can make the
+        first few frames all of one kind, whose two "clusters" would mean nothing.
     ambiguity : float
         Scores within this share of the gap between the centres around the threshold are undecided.
     relock_after : int
@@ -56,7 +60,8 @@ class AlternationOptions:
 
     phase: Literal["auto", "even", "odd"] = "auto"
     window: int = 48
-    min_separation: float = 1.0
+    min_separation: float = 2.0
+    min_frames: int = 4
     ambiguity: float = 0.15
     relock_after: int = 2
     no_laser_score: float = 1.0
@@ -65,8 +70,8 @@ class AlternationOptions:
     def __post_init__(self) -> None:
         if self.phase not in ("auto", "even", "odd"):
             raise ValueError(f"phase: must be auto, even or odd, got {self.phase!r}")
-        if self.window < 4 or self.relock_after < 1 or self.n_lines < 1:
-            raise ValueError("window must be >= 4, relock_after and n_lines >= 1")
+        if self.window < 4 or self.relock_after < 1 or self.n_lines < 1 or not 2 <= self.min_frames <= self.window:
+            raise ValueError("window must be >= 4, min_frames within 2-window, relock_after and n_lines >= 1")
         if not (self.min_separation > 0 and 0 <= self.ambiguity < 0.5):
             raise ValueError("min_separation must be > 0 and ambiguity within [0, 0.5)")
 
@@ -224,7 +229,7 @@ class AlternationTracker:
         self._scores.append(float(score))
         thr = None
         energy: FrameKind | None = None
-        if len(self._scores) >= 2:
+        if len(self._scores) >= opt.min_frames:
             lo, hi, _ = two_clusters(np.fromiter(self._scores, float))
             if hi - lo >= opt.min_separation:
                 thr = 0.5 * (lo + hi)

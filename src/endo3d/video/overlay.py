@@ -11,6 +11,7 @@ the frame would have given (to the rounding of 8-bit values).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -18,6 +19,7 @@ import cv2
 import numpy as np
 
 from endo3d.measure.profile import LineProfile
+from endo3d.video import _kernels as _k
 from endo3d.measure.ruler import Measurement, PolypProposal
 
 LABEL_RGB = (255, 255, 255)
@@ -65,6 +67,19 @@ class SparseOverlay:
         return image
 
 
+_canvases = threading.local()  # per thread: {(H, W): (black, white)}, restored after each use
+
+
+def _blank_canvases(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
+    cache = getattr(_canvases, "by_shape", None)
+    if cache is None:
+        cache = _canvases.by_shape = {}
+    if (h, w) not in cache:
+        cache.clear()  # one frame size at a time: memory stays flat
+        cache[h, w] = (np.zeros((h, w, 3), np.uint8), np.full((h, w, 3), 255, np.uint8))
+    return cache[h, w]
+
+
 def overlay_from_drawing(draw: Callable[[np.ndarray], np.ndarray], shape: tuple[int, int]) -> SparseOverlay:
     """The sparse overlay of a drawing function.
 
@@ -76,22 +91,28 @@ def overlay_from_drawing(draw: Callable[[np.ndarray], np.ndarray], shape: tuple[
     shape : (H, W)
     """
     h, w = shape
-    black = draw(np.zeros((h, w, 3), np.uint8))
-    white = draw(np.full((h, w, 3), 255, np.uint8))
+    black0, white0 = _blank_canvases(h, w)
+    black = draw(black0)
+    white = draw(white0)
     # touched pixels are where the black canvas changed (the colours are never black; a pixel whose
     # coverage rounds to 0 there would change the frame by less than one level). An overlay covers a
     # few per cent of the frame: OpenCV's sparse search on the channels laid out as columns is the
-    # fast way to find them, a whole-frame NumPy pass costs tens of milliseconds at HD
+    # fast way to find them (in raster order), a whole-frame NumPy pass costs tens of ms at HD
     nz = cv2.findNonZero(black.reshape(h, w * 3))
     if nz is None:
         return SparseOverlay.empty((h, w))
     nz = nz.reshape(-1, 2)
-    touched = np.unique(nz[:, 1].astype(np.intp) * w + nz[:, 0] // 3)
+    flat = nz[:, 1].astype(np.intp) * w + nz[:, 0] // 3
+    touched = flat[np.r_[True, flat[1:] != flat[:-1]]]
     black, white = black.reshape(-1, 3), white.reshape(-1, 3)
     b = black[touched].astype(np.float32)
     keep = (white[touched].astype(np.float32) - b).mean(axis=1, keepdims=True)
-    return SparseOverlay((h, w), touched.astype(np.intp), np.clip(keep / 255.0, 0.0, 1.0).astype(np.float32),
-                         b + np.float32(0.5))
+    # a drawing done in place on the cached canvases is undone, over the rows it touched (and a
+    # margin for anti-aliased fringes that round to 0 on black)
+    r0, r1 = max(0, int(nz[0, 1]) - 2), min(h, int(nz[-1, 1]) + 3)
+    black0[r0:r1] = 0
+    white0[r0:r1] = 255
+    return SparseOverlay((h, w), touched, np.clip(keep / 255.0, 0.0, 1.0).astype(np.float32), b + np.float32(0.5))
 
 
 def ruler_overlay(shape: tuple[int, int], profile: LineProfile, measurement: Measurement | None = None,
@@ -99,7 +120,7 @@ def ruler_overlay(shape: tuple[int, int], profile: LineProfile, measurement: Mea
     """The ruler's 3D-aware scale, measurement and polyp base (:func:`endo3d.measure.overlay.draw_scale`)."""
     from endo3d.measure.overlay import draw_scale
 
-    return overlay_from_drawing(lambda canvas: draw_scale(canvas, profile, measurement, polyp), shape)
+    return overlay_from_drawing(lambda canvas: draw_scale(canvas, profile, measurement, polyp, inplace=True), shape)
 
 
 def contour_mask(depth_mm: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
@@ -129,16 +150,9 @@ def contour_mask(depth_mm: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.n
     d = np.asarray(depth_mm, dtype=np.float32)
     if d.ndim != 2:
         raise ValueError(f"depth_mm: must be (H, W), got shape {d.shape}")
-    known = np.isfinite(d)
-    level = np.floor(np.where(known, d, 0.0) / step_mm).astype(np.int32)
-    mask = np.zeros(d.shape, bool)
-    lev = np.full(d.shape, np.nan, np.float32)
-    for a, b in (((slice(None), slice(1, None)), (slice(None), slice(None, -1))),
-                 ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))):
-        cross = known[a] & known[b] & (level[a] != level[b])
-        mask[a] |= cross
-        lev[a] = np.where(cross, np.maximum(level[a], level[b]) * np.float32(step_mm), lev[a])
-    return mask, lev
+    lev = np.empty(d.shape, np.float32)
+    _k.contour_levels(np.ascontiguousarray(d), np.float32(step_mm), lev)
+    return ~np.isnan(lev), lev
 
 
 def depth_overlay(depth_mm: np.ndarray, range_mm: tuple[float, float], step_mm: float = 2.0,

@@ -8,7 +8,6 @@ delays the passthrough: live, the oldest waiting frame is dropped (and counted);
 from __future__ import annotations
 
 import json
-import math
 import os
 import sys
 import threading
@@ -19,6 +18,7 @@ import cv2
 import numpy as np
 
 from endo3d.io.errors import InputError
+from endo3d.io.json_values import json_ready
 
 #: The container's codec: MPEG-4 part 2 in mp4/mkv, Motion-JPEG in avi (both in every OpenCV build with FFmpeg).
 FOURCC = {".mp4": "mp4v", ".m4v": "mp4v", ".mkv": "mp4v", ".avi": "MJPG"}
@@ -209,23 +209,6 @@ class WindowSink(_ThreadSink):
             pass
 
 
-def _json_ready(obj):
-    """Replace non-finite floats by None and NumPy scalars and arrays by Python values (valid JSON)."""
-    if isinstance(obj, dict):
-        return {str(k): _json_ready(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_ready(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_ready(obj.tolist())
-    if isinstance(obj, (np.floating, float)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    return obj
-
-
 class ResultLog:
     """``results.jsonl``: one JSON object per line, each written through at once (safe from several threads).
 
@@ -240,7 +223,7 @@ class ResultLog:
         self.n_lines = 0
 
     def write(self, record: dict) -> None:
-        line = json.dumps(_json_ready(record), allow_nan=False, separators=(",", ":"))
+        line = json.dumps(json_ready(record), allow_nan=False, separators=(",", ":"))
         with self._lock:
             self._file.write(line + "\n")
             self.n_lines += 1

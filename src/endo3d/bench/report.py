@@ -1,0 +1,200 @@
+"""The bench's HTML report: the table against the targets, and the plots of the data behind it.
+
+Written as one folder (``index.html``, ``bench.json`` and a PNG per plot), all or nothing; a plot
+appears when its bench ran. Plots: the ruler's depth error per depth next to the seed's theoretical
+error (eq. 2.12), distance errors against depth, polyp sizes against the 5/10/20 mm classes, the 3D
+patterns' well-positioned points and coverage per scene, the live pipeline's throughput and memory.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from endo3d import __version__
+from endo3d.bench.sim import BenchResult
+from endo3d.io.json_values import json_ready
+
+REPORT_VERSION = 1
+
+
+def _fig():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
+    return plt, fig, ax
+
+
+def _save(plt, fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def _plot_depth(series: dict, path: Path) -> bool:
+    meas, theory = series.get("ruler_depth"), series.get("ruler_theory")
+    if not meas or not theory:
+        return False
+    plt, fig, ax = _fig()
+    ax.plot([t["depth_mm"] for t in theory], [t["sigma_mm"] for t in theory], "k--",
+            label="seed eq. 2.12, 0.1 px detection error")
+    ax.plot([m["depth_mm"] for m in meas], [m["rms_mm"] for m in meas], "o", color="tab:green",
+            label="measured depth RMS per scene")
+    ax.set(xlabel="depth (mm)", ylabel="depth error (mm)", title="Ruler: depth error against depth")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    _save(plt, fig, path)
+    return True
+
+
+def _plot_pairs(series: dict, path: Path) -> bool:
+    pairs = series.get("ruler_pairs")
+    if not pairs:
+        return False
+    plt, fig, ax = _fig()
+    z = np.array([p["depth_mm"] for p in pairs])
+    e = np.array([p["measured_mm"] - p["true_mm"] for p in pairs])
+    s = np.array([p["sigma_mm"] or np.nan for p in pairs])
+    ax.scatter(z, e, s=6, alpha=0.6, label="measured - true")
+    ax.scatter(z, 3 * s, s=3, color="tab:red", alpha=0.4, label="3 stated sigmas")
+    ax.scatter(z, -3 * s, s=3, color="tab:red", alpha=0.4)
+    ax.set(xlabel="depth of the scene (mm)", ylabel="distance error (mm)",
+           title="Ruler: 2-25 mm distances, error against depth")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    _save(plt, fig, path)
+    return True
+
+
+def _plot_polyps(series: dict, path: Path) -> bool:
+    polyps = series.get("polyps")
+    if not polyps:
+        return False
+    plt, fig, ax = _fig()
+    for edge in (5.0, 10.0, 20.0):
+        ax.axhline(edge, color="grey", lw=0.8, ls=":")
+        ax.axvline(edge, color="grey", lw=0.8, ls=":")
+    found = [p for p in polyps if p["measured_mm"] is not None]
+    ax.errorbar([p["true_mm"] for p in found], [p["measured_mm"] for p in found],
+                yerr=[p["sigma_mm"] for p in found], fmt="o", capsize=3, label="proposed size, 1 sigma")
+    missed = [p["true_mm"] for p in polyps if p["measured_mm"] is None]
+    if missed:
+        ax.plot(missed, [0.5] * len(missed), "x", color="tab:red", label="not proposed")
+    hi = max(25.0, max(p["true_mm"] for p in polyps) + 2)
+    ax.plot([0, hi], [0, hi], "k-", lw=0.6)
+    ax.set(xlim=(0, hi), ylim=(0, hi), xlabel="true size (mm)", ylabel="measured size (mm)",
+           title="Polyp sizes against the 5 / 10 / 20 mm classes")
+    ax.legend(fontsize=8)
+    _save(plt, fig, path)
+    return True
+
+
+def _plot_3d(series: dict, path: Path) -> bool:
+    rows = series.get("3d_scenes")
+    if not rows:
+        return False
+    plt, fig, ax = _fig()
+    patterns = sorted({r["pattern"] for r in rows})
+    scenes = sorted({r["scene"] for r in rows})
+    x = np.arange(len(scenes))
+    w = 0.8 / len(patterns)
+    for k, p in enumerate(patterns):
+        by = {r["scene"]: r for r in rows if r["pattern"] == p}
+        ax.bar(x + k * w, [100 * by[s]["coverage"] if s in by else 0 for s in scenes], w, alpha=0.35,
+               label=f"{p}: coverage")
+        ax.plot(x + k * w, [100 * by[s]["within"] if s in by else np.nan for s in scenes], "o",
+                label=f"{p}: within 0.5 mm")
+    ax.set_xticks(x + 0.4 - w / 2, scenes, rotation=70, fontsize=7)
+    ax.set(ylabel="%", ylim=(0, 101), title="3D: well-positioned points and coverage per clean scene")
+    ax.legend(fontsize=7, loc="lower left")
+    _save(plt, fig, path)
+    return True
+
+
+def _plot_throughput(series: dict, path: Path) -> bool:
+    rows = series.get("live_throughput")
+    if not rows:
+        return False
+    plt, fig, ax = _fig()
+    labels = [f"{r['kind']}\n{r['size']}" for r in rows]
+    x = np.arange(len(rows))
+    ax.bar(x - 0.2, [r["fps_1"] for r in rows], 0.4, label="one core")
+    ax.bar(x + 0.2, [r["fps_2"] for r in rows], 0.4, label="two cores")
+    ax.axhline(100, color="tab:red", ls="--", lw=0.8, label="25 frames/s with 4x headroom")
+    ax.set_xticks(x, labels, fontsize=8)
+    ax.set(ylabel="alternating stream (frames/s)", title="Live pipeline: sustained stream rate, nothing dropped")
+    ax.legend(fontsize=8)
+    _save(plt, fig, path)
+    return True
+
+
+def _plot_memory(series: dict, path: Path) -> bool:
+    rows = series.get("memory")
+    if not rows or len(rows) < 2:
+        return False
+    plt, fig, ax = _fig()
+    ax.plot([r["frames"] / 25.0 / 60.0 for r in rows], [r["rss_mb"] for r in rows])
+    ax.set(xlabel="stream time at 25 frames/s (min)", ylabel="resident memory (MB)",
+           title="Live pipeline: memory over a long run")
+    ax.grid(alpha=0.3)
+    _save(plt, fig, path)
+    return True
+
+
+def bench_json(result: BenchResult, **extra) -> dict:
+    """The bench's rows and series as a JSON-ready document (``bench.json``, ``endo3d bench --json``)."""
+    return json_ready({"version": REPORT_VERSION, "generator": f"endo3d {__version__}", **extra,
+                       "rows": [asdict(r) for r in result.rows], "series": result.series})
+
+
+PLOTS = (("depth_error.png", _plot_depth), ("distance_errors.png", _plot_pairs), ("polyp_sizes.png", _plot_polyps),
+         ("3d_scenes.png", _plot_3d), ("live_throughput.png", _plot_throughput), ("live_memory.png", _plot_memory))
+
+
+def write_bench_report(result: BenchResult, out: str | Path, title: str = "endo3d bench") -> Path:
+    """Write the report folder ``out`` (replaced as a whole); returns its ``index.html``.
+
+    Parameters
+    ----------
+    result : BenchResult
+        The rows and series of one or more benches.
+    out : path
+        The report's folder.
+    title : str
+    """
+    from endo3d.io.atomic import staged_folder
+
+    out = Path(out)
+    with staged_folder(out) as tmp:
+        figs = [name for name, plot in PLOTS if plot(result.series, tmp / name)]
+        rows = []
+        for r in result.rows:
+            ok = "" if r.ok is None else ("yes" if r.ok else "NO")
+            cls = "" if r.ok is None else (' class="ok"' if r.ok else ' class="no"')
+            rows.append(f"<tr{cls}><td>{html.escape(r.section)}</td><td>{html.escape(r.what)}</td>"
+                        f"<td>{r.value:.4g}</td><td>{html.escape(r.unit)}</td><td>{html.escape(r.target)}</td>"
+                        f"<td>{ok}</td></tr>")
+        n_ok = sum(1 for r in result.rows if r.ok)
+        n_no = sum(1 for r in result.rows if r.ok is False)
+        page = f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}</title>
+<style>body{{font-family:sans-serif;margin:2em;max-width:1100px}}table{{border-collapse:collapse;font-size:13px}}
+td,th{{border:1px solid #ccc;padding:3px 6px;text-align:left}}tr.ok td:last-child{{color:#070}}
+tr.no td:last-child{{color:#b00;font-weight:bold}}img{{max-width:100%;margin:1em 0}}</style></head><body>
+<h1>{html.escape(title)}</h1>
+<p>endo3d {__version__}: {n_ok} targets met, {n_no} not met, {len(result.rows)} rows. Data: <a href="bench.json">bench.json</a>.</p>
+{''.join(f'<img src="{f}" alt="{f}">' for f in figs)}
+<table><tr><th>section</th><th>what</th><th>value</th><th>unit</th><th>target</th><th>ok</th></tr>
+{chr(10).join(rows)}
+</table></body></html>
+"""
+        (tmp / "index.html").write_text(page, encoding="utf-8")
+        (tmp / "bench.json").write_text(json.dumps(bench_json(result), indent=1, allow_nan=False) + "\n")
+    return out / "index.html"
