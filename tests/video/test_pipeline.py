@@ -150,3 +150,11 @@ def test_no_thread_is_left_running(rng):
     before = threading.active_count()
     LivePipeline(FakeProcessor(), RunOptions(lossless=True)).run(ListSource(["white", "pattern"] * 5, rng))
     assert threading.active_count() == before
+
+
+def test_two_workers_process_every_frame_once(tmp_path, rng):
+    src = ListSource(["white", "pattern"] * 20, rng)
+    res = LivePipeline(FakeProcessor(delay_s=0.002), RunOptions(out=tmp_path, lossless=True, workers=2)).run(src)
+    frames = [x for x in _lines(tmp_path / "results.jsonl") if x["record"] == "frame"]
+    assert res.ok and len(frames) == res.stats.pattern_processed == res.stats.pattern_in >= 19
+    assert len({x["index"] for x in frames}) == len(frames)

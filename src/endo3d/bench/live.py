@@ -5,8 +5,10 @@ system is calibrated from its own simulated board views (cached in the work fold
 simulator (:class:`endo3d.video.sources.SimSource`) is played through :class:`LivePipeline`:
 
 * throughput: the stream rate sustained in lossless mode (no pacing, nothing dropped: every pattern
-  frame processed), frames per second, with the process on one core and on two;
-* real time: the HD stream paced at 25 frames/s for a while: pattern frames dropped, the latency
+  frame processed), frames per second, with the process on one core (one worker) and on two (two
+  workers);
+* real time: the HD stream paced at 25 frames/s for a while, two workers on two cores: pattern frames
+  dropped, the latency
   the passthrough adds to a white-light frame (classification and overlay), the headroom (the
   sustained rate over 25);
 * memory: the resident set over a long lossless run (10 minutes of stream at 25 frames/s in the full
@@ -26,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from endo3d.bench.sim import BenchResult, cores
+from endo3d.io.json_values import json_ready
 from endo3d.sim.device import default_device
 
 STREAM_FPS = 25.0
@@ -86,89 +89,99 @@ class _Live:
 
         return SimSource(self._spec, replace(self._opts, pace=pace))
 
-    def run(self, n_frames: int, pace: bool, out: Path | None = None, video: bool = False, progress=None):
+    def run(self, n_frames: int, pace: bool, workers: int = 1, out: Path | None = None, video: bool = False,
+            progress=None):
         from endo3d.video.pipeline import LivePipeline, RunOptions
 
-        opts = RunOptions(out=out, video=video, max_frames=n_frames, lossless=not pace, overwrite=True)
+        opts = RunOptions(out=out, video=video, max_frames=n_frames, lossless=not pace, overwrite=True,
+                          workers=workers)
         return LivePipeline(self.processor, opts, on_record=lambda rec: None).run(self.source(pace), progress)
 
 
 def run_live_bench(work: Path, quick: bool = False, progress=None) -> BenchResult:
-    """The live pipeline's bench table (see the module docstring)."""
+    """The live pipeline's bench table (see the module docstring).
+
+    ``--quick``: 1280x720 only, the ruler, and the 3D pattern when the quick 3D bench has calibrated
+    it in the same work folder; shorter runs.
+    """
     log = progress or (lambda s: None)
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     res = BenchResult()
     cache = work / "live_clips"
-    sizes = (1920, 1280)
-    kinds = (("ruler", "line"), ("3d", "direct"))
+    configs = [("ruler", "line", 1920), ("ruler", "line", 1280), ("3d", "direct", 1920), ("3d", "direct", 1280)]
+    if quick:
+        configs = [("ruler", "line", 1280)]
+        if (work / "quick_3d_direct_system.json").is_file():
+            configs.append(("3d", "direct", 1280))
     n_thr = 60 if quick else 240
     through: dict[tuple[str, int, int], float] = {}
     lives: dict[tuple[str, int], _Live] = {}
-    for kind, pattern in kinds:
-        for width in sizes:
-            if quick and kind == "3d" and width == 1920:
-                continue  # the 3D system at HD takes the longest to calibrate: the full bench only
-            live = lives[kind, width] = _Live(_ensure_system(work, pattern, width, log), 2 if quick else 4, cache)
-            w, h = live.size
-            for n_cores in (1, 2):
-                log(f"live: {kind} {w}x{h} throughput on {n_cores} core(s)")
-                with cores(n_cores):
-                    live.run(8, pace=False)  # warm-up: compiled kernels, caches
-                    r = live.run(n_thr, pace=False)
-                st = r.stats
-                fps = st.frames_in / st.elapsed_s
-                through[kind, width, n_cores] = fps
-                res.add("live", f"{kind} {w}x{h}: alternating stream sustained, {n_cores} core(s) "
-                        f"(pattern frame {st.processing.percentile(50) * 1e3:.1f} ms median)", fps, "frames/s",
-                        ">= 100" if width == 1920 else "", (fps >= 4 * STREAM_FPS) if width == 1920 else None)
-            series = res.series.setdefault("live_throughput", [])
-            series.append({"kind": kind, "size": f"{w}x{h}", "fps_1": through[kind, width, 1],
-                           "fps_2": through[kind, width, 2]})
+    for kind, pattern, width in configs:
+        sysj = work / "quick_3d_direct_system.json" if quick and kind == "3d" else _ensure_system(work, pattern, width,
+                                                                                                   log)
+        live = lives[kind, width] = _Live(sysj, 2 if quick else 4, cache)
+        w, h = live.size
+        for n_cores in (1, 2):
+            log(f"live: {kind} {w}x{h} throughput on {n_cores} core(s)")
+            with cores(n_cores):
+                live.run(8, pace=False)  # warm-up: compiled kernels, caches
+                r = live.run(n_thr, pace=False, workers=n_cores)
+            st = r.stats
+            fps = st.frames_in / st.elapsed_s
+            through[kind, width, n_cores] = fps
+            hd = width == 1920
+            res.add("live", f"{kind} {w}x{h}: alternating stream sustained, {n_cores} core(s) and worker(s) "
+                    f"(pattern frame {st.processing.percentile(50) * 1e3:.1f} ms median)", fps, "frames/s",
+                    ">= 100" if hd else "", (fps >= 4 * STREAM_FPS) if hd else None)
+        res.series.setdefault("live_throughput", []).append(
+            {"kind": kind, "size": f"{w}x{h}", "fps_1": through[kind, width, 1], "fps_2": through[kind, width, 2]})
 
-    # real time at 25 frames/s, HD (the ruler; the 3D pattern where calibrated at HD)
-    t_run = 8.0 if quick else 60.0
-    for kind, _ in kinds:
-        live = lives.get((kind, 1920))
-        if live is None:
+    # real time at 25 frames/s (HD; 1280x720 in the quick bench)
+    width = 1280 if quick else 1920
+    t_run = 6.0 if quick else 60.0
+    for (kind, wd), live in lives.items():
+        if wd != width:
             continue
-        log(f"live: {kind} HD stream at 25 frames/s for {t_run:.0f} s")
+        label = f"{kind} {live.size[0]}x{live.size[1]}"
+        log(f"live: {label} stream at 25 frames/s for {t_run:.0f} s")
         with cores(2):
-            r = live.run(int(t_run * STREAM_FPS), pace=True)
+            r = live.run(int(t_run * STREAM_FPS), pace=True, workers=2)
         st = r.stats
         pt = st.passthrough.summary_ms()
-        res.add("live", f"{kind} HD at 25 frames/s: pattern frames dropped ({st.pattern_in} in, "
+        res.add("live", f"{label} at 25 frames/s: pattern frames dropped ({st.pattern_in} in, "
                 f"{st.pattern_processed} processed)", float(st.pattern_dropped), "frames", "0", st.pattern_dropped == 0)
-        res.add("live", f"{kind} HD at 25 frames/s: latency added to the white-light passthrough (median; p95 "
+        res.add("live", f"{label} at 25 frames/s: latency added to the white-light passthrough (median; p95 "
                 f"{pt['p95']:.2f} ms)", pt["median"], "ms", "<= 2", pt["median"] <= 2.0)
-        headroom = max(through[kind, 1920, 1], through[kind, 1920, 2]) / STREAM_FPS
-        res.add("live", f"{kind} HD: headroom over a 25 frames/s stream (sustained rate / 25)", headroom, "x",
-                ">= 4", headroom >= 4)
+        headroom = max(through[kind, wd, 1], through[kind, wd, 2]) / STREAM_FPS
+        res.add("live", f"{label}: headroom over a 25 frames/s stream (sustained rate / 25, best of 1 and 2 cores)",
+                headroom, "x", ">= 4", headroom >= 4)
         res.series.setdefault("passthrough_ms", []).append({"kind": kind, "median": pt["median"], "p95": pt["p95"],
                                                            "max": pt["max"]})
 
+    live = lives["ruler", width]
+    label = f"ruler {live.size[0]}x{live.size[1]}"
     # the annotated video written as well (MPEG-4 encoding in its own thread)
-    live = lives[("ruler", 1920)]
     with cores(2):
-        r = live.run(n_thr, pace=False, out=work / "live_video_run", video=True)
-    res.add("live", "ruler HD with the annotated MPEG-4 video written, 2 cores", r.stats.frames_in / r.stats.elapsed_s,
+        r = live.run(n_thr, pace=False, workers=2, out=work / "live_video_run", video=True)
+    res.add("live", f"{label} with the annotated MPEG-4 video written, 2 cores", r.stats.frames_in / r.stats.elapsed_s,
             "frames/s")
 
-    # memory over a long run: 10 minutes of stream at 25 frames/s (quick: 1 minute)
-    n_long = int((60 if quick else 600) * STREAM_FPS)
+    # memory over a long run: 10 minutes of stream at 25 frames/s (quick: 30 s)
+    n_long = int((30 if quick else 600) * STREAM_FPS)
     log(f"live: memory over {n_long} frames")
     trace: list[tuple[int, float]] = []
     with cores(2):
-        r = live.run(n_long, pace=False, progress=lambda st: trace.append((st.frames_in, _rss_mb())))
+        r = live.run(n_long, pace=False, workers=2, progress=lambda st: trace.append((st.frames_in, _rss_mb())))
     trace.append((r.stats.frames_in, _rss_mb()))
     fr = np.array([t[0] for t in trace], float)
     mb = np.array([t[1] for t in trace], float)
     warm = fr >= 0.2 * fr[-1]
     if warm.sum() >= 2 and np.isfinite(mb[warm]).all():
         growth = float(mb[warm][-1] - mb[warm][0])
-        res.add("live", f"memory over {r.stats.frames_in} frames ({r.stats.frames_in / STREAM_FPS / 60:.0f} min at "
-                f"25 frames/s): growth after the first 20 % (resident {mb[-1]:.0f} MB)", growth, "MB", "flat (< 20)",
-                abs(growth) < 20)
+        minutes = r.stats.frames_in / STREAM_FPS / 60
+        res.add("live", f"{label}: memory over {r.stats.frames_in} frames ({minutes:.1f} min at 25 frames/s), growth "
+                f"after the first 20 % (resident {mb[-1]:.0f} MB)", growth, "MB", "flat (< 20)", abs(growth) < 20)
     res.series["memory"] = [{"frames": int(f), "rss_mb": float(m)} for f, m in zip(fr, mb)]
-    (work / "live_bench.json").write_text(json.dumps({"version": 1, "series": res.series}, indent=1) + "\n")
+    (work / "live_bench.json").write_text(json.dumps(json_ready({"version": 1, "series": res.series}), indent=1) + "\n")
     return res

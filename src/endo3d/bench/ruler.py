@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from endo3d.bench.sim import BenchResult, cores
+from endo3d.bench.sim import QUICK_ADVERSE, QUICK_STANDARD, BenchResult, bench_device, cores, size_label
 from endo3d.geometry.error_model import depth_error_mm
 from endo3d.io.images import read_image
 from endo3d.patterns import line_pattern
-from endo3d.sim.device import DeviceSpec, default_device, load_device
+from endo3d.sim.device import DeviceSpec, load_device
 from endo3d.sim.scene import load_scene
 from endo3d.sim.truth import stripe_point_on_row
 
@@ -45,25 +45,32 @@ class RulerBenchData:
 def _ensure_set(work: Path, name: str, preset: str, seed: int, device: DeviceSpec, quick: bool, log) -> Path:
     from endo3d.sim.dataset import SimulateOptions, simulate_set
 
-    out = work / name
+    out = work / (f"quick_{name}" if quick else name)
+    scenes = (QUICK_STANDARD if preset == "standard" else QUICK_ADVERSE) if quick else ()
     marker = out / "set.json"
     if marker.exists():
         meta = json.loads(marker.read_text())
         if meta.get("preset") == preset and meta.get("seed") == seed and meta.get("image_size") == [
-                device.camera.width, device.camera.height] and _scenes_current(out, preset, device):
+                device.camera.width, device.camera.height] and _scenes_current(out, preset, device, scenes):
             return out
     log(f"simulating the {preset} set")
-    opts = SimulateOptions(preset=preset, seed=seed, n_camera_views=14 if quick else 18,
-                           n_projector_views=10 if quick else 14, overwrite=True)
+    # the adverse set is measured with the standard set's calibration: it needs no views of its own
+    views = (12, 9) if quick else (18, 14)
+    if preset != "standard":
+        views = (0, 0) if quick else views
+    opts = SimulateOptions(preset=preset, seed=seed, n_camera_views=views[0], n_projector_views=views[1],
+                           scenes=scenes, overwrite=True)
     return simulate_set(out, device, line_pattern(), opts)
 
 
-def _scenes_current(out: Path, preset: str, device: DeviceSpec) -> bool:
-    """True when the cached set's scene files are the preset's scenes as this version defines them
-    (a changed preset must not be benchmarked on stale frames)."""
+def _scenes_current(out: Path, preset: str, device: DeviceSpec, names: tuple[str, ...] = ()) -> bool:
+    """True when the cached set's scene files are the preset's scenes (``names`` of them, or all) as this
+    version defines them (a changed preset must not be benchmarked on stale frames)."""
     from endo3d.sim.presets import preset_jobs
 
     for job in preset_jobs(preset, device.projector_model(line_pattern())):
+        if names and job.scene.name not in names:
+            continue
         f = out / "scenes" / job.scene.name / "scene.json"
         if not f.exists() or json.loads(f.read_text()) != json.loads(job.scene.model_dump_json()):
             return False
@@ -110,7 +117,7 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
     res = BenchResult()
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
-    dev = default_device()
+    dev = bench_device(quick, 960)
     std = _ensure_set(work, "standard", "standard", 0, dev, quick, log)
     adv = _ensure_set(work, "adverse", "adverse", 0, dev, quick, log)
     dev_true = load_device(std / "device.json")  # ground truth: read by the bench only
@@ -119,7 +126,7 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
     t0 = time.perf_counter()
     cal = calibrate_system(std / "calib", line_pattern())
     t_cal = time.perf_counter() - t0
-    save_system(cal.system, work / "system.json")
+    save_system(cal.system, work / ("quick_system.json" if quick else "system.json"))
     res.add("calibration", f"camera reprojection RMS ({cal.camera.model}, {len(cal.camera.accepted)} views)",
             cal.camera.rms_px, "px", "<= 0.1", cal.camera.rms_px <= 0.1)
     cam_true = dev_true.camera_model()
@@ -306,5 +313,7 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
             ruler.profile(img)
             times.append(time.perf_counter() - t0)
     t_ms = 1e3 * float(np.median(times))
-    res.add("speed", "HD pattern frame to 3D profile (median, one core)", t_ms, "ms", "<= 3", t_ms <= 3.0)
+    hd = size_label(dev) == "HD"
+    res.add("speed", f"{size_label(dev)} pattern frame to 3D profile (median, one core)", t_ms, "ms",
+            "<= 3" if hd else "", (t_ms <= 3.0) if hd else None)
     return res

@@ -53,6 +53,27 @@ class BenchResult:
         self.rows.append(BenchRow(*a, **k))
 
 
+#: ``--quick`` (what CI runs, under 2 minutes): smaller sensors, these scenes, fewer views. The
+#: full bench runs the default HD device on every scene of both presets.
+QUICK_STANDARD = ("plane_30mm", "tilted_30deg", "lumen_across", "polyp_cap_2mm", "polyp_cap_8mm", "polyp_cap_22mm",
+                  "polyp_lumen_13mm")
+QUICK_ADVERSE = ("adverse_plane_30mm", "adverse_polyp_cap_8mm", "adverse_instrument")
+
+
+def bench_device(quick: bool, width: int) -> DeviceSpec:
+    """The default device; for ``--quick`` resampled to ``width`` (same lens and geometry)."""
+    dev = default_device()
+    if quick and width != dev.camera.width:
+        dev = dev.scaled(width, round(width * dev.camera.height / dev.camera.width))
+    return dev
+
+
+def size_label(dev: DeviceSpec) -> str:
+    """``HD`` for 1920x1080, else ``WxH``."""
+    w, h = dev.camera.width, dev.camera.height
+    return "HD" if (w, h) == (1920, 1080) else f"{w}x{h}"
+
+
 @contextmanager
 def cores(n: int) -> Iterator[None]:
     """Run the block on ``n`` CPUs (the first ones this process may use) with OpenCV on ``n`` threads,

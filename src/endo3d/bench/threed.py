@@ -27,10 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from endo3d.bench.sim import BenchResult, cores
+from endo3d.bench.sim import QUICK_ADVERSE, QUICK_STANDARD, BenchResult, bench_device, cores, size_label
 from endo3d.io.images import read_image
 from endo3d.patterns import builtin_pattern
-from endo3d.sim.device import default_device, load_device
+from endo3d.sim.device import load_device
 
 PATTERNS = ("direct", "debruijn")
 
@@ -38,23 +38,28 @@ PATTERNS = ("direct", "debruijn")
 def _ensure_set(work: Path, pattern: str, preset: str, quick: bool, log) -> Path:
     from endo3d.sim.dataset import SimulateOptions, simulate_set
 
-    out = work / f"3d_{pattern}_{preset}"
+    dev = bench_device(quick, 1280)
+    out = work / f"{'quick_' if quick else ''}3d_{pattern}_{preset}"
     if (out / "set.json").exists():
         meta = json.loads((out / "set.json").read_text())
-        if meta.get("preset") == preset:
+        if meta.get("preset") == preset and meta.get("image_size") == [dev.camera.width, dev.camera.height]:
             return out
     log(f"simulating the {pattern} {preset} set")
-    dev = default_device()
-    opts = SimulateOptions(preset=preset, seed=0, n_camera_views=14 if quick else 18,
-                           n_projector_views=16 if quick else 20, overwrite=True)
+    scenes = (QUICK_STANDARD if preset == "standard" else QUICK_ADVERSE) if quick else ()
+    # the adverse set is reconstructed with the standard set's calibration: it needs no views of its own
+    views = (12, 16) if quick else (18, 20)
+    if preset != "standard" and quick:
+        views = (0, 0)
+    opts = SimulateOptions(preset=preset, seed=0, n_camera_views=views[0], n_projector_views=views[1], scenes=scenes,
+                           overwrite=True)
     return simulate_set(out, dev, builtin_pattern(pattern), opts)
 
 
-def _ensure_system(work: Path, pattern: str, std: Path, log):
+def _ensure_system(work: Path, pattern: str, std: Path, quick: bool, log):
     from endo3d.calib.system import CalibrateOptions, calibrate_system
     from endo3d.io.system import load_system, save_system
 
-    f = work / f"3d_{pattern}_system.json"
+    f = work / f"{'quick_' if quick else ''}3d_{pattern}_system.json"
     pat = builtin_pattern(pattern)
     if f.exists():
         try:
@@ -123,19 +128,20 @@ def evaluate_frame(rec, dev, pattern, scene_dir: Path) -> dict:
     return out
 
 
-def run_3d_bench(work: Path, quick: bool = False, progress=None, patterns=PATTERNS) -> BenchResult:
-    """The 3D endoscope's bench table (see the module docstring)."""
+def run_3d_bench(work: Path, quick: bool = False, progress=None, patterns=None) -> BenchResult:
+    """The 3D endoscope's bench table (see the module docstring); ``--quick``: the direct pattern only
+    (the default), at 1280x720, on a few scenes."""
     from endo3d.reconstruct.pipeline import Reconstructor
 
     log = progress or (lambda s: None)
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
     res = BenchResult()
-    for pname in patterns:
+    for pname in patterns or (("direct",) if quick else PATTERNS):
         pat = builtin_pattern(pname)
         std = _ensure_set(work, pname, "standard", quick, log)
         adv = _ensure_set(work, pname, "adverse", quick, log)
-        sysf, t_cal = _ensure_system(work, pname, std, log)
+        sysf, t_cal = _ensure_system(work, pname, std, quick, log)
         dev = load_device(std / "device.json")
         sec = f"3d {pname}"
         if sysf.projector is not None:
@@ -205,8 +211,9 @@ def run_3d_bench(work: Path, quick: bool = False, progress=None, patterns=PATTER
                 t2 = time.perf_counter()
                 ts.append(t1 - t0)
                 td.append(t2 - t0)
-        res.add(sec, "HD pattern frame to point cloud (median, one core)", 1e3 * float(np.median(ts)), "ms", "<= 10",
-                float(np.median(ts)) <= 0.010)
-        res.add(sec, "with the dense depth map (median, one core)", 1e3 * float(np.median(td)), "ms", "<= 20",
-                float(np.median(td)) <= 0.020)
+        hd = size_label(dev) == "HD"
+        res.add(sec, f"{size_label(dev)} pattern frame to point cloud (median, one core)", 1e3 * float(np.median(ts)),
+                "ms", "<= 10" if hd else "", (float(np.median(ts)) <= 0.010) if hd else None)
+        res.add(sec, "with the dense depth map (median, one core)", 1e3 * float(np.median(td)), "ms",
+                "<= 20" if hd else "", (float(np.median(td)) <= 0.020) if hd else None)
     return res

@@ -28,7 +28,7 @@ STEGER, GAUSSIAN, PARABOLIC, COG = 0, 1, 2, 3
 OK, NO_PEAK, TOO_WIDE, NOT_LASER, LOW_SNR, AMBIGUOUS = 0, 1, 2, 3, 4, 5
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _coarse_row(img, v, v2, c0, nb, p0, p1, p2, buf, dbuf):
     """One coarse row: 2 x 2 bins of the signal into ``buf``, |adjacent differences| into ``dbuf``."""
     q = np.float32(0.25)
@@ -53,7 +53,7 @@ def _coarse_row(img, v, v2, c0, nb, p0, p1, p2, buf, dbuf):
             dbuf[b] = abs(s01 - s00)
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, nogil=True)
 def _trimmed_mean(d, n):
     """Mean of d[:n] below 3 times its mean (the line's flanks and edges are trimmed off)."""
     m1 = np.float32(0.0)
@@ -71,7 +71,7 @@ def _trimmed_mean(d, n):
     return s2 / c2 if c2 > 0 else 0.0
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, nogil=True)
 def _ridge_max(buf, nb, dbin, scb):
     """(index, value) of the largest ridge score buf[b] - max(buf[b - dbin], buf[b + dbin]).
 
@@ -110,7 +110,7 @@ def _ridge_max(buf, nb, dbin, scb):
     return bi + dbin, best
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def coarse_pass(img, white, has_white, p, pw, c0, c1, step, dbin, out_v, out_u, out_score):
     """Scan rows ``step // 2 + i * step`` (2 x 2 bins) for the strongest ridge of the signal.
 
@@ -161,7 +161,7 @@ def coarse_pass(img, white, has_white, p, pw, c0, c1, step, dbin, out_v, out_u, 
     return 0.92 * np.median(rown)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def local_median(x, ok, half, out):
     """Median of x over the ``ok`` entries within +-half (0 where there are none)."""
     n = x.shape[0]
@@ -175,7 +175,7 @@ def local_median(x, ok, half, out):
         out[i] = np.median(buf[:m]) if m > 0 else 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def row_windows(H, W, cv, cu, ok, score, half, max_span, lo, hi):
     """Per image row, the column window [lo, hi] to search: the coarse peaks of the bracketing
     coarse rows (or of the next ones out, up to two levels, when those are not valid) +- ``half``.
@@ -250,7 +250,7 @@ def _sat_row(rsat, vi, Kv, ga, Ka, inv, j_from, j_to, out):
             o[j] += g * np.float32(r[j] > 0)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def fine_pass(img, white, has_white, p, cw, pw, qw, sat_level, lo, hi, margin,
               ga, ga1, ga2, gs0, gs1, gs2, tab1, tab2, method, line_sigma, min_snr, noise_px, max_width_fwhm,
               min_purity, ambiguity_ratio, cog_half,
@@ -416,7 +416,7 @@ def _side_means(buf, cl, lref, rref, b0, b1, wl, wh):
     return sl_ / nl, sr_ / nr
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _fine_rows(r0, r1, va, vb, cl, lo, hi, elo, ehi, H, rs_, rr_, rsat, rowsat, sm, smr, ssat, y, dvb, dvvb,
                ga, ga1, ga2, gs0, gs1, gs2, tab1, tab2, Ka, Rs, method, line_sigma, min_snr, noise_px,
                max_width_fwhm, min_purity, ambiguity_ratio, cog_half, margin, extra,
@@ -709,7 +709,7 @@ def _fine_rows(r0, r1, va, vb, cl, lo, hi, elo, ehi, H, rs_, rr_, rsat, rowsat, 
         out_reason[v] = AMBIGUOUS if amb else OK
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _raw_offset(rs_, vi, cl, wl, wh, uc, xlb, xrb, rbl, rbr, method, clipped, cog_half, gs1, gs2, Rs):
     """Offset from ``uc`` of the centre of the raw row (block row ``vi``, local linear baseline
     through (xlb, rbl) and (xrb, rbr)) by the detector's method (COG for clipped peaks), clipped
@@ -768,7 +768,7 @@ def _raw_offset(rs_, vi, cl, wl, wh, uc, xlb, xrb, rbl, rbr, method, clipped, co
     return min(max(d, -cog_half), cog_half)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _flank_fit(y, ssat, cl, wl, wh, k, xl, xr, A, line_sigma):
     """Centre of a clipped peak: weighted least-squares parabola on the log of the unsaturated
     flank samples (weights y^2), i.e. a Gaussian fitted to the flanks (columns with more than 10 %
@@ -821,7 +821,7 @@ def _flank_fit(y, ssat, cl, wl, wh, k, xl, xr, A, line_sigma):
     return uc
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _steger(sm, rs_, vi, v, H, cl, k, slope, ga1, ga2, gs0, gs1, gs2, Ka, Rs, dvb, dvvb):
     """Steger's sub-pixel line point, intersected with row v (block row ``vi``).
 
@@ -902,7 +902,7 @@ def _steger(sm, rs_, vi, v, H, cl, k, slope, ga1, ga2, gs0, gs1, gs2, Ka, Rs, dv
     return fb_u
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _newton_refine(sm, cl, uc, wl, wh, slope, tab1, tab2, Rs):
     """One Newton step along u on the continuous Gaussian interpolant F(x) = sum_m f[m] G(x - m)
     of the row (the kernel tables hold G' and G'' at fractional shifts in [-0.5, 0.5]): removes
@@ -932,7 +932,7 @@ def _newton_refine(sm, cl, uc, wl, wh, slope, tab1, tab2, Rs):
     return xn
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def finish(u, reason, peak, snr, width, draw, line_sigma, ga, gain,
            floor_px, speckle_rows, do_cont, half, outlier_px, min_snr, min_rel_peak, out_sigma, out_conf):
     """Uncertainty, continuity check and confidence of the per-row centres (in place on ``reason``).

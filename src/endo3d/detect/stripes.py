@@ -89,7 +89,7 @@ class StripeDetection:
         return self._tracks
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, nogil=True)
 def _window_min(dst, pad, b1, b2, width):
     """dst[u] = min(pad[u:u + width]) for u < len(dst) (width <= 31), by doubling spans: a window of
     ``width`` is two overlapping windows of the largest power of two in it. The shifts of the
@@ -125,7 +125,7 @@ def _window_min(dst, pad, b1, b2, width):
             dst[u] = min(b2[u], b2[u + rest])
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, nogil=True)
 def _fill_row(img, r, lut, p, out):
     """out (W,) = laser signal of image row r: a table per channel for 8-bit frames, else products."""
     W = img.shape[1]
@@ -147,7 +147,7 @@ def _fill_row(img, r, lut, p, out):
             out[u] = p[0] * np.float32(img[r, u, 0])
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, nogil=True)
 def _stripe_signal(img, lut, p, taps, bh):
     """(H, W) float32: laser signal, smoothed along the columns (``taps``, rows replicated at the
     borders), minus its grey opening along the rows (flat element of 2 bh + 1, clipped at the edges).
@@ -196,7 +196,7 @@ def _stripe_signal(img, lut, p, taps, bh):
     return sig
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _abs_second_differences(sig, row_step):
     """|s[u + 2] - 2 s[u + 1] + s[u]| along every ``row_step``-th row, flattened."""
     H, W = sig.shape
@@ -268,7 +268,7 @@ def _along_taps(sigma: float) -> np.ndarray:
     return cv2.getGaussianKernel(k, sigma).ravel().astype(np.float32)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _row_peaks(s, thr, half, max_w2, out_u, out_a, out_w, out_s, noise, n0):
     """Peaks of one row of the background-free signal ``s`` (W,): COG centre, RMS width, sigma.
 
@@ -327,7 +327,7 @@ def _row_peaks(s, thr, half, max_w2, out_u, out_a, out_w, out_s, noise, n0):
     return n
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _all_peaks(sig, thr, half, max_w2, noise, cap):
     H, W = sig.shape
     u = np.empty(cap)
@@ -346,7 +346,7 @@ def _all_peaks(sig, thr, half, max_w2, noise, cap):
     return u[:n], v[:n], a[:n], w[:n], sg[:n]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _nearest_in(u, lo, hi, x):
     """Index in [lo, hi) of the value of the sorted u[lo:hi] nearest to x (-1 if the range is empty)."""
     if hi <= lo:
@@ -363,7 +363,7 @@ def _nearest_in(u, lo, hi, x):
     return a
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _segments(u, v, link_px):
     """Segment label of each peak (peaks sorted by row, then u): a peak continues the segment of its
     nearest peak in the previous row when that is within ``link_px`` and has no nearer peak in this
@@ -398,7 +398,7 @@ def _segments(u, v, link_px):
     return seg, n_seg
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def group_by_label(labels, n):
     """(order, cuts): a stable counting sort of ``labels`` (P,) in [-1, n); the indices with label
     i are order[cuts[i]:cuts[i + 1]], in their original order (label -1 is left out)."""
@@ -417,7 +417,7 @@ def group_by_label(labels, n):
     return order, cuts
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def running_median(x, order, cuts, window, shift_ends=False):
     """(P,) median of ``x`` (finite) over a window of ``window`` (odd) samples along each group:
     the samples order[cuts[g]:cuts[g + 1]] of group g, in that order.
@@ -466,7 +466,7 @@ def running_median(x, order, cuts, window, shift_ends=False):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _local_quadratic_residuals(u, v, order, cuts, half):
     """(P,) residual of each grouped peak's u about the least-squares quadratic u(v) through the
     peaks of its group within +-``half`` rows (NaN where fewer than 5 peaks are there)."""
@@ -507,7 +507,7 @@ def _local_quadratic_residuals(u, v, order, cuts, half):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _windowed_rms(r2, v, order, cuts, rows):
     """(P,) mean of ``r2`` over the grouped peaks within +-``rows`` rows (NaN entries left out)."""
     out = np.full(r2.shape[0], np.nan)
@@ -562,7 +562,7 @@ def track_scatter_px(u: np.ndarray, v: np.ndarray, track: np.ndarray, n_tracks: 
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _cell_medians(cell, value, n_cells):
     """(n_cells,) median of ``value`` per cell index (NaN for empty cells)."""
     order, cuts = group_by_label(cell, n_cells)
@@ -573,7 +573,7 @@ def _cell_medians(cell, value, n_cells):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _line_fit(v, u, lo, hi):
     """Least-squares u = a v + b over v[lo:hi], u[lo:hi]; returns (a, b)."""
     n = hi - lo
@@ -594,7 +594,7 @@ def _line_fit(v, u, lo, hi):
     return a, mu - a * mv
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _segment_ends(v, u, cuts, n_fit):
     """Rows, positions and slopes at both ends of each segment (peaks grouped by segment, row order)."""
     S = cuts.shape[0] - 1
@@ -617,7 +617,7 @@ def _segment_ends(v, u, cuts, n_fit):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _gap_candidates(ends, ok, st_order, st_rows, max_gap, tol0, tol_rel):
     """Pairs (cost, a, b): segment a's end continues into segment b's start across a gap."""
     S = ends.shape[0]
@@ -660,7 +660,7 @@ def _gap_candidates(ends, ok, st_order, st_rows, max_gap, tol0, tol_rel):
     return cost[:n], ca[:n], cb[:n]
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _chain(S, ok, cost, ca, cb):
     """Greedy chaining (cheapest first, one successor and one predecessor each) into track labels."""
     order = np.argsort(cost)

@@ -13,7 +13,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def ray_cone_t(o, d, apex, axis, alpha, front, use_front, parallel_tol, plane_tol):
     """(N,) smallest positive ray parameter of the hit of each ray with its stripe cone, NaN if none.
 
@@ -89,7 +89,7 @@ def ray_cone_t(o, d, apex, axis, alpha, front, use_front, parallel_tol, plane_to
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def bilinear_rays(lut, uv, out):
     """Unit rays (N, 3) into ``out`` by bilinear interpolation of the per-pixel rays ``lut`` (H, W, 3)
     at ``uv`` (N, 2) between pixel centres; returns (N,) bool: True where ``uv`` is outside the

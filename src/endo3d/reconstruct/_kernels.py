@@ -50,7 +50,7 @@ def _fill_segment(dseg, iseg, w_first, dw):
         iseg[k] = True
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", nogil=True)
 def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp):
     """Write every row of ``depth`` / ``measured`` / ``interp`` (H, W) from stripe points.
 
@@ -153,7 +153,7 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp):
     return used
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", nogil=True)
 def fill_columns(depth, interp, max_gap, max_jump100):
     """Bridge short gaps along the columns of ``depth`` (in place), between any two known pixels.
 

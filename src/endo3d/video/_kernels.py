@@ -8,7 +8,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def contour_levels(depth_mm, step_mm, out):
     """out[r, c] = the multiple of ``step_mm`` that the depth crosses between pixel (r, c) and its left
     neighbour, or, overriding it, its upper neighbour (both known); NaN where none is crossed.

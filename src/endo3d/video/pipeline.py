@@ -6,10 +6,10 @@ Three kinds of threads, joined by bounded queues:
   (:mod:`endo3d.video.alternation`), composites the latest overlay on each white-light frame
   (:class:`~endo3d.video.overlay.SparseOverlay`, a fraction of a millisecond) and hands it to the
   frame sinks; a pattern frame goes to the processing queue, never to the screen;
-* the *worker* takes pattern frames from a queue of one or two: live, when a frame arrives while
-  the queue is full, the oldest waiting one is dropped and counted, so a slow frame never delays the
-  passthrough; it writes one JSON line per frame and, on request, point clouds, and pre-renders the
-  overlay for the white-light frames that follow;
+* the *workers* (one, or one per core) take pattern frames from a queue of one or two: live, when a
+  frame arrives while the queue is full, the oldest waiting one is dropped and counted, so a slow
+  frame never delays the passthrough; they write one JSON line per frame and, on request, point
+  clouds, and pre-render the overlay for the white-light frames that follow;
 * each *frame sink* (the annotated video, a window) encodes or shows in its own thread.
 
 In lossless mode (offline runs, benchmarks: ``endo3d run --no-pace``) the queues wait instead of
@@ -59,8 +59,11 @@ class RunOptions:
         Stop after this many frames read (0: at the end of the source).
     lossless : bool
         Wait for the worker and the encoder instead of dropping frames (offline, benchmarks).
+    workers : int
+        Worker threads processing pattern frames (the heavy kernels release the GIL: two workers
+        use two cores); results may then come in a slightly different order (each has its index).
     pattern_queue : int
-        Pattern frames waiting for the worker (1 or 2 keeps the results current).
+        Pattern frames waiting for the workers (1 or 2 keeps the results current).
     output_queue : int
         Annotated frames waiting for the video encoder.
     overlay_max_age_s : float
@@ -77,6 +80,7 @@ class RunOptions:
     clouds_every: int = 0
     max_frames: int = 0
     lossless: bool = False
+    workers: int = 1
     pattern_queue: int = 2
     output_queue: int = 8
     overlay_max_age_s: float = 0.5
@@ -86,8 +90,8 @@ class RunOptions:
     def __post_init__(self) -> None:
         if self.clouds_every < 0 or self.max_frames < 0:
             raise ValueError("clouds_every and max_frames must be >= 0")
-        if not (1 <= self.pattern_queue <= 16 and 1 <= self.output_queue <= 256):
-            raise ValueError("pattern_queue must be within 1-16 and output_queue within 1-256")
+        if not (1 <= self.pattern_queue <= 16 and 1 <= self.output_queue <= 256 and 1 <= self.workers <= 8):
+            raise ValueError("pattern_queue must be within 1-16, output_queue within 1-256 and workers within 1-8")
         if not self.overlay_max_age_s > 0:
             raise ValueError(f"overlay_max_age_s: must be > 0, got {self.overlay_max_age_s}")
 
@@ -202,6 +206,7 @@ class LivePipeline:
         self.system_source = system_source
         self.stats = RunStats()
         self._overlay = None  # (SparseOverlay, timestamp_s) of the newest processed pattern frame
+        self._lock = threading.Lock()  # the workers' updates of the stats and the overlay
         self._worker_error: BaseException | None = None
         self.notes: list[str] = []  # what was skipped and why (e.g. the window), for the caller to show
 
@@ -278,12 +283,14 @@ class LivePipeline:
         tracker = AlternationTracker(opt.alternation, system.laser.channel_weights, system.laser.line_axis,
                                      fps=source.fps)
         queue = BoundedQueue(opt.pattern_queue, drop_oldest=not opt.lossless)
-        worker = threading.Thread(target=self._work, args=(queue, log, out), name="endo3d-worker", daemon=True)
+        workers = [threading.Thread(target=self._work, args=(queue, log, out), name=f"endo3d-worker-{k}", daemon=True)
+                   for k in range(opt.workers)]
         st = self.stats
         t_start = time.perf_counter()
         t_progress = t_start
         reason, broken, interrupted = "", False, False
-        worker.start()
+        for w in workers:
+            w.start()
         try:
             for frame in itertools.chain([first], it):
                 self._dispatch(frame, tracker, queue, sinks, log)
@@ -310,7 +317,8 @@ class LivePipeline:
                 close()
             source.close()
             queue.close()
-            worker.join()
+            for w in workers:
+                w.join()
             for s in sinks:
                 s.close()
             st.elapsed_s = time.perf_counter() - t_start
@@ -379,17 +387,21 @@ class LivePipeline:
                 t0 = time.perf_counter()
                 res = self.processor.process(frame.image)
                 dt = time.perf_counter() - t0
-                if res.overlay is not None:
-                    self._overlay = (res.overlay, frame.timestamp_s)
-                st.processing.add(dt)
                 rec = {"record": "frame", "index": frame.index, "slot": d.slot, "timestamp_s": frame.timestamp_s,
                        "kind": self.processor.kind, "laser_score": d.score, "processing_ms": dt * 1e3, **res.record}
-                if every and out is not None and res.points is not None and st.pattern_processed % every == 0:
+                with self._lock:
+                    # with several workers a frame may finish after a newer one: keep the newest overlay
+                    if res.overlay is not None and (self._overlay is None or frame.timestamp_s >= self._overlay[1]):
+                        self._overlay = (res.overlay, frame.timestamp_s)
+                    st.processing.add(dt)
+                    cloud = every and out is not None and res.points is not None and st.pattern_processed % every == 0
+                    st.pattern_processed += 1
+                if cloud:
                     rel = f"{CLOUDS_DIR}/frame_{frame.index:06d}.ply"
                     write_point_cloud_ply(out / rel, res.points, **res.point_fields)
                     rec["cloud"] = rel
-                    st.clouds_written += 1
-                st.pattern_processed += 1
+                    with self._lock:
+                        st.clouds_written += 1
                 if log is not None:
                     log.write(rec)
                 if self.on_record is not None:
