@@ -105,3 +105,25 @@ def test_bounded_queue_drops_the_oldest_when_live():
     assert [q.get(), q.get(), q.get()] == [2, 3, None]
     with pytest.raises(ValueError):
         BoundedQueue(0)
+
+
+def test_simulator_source_alternates_drops_and_flips(tmp_path):
+    from endo3d.video.alternation import laser_score
+    from endo3d.video.sources import SimSource
+
+    spec = parse_sim_spec("sim:width=320,poses=2,drop=0.2,flip_every=7,pattern=ruler")
+    src = SimSource(spec, SourceOptions(pace=False, cache_dir=tmp_path))
+    assert src.size == (320, 180) and len(list(tmp_path.glob("sim-*/*.png"))) == 4
+    frames = []
+    for f in src:
+        frames.append(f)
+        if len(frames) == 60:
+            break
+    idx = np.array([f.index for f in frames])
+    assert (np.diff(idx) >= 1).all() and (np.diff(idx) > 1).any()  # lost frames show as index jumps
+    assert np.allclose([f.timestamp_s for f in frames], idx / spec.fps)
+    scores = np.array([laser_score(f.image, (1.0, 0.05, 0.0)) for f in frames])  # the default 650 nm laser
+    kinds = np.array([src.kind_at(i) for i in idx])
+    assert scores[kinds == "pattern"].min() > scores[kinds == "white"].max() + 1.0
+    # a repeated kind every 7 slots: somewhere two neighbouring slots carry the same kind
+    assert any(src.kind_at(s) == src.kind_at(s + 1) for s in range(20))

@@ -280,6 +280,14 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
                                                     else None, "sigma_mm": p.uncertainty_mm if p.found else None})
     res.add("polyps", f"misclassified at 5/10/20 mm, clean set ({n_polyps} polyps)", float(wrong), "polyps", "0",
             wrong == 0)
+    sized = [q for q in res.series.get("polyps", []) if q["measured_mm"] is not None]
+    if sized:
+        # the clinical figures of polyp-sizing studies: relative accuracy and the share misclassified
+        ra = 100 * float(np.mean([1 - abs(q["measured_mm"] - q["true_mm"]) / q["true_mm"] for q in sized]))
+        res.add("clinical", f"polyp size relative accuracy (mean of 1 - |error| / size, {len(sized)} sized)", ra, "%")
+    if n_polyps:
+        res.add("clinical", "polyps misclassified at 5 / 10 / 20 mm (not sized counts as misclassified)",
+                100 * wrong / n_polyps, "%", "0", wrong == 0)
     res.add("polyps", f"polyps proposed on the {n_free} polyp-free scenes"
             + (f" [{', '.join(false_props)}]" if false_props else ""), float(len(false_props)), "scenes")
 
