@@ -40,6 +40,23 @@ def test_ruler_run_on_the_moving_simulator(ruler_calibration, tmp_path):
     cap.release()
 
 
+def test_two_worker_processes_give_the_same_results(ruler_calibration, tmp_path):
+    _, _, sysj, _ = ruler_calibration
+    runs = {}
+    for name, extra in (("thread", []), ("procs", ["--workers", "2", "--processes"])):
+        out = tmp_path / name
+        r = runner.invoke(app, ["run", "--system", str(sysj), "--source", "sim:poses=2", "--no-pace", "--max-frames",
+                                "16", "--no-video", "--clouds-every", "2", "--out", str(out),
+                                "--sim-cache", str(tmp_path / "c"), *extra])
+        assert r.exit_code == 0, r.output
+        runs[name] = {x["index"]: x for x in _records(out) if x["record"] == "frame"}
+    assert runs["thread"].keys() == runs["procs"].keys() and len(runs["procs"]) >= 6
+    for i, a in runs["thread"].items():
+        b = runs["procs"][i]
+        assert a["ruler"] == b["ruler"] and ("cloud" in a) == ("cloud" in b)
+    assert len(list((tmp_path / "procs" / "clouds").glob("*.ply"))) == sum("cloud" in x for x in runs["procs"].values())
+
+
 def test_3d_run_writes_point_clouds(coded_calibration, tmp_path):
     _, _, sysj, _ = coded_calibration
     out = tmp_path / "run"

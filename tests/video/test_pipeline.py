@@ -158,3 +158,9 @@ def test_two_workers_process_every_frame_once(tmp_path, rng):
     frames = [x for x in _lines(tmp_path / "results.jsonl") if x["record"] == "frame"]
     assert res.ok and len(frames) == res.stats.pattern_processed == res.stats.pattern_in >= 19
     assert len({x["index"] for x in frames}) == len(frames)
+
+
+def test_worker_processes_need_a_rebuildable_processor(rng):
+    src = ListSource(["white", "pattern"] * 3, rng)
+    with pytest.raises(ValueError, match="make_processor"):
+        LivePipeline(FakeProcessor(), RunOptions(processes=True)).run(src)

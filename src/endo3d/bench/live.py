@@ -5,10 +5,10 @@ system is calibrated from its own simulated board views (cached in the work fold
 simulator (:class:`endo3d.video.sources.SimSource`) is played through :class:`LivePipeline`:
 
 * throughput: the stream rate sustained in lossless mode (no pacing, nothing dropped: every pattern
-  frame processed), frames per second, with the process on one core (one worker) and on two (two
-  workers);
-* real time: the HD stream paced at 25 frames/s for a while, two workers on two cores: pattern frames
-  dropped, the latency
+  frame processed), frames per second, with the process on one core (one worker thread) and on two
+  (two worker processes, :mod:`endo3d.video.workers`);
+* real time: the HD stream paced at 25 frames/s for a while, two worker processes on two cores:
+  pattern frames dropped, the latency
   the passthrough adds to a white-light frame (classification and overlay), the headroom (the
   sustained rate over 25);
 * memory: the resident set over a long lossless run (10 minutes of stream at 25 frames/s in the full
@@ -91,10 +91,11 @@ class _Live:
 
     def run(self, n_frames: int, pace: bool, workers: int = 1, out: Path | None = None, video: bool = False,
             progress=None):
+        """A run of ``n_frames``; several workers run in processes of their own (one core each)."""
         from endo3d.video.pipeline import LivePipeline, RunOptions
 
         opts = RunOptions(out=out, video=video, max_frames=n_frames, lossless=not pace, overwrite=True,
-                          workers=workers)
+                          workers=workers, processes=workers > 1)
         return LivePipeline(self.processor, opts, on_record=lambda rec: None).run(self.source(pace), progress)
 
 
@@ -131,7 +132,8 @@ def run_live_bench(work: Path, quick: bool = False, progress=None) -> BenchResul
             fps = st.frames_in / st.elapsed_s
             through[kind, width, n_cores] = fps
             hd = width == 1920
-            res.add("live", f"{kind} {w}x{h}: alternating stream sustained, {n_cores} core(s) and worker(s) "
+            how = "1 core, 1 worker thread" if n_cores == 1 else f"{n_cores} cores, {n_cores} worker processes"
+            res.add("live", f"{kind} {w}x{h}: alternating stream sustained, {how} "
                     f"(pattern frame {st.processing.percentile(50) * 1e3:.1f} ms median)", fps, "frames/s",
                     ">= 100" if hd else "", (fps >= 4 * STREAM_FPS) if hd else None)
         res.series.setdefault("live_throughput", []).append(
@@ -172,7 +174,8 @@ def run_live_bench(work: Path, quick: bool = False, progress=None) -> BenchResul
     log(f"live: memory over {n_long} frames")
     trace: list[tuple[int, float]] = []
     with cores(2):
-        r = live.run(n_long, pace=False, workers=2, progress=lambda st: trace.append((st.frames_in, _rss_mb())))
+        # one process (the worker a thread in it), so that its resident set is the whole pipeline's
+        r = live.run(n_long, pace=False, workers=1, progress=lambda st: trace.append((st.frames_in, _rss_mb())))
     trace.append((r.stats.frames_in, _rss_mb()))
     fr = np.array([t[0] for t in trace], float)
     mb = np.array([t[1] for t in trace], float)
@@ -180,7 +183,7 @@ def run_live_bench(work: Path, quick: bool = False, progress=None) -> BenchResul
     if warm.sum() >= 2 and np.isfinite(mb[warm]).all():
         growth = float(mb[warm][-1] - mb[warm][0])
         minutes = r.stats.frames_in / STREAM_FPS / 60
-        res.add("live", f"{label}: memory over {r.stats.frames_in} frames ({minutes:.1f} min at 25 frames/s), growth "
+        res.add("live", f"{label}, one process: memory over {r.stats.frames_in} frames ({minutes:.1f} min at 25 frames/s), growth "
                 f"after the first 20 % (resident {mb[-1]:.0f} MB)", growth, "MB", "flat (< 20)", abs(growth) < 20)
     res.series["memory"] = [{"frames": int(f), "rss_mb": float(m)} for f, m in zip(fr, mb)]
     (work / "live_bench.json").write_text(json.dumps(json_ready({"version": 1, "series": res.series}), indent=1) + "\n")

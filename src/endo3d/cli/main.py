@@ -466,8 +466,9 @@ def run_cmd(
     window: bool = typer.Option(False, "--window", help="show the annotated stream in a window"),
     clouds_every: int = typer.Option(0, "--clouds-every", min=0, help="write the points of every N-th "
                                      "processed pattern frame as PLY (0: none)"),
-    workers: int = typer.Option(1, "--workers", min=1, max=8, help="threads processing pattern frames "
-                                "(2 on two cores)"),
+    workers: int = typer.Option(1, "--workers", min=1, max=8, help="workers processing pattern frames"),
+    processes: bool = typer.Option(False, "--processes", help="each worker in a process of its own (the way to "
+                                   "use several cores: --workers 2 --processes on two)"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an earlier run's results in --out"),
     sim_cache: Optional[Path] = typer.Option(None, "--sim-cache", help="keep the simulator's rendered "
                                              "camera path here (reused)"),
@@ -484,6 +485,7 @@ def run_cmd(
         sysf = load_system(system)
         opts = RunOptions(out=out, video=video, video_name=video_name, window=window, clouds_every=clouds_every,
                           max_frames=max_frames, lossless=not pace, overwrite=overwrite, workers=workers,
+                          processes=processes,
                           alternation=AlternationOptions(phase=phase))
         pat = resolve_pattern(pattern) if pattern else None
         processor = make_processor(sysf, pat, source=str(system))

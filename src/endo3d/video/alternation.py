@@ -120,8 +120,11 @@ def laser_score(image: np.ndarray, weights, axis: str = "rows", n_lines: int = 6
         step = max(1, img.shape[1] // n_lines)
         sub = img[:, step // 2::step].transpose(1, 0, 2)
     p, _ = signal_coefficients(np.asarray(weights, float))
-    # a float matrix product on the few sampled lines: a fraction of a millisecond at 1920x1080
-    sig = sub.astype(np.float32) @ p.astype(np.float32)
+    # the unmixing of the few sampled lines, a fraction of a millisecond at 1920x1080; written out per
+    # channel rather than as a matrix product, whose BLAS threads would spin on the cores the worker
+    # processes need
+    sub = sub.astype(np.float32)
+    sig = sub[..., 0] * np.float32(p[0]) + sub[..., 1] * np.float32(p[1]) + sub[..., 2] * np.float32(p[2])
     np.maximum(sig, 0.0, out=sig)
     peak = float(sig.max(axis=1).sum())
     mean = float(sig.mean(axis=1).sum())

@@ -60,8 +60,12 @@ class RunOptions:
     lossless : bool
         Wait for the worker and the encoder instead of dropping frames (offline, benchmarks).
     workers : int
-        Worker threads processing pattern frames (the heavy kernels release the GIL: two workers
-        use two cores); results may then come in a slightly different order (each has its index).
+        Workers processing pattern frames; with several, results may come in a slightly different
+        order (each has its index).
+    processes : bool
+        Each worker runs its processor in a process of its own (:mod:`endo3d.video.workers`): the
+        way to use several cores, as threads share the interpreter lock. Needs a processor made by
+        :func:`endo3d.video.process.make_processor`.
     pattern_queue : int
         Pattern frames waiting for the workers (1 or 2 keeps the results current).
     output_queue : int
@@ -81,6 +85,7 @@ class RunOptions:
     max_frames: int = 0
     lossless: bool = False
     workers: int = 1
+    processes: bool = False
     pattern_queue: int = 2
     output_queue: int = 8
     overlay_max_age_s: float = 0.5
@@ -207,6 +212,7 @@ class LivePipeline:
         self.stats = RunStats()
         self._overlay = None  # (SparseOverlay, timestamp_s) of the newest processed pattern frame
         self._lock = threading.Lock()  # the workers' updates of the stats and the overlay
+        self._started = 0  # pattern frames taken by the workers (numbers them for --clouds-every)
         self._worker_error: BaseException | None = None
         self.notes: list[str] = []  # what was skipped and why (e.g. the window), for the caller to show
 
@@ -268,10 +274,16 @@ class LivePipeline:
             if first is None:
                 raise InputError(f"{source.name}: no frames ({source.end_reason or 'empty stream'})")
             self.processor.check_frame(first.image, f"{source.name} (frame {first.index})")
+            procs = self._processors(first.image.shape)
         except BaseException:
             source.close()
             raise
-        log, sinks, outputs = self._open_outputs(out, source, first)
+        try:
+            log, sinks, outputs = self._open_outputs(out, source, first)
+        except BaseException:
+            source.close()
+            self._close_processors(procs)
+            raise
         system = self.processor.system
         if log is not None:
             h, w = first.image.shape[:2]
@@ -283,8 +295,8 @@ class LivePipeline:
         tracker = AlternationTracker(opt.alternation, system.laser.channel_weights, system.laser.line_axis,
                                      fps=source.fps)
         queue = BoundedQueue(opt.pattern_queue, drop_oldest=not opt.lossless)
-        workers = [threading.Thread(target=self._work, args=(queue, log, out), name=f"endo3d-worker-{k}", daemon=True)
-                   for k in range(opt.workers)]
+        workers = [threading.Thread(target=self._work, args=(queue, log, out, p), name=f"endo3d-worker-{k}",
+                                    daemon=True) for k, p in enumerate(procs)]
         st = self.stats
         t_start = time.perf_counter()
         t_progress = t_start
@@ -319,6 +331,7 @@ class LivePipeline:
             queue.close()
             for w in workers:
                 w.join()
+            self._close_processors(procs)
             for s in sinks:
                 s.close()
             st.elapsed_s = time.perf_counter() - t_start
@@ -337,6 +350,29 @@ class LivePipeline:
         if progress is not None:
             progress(st)
         return RunResult(reason, broken, interrupted, st, outputs)
+
+    def _processors(self, shape: tuple[int, ...]) -> list:
+        """One processor per worker: the local one, or one in a process of its own each."""
+        if not self.options.processes:
+            return [self.processor] * self.options.workers
+        from endo3d.video.workers import RemoteProcessor
+
+        spec = getattr(self.processor, "spec", None)
+        if spec is None:
+            raise ValueError("processes: the processor was not made by make_processor; it cannot be rebuilt")
+        procs = [RemoteProcessor(spec, shape) for _ in range(self.options.workers)]
+        try:
+            for p in procs:  # they start in parallel; wait for all
+                p.wait_ready()
+        except BaseException:
+            self._close_processors(procs)
+            raise
+        return procs
+
+    def _close_processors(self, procs: list) -> None:
+        for p in procs:
+            if p is not self.processor:
+                p.close()
 
     def _failure(self, sinks) -> str | None:
         """Why the run cannot go on (the worker or a sink failed), or None."""
@@ -375,17 +411,22 @@ class LivePipeline:
             st.held_back += 1
         st.phase_flips = tracker.flips
 
-    def _work(self, queue: BoundedQueue, log: ResultLog | None, out: Path | None) -> None:
-        """The worker: process pattern frames until the queue is closed and empty."""
+    def _work(self, queue: BoundedQueue, log: ResultLog | None, out: Path | None, processor) -> None:
+        """A worker: process pattern frames until the queue is closed and empty."""
         from endo3d.io.ply import write_point_cloud_ply
 
         st = self.stats
         every = self.options.clouds_every
+        remote = processor is not self.processor
         try:
             while (item := queue.get()) is not None:
                 frame, d = item
+                with self._lock:
+                    n = self._started
+                    self._started += 1
+                cloud = bool(every) and out is not None and n % every == 0
                 t0 = time.perf_counter()
-                res = self.processor.process(frame.image)
+                res = processor.process(frame.image, cloud) if remote else processor.process(frame.image)
                 dt = time.perf_counter() - t0
                 rec = {"record": "frame", "index": frame.index, "slot": d.slot, "timestamp_s": frame.timestamp_s,
                        "kind": self.processor.kind, "laser_score": d.score, "processing_ms": dt * 1e3, **res.record}
@@ -394,9 +435,8 @@ class LivePipeline:
                     if res.overlay is not None and (self._overlay is None or frame.timestamp_s >= self._overlay[1]):
                         self._overlay = (res.overlay, frame.timestamp_s)
                     st.processing.add(dt)
-                    cloud = every and out is not None and res.points is not None and st.pattern_processed % every == 0
                     st.pattern_processed += 1
-                if cloud:
+                if cloud and res.points is not None:
                     rel = f"{CLOUDS_DIR}/frame_{frame.index:06d}.ply"
                     write_point_cloud_ply(out / rel, res.points, **res.point_fields)
                     rec["cloud"] = rel

@@ -147,13 +147,21 @@ def make_processor(system: SystemFile, pattern=None, source: str = "system.json"
     ------
     InputError
         The calibration does not fit the pattern, or lacks what decoding needs.
+
+    The processor's ``spec`` (:class:`endo3d.video.workers.ProcessorSpec`) builds the same one in a
+    worker process.
     """
+    from endo3d.video.workers import ProcessorSpec
+
     if system.pattern.n_stripes == 1:
         from endo3d.measure.pipeline import Ruler
 
-        return RulerProcessor(Ruler(system, source=source), overlay)
-    from endo3d.io.pattern_files import resolve_pattern
-    from endo3d.reconstruct.pipeline import Reconstructor
+        proc = RulerProcessor(Ruler(system, source=source), overlay)
+    else:
+        from endo3d.io.pattern_files import resolve_pattern
+        from endo3d.reconstruct.pipeline import Reconstructor
 
-    pat = pattern if pattern is not None else resolve_pattern(system.pattern.name)
-    return ReconstructProcessor(Reconstructor(system, pat, source=source), overlay)
+        pattern = pattern if pattern is not None else resolve_pattern(system.pattern.name)
+        proc = ReconstructProcessor(Reconstructor(system, pattern, source=source), overlay)
+    proc.spec = ProcessorSpec(system, pattern, source, overlay)  # to build the same one in a worker process
+    return proc
