@@ -61,17 +61,37 @@ def test_depth_overlay_draws_contours_bar_and_label():
     assert changed.mean() < 0.25
 
 
-def test_contour_kernel_matches_its_definition(rng):
+@pytest.mark.parametrize("thickness", [1, 2])
+def test_contour_kernel_matches_its_definition(rng, thickness):
     depth = rng.uniform(20.0, 30.0, (40, 50)).astype(np.float32)
     depth[rng.random(depth.shape) < 0.2] = np.nan
-    mask, lev = contour_mask(depth, 1.5)
+    mask, lev = contour_mask(depth, 1.5, thickness)
     known = np.isfinite(depth)
     level = np.floor(np.where(known, depth, 0.0) / np.float32(1.5))
-    want = np.full(depth.shape, np.nan, np.float32)
+    want = np.full(depth.shape, -np.inf, np.float32)
     for r in range(depth.shape[0]):
         for c in range(depth.shape[1]):
-            for rr, cc in ((r, c - 1), (r - 1, c)):  # the upper neighbour wins where both cross
+            for rr, cc in ((r, c - 1), (r - 1, c)):
                 if rr >= 0 and cc >= 0 and known[r, c] and known[rr, cc] and level[r, c] != level[rr, cc]:
-                    want[r, c] = max(level[r, c], level[rr, cc]) * 1.5
+                    # the crossing's level on this pixel and the thickness - 1 right of and below it
+                    lv = max(level[r, c], level[rr, cc]) * 1.5
+                    want[r:r + thickness, c:c + thickness] = np.maximum(want[r:r + thickness, c:c + thickness], lv)
     assert np.array_equal(mask, np.isfinite(want))
     assert np.allclose(lev[mask], want[mask])
+    with pytest.raises(ValueError, match="thickness"):
+        contour_mask(depth, 1.5, 0)
+
+
+def test_label_regions_composite_like_drawing_on_the_frame():
+    frame = np.full((90, 160, 3), 60, np.uint8)
+
+    def draw(canvas, dx=0, dy=0):
+        cv2.putText(canvas, "depth 12 mm", (10 - dx, 30 - dy), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1,
+                    cv2.LINE_AA)
+        return canvas
+
+    region = overlay_from_drawing(lambda c: draw(c, 5, 10), (30, 100), (90, 160), (5, 10))
+    whole = overlay_from_drawing(draw, (90, 160))
+    assert np.array_equal(region.composite(frame.copy()), whole.composite(frame.copy()))
+    with pytest.raises(ValueError, match="origin"):
+        overlay_from_drawing(draw, (30, 100), (90, 160), (80, 10))

@@ -64,7 +64,7 @@ class FakeProcessor:
     def process(self, image):
         time.sleep(self.delay_s)
         self.n += 1
-        ov = SparseOverlay(self.shape, np.array([0]), np.zeros((1, 1), np.float32), np.full((1, 3), 255.5, np.float32))
+        ov = SparseOverlay(self.shape, np.array([0]), np.zeros((1, 1), np.float32), np.full((1, 3), 255.0, np.float32))
         return PatternResult({"refused": None, "n": self.n}, ov, np.zeros((3, 3)), {"confidence": np.ones(3)})
 
 

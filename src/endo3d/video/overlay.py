@@ -1,12 +1,14 @@
 """Overlays as sparse pixels: drawn once per pattern frame by the processing worker, composited on
 every white-light frame in a fraction of a millisecond.
 
-An overlay is drawn twice, on a black and on a white canvas. OpenCV's anti-aliased drawing blends
+An overlay is drawn twice, on a black and on a white canvas (of the frame's size, or of a small
+region of it for a label). OpenCV's anti-aliased drawing blends
 each primitive linearly (``dst = dst (1 - a) + colour a``), so for any stack of primitives a pixel of
 the result is ``frame * keep / 255 + premultiplied colour``: the black canvas gives the premultiplied
 colour, the difference of the two gives ``keep``. Only the touched pixels are kept, so compositing
 touches a few tens of thousands of pixels, not the whole frame, and gives what drawing directly on
-the frame would have given (to the rounding of 8-bit values).
+the frame would have given (to the rounding of 8-bit values). Overlays stack
+(:meth:`SparseOverlay.under`); opaque pixels (the depth contours) need no drawing at all.
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ class SparseOverlay:
     keep : (K, 1) float32
         Share of the frame that stays at each pixel, ``1 - coverage``, in [0, 1].
     colour : (K, 3) float32
-        Premultiplied colour (coverage times the colour), 0-255, plus 0.5 so that truncation rounds.
+        Premultiplied colour (coverage times the colour), 0-255.
     """
 
     shape: tuple[int, int]
@@ -63,8 +65,36 @@ class SparseOverlay:
         if self.index.size == 0:
             return image
         flat = image.reshape(-1, 3)  # a view: frames are C-contiguous
-        flat[self.index] = (flat[self.index] * self.keep + self.colour).astype(np.uint8)
+        # + 0.5: the conversion truncates, this rounds
+        flat[self.index] = (flat[self.index] * self.keep + (self.colour + np.float32(0.5))).astype(np.uint8)
         return image
+
+    def under(self, top: SparseOverlay) -> SparseOverlay:
+        """This overlay with ``top`` drawn over it (one overlay that composites like both in turn).
+
+        Examples
+        --------
+        >>> a = SparseOverlay((1, 4), np.array([0, 1]), np.full((2, 1), 0.5, np.float32), np.full((2, 3), 50, np.float32))
+        >>> b = SparseOverlay((1, 4), np.array([1, 2]), np.zeros((2, 1), np.float32), np.full((2, 3), 200, np.float32))
+        >>> img = np.full((1, 4, 3), 100, np.uint8)
+        >>> a.under(b).composite(img.copy())[0, :, 0].tolist()
+        [100, 200, 200, 100]
+        """
+        if tuple(top.shape) != tuple(self.shape):
+            raise ValueError(f"top: overlays of {top.shape} and {self.shape} frames")
+        n = self.index.size
+        pos = np.searchsorted(self.index, top.index)
+        hit = np.zeros(top.index.size, bool)
+        if n:
+            hit = self.index[np.minimum(pos, n - 1)] == top.index
+        keep, colour = self.keep.copy(), self.colour.copy()
+        j = pos[hit]  # pixels of both: the top blends over the result of this one
+        keep[j] *= top.keep[hit]
+        colour[j] = colour[j] * top.keep[hit] + top.colour[hit]
+        new = ~hit  # pixels of the top only, inserted where they keep the indices sorted
+        return SparseOverlay(self.shape, np.insert(self.index, pos[new], top.index[new]),
+                             np.insert(keep, pos[new], top.keep[new], axis=0),
+                             np.insert(colour, pos[new], top.colour[new], axis=0))
 
 
 _canvases = threading.local()  # per thread: {(H, W): (black, white)}, restored after each use
@@ -75,22 +105,33 @@ def _blank_canvases(h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     if cache is None:
         cache = _canvases.by_shape = {}
     if (h, w) not in cache:
-        cache.clear()  # one frame size at a time: memory stays flat
+        if len(cache) >= 4:  # a frame and a few label regions: memory stays flat
+            cache.pop(next(iter(cache)))
         cache[h, w] = (np.zeros((h, w, 3), np.uint8), np.full((h, w, 3), 255, np.uint8))
     return cache[h, w]
 
 
-def overlay_from_drawing(draw: Callable[[np.ndarray], np.ndarray], shape: tuple[int, int]) -> SparseOverlay:
+def overlay_from_drawing(draw: Callable[[np.ndarray], np.ndarray], shape: tuple[int, int],
+                         frame_shape: tuple[int, int] | None = None, origin: tuple[int, int] = (0, 0)) -> SparseOverlay:
     """The sparse overlay of a drawing function.
 
     Parameters
     ----------
-    draw : callable((H, W, 3) uint8) -> (H, W, 3) uint8
-        Draws on (or on a copy of) the frame it is given and returns the result; it must not depend
-        on the frame's content (only OpenCV-style blending on top of it), and never draws black.
-    shape : (H, W)
+    draw : callable((h, w, 3) uint8) -> (h, w, 3) uint8
+        Draws on (or on a copy of) the canvas it is given and returns the result; it must not depend
+        on the canvas's content (only OpenCV-style blending on top of it), and never draws black.
+    shape : (h, w)
+        The canvas: the whole frame, or a region of it (a label: drawing a small canvas is fast).
+    frame_shape : (H, W), optional
+        The frames the overlay applies to, when ``shape`` is a region of them.
+    origin : (x0, y0)
+        Where the region's top left pixel is in the frame.
     """
     h, w = shape
+    H, W = frame_shape if frame_shape is not None else shape
+    x0, y0 = origin
+    if not (0 <= x0 and 0 <= y0 and x0 + w <= W and y0 + h <= H):
+        raise ValueError(f"origin: a {w}x{h} region at {origin} does not fit in a {W}x{H} frame")
     black0, white0 = _blank_canvases(h, w)
     black = draw(black0)
     white = draw(white0)
@@ -100,7 +141,7 @@ def overlay_from_drawing(draw: Callable[[np.ndarray], np.ndarray], shape: tuple[
     # fast way to find them (in raster order), a whole-frame NumPy pass costs tens of ms at HD
     nz = cv2.findNonZero(black.reshape(h, w * 3))
     if nz is None:
-        return SparseOverlay.empty((h, w))
+        return SparseOverlay.empty((H, W))
     nz = nz.reshape(-1, 2)
     flat = nz[:, 1].astype(np.intp) * w + nz[:, 0] // 3
     touched = flat[np.r_[True, flat[1:] != flat[:-1]]]
@@ -112,7 +153,8 @@ def overlay_from_drawing(draw: Callable[[np.ndarray], np.ndarray], shape: tuple[
     r0, r1 = max(0, int(nz[0, 1]) - 2), min(h, int(nz[-1, 1]) + 3)
     black0[r0:r1] = 0
     white0[r0:r1] = 255
-    return SparseOverlay((h, w), touched, np.clip(keep / 255.0, 0.0, 1.0).astype(np.float32), b + np.float32(0.5))
+    index = (touched // w + y0) * W + touched % w + x0
+    return SparseOverlay((H, W), index, np.clip(keep / 255.0, 0.0, 1.0).astype(np.float32), b)
 
 
 def ruler_overlay(shape: tuple[int, int], profile: LineProfile, measurement: Measurement | None = None,
@@ -123,7 +165,7 @@ def ruler_overlay(shape: tuple[int, int], profile: LineProfile, measurement: Mea
     return overlay_from_drawing(lambda canvas: draw_scale(canvas, profile, measurement, polyp, inplace=True), shape)
 
 
-def contour_mask(depth_mm: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
+def contour_mask(depth_mm: np.ndarray, step_mm: float, thickness: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Iso-depth contours of a depth map: pixels where the depth crosses a multiple of ``step_mm``.
 
     Parameters
@@ -131,6 +173,9 @@ def contour_mask(depth_mm: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.n
     depth_mm : (H, W) float, mm, NaN where unknown
     step_mm : float
         Spacing of the contours in depth.
+    thickness : int
+        Contour width in pixels (1-4): each crossing also marks the ``thickness - 1`` pixels right
+        of and below it; where contours meet, the far one's level wins.
 
     Returns
     -------
@@ -147,11 +192,13 @@ def contour_mask(depth_mm: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.n
     """
     if not step_mm > 0:
         raise ValueError(f"step_mm: must be > 0, got {step_mm}")
+    if not 1 <= thickness <= 4:
+        raise ValueError(f"thickness: must be within 1-4, got {thickness}")
     d = np.asarray(depth_mm, dtype=np.float32)
     if d.ndim != 2:
         raise ValueError(f"depth_mm: must be (H, W), got shape {d.shape}")
     lev = np.empty(d.shape, np.float32)
-    _k.contour_levels(np.ascontiguousarray(d), np.float32(step_mm), lev)
+    _k.contour_levels(np.ascontiguousarray(d), np.float32(step_mm), int(thickness), lev)
     return ~np.isnan(lev), lev
 
 
@@ -159,6 +206,9 @@ def depth_overlay(depth_mm: np.ndarray, range_mm: tuple[float, float], step_mm: 
                   label: str | None = None) -> SparseOverlay:
     """Iso-depth contours coloured by depth (the colours of ``endo3d reconstruct``'s depth pictures),
     a colour bar with its near and far depths, and a label; the white-light image stays visible between.
+
+    The contours are opaque pixels (no drawing needed); the bar and the texts are drawn on canvases of
+    their own regions, so a frame-sized canvas is never drawn.
 
     Parameters
     ----------
@@ -174,30 +224,39 @@ def depth_overlay(depth_mm: np.ndarray, range_mm: tuple[float, float], step_mm: 
     from endo3d.reconstruct.dense import depth_picture
 
     h, w = depth_mm.shape
-    mask, lev = contour_mask(depth_mm, step_mm)
     scale = max(1.0, w / 960.0)
-    th = max(1, int(round(scale)))
-    if th > 1:  # as thick as the ruler's lines at this size; the far side's level wins where they meet
-        k = np.ones((th, th), np.uint8)
-        mask = cv2.dilate(mask.astype(np.uint8), k).astype(bool)
-        lev = cv2.dilate(np.nan_to_num(lev, nan=-1.0), k)
-    rows, cols = np.nonzero(mask)
-    colours = depth_picture(lev[rows, cols][None, :], range_mm)[0] if rows.size else np.zeros((0, 3), np.uint8)
+    th = max(1, int(round(scale)))  # as thick as the ruler's lines at this size
+    _, lev = contour_mask(depth_mm, step_mm, th)
+    index, level = _k.finite_pixels(lev)
+    colours = depth_picture(level[None, :].astype(np.float64), range_mm)[0] if index.size else np.zeros((0, 3))
+    ov = SparseOverlay((h, w), index.astype(np.intp), np.zeros((index.size, 1), np.float32),
+                       colours.astype(np.float32))
+    font, fs = cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale
     bar_w, bar_h = int(16 * scale), int(min(h * 0.4, 160 * scale))
     x0, y0 = int(12 * scale), h - bar_h - int(24 * scale)
-    bar = depth_picture(np.linspace(range_mm[0], range_mm[1], bar_h)[:, None].repeat(bar_w, axis=1), range_mm)
-    font, fs = cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale
+    if y0 > int(12 * scale):
+        bar = depth_picture(np.linspace(range_mm[0], range_mm[1], bar_h)[:, None].repeat(bar_w, axis=1), range_mm)
+        # the region: the bar and its two depths to its right, with room above and below for the text
+        pad = int(10 * scale)
+        rw, rh = min(w - x0, bar_w + int(60 * scale)), min(h - (y0 - pad), bar_h + 2 * pad)
 
-    def draw(canvas: np.ndarray) -> np.ndarray:
-        canvas[rows, cols] = colours
-        if y0 > 0:
-            canvas[y0:y0 + bar_h, x0:x0 + bar_w] = bar
-            for y, z in ((y0, range_mm[0]), (y0 + bar_h, range_mm[1])):
-                cv2.putText(canvas, f"{z:.0f} mm", (x0 + bar_w + int(4 * scale), y + int(4 * scale)), font, fs,
+        def draw_bar(canvas: np.ndarray) -> np.ndarray:
+            canvas[pad:pad + bar_h, :bar_w] = bar
+            for y, z in ((pad, range_mm[0]), (pad + bar_h, range_mm[1])):
+                cv2.putText(canvas, f"{z:.0f} mm", (bar_w + int(4 * scale), y + int(4 * scale)), font, fs,
                             LABEL_RGB, th, cv2.LINE_AA)
-        if label:
-            cv2.putText(canvas, label, (int(12 * scale), int(22 * scale)), font, 0.5 * scale, LABEL_RGB, th,
-                        cv2.LINE_AA)
-        return canvas
+            return canvas
 
-    return overlay_from_drawing(draw, (h, w))
+        ov = ov.under(overlay_from_drawing(draw_bar, (rh, rw), (h, w), (x0, y0 - pad)))
+    if label:
+        (tw, tht), base = cv2.getTextSize(label, font, 0.5 * scale, th)
+        lx, ly = int(12 * scale), int(22 * scale)
+        rx, ry = max(0, lx - 2), max(0, ly - tht - 2)
+        rw, rh = min(w - rx, tw + 6), min(h - ry, tht + base + 6)
+
+        def draw_label(canvas: np.ndarray) -> np.ndarray:
+            cv2.putText(canvas, label, (lx - rx, ly - ry), font, 0.5 * scale, LABEL_RGB, th, cv2.LINE_AA)
+            return canvas
+
+        ov = ov.under(overlay_from_drawing(draw_label, (rh, rw), (h, w), (rx, ry)))
+    return ov
