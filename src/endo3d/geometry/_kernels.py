@@ -2,7 +2,10 @@
 camera's ray look-up, for the hundreds of thousands of points of a coded pattern frame.
 
 The public functions (:func:`endo3d.geometry.rays.intersect_ray_cone`,
-:meth:`endo3d.geometry.camera.Camera.rays_at`) validate their inputs and call these.
+:meth:`endo3d.geometry.camera.Camera.rays_at`) validate their inputs and call these. Other
+modules' kernels that intersect one ray with many cones (:mod:`endo3d.decode._kernels`) call
+:func:`ray_terms` once per ray and :func:`cone_hit` per cone, which give bit for bit what
+:func:`ray_cone_t` gives.
 """
 
 from __future__ import annotations
@@ -14,12 +17,79 @@ import numpy as np
 
 
 @numba.njit(cache=True)
+def ray_terms(w0, w1, w2, d0, d1, d2, a0, a1, a2):
+    """The terms of the cone equation that do not depend on the cone's ``alpha``.
+
+    ``w`` = ray origin minus apex (mm), ``d`` the ray direction, ``a`` the unit cone axis.
+    Returns ``(w.a, d.a, |w|, |d|, w.d, |m|^2, a.m)`` with the moment ``m = w x d``.
+    """
+    wa = w0 * a0 + w1 * a1 + w2 * a2
+    da = d0 * a0 + d1 * a1 + d2 * a2
+    wn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    dn = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    wd = w0 * d0 + w1 * d1 + w2 * d2
+    m0 = w1 * d2 - w2 * d1
+    m1 = w2 * d0 - w0 * d2
+    m2 = w0 * d1 - w1 * d0
+    mm = m0 * m0 + m1 * m1 + m2 * m2
+    am = m0 * a0 + m1 * a1 + m2 * a2
+    return wa, da, wn, dn, wd, mm, am
+
+
+@numba.njit(cache=True)
+def cone_hit(terms, al, w0, w1, w2, d0, d1, d2, a0, a1, a2, f0, f1, f2, use_front, parallel_tol, plane_tol):
+    """Smallest strictly positive ray parameter of the hit of one ray with the cone of ``alpha = al``,
+    NaN if none (``terms``: :func:`ray_terms` of the ray; ``f`` the unit front axis, used when
+    ``use_front``). The mathematics and the root selection are those documented in
+    :func:`endo3d.geometry.rays.intersect_ray_cone`."""
+    wa, da, wn, dn, wd, mm, am = terms
+    best = np.inf
+    if abs(al) < plane_tol:
+        # the plane through the apex with normal ``axis``
+        if abs(da) >= parallel_tol * dn:
+            t = -wa / da
+            if t > 0:
+                best = t
+        if best < np.inf and use_front:
+            if not ((w0 + best * d0) * f0 + (w1 + best * d1) * f1 + (w2 + best * d2) * f2) > 0:
+                best = np.inf
+        return best if best < np.inf else np.nan
+    al2 = al * al
+    A = (da - al * dn) * (da + al * dn)
+    c = (wa - al * wn) * (wa + al * wn)
+    b = wa * da - al2 * wd
+    inner = (1.0 - al2) * mm - am * am
+    if inner < 0 and inner > -1e-14 * mm:  # a tangent ray, rounded below zero
+        inner = 0.0
+    if not inner >= 0:
+        return np.nan
+    sq = abs(al) * math.sqrt(inner)
+    q = -(b + (sq if b >= 0 else -sq))
+    for k in range(2):
+        if k == 0:
+            t = q / A if A != 0 else np.nan
+        else:
+            t = c / q if q != 0 else np.nan
+        if not (t > 0) or not math.isfinite(t):
+            continue
+        v0 = w0 + t * d0
+        v1 = w1 + t * d1
+        v2 = w2 + t * d2
+        if not al * (v0 * a0 + v1 * a1 + v2 * a2) > 0:
+            continue
+        if use_front and not (v0 * f0 + v1 * f1 + v2 * f2) > 0:
+            continue
+        if t < best:
+            best = t
+    return best if best < np.inf else np.nan
+
+
+@numba.njit(cache=True)
 def ray_cone_t(o, d, apex, axis, alpha, front, use_front, parallel_tol, plane_tol):
     """(N,) smallest positive ray parameter of the hit of each ray with its stripe cone, NaN if none.
 
     o : (N, 3) or (1, 3) origins (one row: shared), d : (N, 3) directions, apex (3,), axis (3,) unit,
-    alpha (N,) with |alpha| < 1, front (3,) unit (used when ``use_front``). The mathematics and
-    the root selection are those documented in :func:`endo3d.geometry.rays.intersect_ray_cone`.
+    alpha (N,) with |alpha| < 1, front (3,) unit (used when ``use_front``). See :func:`cone_hit`.
     """
     N = d.shape[0]
     out = np.empty(N)
@@ -31,61 +101,9 @@ def ray_cone_t(o, d, apex, axis, alpha, front, use_front, parallel_tol, plane_to
         w1 = o[j, 1] - apex[1]
         w2 = o[j, 2] - apex[2]
         d0, d1, d2 = d[i, 0], d[i, 1], d[i, 2]
-        al = alpha[i]
-        best = np.inf
-        if abs(al) < plane_tol:
-            # the plane through the apex with normal ``axis``
-            nd = d0 * a0 + d1 * a1 + d2 * a2
-            dn = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            if abs(nd) >= parallel_tol * dn:
-                t = -(w0 * a0 + w1 * a1 + w2 * a2) / nd
-                if t > 0:
-                    best = t
-        else:
-            wa = w0 * a0 + w1 * a1 + w2 * a2
-            da = d0 * a0 + d1 * a1 + d2 * a2
-            al2 = al * al
-            wn = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
-            dn = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            A = (da - al * dn) * (da + al * dn)
-            c = (wa - al * wn) * (wa + al * wn)
-            b = wa * da - al2 * (w0 * d0 + w1 * d1 + w2 * d2)
-            m0 = w1 * d2 - w2 * d1
-            m1 = w2 * d0 - w0 * d2
-            m2 = w0 * d1 - w1 * d0
-            mm = m0 * m0 + m1 * m1 + m2 * m2
-            am = m0 * a0 + m1 * a1 + m2 * a2
-            inner = (1.0 - al2) * mm - am * am
-            if inner < 0 and inner > -1e-14 * mm:
-                inner = 0.0
-            if inner >= 0:
-                sq = abs(al) * math.sqrt(inner)
-                q = -(b + (sq if b >= 0 else -sq))
-                for k in range(2):
-                    if k == 0:
-                        t = q / A if A != 0 else np.nan
-                    else:
-                        t = c / q if q != 0 else np.nan
-                    if not (t > 0) or not math.isfinite(t):
-                        continue
-                    v0 = w0 + t * d0
-                    v1 = w1 + t * d1
-                    v2 = w2 + t * d2
-                    if not al * (v0 * a0 + v1 * a1 + v2 * a2) > 0:
-                        continue
-                    if use_front and not (v0 * front[0] + v1 * front[1] + v2 * front[2]) > 0:
-                        continue
-                    if t < best:
-                        best = t
-                out[i] = best if best < np.inf else np.nan
-                continue
-        if best < np.inf and use_front:
-            v0 = w0 + best * d0
-            v1 = w1 + best * d1
-            v2 = w2 + best * d2
-            if not (v0 * front[0] + v1 * front[1] + v2 * front[2]) > 0:
-                best = np.inf
-        out[i] = best if best < np.inf else np.nan
+        terms = ray_terms(w0, w1, w2, d0, d1, d2, a0, a1, a2)
+        out[i] = cone_hit(terms, alpha[i], w0, w1, w2, d0, d1, d2, a0, a1, a2, front[0], front[1], front[2],
+                          use_front, parallel_tol, plane_tol)
     return out
 
 

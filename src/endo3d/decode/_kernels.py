@@ -1,0 +1,1278 @@
+"""Numba kernels of :func:`endo3d.decode.stripes.decode_stripes`: the per-track and per-pair work.
+
+Everything works on flat arrays, one entry per track, candidate, sampled row or element:
+
+* track ``t``'s peaks are ``tidx[toff[t]:toff[t + 1]]`` (sorted by row);
+* its sampled rows (every ``step``-th image row, on a grid shared by all tracks) are
+  ``rows[roff[t]:roff[t + 1]]``, with ``u`` (px, interpolated across gaps) and ``lit`` alongside;
+* of those, the sub-sampled rows where rays are intersected (every 8th, and the last) are
+  ``soff[t]:soff[t + 1]``, see :func:`sub_weight`;
+* its candidate stripes are ``cand[coff[t]:coff[t + 1]]`` (pattern indices, ascending); candidate
+  ``c`` has the projector beta and the depth (mm) of the sub-sampled rows in
+  ``sub_beta[c_sub[c]:c_sub[c] + n_sub]`` and ``sub_z[...]``, and one element per sampled row from
+  ``c_el[c]`` in the element arrays ``state`` and ``work``.
+
+Rounding. The formulas are evaluated in the same order as the numpy expressions they stand for,
+without ``fastmath``, so that the results do not depend on how the work is split into kernels:
+dot products round as numpy's matmul and einsum do (:func:`_dot3`, :func:`_esum3`), sums along a
+track as numpy's pairwise summation (:func:`pairwise_sum`), remainders as numpy's ``%``
+(:func:`py_mod`). ``exp`` and ``log`` are left to numpy between kernels: its SIMD versions are
+5 to 7 times faster than libm's scalar ones (and round differently).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
+
+from endo3d.geometry._kernels import cone_hit, ray_terms
+
+# per-track state of the decoding (``Decoded.track_reason`` codes where they apply)
+SKIPPED = 1  # too short to read a code
+NO_STRIPE = 2  # no stripe fits within the depth range
+
+# sub-sampling of a track's rows for the ray intersections (beta and depth vary smoothly along it)
+SUB_STEP = 8
+
+# the element states of the code score, see :func:`candidate_geometry`
+_OUTSIDE = 0  # depth out of range or no intersection: the row says nothing
+_OFF_STRIPE = 1  # beyond the stripe's ends: predicted dark
+_CONTINUOUS = 2  # on a continuous stripe: predicted lit
+_DASHED = 3  # on a dashed stripe: the prediction is a soft step (see ``arg``)
+
+
+@intrinsic
+def _fma(typingctx, x, y, z):
+    """x * y + z with a single rounding (LLVM's fma intrinsic: one instruction where the CPU has it)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 3)
+        fn = builder.module.declare_intrinsic("llvm.fma.f64", fnty=fnty)
+        return builder.call(fn, [context.cast(builder, a, t, types.float64)
+                                 for a, t in zip(args, signature.args)])
+
+    return sig, codegen
+
+
+@numba.njit(cache=True, error_model="numpy")
+def py_mod(x, p):
+    """``x % p`` with numpy's (Python's) rounding, for ``p > 0``: the floored remainder, exact as
+    fmod plus one rounding for negative ``x``, at a fraction of fmod's cost (and vectorisable).
+
+    ``x - n p`` for the floored quotient ``n`` is either exact (``x >= 0``) or the single rounding
+    of ``fmod(x, p) + p``; a fused multiply-add gives it. The rounded quotient ``floor(x / p)`` is
+    off by at most one, which the sign and size of the remainder tell (a remainder that rounds up
+    to ``p`` is right when one quotient more would make it negative).
+    """
+    n = np.floor(x / p)
+    r = _fma(-n, p, x)
+    r_less = _fma(-(n - 1.0), p, x)
+    r_more = _fma(-(n + 1.0), p, x)
+    if r < 0.0:
+        return r_less
+    return r_more if (r >= p) & (r_more >= 0.0) else r
+
+
+@numba.njit(cache=True)
+def _block_sum(a, lo, n):
+    """Sum of ``a[lo:lo + n]``, n <= 128, as numpy adds a block: 8 accumulators (below 8 values,
+    one after the other)."""
+    if n < 8:
+        res = 0.0
+        for i in range(lo, lo + n):
+            res += a[i]
+        return res
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = lo + 8
+    end8 = lo + n - n % 8
+    while i < end8:
+        r0 += a[i]
+        r1 += a[i + 1]
+        r2 += a[i + 2]
+        r3 += a[i + 3]
+        r4 += a[i + 4]
+        r5 += a[i + 5]
+        r6 += a[i + 6]
+        r7 += a[i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < lo + n:
+        res += a[i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True)
+def pairwise_sum(a, lo, n):
+    """Sum of ``a[lo:lo + n]`` as numpy adds a contiguous row: blocks of up to 128 values
+    (:func:`_block_sum`), a longer run split in two (the first half a multiple of 8) and the
+    halves' sums added. numpy's recursion is unrolled here into a stack (numba cannot cache
+    recursive functions)."""
+    if n <= 128:
+        return _block_sum(a, lo, n)
+    # post-order walk: phase 0 = split, 1 = left half summed, 2 = both halves summed
+    st_lo = np.empty(64, np.int64)
+    st_n = np.empty(64, np.int64)
+    st_phase = np.zeros(64, np.int64)
+    st_left = np.empty(64)
+    st_lo[0], st_n[0], st_phase[0] = lo, n, 0
+    top = 1
+    total = 0.0
+    while top > 0:
+        k = top - 1
+        lo_k, n_k = st_lo[k], st_n[k]
+        n2 = n_k // 2
+        n2 -= n2 % 8
+        if n_k > 128 and st_phase[k] < 2:
+            st_lo[top] = lo_k if st_phase[k] == 0 else lo_k + n2
+            st_n[top] = n2 if st_phase[k] == 0 else n_k - n2
+            st_phase[top] = 0
+            top += 1
+            continue
+        val = _block_sum(a, lo_k, n_k) if n_k <= 128 else st_left[k] + total
+        top -= 1
+        if top == 0:
+            return val
+        p = top - 1
+        if st_phase[p] == 0:
+            st_left[p] = val
+        else:
+            total = val  # the right half of the parent, consumed at once
+        st_phase[p] += 1
+    return total
+
+
+@numba.njit(cache=True)
+def _row_sums(tab, k, m, out):
+    """``out[j]``: sum of row j of a track's (k, m) table of candidates by sampled rows, stored
+    column by column in ``tab`` (``tab[i k + j]``), rounded as numpy sums the rows of such a table:
+    pairwise for one row (C-contiguous), one value after the other for several (the table is then
+    column-major: it comes from indexing the columns). The k running sums are independent, so the
+    loop over them vectorises."""
+    if k == 1:
+        out[0] = pairwise_sum(tab, 0, m)
+        return
+    for j in range(k):
+        out[j] = 0.0
+    for i in range(m):
+        for j in range(k):
+            out[j] += tab[i * k + j]
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _interp_increasing(x, nx, xp, fp, n, out):
+    """``out[:nx] = np.interp(x[:nx], xp[:n], fp[:n])`` for increasing ``xp`` and ``x``, with
+    numpy's formula and its handling of exact nodes and of NaN (one merge pass instead of a binary
+    search per value)."""
+    if n == 1:
+        for q in range(nx):
+            out[q] = fp[0]
+        return
+    a = 0
+    for q in range(nx):
+        xv = x[q]
+        if xv != xv:
+            out[q] = xv
+        elif xv < xp[0]:
+            out[q] = fp[0]
+        elif xv >= xp[n - 1]:
+            out[q] = fp[n - 1]  # x > xp[-1] gives the right value, x == xp[-1] the last one: both
+        else:
+            if xp[a] > xv:  # x not increasing after all: search from the start
+                a = 0
+            while xp[a + 1] <= xv:  # the interval xp[a] <= x < xp[a + 1]
+                a += 1
+            if xp[a] == xv:
+                out[q] = fp[a]
+            else:
+                slope = (fp[a + 1] - fp[a]) / (xp[a + 1] - xp[a])
+                y = slope * (xv - xp[a]) + fp[a]
+                if y != y:  # NaN one way: numpy tries the other
+                    y = slope * (xv - xp[a + 1]) + fp[a + 1]
+                    if y != y and fp[a] == fp[a + 1]:
+                        y = fp[a]
+                out[q] = y
+
+
+@numba.njit(cache=True)
+def _select(x, n, k):
+    """Reorder ``x[:n]`` (no NaN) so that ``x[k]`` is its k-th smallest value, with none larger
+    before it and none smaller after it; returns it (quickselect, median-of-three pivots)."""
+    lo, hi = 0, n - 1
+    while hi > lo:
+        mid = (lo + hi) >> 1
+        if x[mid] < x[lo]:
+            x[mid], x[lo] = x[lo], x[mid]
+        if x[hi] < x[lo]:
+            x[hi], x[lo] = x[lo], x[hi]
+        if x[hi] < x[mid]:
+            x[hi], x[mid] = x[mid], x[hi]
+        pivot = x[mid]
+        i, j = lo, hi
+        while i <= j:
+            while x[i] < pivot:
+                i += 1
+            while x[j] > pivot:
+                j -= 1
+            if i <= j:
+                x[i], x[j] = x[j], x[i]
+                i += 1
+                j -= 1
+        # x[lo..j] <= pivot <= x[i..hi], and x[j + 1..i - 1] == pivot
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return x[k]
+
+
+@numba.njit(cache=True)
+def _median(buf, n):
+    """``np.median(buf[:n])`` (no NaN; ``buf`` reordered): the middle value, or the mean of the two
+    middle ones for even n."""
+    h = n // 2
+    upper = _select(buf, n, h)
+    if n % 2:
+        return upper
+    lower = buf[0]
+    for i in range(1, h):
+        lower = max(lower, buf[i])
+    return (lower + upper) / 2.0
+
+
+@numba.njit(cache=True)
+def _finite_median(buf, n):
+    """Median of the finite values of ``buf[:n]`` (reordered in place), NaN if there are none."""
+    k = 0
+    for i in range(n):
+        if np.isfinite(buf[i]):
+            buf[k] = buf[i]
+            k += 1
+    if k == 0:
+        return np.nan
+    return _median(buf, k)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _percentile(buf, n, q):
+    """``np.percentile(buf[:n], q)`` (linear method; no NaN; ``buf`` reordered), ``q`` in [0, 100]."""
+    if n == 1:
+        return buf[0]
+    virtual = (n - 1) * (q / 100.0)
+    i = int(np.floor(virtual))
+    if i >= n - 1:
+        return _select(buf, n, n - 1)
+    a = _select(buf, n, i)
+    b = buf[i + 1]
+    for k in range(i + 2, n):
+        b = min(b, buf[k])
+    gamma = virtual - i
+    diff = b - a
+    if gamma >= 0.5:
+        return b - diff * (1.0 - gamma)
+    return a + diff * gamma
+
+# ------------------------------------------------------------------------------------------------
+# geometry
+# ------------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, error_model="numpy")
+def proj_beta(x0, x1, x2, apex, R):
+    """Projector direction cosine beta of the camera-frame point x (mm), NaN behind the projector
+    (as :meth:`endo3d.geometry.projector.Projector.dircos_from_cam`; ``apex`` the projector centre
+    (mm), ``R`` = ``R_cam_from_proj``)."""
+    x, y, z = x0 - apex[0], x1 - apex[1], x2 - apex[2]
+    P0 = (R[0, 0] * x + R[1, 0] * y) + R[2, 0] * z
+    P1 = (R[0, 1] * x + R[1, 1] * y) + R[2, 1] * z
+    P2 = (R[0, 2] * x + R[1, 2] * y) + R[2, 2] * z
+    if not P2 > 0:
+        return np.nan
+    return P1 / math.sqrt((P0 * P0 + P1 * P1) + P2 * P2)
+
+
+@numba.njit(cache=True)
+def _camera_ray_terms(rays, i, apex, axis):
+    """:func:`endo3d.geometry._kernels.ray_terms` of camera ray ``i`` (from the camera centre)."""
+    return ray_terms(0.0 - apex[0], 0.0 - apex[1], 0.0 - apex[2], rays[i, 0], rays[i, 1], rays[i, 2],
+                     axis[0], axis[1], axis[2])
+
+
+@numba.njit(cache=True)
+def _camera_ray_hit(terms, al, rays, i, apex, axis, front, tols):
+    """Ray parameter (mm along the unit ray) of camera ray ``i``'s hit with the cone of direction
+    cosine ``al``, NaN if none: what :meth:`endo3d.decode.stripes.CodedModel.cone_points` gives."""
+    return cone_hit(terms, al, 0.0 - apex[0], 0.0 - apex[1], 0.0 - apex[2], rays[i, 0], rays[i, 1], rays[i, 2],
+                    axis[0], axis[1], axis[2], front[0], front[1], front[2], True, tols[0], tols[1])
+
+
+# ------------------------------------------------------------------------------------------------
+# sampling the tracks
+# ------------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def _above_running_median(a, ca, n, out, scratch):
+    """``out[:n] = a >= rel * median_filter(a, size, mode="nearest")`` with
+    ``size = min(41, 2 (n // 2) + 1)``, given ``ca = rel * a`` (``scratch``: (4, >= n) float64).
+
+    ``m -> rel * m`` is increasing (``rel > 0``), so ``a[i] >= rel * median`` exactly when at
+    least ``h + 1`` of the ``2 h + 1`` window values ``m`` (the ends repeated) have
+    ``rel * m <= a[i]``. That is certain where ``a[i]`` is at least the window's largest ``ca``
+    and impossible where it is below the smallest: only the peaks in between are counted. The
+    window bounds come from running maxima and minima over blocks of the window's size (van Herk's
+    algorithm; near the ends a block may reach beyond the window, which only widens the bounds).
+    """
+    h = min(41, 2 * (n // 2) + 1) // 2
+    size = 2 * h + 1
+    hi, lo, tails_hi, tails_lo = scratch[0], scratch[1], scratch[2], scratch[3]
+    # within each block of `size` values: running max/min from the block start (hi, lo) ...
+    for i in range(n):
+        if i % size == 0:
+            hi[i] = ca[i]
+            lo[i] = ca[i]
+        else:
+            hi[i] = max(hi[i - 1], ca[i])
+            lo[i] = min(lo[i - 1], ca[i])
+    # ... and, combined on the fly, to the block end (the window [i - h, i + h] spans at most two
+    # blocks: its left part is a block's tail, its right part the next block's head)
+    tail_hi = -np.inf
+    tail_lo = np.inf
+    for i in range(n - 1, -1, -1):
+        if i == n - 1 or (i + 1) % size == 0:
+            tail_hi = ca[i]
+            tail_lo = ca[i]
+        else:
+            tail_hi = max(tail_hi, ca[i])
+            tail_lo = min(tail_lo, ca[i])
+        tails_hi[i] = tail_hi
+        tails_lo[i] = tail_lo
+    for i in range(n):
+        left, right = max(i - h, 0), min(i + h, n - 1)
+        upper = max(tails_hi[left], hi[right])
+        lower = min(tails_lo[left], lo[right])
+        if a[i] >= upper:
+            out[i] = True
+        elif a[i] < lower:
+            out[i] = False
+        else:
+            cnt = 0
+            for k in range(i - h, i + h + 1):
+                cnt += ca[min(max(k, 0), n - 1)] <= a[i]
+            out[i] = cnt >= h + 1
+
+
+@numba.njit(cache=True)
+def sub_count(m):
+    """Number of sub-sampled rows of a track of ``m`` sampled rows: 0, 8, 16, ... and the last."""
+    return (m - 1) // SUB_STEP + (1 if (m - 1) % SUB_STEP else 0) + 1
+
+
+@numba.njit(cache=True, error_model="numpy")
+def sub_weight(rows, r_lo, m, n_sub, i):
+    """Linear interpolation of sampled row ``i`` of a track between its sub-sampled rows: (j, f),
+    the value there is ``s[j] (1 - f) + s[j + 1] f`` (j = -1: the one sub-sampled value).
+
+    Sub-sampled row k is sampled row ``min(8 k, m - 1)``; row i lies in the interval of
+    ``min(i // 8, n_sub - 2)`` (the last interval is closed).
+    """
+    if n_sub < 2:
+        return -1, 0.0
+    j = min(i // SUB_STEP, n_sub - 2)
+    x0 = rows[r_lo + min(SUB_STEP * j, m - 1)]
+    x1 = rows[r_lo + min(SUB_STEP * (j + 1), m - 1)]
+    return j, (rows[r_lo + i] - x0) / (x1 - x0)
+
+
+@numba.njit(cache=True)
+def _at_row(sub_vals, base, j, f):
+    """The value interpolated between sub-sampled values (see :func:`sub_weight`)."""
+    if j < 0:
+        return sub_vals[base]
+    return sub_vals[base + j] * (1.0 - f) + sub_vals[base + j + 1] * f
+
+
+@numba.njit(cache=True, error_model="numpy")
+def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
+    """The sampled rows of every track long enough to read, and the points to cast rays through.
+
+    A track is read if it spans ``min_rows`` image rows and has ``min_rows // 2`` peaks. Its rows
+    are the multiples of ``step`` within its span; its u there is interpolated across gaps; a row
+    is lit where the track has a peak of at least ``rel_lit`` times the running median (41 peaks)
+    of its amplitudes.
+
+    Returns
+    -------
+    sampled : (T,) bool
+    roff : (T + 1,) int64 — sampled rows of track t: ``roff[t]:roff[t + 1]``
+    rows, u, lit : (R,) float64, float64 (px), bool
+    soff : (T + 1,) int64 — sub-sampled rows of track t (see :func:`sub_weight`)
+    query_uv : (3 T + S, 2) float64 (px) — per track the peaks at a quarter, half and three
+        quarters of its length (NaN if not read), then the sub-sampled rows of all tracks
+    """
+    T = toff.shape[0] - 1
+    sampled = np.zeros(T, np.bool_)
+    roff = np.zeros(T + 1, np.int64)
+    soff = np.zeros(T + 1, np.int64)
+    first = np.zeros(T, np.int64)
+    for t in range(T):
+        s, e = toff[t], toff[t + 1]
+        m = 0
+        if e > s:
+            v0, v1 = uv[tidx[s], 1], uv[tidx[e - 1], 1]
+            if not (v1 - v0 + 1 < min_rows or e - s < min_rows // 2):
+                sampled[t] = True
+                r0, r1 = int(v0), int(v1)
+                first[t] = -(-r0 // step) * step
+                m = max(0, (r1 + 1 - first[t] + step - 1) // step)
+        roff[t + 1] = roff[t] + m
+        soff[t + 1] = soff[t] + (sub_count(m) if m > 0 else 0)
+    R = roff[T]
+    rows = np.empty(R)
+    u = np.empty(R)
+    lit = np.zeros(R, np.bool_)
+    query_uv = np.full((3 * T + soff[T], 2), np.nan)
+    max_n = 0
+    for t in range(T):
+        max_n = max(max_n, toff[t + 1] - toff[t])
+    a = np.empty(max_n)
+    ca = np.empty(max_n)
+    v = np.empty(max_n)
+    uu = np.empty(max_n)
+    strong = np.empty(max_n, np.bool_)
+    scratch = np.empty((4, max_n))
+    for t in range(T):
+        if not sampled[t]:
+            continue
+        s, n = toff[t], toff[t + 1] - toff[t]
+        lo, m = roff[t], roff[t + 1] - roff[t]
+        for i in range(n):
+            p = tidx[s + i]
+            v[i] = uv[p, 1]
+            uu[i] = uv[p, 0]
+            a[i] = np.float64(amplitude[p])
+        for i in range(n):
+            ca[i] = rel_lit * a[i]
+        for j in range(m):
+            rows[lo + j] = first[t] + j * step
+        _interp_increasing(rows[lo:lo + m], m, v, uu, n, u[lo:lo + m])
+        # a row is lit where a peak in it is strong
+        _above_running_median(a, ca, n, strong, scratch)
+        r0 = int(v[0])
+        for i in range(n):
+            k = int(v[i] - r0) + r0 - first[t]
+            if strong[i] and k >= 0 and k % step == 0 and k // step < m:
+                lit[lo + k // step] = True
+        for q in range(3):
+            p = tidx[s + (q + 1) * n // 4]
+            query_uv[3 * t + q, 0] = uv[p, 0]
+            query_uv[3 * t + q, 1] = uv[p, 1]
+        n_sub = soff[t + 1] - soff[t]
+        for k in range(n_sub):
+            i = min(SUB_STEP * k, m - 1)
+            query_uv[3 * T + soff[t] + k, 0] = u[lo + i]
+            query_uv[3 * T + soff[t] + k, 1] = rows[lo + i]
+    return sampled, roff, rows, u, lit, soff, query_uv
+
+
+
+# ------------------------------------------------------------------------------------------------
+# code scores
+# ------------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True, error_model="numpy")
+def candidate_geometry(rays, sampled, roff, rows, soff, alphas, prm, apex, axis, front, R, tols, zlo, zhi,
+                       need, half_tol):
+    """Candidate stripes of each sampled track, their geometry along it and the inputs of the code score.
+
+    A stripe is a candidate where the ray of the track's peak at a quarter, half or three quarters
+    of its length meets its cone at a depth in ``[zlo, zhi]`` (mm). Each candidate's cone is then
+    intersected at the sub-sampled rows (beta and depth interpolated between them), and every
+    sampled row gets its element state; on a dashed stripe, the argument of the soft step's exp.
+    A candidate is readable (``good``) if at least 5 rows are in range and they span ``need`` in
+    beta; an unreadable one has all its elements ``_OUTSIDE``.
+
+    Parameters
+    ----------
+    rays : (3 T + S, 3) float64 — unit camera rays of :func:`sample_tracks`' ``query_uv``
+    alphas : (n_stripes,) float64 — stripe direction cosines
+    prm : (n_stripes, 6) float64 — period, duty, phase, dashed (0/1), beta_min, beta_max
+    apex, axis, front : (3,) float64 — projector centre (mm, camera frame), unit x and z axes
+    R : (3, 3) float64 — ``R_cam_from_proj``
+    tols : (2,) float64 — the parallel and planar tolerances of :mod:`endo3d.geometry.rays`
+    zlo, zhi : float — depth range of the hypotheses, mm
+    need : float — beta span a readable candidate covers
+    half_tol : float — half the width (beta) of the soft step at a dash end
+
+    Returns
+    -------
+    coff : (T + 1,) int64; cand : (C,) int64 — track t's candidates ``cand[coff[t]:coff[t + 1]]``
+    c_sub, c_el : (C,) int64 — each candidate's first sub-sampled value and first element
+    c_arg : (C + 1,) int64 — candidate c's soft-step arguments are ``arg[c_arg[c]:c_arg[c + 1]]``
+    sub_beta, sub_z : (sum n_cand n_sub,) float64 — beta and depth (mm) at the sub-sampled rows
+    state : (E,) int8 — per (candidate, sampled row): out of range, off the stripe, continuous, dashed
+    arg : (A,) float64 — per ``_DASHED`` element, in element order, the exp argument of the soft
+        step: the predicted probability of a lit row is ``1 / (1 + exp(arg))``
+    good : (C,) bool
+    """
+    T = sampled.shape[0]
+    n_str = alphas.shape[0]
+    is_cand = np.zeros((T, n_str), np.bool_)
+    coff = np.zeros(T + 1, np.int64)
+    for t in range(T):
+        if sampled[t]:
+            for q in range(3):
+                r = 3 * t + q
+                terms = _camera_ray_terms(rays, r, apex, axis)
+                for k in range(n_str):
+                    if not is_cand[t, k]:
+                        z = rays[r, 2] * _camera_ray_hit(terms, alphas[k], rays, r, apex, axis, front, tols)
+                        is_cand[t, k] = np.isfinite(z) and z >= zlo and z <= zhi
+        coff[t + 1] = coff[t] + is_cand[t].sum()
+    C = coff[T]
+    cand = np.empty(C, np.int64)
+    c_sub = np.empty(C, np.int64)
+    c_el = np.empty(C, np.int64)
+    c_arg = np.zeros(C + 1, np.int64)
+    n_sub_vals = 0
+    n_el = 0
+    for t in range(T):
+        c = coff[t]
+        for k in range(n_str):
+            if is_cand[t, k]:
+                cand[c] = k
+                c_sub[c] = n_sub_vals
+                c_el[c] = n_el
+                n_sub_vals += soff[t + 1] - soff[t]
+                n_el += roff[t + 1] - roff[t]
+                c += 1
+    sub_beta = np.empty(n_sub_vals)
+    sub_z = np.empty(n_sub_vals)
+    state = np.zeros(n_el, np.int8)
+    arg = np.empty(n_el)
+    good = np.zeros(C, np.bool_)
+    max_m = 0
+    for t in range(T):
+        max_m = max(max_m, roff[t + 1] - roff[t])
+    wj = np.empty(max_m, np.int64)
+    wf = np.empty(max_m)
+    wg = np.empty(max_m)
+    bb = np.empty(max_m)
+    zz = np.empty(max_m)
+    row_state = np.empty(max_m, np.int8)
+    row_arg = np.empty(max_m)
+    n_arg = 0
+    for t in range(T):
+        if coff[t + 1] == coff[t]:
+            continue
+        lo, m = roff[t], roff[t + 1] - roff[t]
+        q0, n_sub = 3 * T + soff[t], soff[t + 1] - soff[t]
+        for i in range(m):
+            wj[i], wf[i] = sub_weight(rows, lo, m, n_sub, i)
+            wg[i] = 1.0 - wf[i]
+        # the cones at the sub-sampled rows: the ray's terms once, shared by all candidates
+        for s in range(n_sub):
+            terms = _camera_ray_terms(rays, q0 + s, apex, axis)
+            d0, d1, d2 = rays[q0 + s, 0], rays[q0 + s, 1], rays[q0 + s, 2]
+            for c in range(coff[t], coff[t + 1]):
+                tt = _camera_ray_hit(terms, alphas[cand[c]], rays, q0 + s, apex, axis, front, tols)
+                sub_z[c_sub[c] + s] = d2 * tt
+                sub_beta[c_sub[c] + s] = proj_beta(d0 * tt, d1 * tt, d2 * tt, apex, R)
+        for c in range(coff[t], coff[t + 1]):
+            k = cand[c]
+            sb = c_sub[c]
+            if n_sub < 2:
+                bb[:m] = sub_beta[sb]
+                zz[:m] = sub_z[sb]
+            else:
+                for i in range(m):
+                    j = sb + wj[i]
+                    bb[i] = sub_beta[j] * wg[i] + sub_beta[j + 1] * wf[i]
+                    zz[i] = sub_z[j] * wg[i] + sub_z[j + 1] * wf[i]
+            per, duty, phase, bmin, bmax = prm[k, 0], prm[k, 1], prm[k, 2], prm[k, 4], prm[k, 5]
+            dashed = prm[k, 3] > 0
+            on_state = _DASHED if dashed else _CONTINUOUS
+            for i in range(m):  # branch-free, so that it vectorises
+                b, z = bb[i], zz[i]
+                # rows this stripe puts out of range say nothing
+                ok = np.isfinite(b) & (z >= zlo) & (z <= zhi)
+                on = (b >= bmin) & (b <= bmax)
+                row_state[i] = _OUTSIDE if not ok else (on_state if on else _OFF_STRIPE)
+            if dashed:
+                for i in range(m):
+                    # soft step of width half_tol at the dash ends
+                    dd = 0.5 * duty * per - abs(py_mod(bb[i] - phase + 0.5 * per, per) - 0.5 * per)
+                    row_arg[i] = -dd / half_tol
+            n_ok = 0
+            b_hi = -np.inf
+            b_lo = np.inf
+            for i in range(m):
+                if row_state[i] != _OUTSIDE:
+                    n_ok += 1
+                    b_hi = max(b_hi, bb[i])
+                    b_lo = min(b_lo, bb[i])
+            # the code needs about two of the longest periods to read: a shorter fragment fits several
+            good[c] = n_ok >= 5 and b_hi - b_lo >= need
+            if good[c]:
+                e0 = c_el[c]
+                for i in range(m):
+                    st = row_state[i]
+                    state[e0 + i] = st
+                    if st == _DASHED:
+                        arg[n_arg] = row_arg[i]
+                        n_arg += 1
+            c_arg[c + 1] = n_arg
+    return coff, cand, c_sub, c_el, c_arg, sub_beta, sub_z, state, arg[:n_arg], good
+
+
+@numba.njit(cache=True)
+def _max_table(roff, coff):
+    """The largest number of (candidate, sampled row) elements of a track."""
+    n = 0
+    for t in range(roff.shape[0] - 1):
+        n = max(n, (roff[t + 1] - roff[t]) * (coff[t + 1] - coff[t]))
+    return n
+
+
+@numba.njit(cache=True, error_model="numpy")
+def code_scores(step, state, lit, roff, coff, c_el, c_arg, good, error_rate):
+    """Code score of each candidate, from the exp of the soft-step arguments (``step``: the exp of
+    :func:`candidate_geometry`'s ``arg``, overwritten with the arguments of the rows' logs).
+
+    A row agrees with the prediction by the predicted probability of being lit (or dark); the score
+    is the sum of agreements over what a perfect observation would score (a row at a soft dash end
+    counts half). ``step`` becomes ``error_rate + (1 - 2 error_rate) agreement`` of its rows.
+
+    Returns
+    -------
+    score : (C,) float64 — 0 for unreadable candidates
+    """
+    T = roff.shape[0] - 1
+    score = np.zeros(coff[T])
+    n_tab = _max_table(roff, coff)
+    agree_tab = np.empty(n_tab)
+    perfect_tab = np.empty(n_tab)
+    agree_sum = np.empty(coff.shape[0])
+    perfect_sum = np.empty(coff.shape[0])
+    gain = 1 - 2 * error_rate
+    for t in range(T):
+        lo, m = roff[t], roff[t + 1] - roff[t]
+        c0, k = coff[t], coff[t + 1] - coff[t]
+        for j in range(k):
+            e0 = c_el[c0 + j]
+            a = c_arg[c0 + j]
+            for i in range(m):
+                st = state[e0 + i]
+                if st == _DASHED:
+                    inside = 1.0 / (1.0 + step[a])
+                else:
+                    inside = 1.0 if st == _CONTINUOUS else 0.0
+                agree = inside if lit[lo + i] else 1.0 - inside
+                use = st != _OUTSIDE
+                agree_tab[i * k + j] = agree if use else 0.0
+                perfect_tab[i * k + j] = max(inside, 1.0 - inside) if use else 0.0
+                if st == _DASHED:
+                    step[a] = error_rate + gain * agree
+                    a += 1
+        _row_sums(agree_tab, k, m, agree_sum)
+        _row_sums(perfect_tab, k, m, perfect_sum)
+        for j in range(k):
+            if good[c0 + j]:
+                score[c0 + j] = agree_sum[j] / max(perfect_sum[j], 1e-12)
+    return score
+
+
+@numba.njit(cache=True, error_model="numpy")
+def code_loglik(log_step, state, lit, roff, coff, c_el, c_arg, good, w_obs, log_disagree, log_agree):
+    """Log-likelihood of each candidate, and the candidates kept.
+
+    ``w_obs`` times the sum over the rows in range of ``log(error_rate + (1 - 2 error_rate)
+    agreement)``: ``log_step`` (the log of :func:`code_scores`' ``step``) on dashed rows, where the
+    agreement is soft; elsewhere it is 0 or 1, whose logs are ``log_disagree`` and ``log_agree``.
+    ``-inf`` for unreadable candidates. Only candidates with a finite log-likelihood are kept; a
+    track without any is not decoded.
+
+    Returns
+    -------
+    decoded : (T,) bool — tracks with at least one kept candidate
+    koff : (T + 1,) int64; kidx : (K,) int64 — the kept candidates of track t are
+        ``kidx[koff[t]:koff[t + 1]]`` (indices into the candidate arrays)
+    logl : (C,) float64
+    """
+    T = roff.shape[0] - 1
+    C = coff[T]
+    logl = np.full(C, -np.inf)
+    tab = np.empty(_max_table(roff, coff))
+    sums = np.empty(coff.shape[0])
+    decoded = np.zeros(T, np.bool_)
+    koff = np.zeros(T + 1, np.int64)
+    kidx = np.empty(C, np.int64)
+    n_kept = 0
+    for t in range(T):
+        lo, m = roff[t], roff[t + 1] - roff[t]
+        c0, k = coff[t], coff[t + 1] - coff[t]
+        for j in range(k):
+            e0 = c_el[c0 + j]
+            a = c_arg[c0 + j]
+            for i in range(m):
+                st = state[e0 + i]
+                if st == _DASHED:
+                    v = log_step[a]
+                    a += 1
+                elif st == _OUTSIDE:
+                    v = 0.0
+                else:
+                    v = log_agree if (st == _CONTINUOUS) == lit[lo + i] else log_disagree
+                tab[i * k + j] = v
+        _row_sums(tab, k, m, sums)
+        for j in range(k):
+            if good[c0 + j]:
+                logl[c0 + j] = w_obs * sums[j]
+            if np.isfinite(logl[c0 + j]):
+                kidx[n_kept] = c0 + j
+                n_kept += 1
+        koff[t + 1] = n_kept
+        decoded[t] = n_kept > koff[t]
+    return decoded, koff, kidx[:n_kept].copy(), logl
+
+
+# ------------------------------------------------------------------------------------------------
+# neighbourhood
+# ------------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def _right_neighbours(decoded, roff, rows, u, step):
+    """(R,) int64: per sampled row of each decoded track, the decoded track next to it toward +u in
+    that row (-1 if none); ties in u go to the lower track index.
+
+    The rows are swept in order with the tracks present sorted by u: tracks seldom change order from
+    one row to the next, so an insertion sort of the previous order is nearly linear.
+    """
+    T = decoded.shape[0]
+    right = np.full(rows.shape[0], -1, np.int64)
+    g_lo = np.iinfo(np.int64).max
+    g_hi = np.iinfo(np.int64).min
+    for t in range(T):
+        if decoded[t]:
+            g_lo = min(g_lo, int(rows[roff[t]]))
+            g_hi = max(g_hi, int(rows[roff[t + 1] - 1]))
+    if g_lo > g_hi:
+        return right
+    n_grid = (g_hi - g_lo) // step + 1
+    # decoded tracks by their first row (ascending index within a row)
+    start_cnt = np.zeros(n_grid + 1, np.int64)
+    for t in range(T):
+        if decoded[t]:
+            start_cnt[(int(rows[roff[t]]) - g_lo) // step + 1] += 1
+    start_cnt = np.cumsum(start_cnt)
+    starting = np.empty(start_cnt[n_grid], np.int64)
+    fill = start_cnt[:n_grid].copy()
+    for t in range(T):
+        if decoded[t]:
+            g = (int(rows[roff[t]]) - g_lo) // step
+            starting[fill[g]] = t
+            fill[g] += 1
+    # the tracks present in the current row, by u: index and their sampled row there
+    act = np.empty(T, np.int64)
+    act_row = np.empty(T, np.int64)
+    act_u = np.empty(T)
+    n_act = 0
+    for g in range(n_grid):
+        k2 = 0
+        for k in range(n_act):  # next row; drop the tracks that ended
+            t, e = act[k], act_row[k] + 1
+            if e < roff[t + 1]:
+                act[k2], act_row[k2] = t, e
+                k2 += 1
+        n_act = k2
+        for k in range(start_cnt[g], start_cnt[g + 1]):
+            act[n_act], act_row[n_act] = starting[k], roff[starting[k]]
+            n_act += 1
+        for k in range(n_act):
+            act_u[k] = u[act_row[k]]
+        for k in range(1, n_act):
+            t, e, x = act[k], act_row[k], act_u[k]
+            j = k - 1
+            while j >= 0 and (act_u[j] > x or (act_u[j] == x and act[j] > t)):
+                act[j + 1], act_row[j + 1], act_u[j + 1] = act[j], act_row[j], act_u[j]
+                j -= 1
+            act[j + 1], act_row[j + 1], act_u[j + 1] = t, e, x
+        for k in range(n_act - 1):
+            right[act_row[k]] = act[k + 1]
+    return right
+
+
+@numba.njit(cache=True)
+def neighbour_pairs(decoded, roff, rows, u, step):
+    """Pairs (left, right) of decoded tracks that are immediate neighbours along image rows in at
+    least 8 sampled rows, ascending by (left, right), and their shared rows (every other one of
+    more than 40: plenty for medians of gaps and depths).
+
+    Returns
+    -------
+    left, right : (N,) int64
+    poff : (N + 1,) int64; prow : (M,) int64 — pair p's shared rows are ``prow[poff[p]:poff[p + 1]]``,
+        as indices into the sampled-row arrays (rows of the left track)
+    """
+    T = decoded.shape[0]
+    right_of = _right_neighbours(decoded, roff, rows, u, step)
+    R = rows.shape[0]
+    left = np.empty(R, np.int64)
+    right = np.empty(R, np.int64)
+    poff = np.zeros(R + 1, np.int64)
+    prow = np.empty(R, np.int64)
+    nbs = np.empty(T, np.int64)
+    n_pairs = 0
+    n_rows = 0
+    for a in range(T):
+        if not decoded[a]:
+            continue
+        lo, hi = roff[a], roff[a + 1]
+        # the distinct right neighbours of a, ascending (a track has few)
+        n_nb = 0
+        for e in range(lo, hi):
+            b = right_of[e]
+            if b < 0 or (n_nb > 0 and nbs[n_nb - 1] == b):
+                continue
+            j = n_nb
+            while j > 0 and nbs[j - 1] > b:
+                j -= 1
+            if j > 0 and nbs[j - 1] == b:
+                continue
+            nbs[j + 1:n_nb + 1] = nbs[j:n_nb].copy()
+            nbs[j] = b
+            n_nb += 1
+        for q in range(n_nb):
+            b = nbs[q]
+            cnt = 0
+            for e in range(lo, hi):
+                cnt += right_of[e] == b
+            if cnt < 8:
+                continue
+            keep_every = 2 if cnt > 40 else 1
+            j = 0
+            for e in range(lo, hi):
+                if right_of[e] == b:
+                    if j % keep_every == 0:
+                        prow[n_rows] = e
+                        n_rows += 1
+                    j += 1
+            left[n_pairs] = a
+            right[n_pairs] = b
+            n_pairs += 1
+            poff[n_pairs] = n_rows
+    return left[:n_pairs].copy(), right[:n_pairs].copy(), poff[:n_pairs + 1].copy(), prow[:n_rows].copy()
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _cand_depth(sub_z, c_sub, c, rows, roff, soff, t, e):
+    """Depth (mm) at sampled row ``e`` (an index into the sampled-row arrays) of track ``t`` under
+    its candidate ``c``."""
+    lo = roff[t]
+    j, f = sub_weight(rows, lo, roff[t + 1] - lo, soff[t + 1] - soff[t], e - lo)
+    return _at_row(sub_z, c_sub[c], j, f)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def neighbour_links(decoded, roff, rows, u, soff, step, cand, c_sub, sub_z, koff, kidx, logl,
+                    near_px, depth_rel):
+    """Links (left, right, stripe step, shared rows) between tracks that are immediate neighbours
+    along rows, the step read from the image spacing and the depths agreeing under it.
+
+    The step is the gap between the two tracks over the typical gap between neighbours around
+    them (the 30th percentile of the median gaps of the pairs within ``near_px`` in row and u); it
+    must be within 0.3 of a whole number from 1 to 3. The depths of the left track's best candidate
+    and of the right track's candidate that step further must agree (median relative difference)
+    within a third of the depth step one stripe more would make (at most ``depth_rel``, at least
+    0.005; ``depth_rel / 3`` if there is no stripe further).
+
+    Returns
+    -------
+    links : (L, 4) int64 — left, right, step, shared rows; ascending by (left, right)
+    """
+    left, right, poff, prow = neighbour_pairs(decoded, roff, rows, u, step)
+    n_pairs = left.shape[0]
+    links = np.empty((n_pairs, 4), np.int64)
+    if n_pairs == 0:
+        return links
+    max_n = 0
+    for p in range(n_pairs):
+        max_n = max(max_n, poff[p + 1] - poff[p])
+    buf = np.empty(max(max_n, n_pairs))
+    buf2 = np.empty(max_n)
+    # the median row, u and gap of each pair (shared rows as indices into the right track's rows)
+    prow_b = np.empty(prow.shape[0], np.int64)
+    med_r = np.empty(n_pairs)
+    med_u = np.empty(n_pairs)
+    gap = np.empty(n_pairs)
+    for p in range(n_pairs):
+        a, b = left[p], right[p]
+        n = poff[p + 1] - poff[p]
+        for k in range(n):
+            ea = prow[poff[p] + k]
+            eb = roff[b] + (int(rows[ea]) - int(rows[roff[b]])) // step
+            prow_b[poff[p] + k] = eb
+            buf[k] = u[eb] - u[ea]
+            buf2[k] = u[ea]
+        gap[p] = _median(buf, n)
+        med_u[p] = _median(buf2, n)
+        h = n // 2  # the rows are ascending
+        r_hi = rows[prow[poff[p] + h]]
+        med_r[p] = r_hi if n % 2 else (rows[prow[poff[p] + h - 1]] + r_hi) / 2.0
+    by_row = np.argsort(med_r)
+    rank = np.empty(n_pairs, np.int64)
+    for k in range(n_pairs):
+        rank[by_row[k]] = k
+    # each track's most probable candidate (the first of equals)
+    best = np.full(decoded.shape[0], -1, np.int64)
+    for t in range(decoded.shape[0]):
+        for kk in range(koff[t], koff[t + 1]):
+            if best[t] < 0 or logl[kidx[kk]] > logl[best[t]]:
+                best[t] = kidx[kk]
+    n_links = 0
+    for p in range(n_pairs):
+        r0, u0 = med_r[p], med_u[p]
+        # the pairs near this one: |row difference| grows monotonically away from it in row order
+        n_near = 0
+        for direction in (-1, 1):
+            k = rank[p] if direction < 0 else rank[p] + 1
+            while 0 <= k < n_pairs:
+                o = by_row[k]
+                if not abs(med_r[o] - r0) < near_px:
+                    break
+                if abs(med_u[o] - u0) < near_px:
+                    buf[n_near] = gap[o]
+                    n_near += 1
+                k += direction
+        typ = _percentile(buf, n_near, 30.0)
+        if typ <= 0:
+            continue
+        q = gap[p] / typ
+        d = int(np.rint(q))
+        if not (1 <= d <= 3) or abs(q - d) > 0.3:
+            continue
+        a, b = left[p], right[p]
+        ca = best[a]
+        ka = cand[ca]
+        cb = -1
+        cn = -1
+        for kk in range(koff[b], koff[b + 1]):
+            if cand[kidx[kk]] == ka + d and cb < 0:
+                cb = kidx[kk]
+            if cand[kidx[kk]] == ka + d + 1 and cn < 0:
+                cn = kidx[kk]
+        if cb < 0:
+            continue
+        n = poff[p + 1] - poff[p]
+        for k in range(n):
+            ea, eb = prow[poff[p] + k], prow_b[poff[p] + k]
+            za = _cand_depth(sub_z, c_sub, ca, rows, roff, soff, a, ea)
+            buf[k] = abs(za - _cand_depth(sub_z, c_sub, cb, rows, roff, soff, b, eb)) / za
+            if cn >= 0:
+                buf2[k] = abs(_cand_depth(sub_z, c_sub, cn, rows, roff, soff, b, eb) - za) / za
+        rel = _finite_median(buf, n)
+        if cn >= 0:
+            # a third of the depth step that one stripe more would make (NaN: the largest)
+            third = _finite_median(buf2, n) / 3
+            tol = 0.005 if 0.005 > third else third
+            tol = tol if tol < depth_rel else depth_rel
+        else:
+            tol = depth_rel / 3
+        if np.isfinite(rel) and rel <= tol:
+            links[n_links, 0] = a
+            links[n_links, 1] = b
+            links[n_links, 2] = d
+            links[n_links, 3] = n
+            n_links += 1
+    return links[:n_links].copy()
+
+
+# ------------------------------------------------------------------------------------------------
+# patches
+# ------------------------------------------------------------------------------------------------
+
+
+@numba.njit(cache=True)
+def _find(parent, off, path, t):
+    """(root, position of t relative to the root) in the union-find, compressing the path."""
+    n = 0
+    while parent[t] != t:
+        path[n] = t
+        n += 1
+        t = parent[t]
+    root = t
+    acc = 0
+    for k in range(n - 1, -1, -1):  # nearest to the root first
+        x = path[k]
+        acc += off[x]
+        off[x] = acc
+        parent[x] = root
+    return root, (off[path[0]] if n > 0 else 0)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def patch_offsets(decoded, links, cand, koff, kidx, logl, skip_penalty):
+    """Patches of linked tracks and, per patch, the summed code evidence of every offset.
+
+    A union-find with offsets (the position of a track in stripes relative to its root), strongest
+    links (most shared rows) first; a link within a patch is already decided. Offset ``o`` of a
+    patch labels its track t with stripe ``o + pos[t]``; a label outside a track's candidates counts
+    as its worst candidate less ``skip_penalty``.
+
+    Returns
+    -------
+    pos : (T,) int64
+    moff : (n_patches + 1,) int64; members : (n_decoded,) int64 — each patch's tracks, ascending
+    lo : (n_patches,) int64 — first offset of each patch
+    eoff : (n_patches + 1,) int64; shifted : (n_offsets,) float64 — per patch and offset
+        ``lo[i] + k``, the evidence minus the patch's best (what numpy's exp turns into odds)
+    """
+    T = decoded.shape[0]
+    parent = np.arange(T)
+    off = np.zeros(T, np.int64)
+    path = np.empty(T, np.int64)
+    for li in np.argsort(-links[:, 3], kind="mergesort"):
+        a, b, d = links[li, 0], links[li, 1], links[li, 2]
+        ra, pa = _find(parent, off, path, a)
+        rb, pb = _find(parent, off, path, b)
+        if ra != rb:  # position(b) = position(a) + d
+            parent[rb] = ra
+            off[rb] = pa + d - pb
+    root = np.full(T, -1, np.int64)
+    pos = np.zeros(T, np.int64)
+    for t in range(T):
+        if decoded[t]:
+            root[t], pos[t] = _find(parent, off, path, t)
+    # patches in ascending order of their roots, members in ascending order
+    patch_of = np.full(T, -1, np.int64)
+    n_patches = 0
+    for t in range(T):
+        if decoded[t] and root[t] == t:
+            patch_of[t] = n_patches
+            n_patches += 1
+    moff = np.zeros(n_patches + 1, np.int64)
+    for t in range(T):
+        if decoded[t]:
+            moff[patch_of[root[t]] + 1] += 1
+    moff = np.cumsum(moff)
+    members = np.empty(moff[n_patches], np.int64)
+    fill = moff[:n_patches].copy()
+    for t in range(T):
+        if decoded[t]:
+            i = patch_of[root[t]]
+            members[fill[i]] = t
+            fill[i] += 1
+    lo = np.empty(n_patches, np.int64)
+    eoff = np.zeros(n_patches + 1, np.int64)
+    for i in range(n_patches):
+        l_, h_ = np.iinfo(np.int64).max, np.iinfo(np.int64).min
+        for k in range(moff[i], moff[i + 1]):
+            t = members[k]
+            l_ = min(l_, cand[kidx[koff[t]]] - pos[t])
+            h_ = max(h_, cand[kidx[koff[t + 1] - 1]] - pos[t])
+        lo[i] = l_
+        eoff[i + 1] = eoff[i] + h_ - l_ + 1
+    total = np.zeros(eoff[n_patches])
+    for i in range(n_patches):
+        e0, n_off = eoff[i], eoff[i + 1] - eoff[i]
+        for k in range(moff[i], moff[i + 1]):
+            t = members[k]
+            worst = np.inf
+            for kk in range(koff[t], koff[t + 1]):
+                worst = min(worst, logl[kidx[kk]])
+            worst -= skip_penalty
+            kk = koff[t]
+            for o in range(n_off):
+                lab = lo[i] + o + pos[t]
+                while kk < koff[t + 1] - 1 and cand[kidx[kk]] < lab:
+                    kk += 1
+                total[e0 + o] += logl[kidx[kk]] if cand[kidx[kk]] == lab else worst
+        mx = -np.inf
+        for o in range(n_off):
+            mx = max(mx, total[e0 + o])
+        for o in range(n_off):
+            total[e0 + o] -= mx
+    return pos, moff, members, lo, eoff, total
+
+
+@numba.njit(cache=True, error_model="numpy")
+def identify_patches(odds, pos, moff, members, lo, eoff, links, cand, koff, kidx, score, dashed,
+                     min_posterior, min_score, track_label, track_score, track_post, track_reason,
+                     track_best):
+    """Identify each patch by its most probable offset, then leave out what the links contradict.
+
+    ``odds`` (n_offsets,): the exp of :func:`patch_offsets`' ``shifted``. A track is identified if
+    its patch's best offset has a posterior of at least ``min_posterior`` and its own code score
+    under it is at least ``min_score``. Then both tracks of a link whose labels differ by another
+    step than the link's are left out, and continuous stripes (not ``dashed``) that are not one step
+    from an identified dashed stripe. Writes the track_* arrays (T,) in place.
+    """
+    n_str = dashed.shape[0]
+    for i in range(lo.shape[0]):
+        e0, n_off = eoff[i], eoff[i + 1] - eoff[i]
+        s = pairwise_sum(odds, e0, n_off)
+        best, p_best = 0, -1.0
+        for o in range(n_off):
+            pr = odds[e0 + o] / s
+            if pr > p_best:
+                best, p_best = o, pr
+        for k in range(moff[i], moff[i + 1]):
+            t = members[k]
+            lab = lo[i] + best + pos[t]
+            track_post[t] = p_best
+            track_best[t] = lab if 0 <= lab < n_str else -1
+            c = -1
+            for kk in range(koff[t], koff[t + 1]):
+                if cand[kidx[kk]] == lab:
+                    c = kidx[kk]
+                    break
+            if c < 0:
+                track_reason[t] = 5
+                continue
+            track_score[t] = score[c]
+            if p_best < min_posterior:
+                track_reason[t] = 3
+            elif score[c] < min_score:
+                track_reason[t] = 4
+            else:
+                track_label[t] = lab
+                track_reason[t] = 0
+    # a link whose labels differ by another step says that one of them is wrong: both are left out
+    T = track_label.shape[0]
+    bad = np.zeros(T, np.bool_)
+    for li in range(links.shape[0]):
+        a, b, d = links[li, 0], links[li, 1], links[li, 2]
+        la, lb = track_label[a], track_label[b]
+        if la >= 0 and lb >= 0 and lb - la != d:
+            bad[a] = True
+            bad[b] = True
+    for t in range(T):
+        if bad[t]:
+            track_label[t] = -1
+            track_reason[t] = 5
+    if dashed.all():
+        return
+    # a continuous stripe has no code of its own: it needs an identified dashed neighbour
+    supported = np.zeros(T, np.bool_)
+    for li in range(links.shape[0]):
+        a, b, d = links[li, 0], links[li, 1], links[li, 2]
+        la, lb = track_label[a], track_label[b]
+        if d == 1 and la >= 0 and lb == la + 1:
+            if dashed[la]:
+                supported[b] = True
+            if dashed[lb]:
+                supported[a] = True
+    for t in range(T):
+        if track_label[t] >= 0 and not dashed[track_label[t]] and not supported[t]:
+            track_label[t] = -1
+            track_reason[t] = 5
+
+
+@numba.njit(cache=True, error_model="numpy")
+def segment_steps(uv, tidx, toff, roff, rows, soff, cand, c_sub, sub_beta, koff, kidx, prm,
+                  track_label, half_tol):
+    """Per peak of an identified dashed track, the exp argument of the soft dash step of its
+    stripe at the peak's row (beta interpolated along the track); 0 elsewhere.
+
+    Returns
+    -------
+    work : (P,) float64
+    on_dash : (T,) bool — the identified dashed tracks
+    """
+    T = track_label.shape[0]
+    work = np.zeros(uv.shape[0])
+    on_dash = np.zeros(T, np.bool_)
+    max_m = 0
+    max_n = 0
+    for t in range(T):
+        max_m = max(max_m, roff[t + 1] - roff[t])
+        max_n = max(max_n, toff[t + 1] - toff[t])
+    row_beta = np.empty(max_m)
+    v = np.empty(max_n)
+    b = np.empty(max_n)
+    for t in range(T):
+        k = track_label[t]
+        if k < 0 or not prm[k, 3] > 0:
+            continue
+        on_dash[t] = True
+        c = -1
+        for kk in range(koff[t], koff[t + 1]):
+            if cand[kidx[kk]] == k:
+                c = kidx[kk]
+                break
+        lo, m, n_sub = roff[t], roff[t + 1] - roff[t], soff[t + 1] - soff[t]
+        for i in range(m):
+            j, f = sub_weight(rows, lo, m, n_sub, i)
+            row_beta[i] = _at_row(sub_beta, c_sub[c], j, f)
+        s, n = toff[t], toff[t + 1] - toff[t]
+        for i in range(n):
+            v[i] = uv[tidx[s + i], 1]
+        _interp_increasing(v, n, rows[lo:lo + m], row_beta, m, b)
+        per, duty, phase = prm[k, 0], prm[k, 1], prm[k, 2]
+        for i in range(n):
+            d = 0.5 * duty * per - abs(py_mod(b[i] - phase + 0.5 * per, per) - 0.5 * per)
+            work[tidx[s + i]] = -d / half_tol
+    return work, on_dash
+
+
+@numba.njit(cache=True, error_model="numpy")
+def point_outputs(odds, tidx, toff, segment, on_dash, track_label, track_score, track_post, track_reason):
+    """Per peak: stripe index, confidence and reason.
+
+    The confidence is the track's posterior times its code score, times (on identified dashed
+    tracks) its segment's agreement: the mean predicted probability of being lit (1 / (1 + odds))
+    over the segment's peaks over 0.9 (what a correct dash scores), clipped to [0, 1].
+
+    Returns
+    -------
+    stripe : (P,) int32; confidence : (P,) float64; reason : (P,) int8
+    """
+    P = segment.shape[0]
+    stripe = np.full(P, -1, np.int32)
+    conf = np.zeros(P)
+    reason = np.full(P, 6, np.int8)
+    T = track_label.shape[0]
+    if P == 0:
+        return stripe, conf, reason
+    s_lo, s_hi = segment.min(), segment.max()
+    seg_sum = np.zeros(s_hi - s_lo + 1)
+    seg_cnt = np.zeros(s_hi - s_lo + 1, np.int64)
+    for t in range(T):
+        for i in range(toff[t], toff[t + 1]):
+            reason[tidx[i]] = track_reason[t]
+        if track_label[t] < 0:
+            continue
+        w = track_post[t] * track_score[t]
+        if not on_dash[t]:
+            for i in range(toff[t], toff[t + 1]):
+                stripe[tidx[i]] = track_label[t]
+                conf[tidx[i]] = w * 1.0
+            continue
+        for i in range(toff[t], toff[t + 1]):
+            g = segment[tidx[i]] - s_lo
+            seg_sum[g] = 0.0
+            seg_cnt[g] = 0
+        for i in range(toff[t], toff[t + 1]):
+            p = tidx[i]
+            g = segment[p] - s_lo
+            seg_sum[g] += 1.0 / (1.0 + odds[p])
+            seg_cnt[g] += 1
+        for i in range(toff[t], toff[t + 1]):
+            p = tidx[i]
+            g = segment[p] - s_lo
+            agree = (seg_sum[g] / seg_cnt[g]) / 0.9  # a correct dash scores about 0.9 or more
+            agree = 0.0 if agree < 0.0 else (1.0 if agree > 1.0 else agree)
+            stripe[p] = track_label[t]
+            conf[p] = w * agree
+    return stripe, conf, reason
