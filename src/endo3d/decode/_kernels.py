@@ -150,20 +150,31 @@ def pairwise_sum(a, lo, n):
 
 
 @numba.njit(cache=True)
-def _row_sums(tab, k, m, out):
-    """``out[j]``: sum of row j of a track's (k, m) table of candidates by sampled rows, stored
-    column by column in ``tab`` (``tab[i k + j]``), rounded as numpy sums the rows of such a table:
-    pairwise for one row (C-contiguous), one value after the other for several (the table is then
-    column-major: it comes from indexing the columns). The k running sums are independent, so the
-    loop over them vectorises."""
+def _candidate_sums(tab, k, m, out):
+    """``out[j]``: the sum over the m sampled rows of candidate j of a track, whose values are
+    ``tab[j m:(j + 1) m]``, rounded as numpy sums the rows of the track's (candidates, rows) table:
+    pairwise for one candidate (the table is then C-contiguous), one row after the other for
+    several (the table is column-major: it comes from indexing the columns). Four candidates at a
+    time, so that the additions do not wait on one another."""
     if k == 1:
         out[0] = pairwise_sum(tab, 0, m)
         return
-    for j in range(k):
-        out[j] = 0.0
-    for i in range(m):
-        for j in range(k):
-            out[j] += tab[i * k + j]
+    j = 0
+    while j + 4 <= k:
+        s0 = s1 = s2 = s3 = 0.0
+        b0, b1, b2, b3 = j * m, (j + 1) * m, (j + 2) * m, (j + 3) * m
+        for i in range(m):
+            s0 += tab[b0 + i]
+            s1 += tab[b1 + i]
+            s2 += tab[b2 + i]
+            s3 += tab[b3 + i]
+        out[j], out[j + 1], out[j + 2], out[j + 3] = s0, s1, s2, s3
+        j += 4
+    for jj in range(j, k):
+        s0 = 0.0
+        for i in range(m):
+            s0 += tab[jj * m + i]
+        out[jj] = s0
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -295,9 +306,7 @@ def proj_beta(x0, x1, x2, apex, R):
     P0 = (R[0, 0] * x + R[1, 0] * y) + R[2, 0] * z
     P1 = (R[0, 1] * x + R[1, 1] * y) + R[2, 1] * z
     P2 = (R[0, 2] * x + R[1, 2] * y) + R[2, 2] * z
-    if not P2 > 0:
-        return np.nan
-    return P1 / math.sqrt((P0 * P0 + P1 * P1) + P2 * P2)
+    return P1 / math.sqrt((P0 * P0 + P1 * P1) + P2 * P2) if P2 > 0 else np.nan
 
 
 @numba.njit(cache=True)
@@ -307,7 +316,7 @@ def _camera_ray_terms(rays, i, apex, axis):
                      axis[0], axis[1], axis[2])
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def _camera_ray_hit(terms, al, rays, i, apex, axis, front, tols):
     """Ray parameter (mm along the unit ray) of camera ray ``i``'s hit with the cone of direction
     cosine ``al``, NaN if none: what :meth:`endo3d.decode.stripes.CodedModel.cone_points` gives."""
@@ -395,7 +404,8 @@ def sub_weight(rows, r_lo, m, n_sub, i):
 
 @numba.njit(cache=True)
 def _at_row(sub_vals, base, j, f):
-    """The value interpolated between sub-sampled values (see :func:`sub_weight`)."""
+    """A candidate's value interpolated between its sub-sampled values ``sub_vals[base:]`` (see
+    :func:`sub_weight` for ``j``, ``f``)."""
     if j < 0:
         return sub_vals[base]
     return sub_vals[base + j] * (1.0 - f) + sub_vals[base + j + 1] * f
@@ -491,167 +501,242 @@ def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def candidate_geometry(rays, sampled, roff, rows, soff, alphas, prm, apex, axis, front, R, tols, zlo, zhi,
-                       need, half_tol):
-    """Candidate stripes of each sampled track, their geometry along it and the inputs of the code score.
-
-    A stripe is a candidate where the ray of the track's peak at a quarter, half or three quarters
-    of its length meets its cone at a depth in ``[zlo, zhi]`` (mm). Each candidate's cone is then
-    intersected at the sub-sampled rows (beta and depth interpolated between them), and every
-    sampled row gets its element state; on a dashed stripe, the argument of the soft step's exp.
-    A candidate is readable (``good``) if at least 5 rows are in range and they span ``need`` in
-    beta; an unreadable one has all its elements ``_OUTSIDE``.
+def candidates(rays, sampled, alphas, apex, axis, front, tols, zlo, zhi):
+    """The candidate stripes of each sampled track: those whose cone the ray of the track's peak at
+    a quarter, half or three quarters of its length meets at a depth in ``[zlo, zhi]`` (mm).
 
     Parameters
     ----------
     rays : (3 T + S, 3) float64 — unit camera rays of :func:`sample_tracks`' ``query_uv``
+    sampled : (T,) bool
     alphas : (n_stripes,) float64 — stripe direction cosines
-    prm : (n_stripes, 6) float64 — period, duty, phase, dashed (0/1), beta_min, beta_max
     apex, axis, front : (3,) float64 — projector centre (mm, camera frame), unit x and z axes
-    R : (3, 3) float64 — ``R_cam_from_proj``
     tols : (2,) float64 — the parallel and planar tolerances of :mod:`endo3d.geometry.rays`
+    zlo, zhi : float — depth range of the hypotheses, mm
+
+    Returns
+    -------
+    coff : (T + 1,) int64; cand : (C,) int64 — track t's candidates ``cand[coff[t]:coff[t + 1]]``
+        (pattern indices, ascending)
+    """
+    T = sampled.shape[0]
+    n_str = alphas.shape[0]
+    is_cand = np.zeros((T, n_str), np.bool_)
+    coff = np.zeros(T + 1, np.int64)
+    depth = np.empty(n_str)
+    for t in range(T):
+        if sampled[t]:
+            for q in range(3):
+                r = 3 * t + q
+                terms = _camera_ray_terms(rays, r, apex, axis)
+                for k in range(n_str):  # vectorises
+                    depth[k] = rays[r, 2] * _camera_ray_hit(terms, alphas[k], rays, r, apex, axis, front, tols)
+                for k in range(n_str):
+                    is_cand[t, k] |= np.isfinite(depth[k]) & (depth[k] >= zlo) & (depth[k] <= zhi)
+        coff[t + 1] = coff[t] + is_cand[t].sum()
+    cand = np.empty(coff[T], np.int64)
+    for t in range(T):
+        c = coff[t]
+        for k in range(n_str):
+            if is_cand[t, k]:
+                cand[c] = k
+                c += 1
+    return coff, cand
+
+
+@numba.njit(cache=True, error_model="numpy")
+def sub_geometry(rays, coff, cand, soff, alphas, apex, axis, front, R, tols):
+    """Beta and depth of each candidate at its track's sub-sampled rows.
+
+    Parameters
+    ----------
+    rays : (3 T + S, 3) float64 — unit camera rays of :func:`sample_tracks`' ``query_uv``
+    coff, cand : see :func:`candidates`
+    soff : (T + 1,) int64 — see :func:`sample_tracks`
+    alphas, apex, axis, front, tols : see :func:`candidates`
+    R : (3, 3) float64 — ``R_cam_from_proj``
+
+    Returns
+    -------
+    c_sub : (C,) int64 — candidate c's value at sub-sampled row s is ``sub_beta[c_sub[c] + s]``
+    sub_beta, sub_z : (sum n_sub n_cand,) float64 — beta and depth (mm); NaN where the ray misses
+        the cone
+    """
+    T = coff.shape[0] - 1
+    c_sub = np.empty(coff[T], np.int64)
+    n_vals = 0
+    for t in range(T):
+        for c in range(coff[t], coff[t + 1]):
+            c_sub[c] = n_vals
+            n_vals += soff[t + 1] - soff[t]
+    sub_beta = np.empty(n_vals)
+    sub_z = np.empty(n_vals)
+    max_k = 0
+    for t in range(T):
+        max_k = max(max_k, coff[t + 1] - coff[t])
+    # per candidate of a track: its alpha, and its ray parameter (mm) and beta in the current row
+    al = np.empty(max_k)
+    ray_t = np.empty(max_k)
+    beta = np.empty(max_k)
+    for t in range(T):
+        c0, k = coff[t], coff[t + 1] - coff[t]
+        if k == 0:
+            continue
+        for j in range(k):
+            al[j] = alphas[cand[c0 + j]]
+        q0 = 3 * T + soff[t]
+        for s in range(soff[t + 1] - soff[t]):
+            # the ray's terms once, shared by all candidates
+            terms = _camera_ray_terms(rays, q0 + s, apex, axis)
+            d0, d1, d2 = rays[q0 + s, 0], rays[q0 + s, 1], rays[q0 + s, 2]
+            for j in range(k):  # vectorises
+                ray_t[j] = _camera_ray_hit(terms, al[j], rays, q0 + s, apex, axis, front, tols)
+            for j in range(k):
+                beta[j] = proj_beta(d0 * ray_t[j], d1 * ray_t[j], d2 * ray_t[j], apex, R)
+            for j in range(k):
+                sub_z[c_sub[c0 + j] + s] = d2 * ray_t[j]
+                sub_beta[c_sub[c0 + j] + s] = beta[j]
+    return c_sub, sub_beta, sub_z
+
+
+@numba.njit(cache=True)
+def _span_in_range(b, state, m):
+    """``max - min`` of ``b[:m]`` over the elements not ``_OUTSIDE`` (-inf if none). Four running
+    maxima and minima, so that the loop does not wait on one (max and min are exact in any order)."""
+    h0 = h1 = h2 = h3 = -np.inf
+    l0 = l1 = l2 = l3 = np.inf
+    for i in range(0, m - m % 4, 4):
+        x0 = b[i] if state[i] != _OUTSIDE else np.nan
+        x1 = b[i + 1] if state[i + 1] != _OUTSIDE else np.nan
+        x2 = b[i + 2] if state[i + 2] != _OUTSIDE else np.nan
+        x3 = b[i + 3] if state[i + 3] != _OUTSIDE else np.nan
+        h0, h1, h2, h3 = _max_in(h0, x0), _max_in(h1, x1), _max_in(h2, x2), _max_in(h3, x3)
+        l0, l1, l2, l3 = _min_in(l0, x0), _min_in(l1, x1), _min_in(l2, x2), _min_in(l3, x3)
+    for i in range(m - m % 4, m):
+        x = b[i] if state[i] != _OUTSIDE else np.nan
+        h0, l0 = _max_in(h0, x), _min_in(l0, x)
+    return max(max(h0, h1), max(h2, h3)) - min(min(l0, l1), min(l2, l3))
+
+
+@numba.njit(cache=True)
+def _max_in(acc, x):
+    """The running maximum ``acc`` with ``x`` (NaN: left out)."""
+    return x if x > acc else acc
+
+
+@numba.njit(cache=True)
+def _min_in(acc, x):
+    """The running minimum ``acc`` with ``x`` (NaN: left out)."""
+    return x if x < acc else acc
+
+
+@numba.njit(cache=True, error_model="numpy")
+def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zlo, zhi, need, half_tol):
+    """The inputs of the code score: per (candidate, sampled row) element, its state and, on a
+    dashed stripe, the argument of the soft step's exp.
+
+    Beta and depth are interpolated between the sub-sampled rows. A candidate is readable
+    (``good``) if at least 5 rows are in range and they span ``need`` in beta; an unreadable one
+    has all its elements ``_OUTSIDE``.
+
+    Parameters
+    ----------
+    rows, roff, soff : see :func:`sample_tracks`
+    coff, cand : see :func:`candidates`; c_sub, sub_beta, sub_z : see :func:`sub_geometry`
+    prm : (n_stripes, 6) float64 — period, duty, phase, dashed (0/1), beta_min, beta_max
     zlo, zhi : float — depth range of the hypotheses, mm
     need : float — beta span a readable candidate covers
     half_tol : float — half the width (beta) of the soft step at a dash end
 
     Returns
     -------
-    coff : (T + 1,) int64; cand : (C,) int64 — track t's candidates ``cand[coff[t]:coff[t + 1]]``
-    c_sub, c_el : (C,) int64 — each candidate's first sub-sampled value and first element
-    c_arg : (C + 1,) int64 — candidate c's soft-step arguments are ``arg[c_arg[c]:c_arg[c + 1]]``
-    sub_beta, sub_z : (sum n_cand n_sub,) float64 — beta and depth (mm) at the sub-sampled rows
-    state : (E,) int8 — per (candidate, sampled row): out of range, off the stripe, continuous, dashed
-    arg : (A,) float64 — per ``_DASHED`` element, in element order, the exp argument of the soft
-        step: the predicted probability of a lit row is ``1 / (1 + exp(arg))``
+    eoff : (T + 1,) int64 — track t's elements ``eoff[t]:eoff[t + 1]``, candidate by candidate:
+        (candidate ``coff[t] + j``, row i) is element ``eoff[t] + j m + i``
+    state : (E,) int8 — per element: out of range, off the stripe, continuous, dashed
+    arg : (E,) float64 — on ``_DASHED`` elements the exp argument of the soft step (the predicted
+        probability of a lit row is ``1 / (1 + exp(arg))``), 0 elsewhere
     good : (C,) bool
     """
-    T = sampled.shape[0]
-    n_str = alphas.shape[0]
-    is_cand = np.zeros((T, n_str), np.bool_)
-    coff = np.zeros(T + 1, np.int64)
-    for t in range(T):
-        if sampled[t]:
-            for q in range(3):
-                r = 3 * t + q
-                terms = _camera_ray_terms(rays, r, apex, axis)
-                for k in range(n_str):
-                    if not is_cand[t, k]:
-                        z = rays[r, 2] * _camera_ray_hit(terms, alphas[k], rays, r, apex, axis, front, tols)
-                        is_cand[t, k] = np.isfinite(z) and z >= zlo and z <= zhi
-        coff[t + 1] = coff[t] + is_cand[t].sum()
-    C = coff[T]
-    cand = np.empty(C, np.int64)
-    c_sub = np.empty(C, np.int64)
-    c_el = np.empty(C, np.int64)
-    c_arg = np.zeros(C + 1, np.int64)
-    n_sub_vals = 0
-    n_el = 0
-    for t in range(T):
-        c = coff[t]
-        for k in range(n_str):
-            if is_cand[t, k]:
-                cand[c] = k
-                c_sub[c] = n_sub_vals
-                c_el[c] = n_el
-                n_sub_vals += soff[t + 1] - soff[t]
-                n_el += roff[t + 1] - roff[t]
-                c += 1
-    sub_beta = np.empty(n_sub_vals)
-    sub_z = np.empty(n_sub_vals)
-    state = np.zeros(n_el, np.int8)
-    arg = np.empty(n_el)
-    good = np.zeros(C, np.bool_)
+    T = coff.shape[0] - 1
+    eoff = np.zeros(T + 1, np.int64)
     max_m = 0
     for t in range(T):
-        max_m = max(max_m, roff[t + 1] - roff[t])
-    wj = np.empty(max_m, np.int64)
-    wf = np.empty(max_m)
-    wg = np.empty(max_m)
+        k, m = coff[t + 1] - coff[t], roff[t + 1] - roff[t]
+        eoff[t + 1] = eoff[t] + m * k
+        max_m = max(max_m, m if k else 0)
+    state = np.empty(eoff[T], np.int8)  # every element is set below
+    arg = np.empty(eoff[T])
+    good = np.zeros(coff[T], np.bool_)
+    # per sampled row of a track: the sub-sampled row before it and the interpolation weights
+    j_lo = np.empty(max_m, np.int64)
+    j_hi = np.empty(max_m, np.int64)
+    w_lo = np.empty(max_m)
+    w_hi = np.empty(max_m)
+    # per sampled row of a candidate: beta and depth (mm)
     bb = np.empty(max_m)
     zz = np.empty(max_m)
-    row_state = np.empty(max_m, np.int8)
-    row_arg = np.empty(max_m)
-    n_arg = 0
     for t in range(T):
-        if coff[t + 1] == coff[t]:
+        c0, k = coff[t], coff[t + 1] - coff[t]
+        if k == 0:
             continue
-        lo, m = roff[t], roff[t + 1] - roff[t]
-        q0, n_sub = 3 * T + soff[t], soff[t + 1] - soff[t]
+        lo, m, n_sub = roff[t], roff[t + 1] - roff[t], soff[t + 1] - soff[t]
         for i in range(m):
-            wj[i], wf[i] = sub_weight(rows, lo, m, n_sub, i)
-            wg[i] = 1.0 - wf[i]
-        # the cones at the sub-sampled rows: the ray's terms once, shared by all candidates
-        for s in range(n_sub):
-            terms = _camera_ray_terms(rays, q0 + s, apex, axis)
-            d0, d1, d2 = rays[q0 + s, 0], rays[q0 + s, 1], rays[q0 + s, 2]
-            for c in range(coff[t], coff[t + 1]):
-                tt = _camera_ray_hit(terms, alphas[cand[c]], rays, q0 + s, apex, axis, front, tols)
-                sub_z[c_sub[c] + s] = d2 * tt
-                sub_beta[c_sub[c] + s] = proj_beta(d0 * tt, d1 * tt, d2 * tt, apex, R)
-        for c in range(coff[t], coff[t + 1]):
-            k = cand[c]
-            sb = c_sub[c]
-            if n_sub < 2:
-                bb[:m] = sub_beta[sb]
-                zz[:m] = sub_z[sb]
-            else:
-                for i in range(m):
-                    j = sb + wj[i]
-                    bb[i] = sub_beta[j] * wg[i] + sub_beta[j + 1] * wf[i]
-                    zz[i] = sub_z[j] * wg[i] + sub_z[j + 1] * wf[i]
-            per, duty, phase, bmin, bmax = prm[k, 0], prm[k, 1], prm[k, 2], prm[k, 4], prm[k, 5]
-            dashed = prm[k, 3] > 0
+            j, w_hi[i] = sub_weight(rows, lo, m, n_sub, i)
+            w_lo[i] = 1.0 - w_hi[i]
+            j_lo[i] = max(j, 0)
+            j_hi[i] = j + 1 if j >= 0 else 0  # one sub-sampled row: its values throughout
+        for c in range(c0, c0 + k):
+            sb, sz = sub_beta[c_sub[c]:c_sub[c] + n_sub], sub_z[c_sub[c]:c_sub[c] + n_sub]
+            for i in range(m):
+                bb[i] = sb[j_lo[i]] * w_lo[i] + sb[j_hi[i]] * w_hi[i]
+            for i in range(m):
+                zz[i] = sz[j_lo[i]] * w_lo[i] + sz[j_hi[i]] * w_hi[i]
+            st = prm[cand[c]]
+            dashed = st[3] > 0
+            per = st[0] if dashed else 1.0
+            half_per, half_dash, phase, bmin, bmax = 0.5 * per, 0.5 * st[1] * per, st[2], st[4], st[5]
             on_state = _DASHED if dashed else _CONTINUOUS
-            for i in range(m):  # branch-free, so that it vectorises
+            e0 = eoff[t] + (c - c0) * m
+            el_state = state[e0:e0 + m]
+            el_arg = arg[e0:e0 + m]
+            for i in range(m):  # vectorises
                 b, z = bb[i], zz[i]
                 # rows this stripe puts out of range say nothing
                 ok = np.isfinite(b) & (z >= zlo) & (z <= zhi)
                 on = (b >= bmin) & (b <= bmax)
-                row_state[i] = _OUTSIDE if not ok else (on_state if on else _OFF_STRIPE)
-            if dashed:
-                for i in range(m):
-                    # soft step of width half_tol at the dash ends
-                    dd = 0.5 * duty * per - abs(py_mod(bb[i] - phase + 0.5 * per, per) - 0.5 * per)
-                    row_arg[i] = -dd / half_tol
+                s = (on_state if on else _OFF_STRIPE) if ok else _OUTSIDE
+                el_state[i] = s
+                # soft step of width half_tol at the dash ends
+                dd = half_dash - abs(py_mod(b - phase + half_per, per) - half_per)
+                el_arg[i] = -dd / half_tol if s == _DASHED else 0.0
             n_ok = 0
-            b_hi = -np.inf
-            b_lo = np.inf
             for i in range(m):
-                if row_state[i] != _OUTSIDE:
-                    n_ok += 1
-                    b_hi = max(b_hi, bb[i])
-                    b_lo = min(b_lo, bb[i])
+                n_ok += el_state[i] != _OUTSIDE
             # the code needs about two of the longest periods to read: a shorter fragment fits several
-            good[c] = n_ok >= 5 and b_hi - b_lo >= need
-            if good[c]:
-                e0 = c_el[c]
-                for i in range(m):
-                    st = row_state[i]
-                    state[e0 + i] = st
-                    if st == _DASHED:
-                        arg[n_arg] = row_arg[i]
-                        n_arg += 1
-            c_arg[c + 1] = n_arg
-    return coff, cand, c_sub, c_el, c_arg, sub_beta, sub_z, state, arg[:n_arg], good
+            good[c] = n_ok >= 5 and _span_in_range(bb, el_state, m) >= need
+            if not good[c]:
+                el_state[:] = _OUTSIDE
+                el_arg[:] = 0.0
+    return eoff, state, arg, good
 
 
 @numba.njit(cache=True)
-def _max_table(roff, coff):
-    """The largest number of (candidate, sampled row) elements of a track."""
+def _max_elements(eoff):
+    """The largest number of elements of a track."""
     n = 0
-    for t in range(roff.shape[0] - 1):
-        n = max(n, (roff[t + 1] - roff[t]) * (coff[t + 1] - coff[t]))
+    for t in range(eoff.shape[0] - 1):
+        n = max(n, eoff[t + 1] - eoff[t])
     return n
 
 
 @numba.njit(cache=True, error_model="numpy")
-def code_scores(step, state, lit, roff, coff, c_el, c_arg, good, error_rate):
+def code_scores(step, state, lit, roff, coff, eoff, good, error_rate):
     """Code score of each candidate, from the exp of the soft-step arguments (``step``: the exp of
-    :func:`candidate_geometry`'s ``arg``, overwritten with the arguments of the rows' logs).
+    :func:`element_states`' ``arg``, overwritten with the arguments of the rows' logs).
 
     A row agrees with the prediction by the predicted probability of being lit (or dark); the score
     is the sum of agreements over what a perfect observation would score (a row at a soft dash end
-    counts half). ``step`` becomes ``error_rate + (1 - 2 error_rate) agreement`` of its rows.
+    counts half). ``step`` becomes ``error_rate + (1 - 2 error_rate) agreement``.
 
     Returns
     -------
@@ -659,7 +744,7 @@ def code_scores(step, state, lit, roff, coff, c_el, c_arg, good, error_rate):
     """
     T = roff.shape[0] - 1
     score = np.zeros(coff[T])
-    n_tab = _max_table(roff, coff)
+    n_tab = _max_elements(eoff)
     agree_tab = np.empty(n_tab)
     perfect_tab = np.empty(n_tab)
     agree_sum = np.empty(coff.shape[0])
@@ -669,23 +754,17 @@ def code_scores(step, state, lit, roff, coff, c_el, c_arg, good, error_rate):
         lo, m = roff[t], roff[t + 1] - roff[t]
         c0, k = coff[t], coff[t + 1] - coff[t]
         for j in range(k):
-            e0 = c_el[c0 + j]
-            a = c_arg[c0 + j]
+            e0 = eoff[t] + j * m
             for i in range(m):
                 st = state[e0 + i]
-                if st == _DASHED:
-                    inside = 1.0 / (1.0 + step[a])
-                else:
-                    inside = 1.0 if st == _CONTINUOUS else 0.0
-                agree = inside if lit[lo + i] else 1.0 - inside
+                x = 1.0 / (1.0 + step[e0 + i]) if st == _DASHED else (1.0 if st == _CONTINUOUS else 0.0)
+                agree = x if lit[lo + i] else 1.0 - x
                 use = st != _OUTSIDE
-                agree_tab[i * k + j] = agree if use else 0.0
-                perfect_tab[i * k + j] = max(inside, 1.0 - inside) if use else 0.0
-                if st == _DASHED:
-                    step[a] = error_rate + gain * agree
-                    a += 1
-        _row_sums(agree_tab, k, m, agree_sum)
-        _row_sums(perfect_tab, k, m, perfect_sum)
+                agree_tab[j * m + i] = agree if use else 0.0
+                perfect_tab[j * m + i] = max(x, 1.0 - x) if use else 0.0
+                step[e0 + i] = error_rate + gain * agree
+        _candidate_sums(agree_tab, k, m, agree_sum)
+        _candidate_sums(perfect_tab, k, m, perfect_sum)
         for j in range(k):
             if good[c0 + j]:
                 score[c0 + j] = agree_sum[j] / max(perfect_sum[j], 1e-12)
@@ -693,14 +772,12 @@ def code_scores(step, state, lit, roff, coff, c_el, c_arg, good, error_rate):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def code_loglik(log_step, state, lit, roff, coff, c_el, c_arg, good, w_obs, log_disagree, log_agree):
+def code_loglik(log_step, state, roff, coff, eoff, good, w_obs):
     """Log-likelihood of each candidate, and the candidates kept.
 
-    ``w_obs`` times the sum over the rows in range of ``log(error_rate + (1 - 2 error_rate)
-    agreement)``: ``log_step`` (the log of :func:`code_scores`' ``step``) on dashed rows, where the
-    agreement is soft; elsewhere it is 0 or 1, whose logs are ``log_disagree`` and ``log_agree``.
-    ``-inf`` for unreadable candidates. Only candidates with a finite log-likelihood are kept; a
-    track without any is not decoded.
+    ``w_obs`` times the sum of the rows' logs (``log_step``: the log of :func:`code_scores`'
+    ``step``) over the rows in range; ``-inf`` for unreadable candidates. Only candidates with a
+    finite log-likelihood are kept; a track without any is not decoded.
 
     Returns
     -------
@@ -712,29 +789,19 @@ def code_loglik(log_step, state, lit, roff, coff, c_el, c_arg, good, w_obs, log_
     T = roff.shape[0] - 1
     C = coff[T]
     logl = np.full(C, -np.inf)
-    tab = np.empty(_max_table(roff, coff))
+    tab = np.empty(_max_elements(eoff))
     sums = np.empty(coff.shape[0])
     decoded = np.zeros(T, np.bool_)
     koff = np.zeros(T + 1, np.int64)
     kidx = np.empty(C, np.int64)
     n_kept = 0
     for t in range(T):
-        lo, m = roff[t], roff[t + 1] - roff[t]
+        m = roff[t + 1] - roff[t]
         c0, k = coff[t], coff[t + 1] - coff[t]
-        for j in range(k):
-            e0 = c_el[c0 + j]
-            a = c_arg[c0 + j]
-            for i in range(m):
-                st = state[e0 + i]
-                if st == _DASHED:
-                    v = log_step[a]
-                    a += 1
-                elif st == _OUTSIDE:
-                    v = 0.0
-                else:
-                    v = log_agree if (st == _CONTINUOUS) == lit[lo + i] else log_disagree
-                tab[i * k + j] = v
-        _row_sums(tab, k, m, sums)
+        e0 = eoff[t]
+        for e in range(m * k):
+            tab[e] = log_step[e0 + e] if state[e0 + e] != _OUTSIDE else 0.0
+        _candidate_sums(tab, k, m, sums)
         for j in range(k):
             if good[c0 + j]:
                 logl[c0 + j] = w_obs * sums[j]

@@ -197,20 +197,19 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     sampled, roff, rows, u, lit, soff, query_uv = K.sample_tracks(
         uv, np.ascontiguousarray(det.amplitude), tidx, toff, opt.min_track_rows, opt.row_step, opt.rel_lit)
     rays = np.ascontiguousarray(model.camera.rays_at(query_uv))
-    coff, cand, c_sub, c_el, c_arg, sub_beta, sub_z, state, step, good = K.candidate_geometry(
-        rays, sampled, roff, rows, soff, tab.alpha * model.alpha_scale, tab.prm, apex, axis, front, R,
-        _CONE_TOLS, zlo, zhi, opt.min_periods * tab.longest_period, 0.5 * opt.edge_tol_beta)
+    alphas = tab.alpha * model.alpha_scale
+    coff, cand = K.candidates(rays, sampled, alphas, apex, axis, front, _CONE_TOLS, zlo, zhi)
+    c_sub, sub_beta, sub_z = K.sub_geometry(rays, coff, cand, soff, alphas, apex, axis, front, R, _CONE_TOLS)
+    eoff, state, step, good = K.element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, tab.prm, zlo,
+                                               zhi, opt.min_periods * tab.longest_period, 0.5 * opt.edge_tol_beta)
     # exp and log by numpy between the kernels: its SIMD versions are several times faster than
     # the scalar libm calls a kernel makes
     with np.errstate(over="ignore"):
         np.exp(step, out=step)
-    score = K.code_scores(step, state, lit, roff, coff, c_el, c_arg, good, opt.error_rate)
+    score = K.code_scores(step, state, lit, roff, coff, eoff, good, opt.error_rate)
     np.log(step, out=step)
-    # the log-likelihood of a row that agrees with a sharp prediction (0 or 1) fully, or not at all
-    gain = 1 - 2 * opt.error_rate
-    log_disagree, log_agree = np.log(np.array([opt.error_rate + gain * 0.0, opt.error_rate + gain * 1.0]))
-    decoded, koff, kidx, logl = K.code_loglik(step, state, lit, roff, coff, c_el, c_arg, good,
-                                              opt.row_step / opt.rows_per_observation, log_disagree, log_agree)
+    decoded, koff, kidx, logl = K.code_loglik(step, state, roff, coff, eoff, good,
+                                              opt.row_step / opt.rows_per_observation)
     track_reason[sampled & ~decoded] = K.NO_STRIPE
 
     # neighbourhood: link tracks that are neighbours along image rows into patches of surface, with
@@ -218,9 +217,9 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     # tracks), from the sum of its tracks' code evidence
     links = K.neighbour_links(decoded, roff, rows, u, soff, opt.row_step, cand, c_sub, sub_z, koff, kidx,
                               logl, _NEAR_PX, opt.neighbour_depth_rel)
-    pos, moff, members, lo, eoff, shifted = K.patch_offsets(decoded, links, cand, koff, kidx, logl,
+    pos, moff, members, lo, ooff, shifted = K.patch_offsets(decoded, links, cand, koff, kidx, logl,
                                                             opt.skip_penalty)
-    K.identify_patches(np.exp(shifted), pos, moff, members, lo, eoff, links, cand, koff, kidx, score,
+    K.identify_patches(np.exp(shifted), pos, moff, members, lo, ooff, links, cand, koff, kidx, score,
                        tab.dashed, opt.min_posterior, opt.min_score, track_label, track_score, track_post,
                        track_reason, track_best)
 

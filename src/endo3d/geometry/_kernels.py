@@ -16,7 +16,7 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def ray_terms(w0, w1, w2, d0, d1, d2, a0, a1, a2):
     """The terms of the cone equation that do not depend on the cone's ``alpha``.
 
@@ -36,55 +36,56 @@ def ray_terms(w0, w1, w2, d0, d1, d2, a0, a1, a2):
     return wa, da, wn, dn, wd, mm, am
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy", inline="always")
+def _front_hit(t, al, w0, w1, w2, d0, d1, d2, a0, a1, a2, f0, f1, f2, use_front):
+    """Whether the ray parameter ``t`` is a hit: finite and strictly positive, on the nappe of
+    ``al``'s sign, and (when ``use_front``) in front of the projector."""
+    v0 = w0 + t * d0
+    v1 = w1 + t * d1
+    v2 = w2 + t * d2
+    in_front = (v0 * f0 + v1 * f1 + v2 * f2) > 0
+    return (t > 0) & math.isfinite(t) & (al * (v0 * a0 + v1 * a1 + v2 * a2) > 0) & (in_front | (not use_front))
+
+
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def cone_hit(terms, al, w0, w1, w2, d0, d1, d2, a0, a1, a2, f0, f1, f2, use_front, parallel_tol, plane_tol):
     """Smallest strictly positive ray parameter of the hit of one ray with the cone of ``alpha = al``,
     NaN if none (``terms``: :func:`ray_terms` of the ray; ``f`` the unit front axis, used when
     ``use_front``). The mathematics and the root selection are those documented in
-    :func:`endo3d.geometry.rays.intersect_ray_cone`."""
+    :func:`endo3d.geometry.rays.intersect_ray_cone`.
+
+    Written without branches (both cases computed, the answer selected), so that a loop over
+    cones vectorises.
+    """
     wa, da, wn, dn, wd, mm, am = terms
-    best = np.inf
-    if abs(al) < plane_tol:
-        # the plane through the apex with normal ``axis``
-        if abs(da) >= parallel_tol * dn:
-            t = -wa / da
-            if t > 0:
-                best = t
-        if best < np.inf and use_front:
-            if not ((w0 + best * d0) * f0 + (w1 + best * d1) * f1 + (w2 + best * d2) * f2) > 0:
-                best = np.inf
-        return best if best < np.inf else np.nan
+    # the plane through the apex with normal ``axis``
+    t_plane = -wa / da
+    plane_ok = (abs(da) >= parallel_tol * dn) & (t_plane > 0)
+    v0, v1, v2 = w0 + t_plane * d0, w1 + t_plane * d1, w2 + t_plane * d2
+    plane_ok &= ((v0 * f0 + v1 * f1 + v2 * f2) > 0) | (not use_front)
+    # the cone: the roots of the squared equation, on the nappe of al's sign
     al2 = al * al
     A = (da - al * dn) * (da + al * dn)
     c = (wa - al * wn) * (wa + al * wn)
     b = wa * da - al2 * wd
     inner = (1.0 - al2) * mm - am * am
-    if inner < 0 and inner > -1e-14 * mm:  # a tangent ray, rounded below zero
-        inner = 0.0
-    if not inner >= 0:
-        return np.nan
-    sq = abs(al) * math.sqrt(inner)
+    inner = 0.0 if (inner < 0) & (inner > -1e-14 * mm) else inner  # a tangent ray, rounded below zero
+    real = inner >= 0
+    sq = abs(al) * math.sqrt(inner if real else 0.0)
     q = -(b + (sq if b >= 0 else -sq))
-    for k in range(2):
-        if k == 0:
-            t = q / A if A != 0 else np.nan
-        else:
-            t = c / q if q != 0 else np.nan
-        if not (t > 0) or not math.isfinite(t):
-            continue
-        v0 = w0 + t * d0
-        v1 = w1 + t * d1
-        v2 = w2 + t * d2
-        if not al * (v0 * a0 + v1 * a1 + v2 * a2) > 0:
-            continue
-        if use_front and not (v0 * f0 + v1 * f1 + v2 * f2) > 0:
-            continue
-        if t < best:
-            best = t
-    return best if best < np.inf else np.nan
+    t1 = q / A if A != 0 else np.nan
+    t2 = c / q if q != 0 else np.nan
+    ok1 = _front_hit(t1, al, w0, w1, w2, d0, d1, d2, a0, a1, a2, f0, f1, f2, use_front)
+    ok2 = _front_hit(t2, al, w0, w1, w2, d0, d1, d2, a0, a1, a2, f0, f1, f2, use_front)
+    t_cone = t1 if ok1 else np.inf
+    t_cone = t2 if ok2 & (t2 < t_cone) else t_cone
+    cone_ok = real & (t_cone < np.inf)
+    if abs(al) < plane_tol:
+        return t_plane if plane_ok else np.nan
+    return t_cone if cone_ok else np.nan
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def ray_cone_t(o, d, apex, axis, alpha, front, use_front, parallel_tol, plane_tol):
     """(N,) smallest positive ray parameter of the hit of each ray with its stripe cone, NaN if none.
 
