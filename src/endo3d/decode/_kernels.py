@@ -7,17 +7,21 @@ Everything works on flat arrays, one entry per track, candidate, sampled row or 
   ``rows[roff[t]:roff[t + 1]]``, with ``u`` (px, interpolated across gaps) and ``lit`` alongside;
 * of those, the sub-sampled rows where rays are intersected (every 8th, and the last) are
   ``soff[t]:soff[t + 1]``, see :func:`sub_weight`;
-* its candidate stripes are ``cand[coff[t]:coff[t + 1]]`` (pattern indices, ascending); candidate
-  ``c`` has the projector beta and the depth (mm) of the sub-sampled rows in
-  ``sub_beta[c_sub[c]:c_sub[c] + n_sub]`` and ``sub_z[...]``, and one element per sampled row from
-  ``c_el[c]`` in the element arrays ``state`` and ``work``.
+* its ``k`` candidate stripes are ``cand[coff[t]:coff[t + 1]]`` (pattern indices, ascending);
+  candidate ``c`` has the projector beta and the depth (mm) of the sub-sampled rows in
+  ``sub_beta[c_sub[c]:c_sub[c] + n_sub]`` and ``sub_z[...]``;
+* its ``m k`` elements (candidate, sampled row) are ``eoff[t]:eoff[t + 1]`` in the element arrays
+  (``state``, the soft-step arguments), candidate by candidate.
 
-Rounding. The formulas are evaluated in the same order as the numpy expressions they stand for,
-without ``fastmath``, so that the results do not depend on how the work is split into kernels:
-dot products round as numpy's matmul and einsum do (:func:`_dot3`, :func:`_esum3`), sums along a
-track as numpy's pairwise summation (:func:`pairwise_sum`), remainders as numpy's ``%``
-(:func:`py_mod`). ``exp`` and ``log`` are left to numpy between kernels: its SIMD versions are
-5 to 7 times faster than libm's scalar ones (and round differently).
+Rounding. The results are bit for bit those of the numpy decoder these kernels replaced: the
+formulas are evaluated in the same order as its numpy expressions, without ``fastmath``. The cone
+intersections are :mod:`endo3d.geometry._kernels`' (what ``CodedModel.cone_points`` uses), sums
+along a track are added in numpy's order (:func:`_candidate_sums`, :func:`pairwise_sum`),
+remainders round as numpy's ``%`` (:func:`py_mod`), medians and percentiles are numpy's. ``exp``
+and ``log`` are left to numpy between the kernels: its SIMD versions are several times faster than
+the scalar libm calls a kernel would make (and round differently). That the order of the decisions
+does not depend on rounding noise keeps the identities the same; it is checked on simulated
+frames by ``tools/decode_harness.py``.
 """
 
 from __future__ import annotations
@@ -39,7 +43,7 @@ NO_STRIPE = 2  # no stripe fits within the depth range
 # sub-sampling of a track's rows for the ray intersections (beta and depth vary smoothly along it)
 SUB_STEP = 8
 
-# the element states of the code score, see :func:`candidate_geometry`
+# the element states of the code score, see :func:`element_states`
 _OUTSIDE = 0  # depth out of range or no intersection: the row says nothing
 _OFF_STRIPE = 1  # beyond the stripe's ends: predicted dark
 _CONTINUOUS = 2  # on a continuous stripe: predicted lit
@@ -292,6 +296,7 @@ def _percentile(buf, n, q):
         return b - diff * (1.0 - gamma)
     return a + diff * gamma
 
+
 # ------------------------------------------------------------------------------------------------
 # geometry
 # ------------------------------------------------------------------------------------------------
@@ -494,9 +499,8 @@ def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
     return sampled, roff, rows, u, lit, soff, query_uv
 
 
-
 # ------------------------------------------------------------------------------------------------
-# code scores
+# candidates and code scores
 # ------------------------------------------------------------------------------------------------
 
 
@@ -601,33 +605,28 @@ def sub_geometry(rays, coff, cand, soff, alphas, apex, axis, front, R, tols):
 
 @numba.njit(cache=True)
 def _span_in_range(b, state, m):
-    """``max - min`` of ``b[:m]`` over the elements not ``_OUTSIDE`` (-inf if none). Four running
-    maxima and minima, so that the loop does not wait on one (max and min are exact in any order)."""
+    """``max - min`` of ``b[:m]`` over the elements not ``_OUTSIDE`` (-inf if there are none).
+
+    Four running maxima and minima, so that the comparisons do not wait on one another (max and
+    min are exact in any order).
+    """
     h0 = h1 = h2 = h3 = -np.inf
     l0 = l1 = l2 = l3 = np.inf
-    for i in range(0, m - m % 4, 4):
+    m4 = m - m % 4
+    for i in range(0, m4, 4):
+        # NaN for the rows out of range: a comparison with NaN is False, they change nothing
         x0 = b[i] if state[i] != _OUTSIDE else np.nan
         x1 = b[i + 1] if state[i + 1] != _OUTSIDE else np.nan
         x2 = b[i + 2] if state[i + 2] != _OUTSIDE else np.nan
         x3 = b[i + 3] if state[i + 3] != _OUTSIDE else np.nan
-        h0, h1, h2, h3 = _max_in(h0, x0), _max_in(h1, x1), _max_in(h2, x2), _max_in(h3, x3)
-        l0, l1, l2, l3 = _min_in(l0, x0), _min_in(l1, x1), _min_in(l2, x2), _min_in(l3, x3)
-    for i in range(m - m % 4, m):
+        h0, l0 = (x0 if x0 > h0 else h0), (x0 if x0 < l0 else l0)
+        h1, l1 = (x1 if x1 > h1 else h1), (x1 if x1 < l1 else l1)
+        h2, l2 = (x2 if x2 > h2 else h2), (x2 if x2 < l2 else l2)
+        h3, l3 = (x3 if x3 > h3 else h3), (x3 if x3 < l3 else l3)
+    for i in range(m4, m):
         x = b[i] if state[i] != _OUTSIDE else np.nan
-        h0, l0 = _max_in(h0, x), _min_in(l0, x)
+        h0, l0 = (x if x > h0 else h0), (x if x < l0 else l0)
     return max(max(h0, h1), max(h2, h3)) - min(min(l0, l1), min(l2, l3))
-
-
-@numba.njit(cache=True)
-def _max_in(acc, x):
-    """The running maximum ``acc`` with ``x`` (NaN: left out)."""
-    return x if x > acc else acc
-
-
-@numba.njit(cache=True)
-def _min_in(acc, x):
-    """The running minimum ``acc`` with ``x`` (NaN: left out)."""
-    return x if x < acc else acc
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -672,9 +671,9 @@ def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zl
     j_hi = np.empty(max_m, np.int64)
     w_lo = np.empty(max_m)
     w_hi = np.empty(max_m)
-    # per sampled row of a candidate: beta and depth (mm)
+    # per sampled row of a candidate: beta, and whether the depth is in range
     bb = np.empty(max_m)
-    zz = np.empty(max_m)
+    in_range = np.empty(max_m, np.bool_)
     for t in range(T):
         c0, k = coff[t], coff[t + 1] - coff[t]
         if k == 0:
@@ -689,8 +688,18 @@ def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zl
             sb, sz = sub_beta[c_sub[c]:c_sub[c] + n_sub], sub_z[c_sub[c]:c_sub[c] + n_sub]
             for i in range(m):
                 bb[i] = sb[j_lo[i]] * w_lo[i] + sb[j_hi[i]] * w_hi[i]
-            for i in range(m):
-                zz[i] = sz[j_lo[i]] * w_lo[i] + sz[j_hi[i]] * w_hi[i]
+            # rows this stripe puts out of range say nothing. Interpolation stays between its two
+            # values but for a few roundings: if all the sub-sampled depths are in range with a
+            # margin, every row is
+            z_lo, z_hi = np.inf, -np.inf
+            for v in sz:
+                z_lo, z_hi = min(z_lo, v), max(z_hi, v)
+            if z_lo > zlo + 1e-9 * abs(zlo) and z_hi < zhi - 1e-9 * abs(zhi):  # False if a depth is NaN
+                in_range[:m] = True
+            else:
+                for i in range(m):
+                    z = sz[j_lo[i]] * w_lo[i] + sz[j_hi[i]] * w_hi[i]
+                    in_range[i] = (z >= zlo) & (z <= zhi)
             st = prm[cand[c]]
             dashed = st[3] > 0
             per = st[0] if dashed else 1.0
@@ -700,9 +709,8 @@ def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zl
             el_state = state[e0:e0 + m]
             el_arg = arg[e0:e0 + m]
             for i in range(m):  # vectorises
-                b, z = bb[i], zz[i]
-                # rows this stripe puts out of range say nothing
-                ok = np.isfinite(b) & (z >= zlo) & (z <= zhi)
+                b = bb[i]
+                ok = np.isfinite(b) & in_range[i]
                 on = (b >= bmin) & (b <= bmax)
                 s = (on_state if on else _OFF_STRIPE) if ok else _OUTSIDE
                 el_state[i] = s
@@ -755,14 +763,16 @@ def code_scores(step, state, lit, roff, coff, eoff, good, error_rate):
         c0, k = coff[t], coff[t + 1] - coff[t]
         for j in range(k):
             e0 = eoff[t] + j * m
-            for i in range(m):
+            for i in range(m):  # vectorises
                 st = state[e0 + i]
                 x = 1.0 / (1.0 + step[e0 + i]) if st == _DASHED else (1.0 if st == _CONTINUOUS else 0.0)
-                agree = x if lit[lo + i] else 1.0 - x
                 use = st != _OUTSIDE
-                agree_tab[j * m + i] = agree if use else 0.0
+                agree_tab[j * m + i] = (x if lit[lo + i] else 1.0 - x) if use else 0.0
                 perfect_tab[j * m + i] = max(x, 1.0 - x) if use else 0.0
-                step[e0 + i] = error_rate + gain * agree
+            # (a separate loop: LLVM vectorises a loop only while few arrays may overlap; the rows
+            # out of range get the log of error_rate, which code_loglik leaves out)
+            for i in range(m):
+                step[e0 + i] = error_rate + gain * agree_tab[j * m + i]
         _candidate_sums(agree_tab, k, m, agree_sum)
         _candidate_sums(perfect_tab, k, m, perfect_sum)
         for j in range(k):
@@ -1102,7 +1112,7 @@ def patch_offsets(decoded, links, cand, koff, kidx, logl, skip_penalty):
     pos : (T,) int64
     moff : (n_patches + 1,) int64; members : (n_decoded,) int64 — each patch's tracks, ascending
     lo : (n_patches,) int64 — first offset of each patch
-    eoff : (n_patches + 1,) int64; shifted : (n_offsets,) float64 — per patch and offset
+    ooff : (n_patches + 1,) int64; shifted : (n_offsets,) float64 — per patch and offset
         ``lo[i] + k``, the evidence minus the patch's best (what numpy's exp turns into odds)
     """
     T = decoded.shape[0]
@@ -1141,7 +1151,7 @@ def patch_offsets(decoded, links, cand, koff, kidx, logl, skip_penalty):
             members[fill[i]] = t
             fill[i] += 1
     lo = np.empty(n_patches, np.int64)
-    eoff = np.zeros(n_patches + 1, np.int64)
+    ooff = np.zeros(n_patches + 1, np.int64)
     for i in range(n_patches):
         l_, h_ = np.iinfo(np.int64).max, np.iinfo(np.int64).min
         for k in range(moff[i], moff[i + 1]):
@@ -1149,10 +1159,10 @@ def patch_offsets(decoded, links, cand, koff, kidx, logl, skip_penalty):
             l_ = min(l_, cand[kidx[koff[t]]] - pos[t])
             h_ = max(h_, cand[kidx[koff[t + 1] - 1]] - pos[t])
         lo[i] = l_
-        eoff[i + 1] = eoff[i] + h_ - l_ + 1
-    total = np.zeros(eoff[n_patches])
+        ooff[i + 1] = ooff[i] + h_ - l_ + 1
+    total = np.zeros(ooff[n_patches])
     for i in range(n_patches):
-        e0, n_off = eoff[i], eoff[i + 1] - eoff[i]
+        e0, n_off = ooff[i], ooff[i + 1] - ooff[i]
         for k in range(moff[i], moff[i + 1]):
             t = members[k]
             worst = np.inf
@@ -1170,11 +1180,11 @@ def patch_offsets(decoded, links, cand, koff, kidx, logl, skip_penalty):
             mx = max(mx, total[e0 + o])
         for o in range(n_off):
             total[e0 + o] -= mx
-    return pos, moff, members, lo, eoff, total
+    return pos, moff, members, lo, ooff, total
 
 
 @numba.njit(cache=True, error_model="numpy")
-def identify_patches(odds, pos, moff, members, lo, eoff, links, cand, koff, kidx, score, dashed,
+def identify_patches(odds, pos, moff, members, lo, ooff, links, cand, koff, kidx, score, dashed,
                      min_posterior, min_score, track_label, track_score, track_post, track_reason,
                      track_best):
     """Identify each patch by its most probable offset, then leave out what the links contradict.
@@ -1187,7 +1197,7 @@ def identify_patches(odds, pos, moff, members, lo, eoff, links, cand, koff, kidx
     """
     n_str = dashed.shape[0]
     for i in range(lo.shape[0]):
-        e0, n_off = eoff[i], eoff[i + 1] - eoff[i]
+        e0, n_off = ooff[i], ooff[i + 1] - ooff[i]
         s = pairwise_sum(odds, e0, n_off)
         best, p_best = 0, -1.0
         for o in range(n_off):
@@ -1254,11 +1264,11 @@ def segment_steps(uv, tidx, toff, roff, rows, soff, cand, c_sub, sub_beta, koff,
 
     Returns
     -------
-    work : (P,) float64
+    step_arg : (P,) float64
     on_dash : (T,) bool — the identified dashed tracks
     """
     T = track_label.shape[0]
-    work = np.zeros(uv.shape[0])
+    step_arg = np.zeros(uv.shape[0])
     on_dash = np.zeros(T, np.bool_)
     max_m = 0
     max_n = 0
@@ -1289,8 +1299,8 @@ def segment_steps(uv, tidx, toff, roff, rows, soff, cand, c_sub, sub_beta, koff,
         per, duty, phase = prm[k, 0], prm[k, 1], prm[k, 2]
         for i in range(n):
             d = 0.5 * duty * per - abs(py_mod(b[i] - phase + 0.5 * per, per) - 0.5 * per)
-            work[tidx[s + i]] = -d / half_tol
-    return work, on_dash
+            step_arg[tidx[s + i]] = -d / half_tol
+    return step_arg, on_dash
 
 
 @numba.njit(cache=True, error_model="numpy")

@@ -17,6 +17,9 @@ and where a continuous line gets its identity from the dashed lines beside it. A
 when its patch's best offset is clearly better than the others (``min_posterior``) and its own code
 agrees with it (``min_score``); otherwise it is left out, not guessed. Last checks drop tracks whose
 identity contradicts a linked neighbour's, and continuous lines not next to an identified dashed one.
+
+The per-track and per-pair work runs in Numba kernels (:mod:`endo3d.decode._kernels`); their
+results are bit for bit those of the former numpy implementation.
 """
 
 from __future__ import annotations
@@ -217,19 +220,19 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     # tracks), from the sum of its tracks' code evidence
     links = K.neighbour_links(decoded, roff, rows, u, soff, opt.row_step, cand, c_sub, sub_z, koff, kidx,
                               logl, _NEAR_PX, opt.neighbour_depth_rel)
-    pos, moff, members, lo, ooff, shifted = K.patch_offsets(decoded, links, cand, koff, kidx, logl,
-                                                            opt.skip_penalty)
-    K.identify_patches(np.exp(shifted), pos, moff, members, lo, ooff, links, cand, koff, kidx, score,
+    pos, moff, members, lo_offset, ooff, shifted = K.patch_offsets(decoded, links, cand, koff, kidx, logl,
+                                                                   opt.skip_penalty)
+    K.identify_patches(np.exp(shifted), pos, moff, members, lo_offset, ooff, links, cand, koff, kidx, score,
                        tab.dashed, opt.min_posterior, opt.min_score, track_label, track_score, track_post,
                        track_reason, track_best)
 
     # per point: a piece of another stripe's light linked into a track across an occlusion agrees
     # badly with the code of its dash; it lowers the confidence of those points only
-    seg_work, on_dash = K.segment_steps(uv, tidx, toff, roff, rows, soff, cand, c_sub, sub_beta, koff, kidx,
+    seg_odds, on_dash = K.segment_steps(uv, tidx, toff, roff, rows, soff, cand, c_sub, sub_beta, koff, kidx,
                                         tab.prm, track_label, 0.5 * opt.edge_tol_beta)
     with np.errstate(over="ignore", invalid="ignore"):
-        np.exp(seg_work, out=seg_work)
-    stripe, conf, reason = K.point_outputs(seg_work, tidx, toff, np.ascontiguousarray(det.segment), on_dash,
+        np.exp(seg_odds, out=seg_odds)
+    stripe, conf, reason = K.point_outputs(seg_odds, tidx, toff, np.ascontiguousarray(det.segment), on_dash,
                                            track_label, track_score, track_post, track_reason)
     stripe_id = np.where(stripe >= 0, tab.ids[np.maximum(stripe, 0)], -1).astype(np.int32)
     return Decoded(stripe, stripe_id, conf, reason, track_label, track_score, track_post, track_reason, track_best)
