@@ -23,6 +23,7 @@ import collections
 import importlib.util
 import json
 import subprocess
+import sys
 import tempfile
 import time
 from functools import lru_cache
@@ -48,6 +49,7 @@ def reference_decoder():
     path.write_text(src)
     spec = importlib.util.spec_from_file_location("ref_decode", path)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules["ref_decode"] = mod  # (its dataclasses look their module up)
     spec.loader.exec_module(mod)
     return mod
 

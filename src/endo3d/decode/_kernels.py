@@ -421,9 +421,11 @@ def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
     """The sampled rows of every track long enough to read, and the points to cast rays through.
 
     A track is read if it spans ``min_rows`` image rows and has ``min_rows // 2`` peaks. Its rows
-    are the multiples of ``step`` within its span; its u there is interpolated across gaps; a row
-    is lit where the track has a peak of at least ``rel_lit`` times the running median (41 peaks)
-    of its amplitudes.
+    are the multiples of ``step`` within its span (a grid shared by all tracks, so that neighbours
+    are compared in the same rows); its u there is interpolated across gaps; a row is lit where the
+    track has a peak of at least ``rel_lit`` times the running median (41 peaks) of its amplitudes
+    (blur and defocus leave a faint remnant in a short dash gap, which the noise threshold alone
+    would count as lit).
 
     Returns
     -------
@@ -714,7 +716,8 @@ def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zl
                 on = (b >= bmin) & (b <= bmax)
                 s = (on_state if on else _OFF_STRIPE) if ok else _OUTSIDE
                 el_state[i] = s
-                # soft step of width half_tol at the dash ends
+                # 1 inside a dash, 0 in a gap, a soft step of width 2 half_tol at the dash ends
+                # (blur, and the calibration's error in beta)
                 dd = half_dash - abs(py_mod(b - phase + half_per, per) - half_per)
                 el_arg[i] = -dd / half_tol if s == _DASHED else 0.0
             n_ok = 0
@@ -744,7 +747,8 @@ def code_scores(step, state, lit, roff, coff, eoff, good, error_rate):
 
     A row agrees with the prediction by the predicted probability of being lit (or dark); the score
     is the sum of agreements over what a perfect observation would score (a row at a soft dash end
-    counts half). ``step`` becomes ``error_rate + (1 - 2 error_rate) agreement``.
+    counts half). ``step`` becomes ``error_rate + (1 - 2 error_rate) agreement`` on the rows in
+    range, 1 on the others.
 
     Returns
     -------
@@ -770,9 +774,9 @@ def code_scores(step, state, lit, roff, coff, eoff, good, error_rate):
                 agree_tab[j * m + i] = (x if lit[lo + i] else 1.0 - x) if use else 0.0
                 perfect_tab[j * m + i] = max(x, 1.0 - x) if use else 0.0
             # (a separate loop: LLVM vectorises a loop only while few arrays may overlap; the rows
-            # out of range get the log of error_rate, which code_loglik leaves out)
+            # out of range get 1, whose log adds nothing)
             for i in range(m):
-                step[e0 + i] = error_rate + gain * agree_tab[j * m + i]
+                step[e0 + i] = error_rate + gain * agree_tab[j * m + i] if state[e0 + i] != _OUTSIDE else 1.0
         _candidate_sums(agree_tab, k, m, agree_sum)
         _candidate_sums(perfect_tab, k, m, perfect_sum)
         for j in range(k):
@@ -782,12 +786,12 @@ def code_scores(step, state, lit, roff, coff, eoff, good, error_rate):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def code_loglik(log_step, state, roff, coff, eoff, good, w_obs):
+def code_loglik(log_step, roff, coff, eoff, good, w_obs):
     """Log-likelihood of each candidate, and the candidates kept.
 
     ``w_obs`` times the sum of the rows' logs (``log_step``: the log of :func:`code_scores`'
-    ``step``) over the rows in range; ``-inf`` for unreadable candidates. Only candidates with a
-    finite log-likelihood are kept; a track without any is not decoded.
+    ``step``, 0 on the rows out of range); ``-inf`` for unreadable candidates. Only candidates
+    with a finite log-likelihood are kept; a track without any is not decoded.
 
     Returns
     -------
@@ -799,7 +803,6 @@ def code_loglik(log_step, state, roff, coff, eoff, good, w_obs):
     T = roff.shape[0] - 1
     C = coff[T]
     logl = np.full(C, -np.inf)
-    tab = np.empty(_max_elements(eoff))
     sums = np.empty(coff.shape[0])
     decoded = np.zeros(T, np.bool_)
     koff = np.zeros(T + 1, np.int64)
@@ -808,10 +811,7 @@ def code_loglik(log_step, state, roff, coff, eoff, good, w_obs):
     for t in range(T):
         m = roff[t + 1] - roff[t]
         c0, k = coff[t], coff[t + 1] - coff[t]
-        e0 = eoff[t]
-        for e in range(m * k):
-            tab[e] = log_step[e0 + e] if state[e0 + e] != _OUTSIDE else 0.0
-        _candidate_sums(tab, k, m, sums)
+        _candidate_sums(log_step[eoff[t]:eoff[t + 1]], k, m, sums)
         for j in range(k):
             if good[c0 + j]:
                 logl[c0 + j] = w_obs * sums[j]
@@ -968,11 +968,12 @@ def neighbour_links(decoded, roff, rows, u, soff, step, cand, c_sub, sub_z, koff
     along rows, the step read from the image spacing and the depths agreeing under it.
 
     The step is the gap between the two tracks over the typical gap between neighbours around
-    them (the 30th percentile of the median gaps of the pairs within ``near_px`` in row and u); it
+    them (the 30th percentile of the median gaps of the pairs within ``near_px`` in row and u:
+    most neighbours are one stripe apart, and the spacing changes smoothly over a surface); it
     must be within 0.3 of a whole number from 1 to 3. The depths of the left track's best candidate
     and of the right track's candidate that step further must agree (median relative difference)
     within a third of the depth step one stripe more would make (at most ``depth_rel``, at least
-    0.005; ``depth_rel / 3`` if there is no stripe further).
+    0.005; ``depth_rel / 3`` if there is no stripe further): a depth edge between them is no link.
 
     Returns
     -------

@@ -211,8 +211,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
         np.exp(step, out=step)
     score = K.code_scores(step, state, lit, roff, coff, eoff, good, opt.error_rate)
     np.log(step, out=step)
-    decoded, koff, kidx, logl = K.code_loglik(step, state, roff, coff, eoff, good,
-                                              opt.row_step / opt.rows_per_observation)
+    decoded, koff, kidx, logl = K.code_loglik(step, roff, coff, eoff, good, opt.row_step / opt.rows_per_observation)
     track_reason[sampled & ~decoded] = K.NO_STRIPE
 
     # neighbourhood: link tracks that are neighbours along image rows into patches of surface, with
