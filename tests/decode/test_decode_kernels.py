@@ -41,7 +41,11 @@ def test_candidate_sums_are_numpys_sums_of_the_indexed_table(rng, k):
     src = rng.normal(size=(k, m + 40)) * 10.0 ** rng.integers(-6, 6, size=(k, m + 40))
     table = src[:, rng.permutation(m + 40)[:m]]
     out = np.empty(k)
-    K._candidate_sums(np.ascontiguousarray(table).ravel(), k, m, out)
+    K._candidate_sums(np.ascontiguousarray(table).ravel(), np.arange(k) * m, m, out)
+    np.testing.assert_array_equal(out, table.sum(axis=1))
+    # the candidates' rows anywhere in a longer array
+    vals = np.concatenate([rng.normal(size=7), table[::-1].ravel()])
+    K._candidate_sums(vals, 7 + (k - 1 - np.arange(k)) * m, m, out)
     np.testing.assert_array_equal(out, table.sum(axis=1))
 
 

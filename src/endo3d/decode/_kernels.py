@@ -154,30 +154,31 @@ def pairwise_sum(a, lo, n):
 
 
 @numba.njit(cache=True)
-def _candidate_sums(tab, k, m, out):
-    """``out[j]``: the sum over the m sampled rows of candidate j of a track, whose values are
-    ``tab[j m:(j + 1) m]``, rounded as numpy sums the rows of the track's (candidates, rows) table:
-    pairwise for one candidate (the table is then C-contiguous), one row after the other for
-    several (the table is column-major: it comes from indexing the columns). Four candidates at a
-    time, so that the additions do not wait on one another."""
+def _candidate_sums(vals, starts, m, out):
+    """``out[j]``: the sum of candidate j's m row values ``vals[starts[j]:starts[j] + m]``, rounded
+    as numpy sums the rows of the track's (candidates, rows) table: pairwise for one candidate (the
+    table is then C-contiguous), one row after the other for several (the table is column-major:
+    it comes from indexing the columns). Four candidates at a time, so that the additions do not
+    wait on one another."""
+    k = starts.shape[0]
     if k == 1:
-        out[0] = pairwise_sum(tab, 0, m)
+        out[0] = pairwise_sum(vals, starts[0], m)
         return
     j = 0
     while j + 4 <= k:
         s0 = s1 = s2 = s3 = 0.0
-        b0, b1, b2, b3 = j * m, (j + 1) * m, (j + 2) * m, (j + 3) * m
+        b0, b1, b2, b3 = starts[j], starts[j + 1], starts[j + 2], starts[j + 3]
         for i in range(m):
-            s0 += tab[b0 + i]
-            s1 += tab[b1 + i]
-            s2 += tab[b2 + i]
-            s3 += tab[b3 + i]
+            s0 += vals[b0 + i]
+            s1 += vals[b1 + i]
+            s2 += vals[b2 + i]
+            s3 += vals[b3 + i]
         out[j], out[j + 1], out[j + 2], out[j + 3] = s0, s1, s2, s3
         j += 4
     for jj in range(j, k):
         s0 = 0.0
         for i in range(m):
-            s0 += tab[jj * m + i]
+            s0 += vals[starts[jj] + i]
         out[jj] = s0
 
 
@@ -633,7 +634,7 @@ def _span_in_range(b, state, m):
 
 @numba.njit(cache=True, error_model="numpy")
 def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zlo, zhi, need, half_tol):
-    """The inputs of the code score: per (candidate, sampled row) element, its state and, on a
+    """The inputs of the code score: per (candidate, sampled row) element, its state and, for a
     dashed stripe, the argument of the soft step's exp.
 
     Beta and depth are interpolated between the sub-sampled rows. A candidate is readable
@@ -653,20 +654,36 @@ def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zl
     -------
     eoff : (T + 1,) int64 — track t's elements ``eoff[t]:eoff[t + 1]``, candidate by candidate:
         (candidate ``coff[t] + j``, row i) is element ``eoff[t] + j m + i``
+    c_row : (C,) int64 — candidate c's row values are ``arg[c_row[c]:][:m]``: the dashed
+        stripes' first, in ``arg[:n_dashed]``, then the continuous ones' (whose prediction is sharp)
+    n_dashed : int
     state : (E,) int8 — per element: out of range, off the stripe, continuous, dashed
-    arg : (E,) float64 — on ``_DASHED`` elements the exp argument of the soft step (the predicted
-        probability of a lit row is ``1 / (1 + exp(arg))``), 0 elsewhere
+    arg : (E,) float64 — per row of a dashed candidate, on ``_DASHED`` elements the exp argument of
+        the soft step (the predicted probability of a lit row is ``1 / (1 + exp(arg))``), else 0;
+        0 for the continuous stripes
     good : (C,) bool
     """
     T = coff.shape[0] - 1
     eoff = np.zeros(T + 1, np.int64)
+    c_row = np.empty(coff[T], np.int64)
+    n_dashed = 0
     max_m = 0
     for t in range(T):
         k, m = coff[t + 1] - coff[t], roff[t + 1] - roff[t]
         eoff[t + 1] = eoff[t] + m * k
         max_m = max(max_m, m if k else 0)
+        for c in range(coff[t], coff[t + 1]):
+            if prm[cand[c], 3] > 0:
+                c_row[c] = n_dashed
+                n_dashed += m
+    n_sharp = n_dashed
+    for t in range(T):
+        for c in range(coff[t], coff[t + 1]):
+            if not prm[cand[c], 3] > 0:
+                c_row[c] = n_sharp
+                n_sharp += roff[t + 1] - roff[t]
     state = np.empty(eoff[T], np.int8)  # every element is set below
-    arg = np.empty(eoff[T])
+    arg = np.empty(eoff[T])  # the dashed rows are set below, the continuous ones by code_scores
     good = np.zeros(coff[T], np.bool_)
     # per sampled row of a track: the sub-sampled row before it and the interpolation weights
     j_lo = np.empty(max_m, np.int64)
@@ -704,22 +721,22 @@ def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zl
                     in_range[i] = (z >= zlo) & (z <= zhi)
             st = prm[cand[c]]
             dashed = st[3] > 0
-            per = st[0] if dashed else 1.0
+            per = st[0]
             half_per, half_dash, phase, bmin, bmax = 0.5 * per, 0.5 * st[1] * per, st[2], st[4], st[5]
             on_state = _DASHED if dashed else _CONTINUOUS
             e0 = eoff[t] + (c - c0) * m
             el_state = state[e0:e0 + m]
-            el_arg = arg[e0:e0 + m]
             for i in range(m):  # vectorises
                 b = bb[i]
-                ok = np.isfinite(b) & in_range[i]
                 on = (b >= bmin) & (b <= bmax)
-                s = (on_state if on else _OFF_STRIPE) if ok else _OUTSIDE
-                el_state[i] = s
-                # 1 inside a dash, 0 in a gap, a soft step of width 2 half_tol at the dash ends
-                # (blur, and the calibration's error in beta)
-                dd = half_dash - abs(py_mod(b - phase + half_per, per) - half_per)
-                el_arg[i] = -dd / half_tol if s == _DASHED else 0.0
+                el_state[i] = (on_state if on else _OFF_STRIPE) if np.isfinite(b) & in_range[i] else _OUTSIDE
+            if dashed:
+                el_arg = arg[c_row[c]:c_row[c] + m]
+                for i in range(m):  # vectorises
+                    # 1 inside a dash, 0 in a gap, a soft step of width 2 half_tol at the dash ends
+                    # (blur, and the calibration's error in beta)
+                    dd = half_dash - abs(py_mod(bb[i] - phase + half_per, per) - half_per)
+                    el_arg[i] = -dd / half_tol if el_state[i] == _DASHED else 0.0
             n_ok = 0
             for i in range(m):
                 n_ok += el_state[i] != _OUTSIDE
@@ -727,8 +744,9 @@ def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zl
             good[c] = n_ok >= 5 and _span_in_range(bb, el_state, m) >= need
             if not good[c]:
                 el_state[:] = _OUTSIDE
-                el_arg[:] = 0.0
-    return eoff, state, arg, good
+                if dashed:
+                    arg[c_row[c]:c_row[c] + m] = 0.0
+    return eoff, c_row, n_dashed, state, arg, good
 
 
 @numba.njit(cache=True)
@@ -741,14 +759,20 @@ def _max_elements(eoff):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def code_scores(step, state, lit, roff, coff, eoff, good, error_rate):
-    """Code score of each candidate, from the exp of the soft-step arguments (``step``: the exp of
-    :func:`element_states`' ``arg``, overwritten with the arguments of the rows' logs).
+def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error_rate, log_disagree, log_agree):
+    """Code score of each candidate, and the terms of its log-likelihood.
 
     A row agrees with the prediction by the predicted probability of being lit (or dark); the score
     is the sum of agreements over what a perfect observation would score (a row at a soft dash end
-    counts half). ``step`` becomes ``error_rate + (1 - 2 error_rate) agreement`` on the rows in
-    range, 1 on the others.
+    counts half). A row's likelihood is ``error_rate + (1 - 2 error_rate) agreement``.
+
+    Parameters
+    ----------
+    step : (E,) float64 — :func:`element_states`' ``arg`` with its dashed rows ``[:n_dashed]``
+        through exp. Overwritten with what :func:`code_loglik` sums once numpy's log has been
+        applied to ``[:n_dashed]``: on a dashed row its likelihood (1 out of range, whose log adds
+        nothing); on a continuous row, whose agreement is 0 or 1, the log of its likelihood,
+        ``log_disagree`` or ``log_agree`` (0 out of range).
 
     Returns
     -------
@@ -759,26 +783,38 @@ def code_scores(step, state, lit, roff, coff, eoff, good, error_rate):
     n_tab = _max_elements(eoff)
     agree_tab = np.empty(n_tab)
     perfect_tab = np.empty(n_tab)
+    tab_rows = np.empty(coff.shape[0], np.int64)
     agree_sum = np.empty(coff.shape[0])
     perfect_sum = np.empty(coff.shape[0])
     gain = 1 - 2 * error_rate
     for t in range(T):
         lo, m = roff[t], roff[t + 1] - roff[t]
         c0, k = coff[t], coff[t + 1] - coff[t]
+        el_lit = lit[lo:lo + m]
         for j in range(k):
-            e0 = eoff[t] + j * m
+            e0, r0 = eoff[t] + j * m, c_row[c0 + j]
+            tab_rows[j] = j * m
+            agree, perfect = agree_tab[j * m:(j + 1) * m], perfect_tab[j * m:(j + 1) * m]
+            el_state, el_step = state[e0:e0 + m], step[r0:r0 + m]
+            if r0 >= n_dashed:  # a continuous stripe: lit on the stripe, dark beyond its ends
+                for i in range(m):
+                    use = el_state[i] != _OUTSIDE
+                    met = (el_state[i] == _CONTINUOUS) == el_lit[i]
+                    agree[i] = (1.0 if met else 0.0) if use else 0.0
+                    perfect[i] = 1.0 if use else 0.0
+                    el_step[i] = (log_agree if met else log_disagree) if use else 0.0
+                continue
             for i in range(m):  # vectorises
-                st = state[e0 + i]
-                x = 1.0 / (1.0 + step[e0 + i]) if st == _DASHED else (1.0 if st == _CONTINUOUS else 0.0)
+                st = el_state[i]
+                x = 1.0 / (1.0 + el_step[i]) if st == _DASHED else 0.0
                 use = st != _OUTSIDE
-                agree_tab[j * m + i] = (x if lit[lo + i] else 1.0 - x) if use else 0.0
-                perfect_tab[j * m + i] = max(x, 1.0 - x) if use else 0.0
-            # (a separate loop: LLVM vectorises a loop only while few arrays may overlap; the rows
-            # out of range get 1, whose log adds nothing)
+                agree[i] = (x if el_lit[i] else 1.0 - x) if use else 0.0
+                perfect[i] = max(x, 1.0 - x) if use else 0.0
+            # (a separate loop: LLVM vectorises a loop only while few arrays may overlap)
             for i in range(m):
-                step[e0 + i] = error_rate + gain * agree_tab[j * m + i] if state[e0 + i] != _OUTSIDE else 1.0
-        _candidate_sums(agree_tab, k, m, agree_sum)
-        _candidate_sums(perfect_tab, k, m, perfect_sum)
+                el_step[i] = error_rate + gain * agree[i] if el_state[i] != _OUTSIDE else 1.0
+        _candidate_sums(agree_tab, tab_rows[:k], m, agree_sum)
+        _candidate_sums(perfect_tab, tab_rows[:k], m, perfect_sum)
         for j in range(k):
             if good[c0 + j]:
                 score[c0 + j] = agree_sum[j] / max(perfect_sum[j], 1e-12)
@@ -786,12 +822,13 @@ def code_scores(step, state, lit, roff, coff, eoff, good, error_rate):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def code_loglik(log_step, roff, coff, eoff, good, w_obs):
+def code_loglik(log_step, roff, coff, c_row, good, w_obs):
     """Log-likelihood of each candidate, and the candidates kept.
 
-    ``w_obs`` times the sum of the rows' logs (``log_step``: the log of :func:`code_scores`'
-    ``step``, 0 on the rows out of range); ``-inf`` for unreadable candidates. Only candidates
-    with a finite log-likelihood are kept; a track without any is not decoded.
+    ``w_obs`` times the sum of the logs of its rows' likelihoods (``log_step``: :func:`code_scores`'
+    ``step`` with numpy's log applied to the dashed rows; 0 out of range); ``-inf`` for
+    unreadable candidates. Only candidates with a finite log-likelihood are kept; a track without
+    any is not decoded.
 
     Returns
     -------
@@ -809,9 +846,8 @@ def code_loglik(log_step, roff, coff, eoff, good, w_obs):
     kidx = np.empty(C, np.int64)
     n_kept = 0
     for t in range(T):
-        m = roff[t + 1] - roff[t]
         c0, k = coff[t], coff[t + 1] - coff[t]
-        _candidate_sums(log_step[eoff[t]:eoff[t + 1]], k, m, sums)
+        _candidate_sums(log_step, c_row[c0:c0 + k], roff[t + 1] - roff[t], sums)
         for j in range(k):
             if good[c0 + j]:
                 logl[c0 + j] = w_obs * sums[j]

@@ -203,15 +203,20 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     alphas = tab.alpha * model.alpha_scale
     coff, cand = K.candidates(rays, sampled, alphas, apex, axis, front, _CONE_TOLS, zlo, zhi)
     c_sub, sub_beta, sub_z = K.sub_geometry(rays, coff, cand, soff, alphas, apex, axis, front, R, _CONE_TOLS)
-    eoff, state, step, good = K.element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, tab.prm, zlo,
-                                               zhi, opt.min_periods * tab.longest_period, 0.5 * opt.edge_tol_beta)
-    # exp and log by numpy between the kernels: its SIMD versions are several times faster than
-    # the scalar libm calls a kernel makes
+    eoff, c_row, n_dashed, state, step, good = K.element_states(
+        rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, tab.prm, zlo, zhi, opt.min_periods * tab.longest_period,
+        0.5 * opt.edge_tol_beta)
+    # exp and log by numpy between the kernels (its SIMD versions are several times faster than the
+    # scalar libm calls a kernel makes), on the rows of the dashed stripes: the continuous ones'
+    # predictions are sharp, their rows' log-likelihoods one of two values
+    gain = 1 - 2 * opt.error_rate
+    log_disagree, log_agree = np.log(np.array([opt.error_rate + gain * 0.0, opt.error_rate + gain * 1.0]))
     with np.errstate(over="ignore"):
-        np.exp(step, out=step)
-    score = K.code_scores(step, state, lit, roff, coff, eoff, good, opt.error_rate)
-    np.log(step, out=step)
-    decoded, koff, kidx, logl = K.code_loglik(step, roff, coff, eoff, good, opt.row_step / opt.rows_per_observation)
+        np.exp(step[:n_dashed], out=step[:n_dashed])
+    score = K.code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, opt.error_rate, log_disagree,
+                          log_agree)
+    np.log(step[:n_dashed], out=step[:n_dashed])
+    decoded, koff, kidx, logl = K.code_loglik(step, roff, coff, c_row, good, opt.row_step / opt.rows_per_observation)
     track_reason[sampled & ~decoded] = K.NO_STRIPE
 
     # neighbourhood: link tracks that are neighbours along image rows into patches of surface, with
