@@ -6,7 +6,8 @@ Everything works on flat arrays, one entry per track, candidate, sampled row or 
 * its sampled rows (every ``step``-th image row, on a grid shared by all tracks) are
   ``rows[roff[t]:roff[t + 1]]``, with ``u`` (px, interpolated across gaps) and ``lit`` alongside;
 * of those, the sub-sampled rows where rays are intersected (every 8th, and the last) are
-  ``soff[t]:soff[t + 1]``, see :func:`sub_weight`;
+  ``soff[t]:soff[t + 1]``, and each sampled row's interpolation between them is
+  ``sub_j``, ``sub_f`` (:func:`sub_weight`);
 * its ``k`` candidate stripes are ``cand[coff[t]:coff[t + 1]]`` (pattern indices, ascending);
   candidate ``c`` has the projector beta and the depth (mm) of the sub-sampled rows in
   ``sub_beta[c_sub[c]:c_sub[c] + n_sub]`` and ``sub_z[...]``;
@@ -433,7 +434,9 @@ def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
     sampled : (T,) bool
     roff : (T + 1,) int64 — sampled rows of track t: ``roff[t]:roff[t + 1]``
     rows, u, lit : (R,) float64, float64 (px), bool
-    soff : (T + 1,) int64 — sub-sampled rows of track t (see :func:`sub_weight`)
+    soff : (T + 1,) int64 — sub-sampled rows of track t
+    sub_j, sub_f : (R,) int64, float64 — each sampled row's interpolation between its track's
+        sub-sampled rows (:func:`sub_weight`)
     query_uv : (3 T + S, 2) float64 (px) — per track the peaks at a quarter, half and three
         quarters of its length (NaN if not read), then the sub-sampled rows of all tracks
     """
@@ -458,6 +461,8 @@ def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
     rows = np.empty(R)
     u = np.empty(R)
     lit = np.zeros(R, np.bool_)
+    sub_j = np.empty(R, np.int64)
+    sub_f = np.empty(R)
     query_uv = np.full((3 * T + soff[T], 2), np.nan)
     max_n = 0
     for t in range(T):
@@ -499,7 +504,9 @@ def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
             i = min(SUB_STEP * k, m - 1)
             query_uv[3 * T + soff[t] + k, 0] = u[lo + i]
             query_uv[3 * T + soff[t] + k, 1] = rows[lo + i]
-    return sampled, roff, rows, u, lit, soff, query_uv
+        for i in range(m):
+            sub_j[lo + i], sub_f[lo + i] = sub_weight(rows, lo, m, n_sub, i)
+    return sampled, roff, rows, u, lit, soff, sub_j, sub_f, query_uv
 
 
 # ------------------------------------------------------------------------------------------------
@@ -633,7 +640,7 @@ def _span_in_range(b, state, m):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zlo, zhi, need, half_tol):
+def element_states(roff, soff, sub_j, sub_f, coff, cand, c_sub, sub_beta, sub_z, prm, zlo, zhi, need, half_tol):
     """The inputs of the code score: per (candidate, sampled row) element, its state and, for a
     dashed stripe, the argument of the soft step's exp.
 
@@ -643,7 +650,7 @@ def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zl
 
     Parameters
     ----------
-    rows, roff, soff : see :func:`sample_tracks`
+    roff, soff, sub_j, sub_f : see :func:`sample_tracks`
     coff, cand : see :func:`candidates`; c_sub, sub_beta, sub_z : see :func:`sub_geometry`
     prm : (n_stripes, 6) float64 — period, duty, phase, dashed (0/1), beta_min, beta_max
     zlo, zhi : float — depth range of the hypotheses, mm
@@ -699,7 +706,7 @@ def element_states(rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, prm, zl
             continue
         lo, m, n_sub = roff[t], roff[t + 1] - roff[t], soff[t + 1] - soff[t]
         for i in range(m):
-            j, w_hi[i] = sub_weight(rows, lo, m, n_sub, i)
+            j, w_hi[i] = sub_j[lo + i], sub_f[lo + i]
             w_lo[i] = 1.0 - w_hi[i]
             j_lo[i] = max(j, 0)
             j_hi[i] = j + 1 if j >= 0 else 0  # one sub-sampled row: its values throughout
@@ -989,16 +996,14 @@ def neighbour_pairs(decoded, roff, rows, u, step):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _cand_depth(sub_z, c_sub, c, rows, roff, soff, t, e):
-    """Depth (mm) at sampled row ``e`` (an index into the sampled-row arrays) of track ``t`` under
-    its candidate ``c``."""
-    lo = roff[t]
-    j, f = sub_weight(rows, lo, roff[t + 1] - lo, soff[t + 1] - soff[t], e - lo)
-    return _at_row(sub_z, c_sub[c], j, f)
+def _cand_depth(sub_z, c_sub, c, sub_j, sub_f, e):
+    """Depth (mm) at sampled row ``e`` (an index into the sampled-row arrays) under the candidate
+    ``c`` of its track."""
+    return _at_row(sub_z, c_sub[c], sub_j[e], sub_f[e])
 
 
 @numba.njit(cache=True, error_model="numpy")
-def neighbour_links(decoded, roff, rows, u, soff, step, cand, c_sub, sub_z, koff, kidx, logl,
+def neighbour_links(decoded, roff, rows, u, sub_j, sub_f, step, cand, c_sub, sub_z, koff, kidx, logl,
                     near_px, depth_rel):
     """Links (left, right, stripe step, shared rows) between tracks that are immediate neighbours
     along rows, the step read from the image spacing and the depths agreeing under it.
@@ -1091,10 +1096,10 @@ def neighbour_links(decoded, roff, rows, u, soff, step, cand, c_sub, sub_z, koff
         n = poff[p + 1] - poff[p]
         for k in range(n):
             ea, eb = prow[poff[p] + k], prow_b[poff[p] + k]
-            za = _cand_depth(sub_z, c_sub, ca, rows, roff, soff, a, ea)
-            buf[k] = abs(za - _cand_depth(sub_z, c_sub, cb, rows, roff, soff, b, eb)) / za
+            za = _cand_depth(sub_z, c_sub, ca, sub_j, sub_f, ea)
+            buf[k] = abs(za - _cand_depth(sub_z, c_sub, cb, sub_j, sub_f, eb)) / za
             if cn >= 0:
-                buf2[k] = abs(_cand_depth(sub_z, c_sub, cn, rows, roff, soff, b, eb) - za) / za
+                buf2[k] = abs(_cand_depth(sub_z, c_sub, cn, sub_j, sub_f, eb) - za) / za
         rel = _finite_median(buf, n)
         if cn >= 0:
             # a third of the depth step that one stripe more would make (NaN: the largest)
@@ -1294,7 +1299,7 @@ def identify_patches(odds, pos, moff, members, lo, ooff, links, cand, koff, kidx
 
 
 @numba.njit(cache=True, error_model="numpy")
-def segment_steps(uv, tidx, toff, roff, rows, soff, cand, c_sub, sub_beta, koff, kidx, prm,
+def segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_beta, koff, kidx, prm,
                   track_label, half_tol):
     """Per peak of an identified dashed track, the exp argument of the soft dash step of its
     stripe at the peak's row (beta interpolated along the track); 0 elsewhere.
@@ -1325,10 +1330,9 @@ def segment_steps(uv, tidx, toff, roff, rows, soff, cand, c_sub, sub_beta, koff,
             if cand[kidx[kk]] == k:
                 c = kidx[kk]
                 break
-        lo, m, n_sub = roff[t], roff[t + 1] - roff[t], soff[t + 1] - soff[t]
+        lo, m = roff[t], roff[t + 1] - roff[t]
         for i in range(m):
-            j, f = sub_weight(rows, lo, m, n_sub, i)
-            row_beta[i] = _at_row(sub_beta, c_sub[c], j, f)
+            row_beta[i] = _at_row(sub_beta, c_sub[c], sub_j[lo + i], sub_f[lo + i])
         s, n = toff[t], toff[t + 1] - toff[t]
         for i in range(n):
             v[i] = uv[tidx[s + i], 1]

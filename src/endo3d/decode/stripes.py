@@ -197,15 +197,15 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     # rows of each track long enough to read; the epipolar constraint at three points along it (a
     # long track can leave the range) leaves the candidate stripes, whose cones are intersected at
     # every 8th row (beta and depth vary smoothly along a track) for the code score
-    sampled, roff, rows, u, lit, soff, query_uv = K.sample_tracks(
+    sampled, roff, rows, u, lit, soff, sub_j, sub_f, query_uv = K.sample_tracks(
         uv, np.ascontiguousarray(det.amplitude), tidx, toff, opt.min_track_rows, opt.row_step, opt.rel_lit)
     rays = np.ascontiguousarray(model.camera.rays_at(query_uv))
     alphas = tab.alpha * model.alpha_scale
     coff, cand = K.candidates(rays, sampled, alphas, apex, axis, front, _CONE_TOLS, zlo, zhi)
     c_sub, sub_beta, sub_z = K.sub_geometry(rays, coff, cand, soff, alphas, apex, axis, front, R, _CONE_TOLS)
     eoff, c_row, n_dashed, state, step, good = K.element_states(
-        rows, roff, soff, coff, cand, c_sub, sub_beta, sub_z, tab.prm, zlo, zhi, opt.min_periods * tab.longest_period,
-        0.5 * opt.edge_tol_beta)
+        roff, soff, sub_j, sub_f, coff, cand, c_sub, sub_beta, sub_z, tab.prm, zlo, zhi,
+        opt.min_periods * tab.longest_period, 0.5 * opt.edge_tol_beta)
     # exp and log by numpy between the kernels (its SIMD versions are several times faster than the
     # scalar libm calls a kernel makes), on the rows of the dashed stripes: the continuous ones'
     # predictions are sharp, their rows' log-likelihoods one of two values
@@ -222,7 +222,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     # neighbourhood: link tracks that are neighbours along image rows into patches of surface, with
     # the stripe step between them; a patch is then identified as a whole (one offset for all its
     # tracks), from the sum of its tracks' code evidence
-    links = K.neighbour_links(decoded, roff, rows, u, soff, opt.row_step, cand, c_sub, sub_z, koff, kidx,
+    links = K.neighbour_links(decoded, roff, rows, u, sub_j, sub_f, opt.row_step, cand, c_sub, sub_z, koff, kidx,
                               logl, _NEAR_PX, opt.neighbour_depth_rel)
     pos, moff, members, lo_offset, ooff, shifted = K.patch_offsets(decoded, links, cand, koff, kidx, logl,
                                                                    opt.skip_penalty)
@@ -232,7 +232,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
 
     # per point: a piece of another stripe's light linked into a track across an occlusion agrees
     # badly with the code of its dash; it lowers the confidence of those points only
-    seg_odds, on_dash = K.segment_steps(uv, tidx, toff, roff, rows, soff, cand, c_sub, sub_beta, koff, kidx,
+    seg_odds, on_dash = K.segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_beta, koff, kidx,
                                         tab.prm, track_label, 0.5 * opt.edge_tol_beta)
     with np.errstate(over="ignore", invalid="ignore"):
         np.exp(seg_odds, out=seg_odds)
