@@ -429,6 +429,12 @@ def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
     (blur and defocus leave a faint remnant in a short dash gap, which the noise threshold alone
     would count as lit).
 
+    Parameters
+    ----------
+    uv : (P, 2) float64 — peak centres (px; u, row); amplitude : (P,) float32 — peak heights
+    tidx, toff : (P_t,), (T + 1,) int64 — the tracks' peaks, sorted by row (module docstring)
+    min_rows : int; step : int — row step of the sampling (px); rel_lit : float
+
     Returns
     -------
     sampled : (T,) bool
@@ -775,6 +781,9 @@ def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error
 
     Parameters
     ----------
+    state, roff, coff, eoff, c_row, n_dashed, good : see :func:`element_states`
+    lit : (R,) bool — see :func:`sample_tracks`; error_rate : float
+    log_disagree, log_agree : float — numpy's logs of the likelihoods of agreement 0 and 1
     step : (E,) float64 — :func:`element_states`' ``arg`` with its dashed rows ``[:n_dashed]``
         through exp. Overwritten with what :func:`code_loglik` sums once numpy's log has been
         applied to ``[:n_dashed]``: on a dashed row its likelihood (1 out of range, whose log adds
@@ -836,6 +845,11 @@ def code_loglik(log_step, roff, coff, c_row, good, w_obs):
     ``step`` with numpy's log applied to the dashed rows; 0 out of range); ``-inf`` for
     unreadable candidates. Only candidates with a finite log-likelihood are kept; a track without
     any is not decoded.
+
+    Parameters
+    ----------
+    log_step : (E,) float64; roff, coff, c_row, good : see :func:`element_states`
+    w_obs : float — weight of a sampled row (independent observations per row)
 
     Returns
     -------
@@ -939,6 +953,11 @@ def neighbour_pairs(decoded, roff, rows, u, step):
     least 8 sampled rows, ascending by (left, right), and their shared rows (every other one of
     more than 40: plenty for medians of gaps and depths).
 
+    Parameters
+    ----------
+    decoded : (T,) bool — the tracks to pair
+    roff, rows, u : see :func:`sample_tracks`; step : int — row step of the sampling (px)
+
     Returns
     -------
     left, right : (N,) int64
@@ -1015,6 +1034,13 @@ def neighbour_links(decoded, roff, rows, u, sub_j, sub_f, step, cand, c_sub, sub
     and of the right track's candidate that step further must agree (median relative difference)
     within a third of the depth step one stripe more would make (at most ``depth_rel``, at least
     0.005; ``depth_rel / 3`` if there is no stripe further): a depth edge between them is no link.
+
+    Parameters
+    ----------
+    decoded, step : see :func:`neighbour_pairs`; roff, rows, u, sub_j, sub_f : see :func:`sample_tracks`
+    cand : see :func:`candidates`; c_sub, sub_z : see :func:`sub_geometry`
+    koff, kidx, logl : see :func:`code_loglik`
+    near_px : float — neighbourhood of the typical gap (px); depth_rel : float
 
     Returns
     -------
@@ -1149,6 +1175,12 @@ def patch_offsets(decoded, links, cand, koff, kidx, logl, skip_penalty):
     patch labels its track t with stripe ``o + pos[t]``; a label outside a track's candidates counts
     as its worst candidate less ``skip_penalty``.
 
+    Parameters
+    ----------
+    decoded : (T,) bool; links : (L, 4) int64 — see :func:`neighbour_links`
+    cand : see :func:`candidates`; koff, kidx, logl : see :func:`code_loglik`
+    skip_penalty : float — log-odds
+
     Returns
     -------
     pos : (T,) int64
@@ -1235,7 +1267,16 @@ def identify_patches(odds, pos, moff, members, lo, ooff, links, cand, koff, kidx
     its patch's best offset has a posterior of at least ``min_posterior`` and its own code score
     under it is at least ``min_score``. Then both tracks of a link whose labels differ by another
     step than the link's are left out, and continuous stripes (not ``dashed``) that are not one step
-    from an identified dashed stripe. Writes the track_* arrays (T,) in place.
+    from an identified dashed stripe.
+
+    Parameters
+    ----------
+    odds : (n_offsets,) float64; pos, moff, members, lo, ooff : see :func:`patch_offsets`
+    links : see :func:`neighbour_links`; cand : see :func:`candidates`; koff, kidx : see
+        :func:`code_loglik`; score : (C,) float64 — see :func:`code_scores`
+    dashed : (n_stripes,) bool; min_posterior, min_score : float
+    track_label, track_score, track_post, track_reason, track_best : (T,) — written in place, as
+        ``Decoded``'s fields of the same names
     """
     n_str = dashed.shape[0]
     for i in range(lo.shape[0]):
@@ -1304,6 +1345,14 @@ def segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_bet
     """Per peak of an identified dashed track, the exp argument of the soft dash step of its
     stripe at the peak's row (beta interpolated along the track); 0 elsewhere.
 
+    Parameters
+    ----------
+    uv, tidx, toff : see :func:`sample_tracks`; roff, rows, sub_j, sub_f : see :func:`sample_tracks`
+    cand : see :func:`candidates`; c_sub, sub_beta : see :func:`sub_geometry`; koff, kidx : see
+        :func:`code_loglik`; prm : see :func:`element_states`
+    track_label : (T,) int32 — identified stripe of each track, -1 if none
+    half_tol : float — half the width (beta) of the soft step at a dash end
+
     Returns
     -------
     step_arg : (P,) float64
@@ -1345,24 +1394,32 @@ def segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_bet
 
 
 @numba.njit(cache=True, error_model="numpy")
-def point_outputs(odds, tidx, toff, segment, on_dash, track_label, track_score, track_post, track_reason):
-    """Per peak: stripe index, confidence and reason.
+def point_outputs(odds, tidx, toff, segment, on_dash, track_label, track_score, track_post, track_reason, ids):
+    """Per peak: stripe index and id (``ids``: (n_stripes,) int32, the pattern's stripe ids),
+    confidence and reason.
 
     The confidence is the track's posterior times its code score, times (on identified dashed
     tracks) its segment's agreement: the mean predicted probability of being lit (1 / (1 + odds))
     over the segment's peaks over 0.9 (what a correct dash scores), clipped to [0, 1].
 
+    Parameters
+    ----------
+    odds : (P,) float64 — the exp of :func:`segment_steps`' ``step_arg``; on_dash : (T,) bool
+    tidx, toff : see :func:`sample_tracks`; segment : (P,) int32 — each peak's segment
+    track_label, track_score, track_post, track_reason : (T,) — see :func:`identify_patches`
+
     Returns
     -------
-    stripe : (P,) int32; confidence : (P,) float64; reason : (P,) int8
+    stripe, stripe_id : (P,) int32 (-1: not identified); confidence : (P,) float64; reason : (P,) int8
     """
     P = segment.shape[0]
     stripe = np.full(P, -1, np.int32)
+    stripe_id = np.full(P, -1, np.int32)
     conf = np.zeros(P)
     reason = np.full(P, 6, np.int8)
     T = track_label.shape[0]
     if P == 0:
-        return stripe, conf, reason
+        return stripe, stripe_id, conf, reason
     s_lo, s_hi = segment.min(), segment.max()
     seg_sum = np.zeros(s_hi - s_lo + 1)
     seg_cnt = np.zeros(s_hi - s_lo + 1, np.int64)
@@ -1375,6 +1432,7 @@ def point_outputs(odds, tidx, toff, segment, on_dash, track_label, track_score, 
         if not on_dash[t]:
             for i in range(toff[t], toff[t + 1]):
                 stripe[tidx[i]] = track_label[t]
+                stripe_id[tidx[i]] = ids[track_label[t]]
                 conf[tidx[i]] = w * 1.0
             continue
         for i in range(toff[t], toff[t + 1]):
@@ -1392,5 +1450,6 @@ def point_outputs(odds, tidx, toff, segment, on_dash, track_label, track_score, 
             agree = (seg_sum[g] / seg_cnt[g]) / 0.9  # a correct dash scores about 0.9 or more
             agree = 0.0 if agree < 0.0 else (1.0 if agree > 1.0 else agree)
             stripe[p] = track_label[t]
+            stripe_id[p] = ids[track_label[t]]
             conf[p] = w * agree
-    return stripe, conf, reason
+    return stripe, stripe_id, conf, reason

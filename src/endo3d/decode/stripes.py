@@ -236,7 +236,6 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
                                         tab.prm, track_label, 0.5 * opt.edge_tol_beta)
     with np.errstate(over="ignore", invalid="ignore"):
         np.exp(seg_odds, out=seg_odds)
-    stripe, conf, reason = K.point_outputs(seg_odds, tidx, toff, np.ascontiguousarray(det.segment), on_dash,
-                                           track_label, track_score, track_post, track_reason)
-    stripe_id = np.where(stripe >= 0, tab.ids[np.maximum(stripe, 0)], -1).astype(np.int32)
+    stripe, stripe_id, conf, reason = K.point_outputs(seg_odds, tidx, toff, np.ascontiguousarray(det.segment), on_dash,
+                                                      track_label, track_score, track_post, track_reason, tab.ids)
     return Decoded(stripe, stripe_id, conf, reason, track_label, track_score, track_post, track_reason, track_best)
