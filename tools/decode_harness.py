@@ -10,7 +10,7 @@ the detection and the reference decoder's output to ``OUT/NNN_*.npz``.
 ``compare OUT``: decodes every saved detection with ``endo3d.decode`` and checks that labels and
 reasons are identical and floats equal within 1e-9 relative to the saved reference output;
 ``--time`` also times the reference and the new decoder on each frame, side by side (median over
-``--repeat`` runs).
+``--repeat`` runs of each).
 
 Run with ``PYTHONPATH=src`` from the repository, e.g. ``NUMBA_NUM_THREADS=1 python
 tools/decode_harness.py compare /tmp/decode_ref --time``.
@@ -187,11 +187,13 @@ def compare(out: Path, timing: bool, repeat: int) -> int:
         status = "OK  " if not bad else "DIFF"
         line = f"{status} {name}"
         if timing:
+            # each decoder `repeat` times in a row (warm, as in a stream of frames)
             tr, tn = [], []
             for _ in range(repeat):
                 t0 = time.perf_counter()
                 ref_decode.decode_stripes(det, model)
                 tr.append(time.perf_counter() - t0)
+            for _ in range(repeat):
                 t0 = time.perf_counter()
                 decode_stripes(det, model)
                 tn.append(time.perf_counter() - t0)
