@@ -274,7 +274,7 @@ class LivePipeline:
             if first is None:
                 raise InputError(f"{source.name}: no frames ({source.end_reason or 'empty stream'})")
             self.processor.check_frame(first.image, f"{source.name} (frame {first.index})")
-            procs = self._processors(first.image.shape)
+            procs = self._processors(first.image)
         except BaseException:
             source.close()
             raise
@@ -298,6 +298,7 @@ class LivePipeline:
         workers = [threading.Thread(target=self._work, args=(queue, log, out, p), name=f"endo3d-worker-{k}",
                                     daemon=True) for k, p in enumerate(procs)]
         st = self.stats
+        source.restart_clock()  # the workers are ready: real time starts now, not at the first frame
         t_start = time.perf_counter()
         t_progress = t_start
         reason, broken, interrupted = "", False, False
@@ -351,8 +352,9 @@ class LivePipeline:
             progress(st)
         return RunResult(reason, broken, interrupted, st, outputs)
 
-    def _processors(self, shape: tuple[int, ...]) -> list:
-        """One processor per worker: the local one, or one in a process of its own each."""
+    def _processors(self, first: np.ndarray) -> list:
+        """One processor per worker: the local one, or one in a process of its own each (warmed up
+        on the stream's first frame)."""
         if not self.options.processes:
             return [self.processor] * self.options.workers
         from endo3d.video.workers import RemoteProcessor
@@ -360,7 +362,7 @@ class LivePipeline:
         spec = getattr(self.processor, "spec", None)
         if spec is None:
             raise ValueError("processes: the processor was not made by make_processor; it cannot be rebuilt")
-        procs = [RemoteProcessor(spec, shape) for _ in range(self.options.workers)]
+        procs = [RemoteProcessor(spec, first.shape, first) for _ in range(self.options.workers)]
         try:
             for p in procs:  # they start in parallel; wait for all
                 p.wait_ready()

@@ -142,9 +142,14 @@ class FrameSource:
     def __exit__(self, *exc) -> None:
         self.close()
 
+    def restart_clock(self) -> None:
+        """Play the frames that follow in real time from now on (the consumer has finished starting:
+        the frames must not come in a burst to catch up with the time it took)."""
+        self._anchor = None
+
     def __iter__(self) -> Iterator[Frame]:
         shape = None
-        t0 = ts0 = None
+        self._anchor: tuple[float, float] | None = None  # (perf_counter, stream time) the pacing counts from
         try:
             for index, ts, image in self._read():
                 img = as_rgb8(image)
@@ -155,9 +160,9 @@ class FrameSource:
                                        f"started at {shape[1]}x{shape[0]}")
                 if self.pace and not self.live:
                     now = time.perf_counter()
-                    if t0 is None:
-                        t0, ts0 = now, ts
-                    elif (wait := t0 + (ts - ts0) - now) > 0:
+                    if self._anchor is None:
+                        self._anchor = (now, ts)
+                    elif (wait := self._anchor[0] + (ts - self._anchor[1]) - now) > 0:
                         time.sleep(wait)
                 self.n_read += 1
                 yield Frame(int(index), float(ts), img)

@@ -52,6 +52,12 @@ def _serve(spec: ProcessorSpec, shm_name: str, shape: tuple[int, ...], conn) -> 
         except BaseException as err:  # noqa: BLE001 - reported to the parent, which raises it
             conn.send(("error", f"{type(err).__name__}: {err}"))
             return
+        # the first frame of the stream, processed once: the compiled kernels load from the cache now,
+        # not on the first frames of the run (which would then be late, and dropped)
+        try:
+            proc.process(frame)
+        except BaseException:  # noqa: BLE001 - a frame it cannot process is the run's business, not the start's
+            pass
         conn.send(("ready", None))
         while True:
             msg = conn.recv()
@@ -78,15 +84,18 @@ class RemoteProcessor:
     spec : ProcessorSpec
     shape : (H, W, 3)
         The stream's frame shape.
+    warm_up : (H, W, 3) uint8, optional
+        A frame the child processes once before it is ready (the stream's first frame).
 
     Call :meth:`wait_ready` before the first frame and :meth:`close` at the end.
     """
 
-    def __init__(self, spec: ProcessorSpec, shape: tuple[int, ...]):
+    def __init__(self, spec: ProcessorSpec, shape: tuple[int, ...], warm_up: np.ndarray | None = None):
         ctx = mp.get_context("spawn")  # never fork a process that runs threads
         self.shape = tuple(int(s) for s in shape)
         self._shm = SharedMemory(create=True, size=int(np.prod(self.shape)))
         self._frame = np.ndarray(self.shape, np.uint8, buffer=self._shm.buf)
+        self._frame[...] = 0 if warm_up is None else warm_up
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(target=_serve, args=(spec, self._shm.name, self.shape, child),
                                  name="endo3d-worker-process", daemon=True)
