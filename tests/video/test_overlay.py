@@ -95,3 +95,15 @@ def test_label_regions_composite_like_drawing_on_the_frame():
     assert np.array_equal(region.composite(frame.copy()), whole.composite(frame.copy()))
     with pytest.raises(ValueError, match="origin"):
         overlay_from_drawing(draw, (30, 100), (90, 160), (80, 10))
+
+
+def test_hd_depth_contours_are_two_pixels_wide_at_the_right_depths():
+    depth = np.tile(np.linspace(20.0, 40.0, 1920, dtype=np.float32), (1080, 1))
+    ov = depth_overlay(depth, (15.0, 50.0), 5.0)
+    rows, cols = np.divmod(ov.index, 1920)
+    mid = cols[(rows == 540)]  # a row away from the bar and the label
+    groups = np.split(mid, np.nonzero(np.diff(mid) > 1)[0] + 1)
+    assert [g.size for g in groups] == [2, 2, 2]  # 25, 30, 35 mm (40 mm is the last column: no crossing)
+    for g, z in zip(groups, (25.0, 30.0, 35.0)):
+        assert np.abs(depth[540, g] - z).max() < 0.05
+    assert len(np.unique(ov.index)) == ov.index.size and (np.diff(ov.index) > 0).all()

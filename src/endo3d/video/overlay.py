@@ -226,8 +226,22 @@ def depth_overlay(depth_mm: np.ndarray, range_mm: tuple[float, float], step_mm: 
     h, w = depth_mm.shape
     scale = max(1.0, w / 960.0)
     th = max(1, int(round(scale)))  # as thick as the ruler's lines at this size
-    _, lev = contour_mask(depth_mm, step_mm, th)
-    index, level = _k.finite_pixels(lev)
+    if th > 1:
+        # contours th pixels wide are traced on the depth map taken every th pixels, each crossing
+        # then filling its th x th block: the same lines at a th^2 smaller cost (the dense depth is
+        # an interpolation between stripes tens of pixels apart: it has no finer detail to lose)
+        _, lev = contour_mask(depth_mm[::th, ::th], step_mm, 1)
+        sub, level = _k.finite_pixels(lev)
+        r, c = np.divmod(sub, lev.shape[1])
+        dr, dc = np.divmod(np.arange(th * th), th)
+        rows, cols = (r[:, None] * th + dr).ravel(), (c[:, None] * th + dc).ravel()
+        inside = (rows < h) & (cols < w)
+        order = np.argsort(rows[inside] * w + cols[inside], kind="stable")
+        index = (rows[inside] * w + cols[inside])[order]
+        level = np.repeat(level, th * th)[inside][order]
+    else:
+        _, lev = contour_mask(depth_mm, step_mm, 1)
+        index, level = _k.finite_pixels(lev)
     colours = depth_picture(level[None, :].astype(np.float64), range_mm)[0] if index.size else np.zeros((0, 3))
     ov = SparseOverlay((h, w), index.astype(np.intp), np.zeros((index.size, 1), np.float32),
                        colours.astype(np.float32))
