@@ -39,15 +39,22 @@ def _save(plt, fig, path: Path) -> None:
 
 
 def _plot_depth(series: dict, path: Path) -> bool:
-    meas, theory = series.get("ruler_depth"), series.get("ruler_theory")
-    if not meas or not theory:
+    ruler, theory = series.get("ruler_depth"), series.get("ruler_theory") or series.get("3d_theory")
+    three = series.get("3d_depth") or []
+    if not theory or not (ruler or three):
         return False
     plt, fig, ax = _fig()
     ax.plot([t["depth_mm"] for t in theory], [t["sigma_mm"] for t in theory], "k--",
             label="seed eq. 2.12, 0.1 px detection error")
-    ax.plot([m["depth_mm"] for m in meas], [m["rms_mm"] for m in meas], "o", color="tab:green",
-            label="measured depth RMS per scene")
-    ax.set(xlabel="depth (mm)", ylabel="depth error (mm)", title="Ruler: depth error against depth")
+    if ruler:
+        ax.plot([m["depth_mm"] for m in ruler], [m["rms_mm"] for m in ruler], "o", color="tab:green",
+                label="ruler: depth RMS per scene")
+    for pattern, marker in (("direct", "s"), ("debruijn", "^")):
+        pts = [m for m in three if m["pattern"] == pattern]
+        if pts:
+            ax.plot([m["depth_mm"] for m in pts], [m["rms_mm"] for m in pts], marker, mfc="none",
+                    label=f"3D {pattern}: depth RMS per scene")
+    ax.set(xlabel="depth (mm)", ylabel="depth error (mm)", title="Depth error against depth")
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     _save(plt, fig, path)

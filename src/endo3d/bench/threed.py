@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from endo3d.bench.sim import QUICK_ADVERSE, QUICK_STANDARD, BenchResult, bench_device, cores, size_label
+from endo3d.geometry.error_model import depth_error_mm
 from endo3d.io.images import read_image
 from endo3d.patterns import builtin_pattern
 from endo3d.sim.device import load_device
@@ -181,6 +182,15 @@ def run_3d_bench(work: Path, quick: bool = False, progress=None, patterns=None) 
         refused = [r["scene"] for r in rows["standard"] if r["refused"]]
         res.add(sec, "clean scenes refused" + (f" ({', '.join(refused)})" if refused else ""), float(len(refused)),
                 "scenes")
+        # depth error per depth, next to the seed's eq. 2.12 for this device (as for the ruler)
+        res.series.setdefault("3d_depth", []).extend(
+            {"pattern": pname, "scene": r["scene"], "depth_mm": r["median_depth"], "rms_mm": r["rms_dz"]}
+            for r in st if np.isfinite(r.get("median_depth", np.nan)) and np.isfinite(r["rms_dz"]))
+        if "3d_theory" not in res.series:
+            base = float(np.linalg.norm(dev.projector.t_mm))
+            f_px = float(sysf.camera.fx)
+            res.series["3d_theory"] = [{"depth_mm": float(z), "sigma_mm": float(depth_error_mm(z, base, f_px, 0.1))}
+                                       for z in np.linspace(10.0, 60.0, 51)]
         res.series.setdefault("3d_scenes", []).extend(
             {"pattern": pname, "scene": r["scene"], "within": r["within"], "coverage": r["coverage"],
              "wrong_points": r["wrong_points"]} for r in rows["standard"] if not r["refused"])

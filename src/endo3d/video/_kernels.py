@@ -65,3 +65,39 @@ def finite_pixels(values):
             out[k] = flat[i]
             k += 1
     return index, out
+
+
+@numba.njit(cache=True, nogil=True)
+def composite(flat, index, keep, colour):
+    """flat[index[k]] = uint8(flat[index[k]] * keep[k] + colour[k] + 0.5), in place.
+
+    ``flat`` (H*W, 3) uint8 (the frame), ``index`` (K,) intp, ``keep`` (K, 1) and ``colour`` (K, 3)
+    float32: one pass over the overlay's pixels, without NumPy's gather/scatter temporaries.
+    """
+    for k in range(index.size):
+        i = index[k]
+        a = keep[k, 0]
+        for ch in range(3):
+            flat[i, ch] = np.uint8(min(255.0, flat[i, ch] * a + colour[k, ch] + 0.5))
+
+
+@numba.njit(cache=True, nogil=True)
+def line_contrast(lines, p0, p1, p2):
+    """(sum over lines of (max - mean), sum over lines of mean) of the laser signal
+    ``max(0, p . rgb)`` along each line of ``lines`` (L, N, 3) uint8."""
+    peak = 0.0
+    mean = 0.0
+    n_lines, n = lines.shape[0], lines.shape[1]
+    for j in range(n_lines):
+        mx = 0.0
+        s = 0.0
+        for i in range(n):
+            v = p0 * lines[j, i, 0] + p1 * lines[j, i, 1] + p2 * lines[j, i, 2]
+            if v > 0:
+                s += v
+                if v > mx:
+                    mx = v
+        m = s / n
+        peak += mx - m
+        mean += m
+    return peak, mean

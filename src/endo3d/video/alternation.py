@@ -24,6 +24,7 @@ from typing import Literal
 import numpy as np
 
 from endo3d.detect.line import signal_coefficients
+from endo3d.video._kernels import line_contrast
 
 FrameKind = Literal["pattern", "white", "unknown"]
 
@@ -120,15 +121,10 @@ def laser_score(image: np.ndarray, weights, axis: str = "rows", n_lines: int = 6
         step = max(1, img.shape[1] // n_lines)
         sub = img[:, step // 2::step].transpose(1, 0, 2)
     p, _ = signal_coefficients(np.asarray(weights, float))
-    # the unmixing of the few sampled lines, a fraction of a millisecond at 1920x1080; written out per
-    # channel rather than as a matrix product, whose BLAS threads would spin on the cores the worker
-    # processes need
-    sub = sub.astype(np.float32)
-    sig = sub[..., 0] * np.float32(p[0]) + sub[..., 1] * np.float32(p[1]) + sub[..., 2] * np.float32(p[2])
-    np.maximum(sig, 0.0, out=sig)
-    peak = float(sig.max(axis=1).sum())
-    mean = float(sig.mean(axis=1).sum())
-    return math.log((peak - mean + 1.0) / (mean + 1.0))
+    # one pass over the sampled lines in a kernel (a fraction of a millisecond at 1920x1080, and no
+    # BLAS product, whose spinning threads would take the cores the worker processes need)
+    peak, mean = line_contrast(np.ascontiguousarray(sub), float(p[0]), float(p[1]), float(p[2]))
+    return math.log((peak + 1.0) / (mean + 1.0))
 
 
 def two_clusters(values: np.ndarray) -> tuple[float, float, int]:

@@ -64,9 +64,9 @@ class SparseOverlay:
                              f"got {image.shape} {image.dtype}")
         if self.index.size == 0:
             return image
-        flat = image.reshape(-1, 3)  # a view: frames are C-contiguous
-        # + 0.5: the conversion truncates, this rounds
-        flat[self.index] = (flat[self.index] * self.keep + (self.colour + np.float32(0.5))).astype(np.uint8)
+        if not image.flags.c_contiguous:
+            raise ValueError("image: must be C-contiguous (frames from the sources are)")
+        _k.composite(image.reshape(-1, 3), self.index, self.keep, self.colour)
         return image
 
     def under(self, top: SparseOverlay) -> SparseOverlay:
