@@ -23,19 +23,25 @@ REPORT_VERSION = 1
 
 
 def _fig():
-    import matplotlib
+    """A figure and its axes (matplotlib's object API: no global pyplot state, nothing to close)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 3.8), dpi=110)
-    return plt, fig, ax
+    fig = Figure(figsize=(6.4, 3.8), dpi=110)
+    return fig, fig.subplots()
 
 
-def _save(plt, fig, path: Path) -> None:
+def _save(fig, ax, path: Path, legend: dict | None = None, grid: bool = True) -> bool:
+    """Legend (``legend``: its keyword arguments, None for none), grid, tight layout, PNG; True."""
+    if legend is not None:
+        ax.legend(**legend)
+    if grid:
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)
-    plt.close(fig)
+    return True
+
+
+_LEGEND = {"fontsize": 8}
 
 
 def _plot_depth(series: dict, path: Path) -> bool:
@@ -43,7 +49,7 @@ def _plot_depth(series: dict, path: Path) -> bool:
     three = series.get("3d_depth") or []
     if not theory or not (ruler or three):
         return False
-    plt, fig, ax = _fig()
+    fig, ax = _fig()
     ax.plot([t["depth_mm"] for t in theory], [t["sigma_mm"] for t in theory], "k--",
             label="seed eq. 2.12, 0.1 px detection error")
     if ruler:
@@ -55,17 +61,14 @@ def _plot_depth(series: dict, path: Path) -> bool:
             ax.plot([m["depth_mm"] for m in pts], [m["rms_mm"] for m in pts], marker, mfc="none",
                     label=f"3D {pattern}: depth RMS per scene")
     ax.set(xlabel="depth (mm)", ylabel="depth error (mm)", title="Depth error against depth")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    _save(plt, fig, path)
-    return True
+    return _save(fig, ax, path, _LEGEND)
 
 
 def _plot_pairs(series: dict, path: Path) -> bool:
     pairs = series.get("ruler_pairs")
     if not pairs:
         return False
-    plt, fig, ax = _fig()
+    fig, ax = _fig()
     z = np.array([p["depth_mm"] for p in pairs])
     e = np.array([p["measured_mm"] - p["true_mm"] for p in pairs])
     s = np.array([p["sigma_mm"] or np.nan for p in pairs])
@@ -74,17 +77,14 @@ def _plot_pairs(series: dict, path: Path) -> bool:
     ax.scatter(z, -3 * s, s=3, color="tab:red", alpha=0.4)
     ax.set(xlabel="depth of the scene (mm)", ylabel="distance error (mm)",
            title="Ruler: 2-25 mm distances, error against depth")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    _save(plt, fig, path)
-    return True
+    return _save(fig, ax, path, _LEGEND)
 
 
 def _plot_polyps(series: dict, path: Path) -> bool:
     polyps = series.get("polyps")
     if not polyps:
         return False
-    plt, fig, ax = _fig()
+    fig, ax = _fig()
     for edge in (5.0, 10.0, 20.0):
         ax.axhline(edge, color="grey", lw=0.8, ls=":")
         ax.axvline(edge, color="grey", lw=0.8, ls=":")
@@ -98,16 +98,14 @@ def _plot_polyps(series: dict, path: Path) -> bool:
     ax.plot([0, hi], [0, hi], "k-", lw=0.6)
     ax.set(xlim=(0, hi), ylim=(0, hi), xlabel="true size (mm)", ylabel="measured size (mm)",
            title="Polyp sizes against the 5 / 10 / 20 mm classes")
-    ax.legend(fontsize=8)
-    _save(plt, fig, path)
-    return True
+    return _save(fig, ax, path, _LEGEND, grid=False)
 
 
 def _plot_3d(series: dict, path: Path) -> bool:
     rows = series.get("3d_scenes")
     if not rows:
         return False
-    plt, fig, ax = _fig()
+    fig, ax = _fig()
     patterns = sorted({r["pattern"] for r in rows})
     scenes = sorted({r["scene"] for r in rows})
     x = np.arange(len(scenes))
@@ -120,16 +118,14 @@ def _plot_3d(series: dict, path: Path) -> bool:
                 label=f"{p}: within 0.5 mm")
     ax.set_xticks(x + 0.4 - w / 2, scenes, rotation=70, fontsize=7)
     ax.set(ylabel="%", ylim=(0, 101), title="3D: well-positioned points and coverage per clean scene")
-    ax.legend(fontsize=7, loc="lower left")
-    _save(plt, fig, path)
-    return True
+    return _save(fig, ax, path, {"fontsize": 7, "loc": "lower left"}, grid=False)
 
 
 def _plot_throughput(series: dict, path: Path) -> bool:
     rows = series.get("live_throughput")
     if not rows:
         return False
-    plt, fig, ax = _fig()
+    fig, ax = _fig()
     labels = [f"{r['kind']}\n{r['size']}" for r in rows]
     x = np.arange(len(rows))
     ax.bar(x - 0.2, [r["fps_1"] for r in rows], 0.4, label="one core")
@@ -137,22 +133,18 @@ def _plot_throughput(series: dict, path: Path) -> bool:
     ax.axhline(100, color="tab:red", ls="--", lw=0.8, label="25 frames/s with 4x headroom")
     ax.set_xticks(x, labels, fontsize=8)
     ax.set(ylabel="alternating stream (frames/s)", title="Live pipeline: sustained stream rate, nothing dropped")
-    ax.legend(fontsize=8)
-    _save(plt, fig, path)
-    return True
+    return _save(fig, ax, path, _LEGEND, grid=False)
 
 
 def _plot_memory(series: dict, path: Path) -> bool:
     rows = series.get("memory")
     if not rows or len(rows) < 2:
         return False
-    plt, fig, ax = _fig()
+    fig, ax = _fig()
     ax.plot([r["frames"] / 25.0 / 60.0 for r in rows], [r["rss_mb"] for r in rows])
     ax.set(xlabel="stream time at 25 frames/s (min)", ylabel="resident memory (MB)",
            title="Live pipeline: memory over a long run")
-    ax.grid(alpha=0.3)
-    _save(plt, fig, path)
-    return True
+    return _save(fig, ax, path)
 
 
 def bench_json(result: BenchResult, **extra) -> dict:

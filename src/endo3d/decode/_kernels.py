@@ -84,6 +84,16 @@ def py_mod(x, p):
     return r_more if (r >= p) & (r_more >= 0.0) else r
 
 
+@numba.njit(cache=True, inline="always")
+def longest_span(off):
+    """The longest run ``off[i + 1] - off[i]`` of an offsets array ``off`` (n + 1,) int64 (0 if n = 0):
+    the size of the scratch buffers a loop over the runs needs."""
+    m = 0
+    for i in range(off.shape[0] - 1):
+        m = max(m, off[i + 1] - off[i])
+    return m
+
+
 @numba.njit(cache=True, nogil=True)
 def _block_sum(a, lo, n):
     """Sum of ``a[lo:lo + n]``, n <= 128, as numpy adds a block: 8 accumulators (below 8 values,
@@ -470,9 +480,7 @@ def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
     sub_j = np.empty(R, np.int64)
     sub_f = np.empty(R)
     query_uv = np.full((3 * T + soff[T], 2), np.nan)
-    max_n = 0
-    for t in range(T):
-        max_n = max(max_n, toff[t + 1] - toff[t])
+    max_n = longest_span(toff)
     a = np.empty(max_n)
     ca = np.empty(max_n)
     v = np.empty(max_n)
@@ -591,9 +599,7 @@ def sub_geometry(rays, coff, cand, soff, alphas, apex, axis, front, R, tols):
             n_vals += soff[t + 1] - soff[t]
     sub_beta = np.empty(n_vals)
     sub_z = np.empty(n_vals)
-    max_k = 0
-    for t in range(T):
-        max_k = max(max_k, coff[t + 1] - coff[t])
+    max_k = longest_span(coff)
     # per candidate of a track: its alpha, and its ray parameter (mm) and beta in the current row
     al = np.empty(max_k)
     ray_t = np.empty(max_k)
@@ -1051,9 +1057,7 @@ def neighbour_links(decoded, roff, rows, u, sub_j, sub_f, step, cand, c_sub, sub
     links = np.empty((n_pairs, 4), np.int64)
     if n_pairs == 0:
         return links
-    max_n = 0
-    for p in range(n_pairs):
-        max_n = max(max_n, poff[p + 1] - poff[p])
+    max_n = longest_span(poff)
     buf = np.empty(max(max_n, n_pairs))
     buf2 = np.empty(max_n)
     # the median row, u and gap of each pair (shared rows as indices into the right track's rows)
@@ -1361,11 +1365,8 @@ def segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_bet
     T = track_label.shape[0]
     step_arg = np.zeros(uv.shape[0])
     on_dash = np.zeros(T, np.bool_)
-    max_m = 0
-    max_n = 0
-    for t in range(T):
-        max_m = max(max_m, roff[t + 1] - roff[t])
-        max_n = max(max_n, toff[t + 1] - toff[t])
+    max_m = longest_span(roff)
+    max_n = longest_span(toff)
     row_beta = np.empty(max_m)
     v = np.empty(max_n)
     b = np.empty(max_n)

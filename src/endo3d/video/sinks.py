@@ -11,6 +11,7 @@ import json
 import os
 import sys
 import threading
+from abc import ABC, abstractmethod
 from collections import deque
 from pathlib import Path
 
@@ -79,7 +80,7 @@ class BoundedQueue:
         return len(self._items)
 
 
-class _ThreadSink:
+class _ThreadSink(ABC):
     """A frame sink consuming a bounded queue in its own thread (subclasses implement ``_consume``)."""
 
     def __init__(self, name: str, queue_size: int, lossless: bool):
@@ -116,8 +117,9 @@ class _ThreadSink:
     def _open(self) -> None:
         pass
 
+    @abstractmethod
     def _consume(self, image: np.ndarray) -> None:
-        raise NotImplementedError
+        """Write or show one frame (in the sink's thread)."""
 
     def _release(self) -> None:
         pass

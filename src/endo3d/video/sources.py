@@ -17,6 +17,7 @@ import os
 import re
 import sys
 import time
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
@@ -101,7 +102,7 @@ def _quiet_native_stderr() -> Iterator[None]:
         os.close(saved)
 
 
-class FrameSource:
+class FrameSource(ABC):
     """A stream of frames; iterate it once.
 
     Subclasses implement :meth:`_read`, a generator of ``(index, timestamp_s, image)`` that returns
@@ -130,8 +131,9 @@ class FrameSource:
         self.broken = False
         self.n_read = 0
 
+    @abstractmethod
     def _read(self) -> Iterator[tuple[int, float, np.ndarray]]:
-        raise NotImplementedError
+        """``(index, timestamp_s, image)`` of each frame in order (see the class description)."""
 
     def close(self) -> None:
         """Release the underlying stream (idempotent)."""
