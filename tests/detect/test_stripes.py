@@ -8,8 +8,8 @@ from hypothesis import strategies as st
 from scipy.ndimage import median_filter, minimum_filter1d
 
 from endo3d.detect.line import laser_signal
-from endo3d.detect.stripes import (StripeDetectOptions, _window_min, detect_stripes, group_by_label,
-                                   noise_sigma, running_median, stripe_signal)
+from endo3d.detect.stripes import (StripeDetectOptions, _local_quadratic_residuals, _window_min, detect_stripes,
+                                   group_by_label, noise_sigma, running_median, stripe_signal)
 
 
 def _opencv_signal(img, weights, opt):
@@ -139,3 +139,31 @@ def test_running_median_with_shifted_ends_always_holds_a_full_window(n, window, 
     for i in range(n):
         s = min(max(i - w // 2, 0), n - w)
         assert got[i] == np.sort(x[s:s + w])[(w - 1) // 2]
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.integers(1, 4), st.sampled_from([5.0, 20.0, 40.0]))
+def test_sliding_quadratic_residuals_match_direct_fits(seed, n_groups, half):
+    """The sliding power sums give the residuals of direct least-squares quadratics (np.polyfit)
+    through each peak's +-half rows, on tracks with gaps anywhere in a 4000-row image."""
+    rng = np.random.default_rng(seed)
+    us, vs, cuts = [], [], [0]
+    for _ in range(n_groups):
+        n = int(rng.integers(1, 120))
+        v = np.sort(rng.choice(np.arange(4000), n, replace=False)).astype(float)
+        u = 1500 + 0.3 * v - 2e-4 * (v - 2000) ** 2 + rng.normal(0, 0.2, n)
+        us.append(u)
+        vs.append(v)
+        cuts.append(cuts[-1] + n)
+    u, v = np.concatenate(us), np.concatenate(vs)
+    got = _local_quadratic_residuals(u, v, np.array(cuts, np.int64), half)
+    want = np.full(u.size, np.nan)
+    for g in range(n_groups):
+        lo, hi = cuts[g], cuts[g + 1]
+        for i in range(lo, hi):
+            w = np.arange(lo, hi)[np.abs(v[lo:hi] - v[i]) <= half]
+            if w.size >= 5:
+                c = np.polyfit((v[w] - v[i]) / half, u[w] - u[i], 2)
+                want[i] = -c[-1]
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    np.testing.assert_allclose(got, want, atol=1e-6)

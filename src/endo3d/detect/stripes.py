@@ -89,11 +89,12 @@ class StripeDetection:
         return self._tracks
 
 
-@numba.njit(cache=True, fastmath=True, nogil=True)
+@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
 def _window_min(dst, pad, b1, b2, width):
     """dst[u] = min(pad[u:u + width]) for u < len(dst) (width <= 31), by doubling spans: a window of
     ``width`` is two overlapping windows of the largest power of two in it. The shifts of the
-    doubling passes are literals and the buffers distinct, so that every pass vectorises."""
+    doubling passes are literals and the buffers distinct, so that every pass vectorises; inlined,
+    so that a literal ``width`` at the call compiles to its passes alone."""
     n = pad.shape[0]
     span = 1
     if width >= 2:
@@ -125,40 +126,56 @@ def _window_min(dst, pad, b1, b2, width):
             dst[u] = min(b2[u], b2[u + rest])
 
 
-@numba.njit(cache=True, fastmath=True, nogil=True)
-def _fill_row(img, r, lut, p, out):
-    """out (W,) = laser signal of image row r: a table per channel for 8-bit frames, else products."""
-    W = img.shape[1]
-    C = img.shape[2]
-    if lut.shape[1] > 0:
-        if C == 3:
-            for u in range(W):
-                # int(): the same code compiles for other pixel types, which never take this branch
-                out[u] = lut[0, int(img[r, u, 0])] + lut[1, int(img[r, u, 1])] + lut[2, int(img[r, u, 2])]
-        else:
-            for u in range(W):
-                out[u] = lut[0, int(img[r, u, 0])]
-    elif C == 3:
+@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _fill_row(flat, r, C, p0, p1, p2, out):
+    """out (W,) = laser signal of image row r of ``flat`` (H, W * C), any pixel type: the products
+    with the unmixing coefficients (on the interleaved bytes, which vectorises; a table per channel
+    would be three gathers per pixel)."""
+    row = flat[r]
+    W = out.shape[0]
+    if C == 3:
         for u in range(W):
-            out[u] = (p[0] * np.float32(img[r, u, 0]) + p[1] * np.float32(img[r, u, 1])
-                      + p[2] * np.float32(img[r, u, 2]))
+            out[u] = (p0 * np.float32(row[3 * u]) + p1 * np.float32(row[3 * u + 1])
+                      + p2 * np.float32(row[3 * u + 2]))
     else:
         for u in range(W):
-            out[u] = p[0] * np.float32(img[r, u, 0])
+            out[u] = p0 * np.float32(row[u])
+
+
+@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _open_row(row, out, pad, mid, b1, b2, ero, w):
+    """out = row minus its grey opening (flat element of ``w``; beyond the row ends counts as absent:
+    ``pad`` holds +inf there). The opening is the dilation of the erosion, the dilation as minus the
+    erosion of minus."""
+    W = row.shape[0]
+    mid[:] = row
+    _window_min(ero, pad, b1, b2, w)
+    for u in range(W):
+        mid[u] = -ero[u]
+    _window_min(out, pad, b1, b2, w)
+    for u in range(W):
+        out[u] = row[u] + out[u]
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True)
-def _stripe_signal(img, lut, p, taps, bh):
-    """(H, W) float32: laser signal, smoothed along the columns (``taps``, rows replicated at the
-    borders), minus its grey opening along the rows (flat element of 2 bh + 1, clipped at the edges).
+def _stripe_signal(flat, C, p, taps, bh):
+    """(H, W) float32: laser signal of ``flat`` (H, W * C), smoothed along the columns (``taps``,
+    rows replicated at the borders), minus its grey opening along the rows (flat element of
+    2 bh + 1, clipped at the edges).
 
     One pass over the frame with a ring of ``len(taps)`` signal rows, so each pixel is read once;
-    every inner loop runs over a whole row between distinct buffers, so that it vectorises.
+    every inner loop runs over a whole row between distinct buffers, so that it vectorises. The
+    default element (9 px) has its own compiled copy of the opening (literal shifts throughout:
+    twice as fast as the general one).
     """
-    H, W = img.shape[0], img.shape[1]
+    H = flat.shape[0]
+    W = flat.shape[1] // C
     K = taps.shape[0]
     R = K // 2
     w = 2 * bh + 1
+    p0 = p[0]
+    p1 = p[1] if C == 3 else np.float32(0.0)
+    p2 = p[2] if C == 3 else np.float32(0.0)
     ring = np.empty((K, W), np.float32)
     sig = np.empty((H, W), np.float32)
     row = np.empty(W, np.float32)
@@ -166,33 +183,42 @@ def _stripe_signal(img, lut, p, taps, bh):
     b1 = np.empty(W + 2 * bh, np.float32)
     b2 = np.empty(W + 2 * bh, np.float32)
     ero = np.empty(W, np.float32)
+    for u in range(bh):
+        pad[u] = np.inf
+        pad[W + bh + u] = np.inf
+    mid = pad[bh:bh + W]
     filled = -1  # the last image row in the ring (row i sits in slot i % K)
     for r in range(H):
         top = min(r + R, H - 1)
         while filled < top:
             filled += 1
-            _fill_row(img, filled, lut, p, ring[filled % K])
-        for u in range(W):
-            row[u] = 0.0
-        for k in range(K):
-            t = taps[k]
-            src = ring[min(max(r + k - R, 0), H - 1) % K]
+            _fill_row(flat, filled, C, p0, p1, p2, ring[filled % K])
+        if K == 7:  # the default smoothing (1 px): one pass over the seven rows
+            s0 = ring[min(max(r - 3, 0), H - 1) % K]
+            s1 = ring[min(max(r - 2, 0), H - 1) % K]
+            s2 = ring[min(max(r - 1, 0), H - 1) % K]
+            s3 = ring[r % K]
+            s4 = ring[min(r + 1, H - 1) % K]
+            s5 = ring[min(r + 2, H - 1) % K]
+            s6 = ring[min(r + 3, H - 1) % K]
+            t0, t1, t2, t3, t4, t5, t6 = taps[0], taps[1], taps[2], taps[3], taps[4], taps[5], taps[6]
             for u in range(W):
-                row[u] += t * src[u]
-        # opening = dilation of the erosion, the dilation as minus the erosion of minus; beyond the
-        # row ends counts as absent (+inf in both erosions)
-        for u in range(bh):
-            pad[u] = np.inf
-            pad[W + bh + u] = np.inf
-        for u in range(W):
-            pad[bh + u] = row[u]
-        _window_min(ero, pad, b1, b2, w)
-        for u in range(W):
-            pad[bh + u] = -ero[u]
-        out = sig[r]
-        _window_min(out, pad, b1, b2, w)
-        for u in range(W):
-            out[u] = row[u] + out[u]
+                row[u] = (t0 * s0[u] + t1 * s1[u] + t2 * s2[u] + t3 * s3[u] + t4 * s4[u] + t5 * s5[u]
+                          + t6 * s6[u])
+        else:
+            src = ring[min(max(r - R, 0), H - 1) % K]
+            t = taps[0]
+            for u in range(W):
+                row[u] = t * src[u]
+            for k in range(1, K):
+                t = taps[k]
+                src = ring[min(max(r + k - R, 0), H - 1) % K]
+                for u in range(W):
+                    row[u] += t * src[u]
+        if w == 9:
+            _open_row(row, sig[r], pad, mid, b1, b2, ero, 9)
+        else:
+            _open_row(row, sig[r], pad, mid, b1, b2, ero, w)
     return sig
 
 
@@ -249,15 +275,12 @@ def stripe_signal(image: np.ndarray, weights: np.ndarray | None, options: "Strip
         p = signal_coefficients(np.asarray(weights, float))[0].astype(np.float32)
     else:
         p = np.ones(1, np.float32)
-    if img.dtype == np.uint8:
-        lut = (p[:, None] * np.arange(256, dtype=np.float32)[None, :]).astype(np.float32)
-    else:
-        lut = np.zeros((p.size, 0), np.float32)
-        if img.dtype not in (np.uint16, np.float32):
-            img = img.astype(np.float32)
+    if img.dtype not in (np.uint8, np.uint16, np.float32):
+        img = img.astype(np.float32)
     img = np.ascontiguousarray(img)
     taps = _along_taps(float(options.smooth_along_px))
-    return _stripe_signal(img, lut, p, taps, int(options.background_px) // 2)
+    C = img.shape[2]
+    return _stripe_signal(img.reshape(img.shape[0], -1), C, p, taps, int(options.background_px) // 2)
 
 
 @lru_cache(maxsize=8)
@@ -467,49 +490,89 @@ def running_median(x, order, cuts, window, shift_ends=False):
 
 
 @numba.njit(cache=True, nogil=True)
-def _local_quadratic_residuals(u, v, order, cuts, half):
-    """(P,) residual of each grouped peak's u about the least-squares quadratic u(v) through the
-    peaks of its group within +-``half`` rows (NaN where fewer than 5 peaks are there)."""
+def _local_quadratic_residuals(u, v, cuts, half):
+    """(P,) residual of each peak's u about the least-squares quadratic u(v) through the peaks of its
+    group within +-``half`` rows (NaN where fewer than 5 peaks are there). ``u``, ``v`` (P,) are in
+    group order (group g is [cuts[g], cuts[g + 1]), by row), so the windows are contiguous runs.
+
+    The window's power sums are slid along the group (O(1) per peak) in coordinates relative to
+    the group's first peak, and shifted to the window's centre by the binomial expansion (within
+    1e-7 px of the direct sums on HD frames).
+    """
     out = np.full(u.shape[0], np.nan)
     for g in range(cuts.shape[0] - 1):
         lo, hi = cuts[g], cuts[g + 1]
+        if hi - lo < 5:
+            continue
+        vr = v[lo]
+        ur = u[lo]
         a = lo
         b = lo
+        S0 = S1 = S2 = S3 = S4 = T0 = T1 = T2 = 0.0
         for i in range(lo, hi):
-            pi = order[i]
-            v0 = v[pi]
-            while v[order[a]] < v0 - half:
+            v0 = v[i]
+            while v[a] < v0 - half:
+                X = v[a] - vr
+                Y = u[a] - ur
+                X2 = X * X
+                S0 -= 1.0
+                S1 -= X
+                S2 -= X2
+                S3 -= X2 * X
+                S4 -= X2 * X2
+                T0 -= Y
+                T1 -= Y * X
+                T2 -= Y * X2
                 a += 1
-            while b < hi and v[order[b]] <= v0 + half:
+            while b < hi and v[b] <= v0 + half:
+                X = v[b] - vr
+                Y = u[b] - ur
+                X2 = X * X
+                S0 += 1.0
+                S1 += X
+                S2 += X2
+                S3 += X2 * X
+                S4 += X2 * X2
+                T0 += Y
+                T1 += Y * X
+                T2 += Y * X2
                 b += 1
             if b - a < 5:
                 continue
-            # normal equations in centred, scaled rows (x in [-1, 1]) for conditioning
-            s0 = s1 = s2 = s3 = s4 = t0 = t1 = t2 = 0.0
-            for j in range(a, b):
-                x = (v[order[j]] - v0) / half
-                y = u[order[j]] - u[pi]
-                x2 = x * x
-                s0 += 1.0
-                s1 += x
-                s2 += x2
-                s3 += x2 * x
-                s4 += x2 * x2
-                t0 += y
-                t1 += y * x
-                t2 += y * x2
+            # power sums of d = X - c (c: this peak's row) and of y = Y - e (e: its u), then the
+            # normal equations in x = d / half (in [-1, 1]) for conditioning
+            c = v0 - vr
+            e = u[i] - ur
+            c2 = c * c
+            d1 = S1 - c * S0
+            d2 = S2 - 2 * c * S1 + c2 * S0
+            d3 = S3 - 3 * c * S2 + 3 * c2 * S1 - c2 * c * S0
+            d4 = S4 - 4 * c * S3 + 6 * c2 * S2 - 4 * c2 * c * S1 + c2 * c2 * S0
+            y0 = T0 - e * S0
+            y1 = (T1 - c * T0) - e * d1
+            y2 = (T2 - 2 * c * T1 + c2 * T0) - e * d2
+            ih = 1.0 / half
+            s0 = S0
+            s1 = d1 * ih
+            s2 = d2 * ih * ih
+            s3 = d3 * ih * ih * ih
+            s4 = d4 * ih * ih * ih * ih
+            t0 = y0
+            t1 = y1 * ih
+            t2 = y2 * ih * ih
             # the fit's value at x = 0 (Cramer's rule on the 3 x 3 system)
             det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
             if abs(det) < 1e-12:
                 continue
             c0 = (t0 * (s2 * s4 - s3 * s3) - s1 * (t1 * s4 - s3 * t2) + s2 * (t1 * s3 - s2 * t2)) / det
-            out[pi] = -c0
+            out[i] = -c0
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _windowed_rms(r2, v, order, cuts, rows):
-    """(P,) mean of ``r2`` over the grouped peaks within +-``rows`` rows (NaN entries left out)."""
+def _windowed_rms(r2, v, cuts, rows):
+    """(P,) mean of ``r2`` over the peaks of each group within +-``rows`` rows (NaN entries left
+    out); ``r2``, ``v`` in group order, as in :func:`_local_quadratic_residuals`."""
     out = np.full(r2.shape[0], np.nan)
     for g in range(cuts.shape[0] - 1):
         lo, hi = cuts[g], cuts[g + 1]
@@ -518,21 +581,21 @@ def _windowed_rms(r2, v, order, cuts, rows):
         acc = 0.0
         cnt = 0
         for i in range(lo, hi):
-            v0 = v[order[i]]
-            while b < hi and v[order[b]] <= v0 + rows:
-                x = r2[order[b]]
+            v0 = v[i]
+            while b < hi and v[b] <= v0 + rows:
+                x = r2[b]
                 if x == x:
                     acc += x
                     cnt += 1
                 b += 1
-            while v[order[a]] < v0 - rows:
-                x = r2[order[a]]
+            while v[a] < v0 - rows:
+                x = r2[a]
                 if x == x:
                     acc -= x
                     cnt -= 1
                 a += 1
             if cnt > 0:
-                out[order[i]] = max(acc, 0.0) / cnt
+                out[i] = max(acc, 0.0) / cnt
     return out
 
 
@@ -548,17 +611,20 @@ def track_scatter_px(u: np.ndarray, v: np.ndarray, track: np.ndarray, n_tracks: 
     sigma. Peaks on no track, or with too few neighbours, get 0.
     """
     order, cuts = group_by_label(track, n_tracks)
-    r = _local_quadratic_residuals(u, v.astype(np.float64), order, cuts, float(half))
-    ok = np.isfinite(r)
     out = np.zeros(u.shape[0])
+    # in track order (each track by row), so that the windows below are contiguous runs
+    u_t = u[order].astype(np.float64)
+    v_t = v[order].astype(np.float64)
+    r = _local_quadratic_residuals(u_t, v_t, cuts, float(half))
+    ok = np.isfinite(r)
     if not ok.any():
         return out
     a = np.abs(r[ok])
     clip = 4.0 * 1.4826 * float(np.partition(a, a.size // 2)[a.size // 2]) + 1e-9
     r2 = np.where(ok, np.minimum(r * r, clip * clip), np.nan)
-    var = _windowed_rms(r2, v.astype(np.float64), order, cuts, float(rows))
+    var = _windowed_rms(r2, v_t, cuts, float(rows))
     good = np.isfinite(var)
-    out[good] = np.sqrt(var[good] / (1.0 - 3.0 / (2 * half + 1)))
+    out[order[good]] = np.sqrt(var[good] / (1.0 - 3.0 / (2 * half + 1)))
     return out
 
 

@@ -1,4 +1,8 @@
-"""Numba kernels of the dense depth map (single-threaded, compiled once and cached on disk).
+"""Numba kernels of reconstruction: the triangulation of the identified stripe points on the
+projector's cones (:func:`cone_points`) and the dense depth map (single-threaded, compiled once and
+cached on disk).
+
+The dense depth map:
 
 The stripe points are bucketed by image row with a counting sort (O(N); the decoder's output is
 stripe by stripe, so each row's bucket is already nearly sorted by u and an insertion sort finishes
@@ -21,6 +25,8 @@ import math
 
 import numba
 import numpy as np
+
+from endo3d.geometry._kernels import cone_hit, ray_terms
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
@@ -193,3 +199,88 @@ def fill_columns(depth, interp, max_gap, max_jump100):
         for c in range(W):
             last[c] = r32 if drow[c] == drow[c] else last[c]
     return filled
+
+
+# --------------------------------------------------------------------------------------------
+# triangulation of the identified stripe points on the projector's cones
+# --------------------------------------------------------------------------------------------
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _lut_ray(lut, u, v):
+    """Unit ray ``d`` at (u, v) px by bilinear interpolation of the per-pixel rays ``lut`` (H, W, 3)
+    (as :func:`endo3d.geometry._kernels.bilinear_rays`) and its derivative along the row, dd/du
+    (1/px); ``ok`` False outside the pixel centres' hull."""
+    H, W = lut.shape[0], lut.shape[1]
+    if not (u >= 0 and u <= W - 1 and v >= 0 and v <= H - 1):
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+    u0 = min(int(u), W - 2)
+    v0 = min(int(v), H - 2)
+    fu = u - u0
+    fv = v - v0
+    # the two rows' values at u, and their slopes along u, blended in v
+    a0 = lut[v0, u0, 0] + fu * (lut[v0, u0 + 1, 0] - lut[v0, u0, 0])
+    a1 = lut[v0, u0, 1] + fu * (lut[v0, u0 + 1, 1] - lut[v0, u0, 1])
+    a2 = lut[v0, u0, 2] + fu * (lut[v0, u0 + 1, 2] - lut[v0, u0, 2])
+    b0 = lut[v0 + 1, u0, 0] + fu * (lut[v0 + 1, u0 + 1, 0] - lut[v0 + 1, u0, 0])
+    b1 = lut[v0 + 1, u0, 1] + fu * (lut[v0 + 1, u0 + 1, 1] - lut[v0 + 1, u0, 1])
+    b2 = lut[v0 + 1, u0, 2] + fu * (lut[v0 + 1, u0 + 1, 2] - lut[v0 + 1, u0, 2])
+    x0 = a0 + fv * (b0 - a0)
+    x1 = a1 + fv * (b1 - a1)
+    x2 = a2 + fv * (b2 - a2)
+    g0 = (1 - fv) * (lut[v0, u0 + 1, 0] - lut[v0, u0, 0]) + fv * (lut[v0 + 1, u0 + 1, 0] - lut[v0 + 1, u0, 0])
+    g1 = (1 - fv) * (lut[v0, u0 + 1, 1] - lut[v0, u0, 1]) + fv * (lut[v0 + 1, u0 + 1, 1] - lut[v0 + 1, u0, 1])
+    g2 = (1 - fv) * (lut[v0, u0 + 1, 2] - lut[v0, u0, 2]) + fv * (lut[v0 + 1, u0 + 1, 2] - lut[v0 + 1, u0, 2])
+    s = 1.0 / math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    d0, d1, d2 = x0 * s, x1 * s, x2 * s
+    # derivative of r / |r|: (r' - d (d . r')) / |r|
+    dg = d0 * g0 + d1 * g1 + d2 * g2
+    return d0, d1, d2, (g0 - d0 * dg) * s, (g1 - d1 * dg) * s, (g2 - d2 * dg) * s, True
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _cone_t(d0, d1, d2, al, apex, axis, front, parallel_tol, plane_tol):
+    """Ray parameter of the hit of the camera ray (origin 0) ``d`` with the cone ``al`` (NaN if none)."""
+    w0, w1, w2 = -apex[0], -apex[1], -apex[2]
+    a0, a1, a2 = axis[0], axis[1], axis[2]
+    terms = ray_terms(w0, w1, w2, d0, d1, d2, a0, a1, a2)
+    return cone_hit(terms, al, w0, w1, w2, d0, d1, d2, a0, a1, a2, front[0], front[1], front[2], True,
+                    parallel_tol, plane_tol)
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def cone_points(lut, uv, alpha, apex, axis, front, parallel_tol, plane_tol, pts, dX):
+    """Points of stripe centres on their cones and the points' derivative along the image row.
+
+    For each i: the camera ray at ``uv[i]`` (N, 2) px meets the cone of direction cosine
+    ``alpha[i]`` (apex (3,) mm, unit axis and front (3,), the projector's) at ``pts[i]`` (mm; NaN
+    when it misses); ``dX[i]`` = dX/du (mm/px) is the derivative of that point along the image row,
+    by implicit differentiation of the cone equation F(X) = (X - apex).axis - alpha |X - apex| = 0
+    with X = t d(u): t' = -t (grad F . d') / (grad F . d), X' = t' d + t d' (inf at a grazing ray).
+
+    Returns (N,) bool: True where ``uv[i]`` is outside the pixel centres' hull (``pts[i]`` and
+    ``dX[i]`` left untouched for the caller's exact lens inversion).
+    """
+    N = uv.shape[0]
+    outside = np.zeros(N, np.bool_)
+    a0, a1, a2 = axis[0], axis[1], axis[2]
+    for i in range(N):
+        al = alpha[i]
+        d0, d1, d2, e0, e1, e2, ok = _lut_ray(lut, uv[i, 0], uv[i, 1])
+        if not ok:
+            outside[i] = True
+            continue
+        t = _cone_t(d0, d1, d2, al, apex, axis, front, parallel_tol, plane_tol)
+        X0, X1, X2 = t * d0, t * d1, t * d2
+        pts[i, 0] = X0
+        pts[i, 1] = X1
+        pts[i, 2] = X2
+        q0, q1, q2 = X0 - apex[0], X1 - apex[1], X2 - apex[2]
+        qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+        n0 = a0 - al * q0 / qn
+        n1 = a1 - al * q1 / qn
+        n2 = a2 - al * q2 / qn
+        tu = -t * (n0 * e0 + n1 * e1 + n2 * e2) / (n0 * d0 + n1 * d1 + n2 * d2)
+        dX[i, 0] = tu * d0 + t * e0
+        dX[i, 1] = tu * d1 + t * e1
+        dX[i, 2] = tu * d2 + t * e2
+    return outside

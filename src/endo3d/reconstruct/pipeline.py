@@ -17,10 +17,11 @@ from endo3d.calib.laser import DepthSpline, triangulate_spline
 from endo3d.decode.stripes import CodedModel, DecodeOptions, decode_stripes
 from endo3d.detect.stripes import (StripeDetectOptions, detect_stripes, group_by_label, relative_amplitude,
                                    running_median)
-from endo3d.geometry.rays import ConeSurface, intersect_ray_cone
+from endo3d.geometry.rays import ALPHA_PLANE_TOL, PARALLEL_TOL, ConeSurface, intersect_ray_cone
 from endo3d.io.errors import InputError
 from endo3d.io.system import SystemFile, check_frame_size, pattern_fingerprint
 from endo3d.patterns.pattern import Pattern
+from endo3d.reconstruct._kernels import cone_points
 from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
 
 
@@ -112,7 +113,9 @@ class Reconstructor:
         # the cones that share the projector's apex and axis (within 1 um / 1e-9): one batched intersection
         P = self.model.projector
         apex, axis = P.centre_cam, P.R_cam_from_proj[:, 0]
-        self._cone_common = (apex, axis, P.R_cam_from_proj[:, 2])
+        front = P.R_cam_from_proj[:, 2]
+        self._cone_common = (np.ascontiguousarray(apex, float), np.ascontiguousarray(axis / np.linalg.norm(axis)),
+                             np.ascontiguousarray(front / np.linalg.norm(front)))
         group = []
         self._cone_alpha = np.zeros(len(pattern.stripes))
         for k, (surf, sp) in enumerate(zip(self._surfaces, self._splines)):
@@ -147,15 +150,8 @@ class Reconstructor:
         sel = (dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & strong
         sel_i = np.nonzero(sel)[0]
         lab = dec.stripe[sel]
-        pts[sel_i] = self._triangulate(det.uv[sel_i], lab)
-        # the position's sensitivity to the stripe centre, from the point half a pixel along the row
-        # (across the stripe): at the edge of a wide-angle view it is several times the centre's
-        X1 = self._triangulate(det.uv[sel_i] + np.array([0.5, 0.0]), lab)
-        miss = ~np.isfinite(X1).all(axis=1)
-        if miss.any():  # the ray half a pixel on leaves the surface: the other side
-            X1[miss] = 2 * pts[sel_i[miss]] - self._triangulate(det.uv[sel_i[miss]] - np.array([0.5, 0.0]), lab[miss])
         dX_du = np.full((P, 3), np.nan)
-        dX_du[sel_i] = (X1 - pts[sel_i]) / 0.5
+        pts[sel_i], dX_du[sel_i] = self._points_and_slopes(det.uv[sel_i], lab)
         z0, z1 = self.system.depth_range_mm
         span = z1 - z0
         ok = sel & np.isfinite(pts).all(axis=1) & (pts[:, 2] >= z0 - 0.1 * span) & (pts[:, 2] <= z1 + 0.1 * span)
@@ -200,6 +196,45 @@ class Reconstructor:
             return Reconstruction(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int32), np.zeros(0),
                                   np.zeros(0), P, reasons, refused)
         return Reconstruction(pts[ok], det.uv[ok], dec.stripe_id[ok], conf[ok], sig_z, P, reasons, None)
+
+    def _points_and_slopes(self, uv: np.ndarray, lab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points (N, 3) mm of ``uv`` (N, 2) on the light surfaces of stripes ``lab`` (N,) and their
+        derivative dX/du (N, 3) mm/px along the image row (across the stripe), NaN where the ray
+        misses. The derivative is the position's sensitivity to the stripe centre: at the edge of a
+        wide-angle view it is several times the centre's.
+
+        The stripes on the fitted projector's cones (all of them, unless the calibration chose a
+        spline or an own surface for some) go through one fused kernel, with the derivative in
+        closed form; the others, and points in the outer half pixel (beyond the ray table), through
+        :meth:`_triangulate`, the derivative from the ray half a pixel on (or, where that ray
+        leaves the surface, half a pixel back)."""
+        N = uv.shape[0]
+        pts = np.full((N, 3), np.nan)
+        dX = np.full((N, 3), np.nan)
+        if N == 0:
+            return pts, dX
+        slow = ~self._cone_group[lab]
+        everyone = not slow.any()
+        fast = np.arange(N) if everyone else np.nonzero(~slow)[0]
+        if fast.size:
+            apex, axis, front = self._cone_common
+            uv_f = np.ascontiguousarray(uv if everyone else uv[fast], dtype=np.float64)
+            p_f = pts if everyone else np.full((fast.size, 3), np.nan)
+            d_f = dX if everyone else np.full((fast.size, 3), np.nan)
+            outside = cone_points(self.camera.pixel_rays, uv_f, self._cone_alpha[lab if everyone else lab[fast]],
+                                  apex, axis, front, PARALLEL_TOL, ALPHA_PLANE_TOL, p_f, d_f)
+            if not everyone:
+                pts[fast], dX[fast] = p_f, d_f
+            slow[fast[outside]] = True
+        if slow.any():
+            uv_s, lab_s = uv[slow], lab[slow]
+            X = self._triangulate(uv_s, lab_s)
+            X1 = self._triangulate(uv_s + np.array([0.5, 0.0]), lab_s)
+            miss = ~np.isfinite(X1).all(axis=1)
+            if miss.any():  # the ray half a pixel on leaves the surface: the other side
+                X1[miss] = 2 * X[miss] - self._triangulate(uv_s[miss] - np.array([0.5, 0.0]), lab_s[miss])
+            pts[slow], dX[slow] = X, (X1 - X) / 0.5
+        return pts, dX
 
     def _triangulate(self, uv: np.ndarray, lab: np.ndarray) -> np.ndarray:
         """(N, 3) points, mm: the camera rays of ``uv`` (N, 2) on the light surfaces of stripes ``lab``
