@@ -101,3 +101,40 @@ def line_contrast(lines, p0, p1, p2):
         peak += mx - m
         mean += m
     return peak, mean
+
+
+@numba.njit(cache=True, nogil=True)
+def merge_overlays(ia, ka, ca, ib, kb, cb):
+    """Sparse overlay ``b`` drawn over ``a`` as one: (index, keep, colour) of the union of their
+    sorted pixel indices ``ia`` (K,), ``ib`` (L,) in one merge pass. Where both touch a pixel, ``b``
+    blends over ``a``'s result (keep ka kb, colour ca kb + cb); elsewhere each keeps its own."""
+    n, m = ia.shape[0], ib.shape[0]
+    index = np.empty(n + m, ia.dtype)
+    keep = np.empty((n + m, 1), np.float32)
+    colour = np.empty((n + m, 3), np.float32)
+    i = 0
+    j = 0
+    k = 0
+    while i < n or j < m:
+        if j >= m or (i < n and ia[i] < ib[j]):
+            index[k] = ia[i]
+            keep[k, 0] = ka[i, 0]
+            for c in range(3):
+                colour[k, c] = ca[i, c]
+            i += 1
+        elif i >= n or ib[j] < ia[i]:
+            index[k] = ib[j]
+            keep[k, 0] = kb[j, 0]
+            for c in range(3):
+                colour[k, c] = cb[j, c]
+            j += 1
+        else:
+            t = kb[j, 0]
+            index[k] = ia[i]
+            keep[k, 0] = ka[i, 0] * t
+            for c in range(3):
+                colour[k, c] = ca[i, c] * t + cb[j, c]
+            i += 1
+            j += 1
+        k += 1
+    return index[:k].copy(), keep[:k].copy(), colour[:k].copy()

@@ -82,19 +82,11 @@ class SparseOverlay:
         """
         if tuple(top.shape) != tuple(self.shape):
             raise ValueError(f"top: overlays of {top.shape} and {self.shape} frames")
-        n = self.index.size
-        pos = np.searchsorted(self.index, top.index)
-        hit = np.zeros(top.index.size, bool)
-        if n:
-            hit = self.index[np.minimum(pos, n - 1)] == top.index
-        keep, colour = self.keep.copy(), self.colour.copy()
-        j = pos[hit]  # pixels of both: the top blends over the result of this one
-        keep[j] *= top.keep[hit]
-        colour[j] = colour[j] * top.keep[hit] + top.colour[hit]
-        new = ~hit  # pixels of the top only, inserted where they keep the indices sorted
-        return SparseOverlay(self.shape, np.insert(self.index, pos[new], top.index[new]),
-                             np.insert(keep, pos[new], top.keep[new], axis=0),
-                             np.insert(colour, pos[new], top.colour[new], axis=0))
+        index, keep, colour = _k.merge_overlays(self.index, np.ascontiguousarray(self.keep, np.float32),
+                                                np.ascontiguousarray(self.colour, np.float32), top.index,
+                                                np.ascontiguousarray(top.keep, np.float32),
+                                                np.ascontiguousarray(top.colour, np.float32))
+        return SparseOverlay(self.shape, index, keep, colour)
 
 
 _canvases = threading.local()  # per thread: {(H, W): (black, white)}, restored after each use
