@@ -206,30 +206,32 @@ def fill_columns(depth, interp, max_gap, max_jump100):
 # --------------------------------------------------------------------------------------------
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _lut_ray(lut, u, v):
-    """Unit ray ``d`` at (u, v) px by bilinear interpolation of the per-pixel rays ``lut`` (H, W, 3)
-    (as :func:`endo3d.geometry._kernels.bilinear_rays`) and its derivative along the row, dd/du
-    (1/px); ``ok`` False outside the pixel centres' hull."""
-    H, W = lut.shape[0], lut.shape[1]
-    if not (u >= 0 and u <= W - 1 and v >= 0 and v <= H - 1):
+def _grid_ray(grid, nu, nv, step, u, v):
+    """Unit ray ``d`` at (u, v) px by bilinear interpolation of the rays ``grid`` (Gv, Gu, 3) at the
+    nodes ``nu`` (Gu,), ``nv`` (Gv,) (every ``step`` px, then the last pixel centre; see
+    :meth:`endo3d.geometry.camera.Camera.ray_grid`), and its derivative along the row, dd/du
+    (1/px); ``ok`` False outside the nodes' hull."""
+    Gu, Gv = nu.shape[0], nv.shape[0]
+    if not (u >= 0 and u <= nu[Gu - 1] and v >= 0 and v <= nv[Gv - 1]):
         return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
-    u0 = min(int(u), W - 2)
-    v0 = min(int(v), H - 2)
-    fu = u - u0
-    fv = v - v0
-    # the two rows' values at u, and their slopes along u, blended in v
-    a0 = lut[v0, u0, 0] + fu * (lut[v0, u0 + 1, 0] - lut[v0, u0, 0])
-    a1 = lut[v0, u0, 1] + fu * (lut[v0, u0 + 1, 1] - lut[v0, u0, 1])
-    a2 = lut[v0, u0, 2] + fu * (lut[v0, u0 + 1, 2] - lut[v0, u0, 2])
-    b0 = lut[v0 + 1, u0, 0] + fu * (lut[v0 + 1, u0 + 1, 0] - lut[v0 + 1, u0, 0])
-    b1 = lut[v0 + 1, u0, 1] + fu * (lut[v0 + 1, u0 + 1, 1] - lut[v0 + 1, u0, 1])
-    b2 = lut[v0 + 1, u0, 2] + fu * (lut[v0 + 1, u0 + 1, 2] - lut[v0 + 1, u0, 2])
+    i = min(int(u / step), Gu - 2)
+    j = min(int(v / step), Gv - 2)
+    iw = 1.0 / (nu[i + 1] - nu[i])
+    fu = (u - nu[i]) * iw
+    fv = (v - nv[j]) / (nv[j + 1] - nv[j])
+    # the two node rows' values at u, and their slopes along u, blended in v
+    a0 = grid[j, i, 0] + fu * (grid[j, i + 1, 0] - grid[j, i, 0])
+    a1 = grid[j, i, 1] + fu * (grid[j, i + 1, 1] - grid[j, i, 1])
+    a2 = grid[j, i, 2] + fu * (grid[j, i + 1, 2] - grid[j, i, 2])
+    b0 = grid[j + 1, i, 0] + fu * (grid[j + 1, i + 1, 0] - grid[j + 1, i, 0])
+    b1 = grid[j + 1, i, 1] + fu * (grid[j + 1, i + 1, 1] - grid[j + 1, i, 1])
+    b2 = grid[j + 1, i, 2] + fu * (grid[j + 1, i + 1, 2] - grid[j + 1, i, 2])
     x0 = a0 + fv * (b0 - a0)
     x1 = a1 + fv * (b1 - a1)
     x2 = a2 + fv * (b2 - a2)
-    g0 = (1 - fv) * (lut[v0, u0 + 1, 0] - lut[v0, u0, 0]) + fv * (lut[v0 + 1, u0 + 1, 0] - lut[v0 + 1, u0, 0])
-    g1 = (1 - fv) * (lut[v0, u0 + 1, 1] - lut[v0, u0, 1]) + fv * (lut[v0 + 1, u0 + 1, 1] - lut[v0 + 1, u0, 1])
-    g2 = (1 - fv) * (lut[v0, u0 + 1, 2] - lut[v0, u0, 2]) + fv * (lut[v0 + 1, u0 + 1, 2] - lut[v0 + 1, u0, 2])
+    g0 = ((1 - fv) * (grid[j, i + 1, 0] - grid[j, i, 0]) + fv * (grid[j + 1, i + 1, 0] - grid[j + 1, i, 0])) * iw
+    g1 = ((1 - fv) * (grid[j, i + 1, 1] - grid[j, i, 1]) + fv * (grid[j + 1, i + 1, 1] - grid[j + 1, i, 1])) * iw
+    g2 = ((1 - fv) * (grid[j, i + 1, 2] - grid[j, i, 2]) + fv * (grid[j + 1, i + 1, 2] - grid[j + 1, i, 2])) * iw
     s = 1.0 / math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
     d0, d1, d2 = x0 * s, x1 * s, x2 * s
     # derivative of r / |r|: (r' - d (d . r')) / |r|
@@ -248,16 +250,17 @@ def _cone_t(d0, d1, d2, al, apex, axis, front, parallel_tol, plane_tol):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def cone_points(lut, uv, alpha, apex, axis, front, parallel_tol, plane_tol, pts, dX):
+def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, plane_tol, pts, dX):
     """Points of stripe centres on their cones and the points' derivative along the image row.
 
-    For each i: the camera ray at ``uv[i]`` (N, 2) px meets the cone of direction cosine
+    For each i: the camera ray at ``uv[i]`` (N, 2) px (interpolated in the ray grid ``grid``, ``nu``,
+    ``nv``, ``step``: :meth:`endo3d.geometry.camera.Camera.ray_grid`) meets the cone of direction cosine
     ``alpha[i]`` (apex (3,) mm, unit axis and front (3,), the projector's) at ``pts[i]`` (mm; NaN
     when it misses); ``dX[i]`` = dX/du (mm/px) is the derivative of that point along the image row,
     by implicit differentiation of the cone equation F(X) = (X - apex).axis - alpha |X - apex| = 0
     with X = t d(u): t' = -t (grad F . d') / (grad F . d), X' = t' d + t d' (inf at a grazing ray).
 
-    Returns (N,) bool: True where ``uv[i]`` is outside the pixel centres' hull (``pts[i]`` and
+    Returns (N,) bool: True where ``uv[i]`` is outside the grid's hull (the pixel centres') (``pts[i]`` and
     ``dX[i]`` left untouched for the caller's exact lens inversion).
     """
     N = uv.shape[0]
@@ -265,7 +268,7 @@ def cone_points(lut, uv, alpha, apex, axis, front, parallel_tol, plane_tol, pts,
     a0, a1, a2 = axis[0], axis[1], axis[2]
     for i in range(N):
         al = alpha[i]
-        d0, d1, d2, e0, e1, e2, ok = _lut_ray(lut, uv[i, 0], uv[i, 1])
+        d0, d1, d2, e0, e1, e2, ok = _grid_ray(grid, nu, nv, step, uv[i, 0], uv[i, 1])
         if not ok:
             outside[i] = True
             continue

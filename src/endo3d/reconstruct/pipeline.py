@@ -25,6 +25,9 @@ from endo3d.reconstruct._kernels import cone_points
 from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
 
 
+RAY_GRID_PX = 4  # the camera rays of the stripe points: bilinear on a grid this fine (Camera.ray_grid)
+
+
 @dataclass(frozen=True)
 class ReconstructOptions:
     """Options of ``endo3d reconstruct`` (detection, decoding and densification stages)."""
@@ -125,7 +128,8 @@ class Reconstructor:
             if same:
                 self._cone_alpha[k] = surf.alpha
         self._cone_group = np.array(group, bool)
-        _ = self.camera.pixel_rays
+        grid, nu, nv = self.camera.ray_grid(RAY_GRID_PX)
+        self._ray_grid = (grid, nu, nv, float(RAY_GRID_PX))
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -221,7 +225,7 @@ class Reconstructor:
             uv_f = np.ascontiguousarray(uv if everyone else uv[fast], dtype=np.float64)
             p_f = pts if everyone else np.full((fast.size, 3), np.nan)
             d_f = dX if everyone else np.full((fast.size, 3), np.nan)
-            outside = cone_points(self.camera.pixel_rays, uv_f, self._cone_alpha[lab if everyone else lab[fast]],
+            outside = cone_points(*self._ray_grid, uv_f, self._cone_alpha[lab if everyone else lab[fast]],
                                   apex, axis, front, PARALLEL_TOL, ALPHA_PLANE_TOL, p_f, d_f)
             if not everyone:
                 pts[fast], dX[fast] = p_f, d_f
