@@ -181,7 +181,47 @@ def test_missing_and_outside_points_are_ignored():
     assert dense_depth(np.zeros((0, 2)), np.zeros(0), SHAPE).known.sum() == 0
 
 
+@pytest.mark.parametrize("stride", [2, 3])
+def test_strided_map_is_the_full_map_at_every_stride_th_pixel(stride):
+    # the dashed stripes with drop-outs on the tilted plane: the map of every stride-th row and
+    # column equals the full map there (both exact on the plane along the rows; a measured pixel
+    # holds its point's depth, up to half a pixel, or half a stride, off), and knows nearly the same pixels
+    rng = np.random.default_rng(5)
+    uv, sid = stripe_points()
+    keep = (rng.random(len(uv)) > 0.2) & ~((sid == 2) & (uv[:, 1] >= 60) & (uv[:, 1] < 90))
+    uv = uv[keep]
+    z = plane_z(uv)
+    full = dense_depth(uv, z, SHAPE)
+    sub = dense_depth(uv, z, SHAPE, stride_px=stride)
+    check_masks(sub)
+    assert sub.depth_mm.shape == (-(-SHAPE[0] // stride), -(-SHAPE[1] // stride))
+    ref = full.depth_mm[::stride, ::stride]
+    both = np.isfinite(ref) & np.isfinite(sub.depth_mm)
+    rel = np.abs(sub.depth_mm[both] - ref[both]) / ref[both]
+    # the plane's depth changes by < 0.2 % per pixel: a measured pixel's offset, carried on by the
+    # column pass, stays below that per stride pixel
+    assert rel.max() < 2e-3 * stride and np.median(rel) < 1e-6, (rel.max(), np.median(rel))
+    assert both.sum() >= 0.97 * np.isfinite(ref).sum()
+    assert np.isfinite(sub.depth_mm).sum() <= 1.03 * np.isfinite(ref).sum()
+    # the same gap in image pixels: the 30 missing rows of stripe 2 are bridged at any stride, a
+    # 120 px hole (three stripes gone) is not
+    gone = (uv[:, 0] > 95.0) & (uv[:, 0] < 215.0)
+    hole = dense_depth(uv[~gone], z[~gone], SHAPE, DenseOptions(max_gap_px=100.0), stride_px=stride)
+    assert not hole.known[:, 140 // stride:175 // stride].any()
+
+
+def test_strided_map_keeps_depth_edges():
+    uv, _ = stripe_points()
+    z = np.where(uv[:, 0] < 150.0, 30.0, 33.0)  # a 10 % step between two stripes 40 px apart
+    for stride in (1, 2, 3):
+        dd = dense_depth(uv, z, SHAPE, stride_px=stride)
+        assert not dd.known[:, -(-150 // stride):165 // stride].any()
+
+
 def test_arguments_are_checked():
+    for bad in (0, 1.5, True, -2):
+        with pytest.raises(ValueError, match="stride_px"):
+            dense_depth(np.zeros((3, 2)), np.zeros(3), SHAPE, stride_px=bad)
     with pytest.raises(ValueError, match="uv"):
         dense_depth(np.zeros((3, 3)), np.zeros(3), SHAPE)
     with pytest.raises(ValueError, match="depth_mm"):

@@ -6,6 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
+from endo3d.video import _kernels as _k
 from endo3d.video.overlay import SparseOverlay, contour_mask, depth_overlay, overlay_from_drawing
 
 
@@ -61,25 +62,40 @@ def test_depth_overlay_draws_contours_bar_and_label():
     assert changed.mean() < 0.25
 
 
-@pytest.mark.parametrize("thickness", [1, 2])
-def test_contour_kernel_matches_its_definition(rng, thickness):
+@pytest.mark.parametrize("stride", [1, 2, 3])
+def test_contour_kernel_matches_its_definition(rng, stride):
+    # the map of every stride-th pixel of a frame whose size is no multiple of the stride
+    h, w = 40 * stride - (stride - 1), 50 * stride - (stride - 1)
     depth = rng.uniform(20.0, 30.0, (40, 50)).astype(np.float32)
     depth[rng.random(depth.shape) < 0.2] = np.nan
-    mask, lev = contour_mask(depth, 1.5, thickness)
+    index, level = _k.contour_pixels(depth, np.float32(1.5), stride, h, w)
     known = np.isfinite(depth)
-    level = np.floor(np.where(known, depth, 0.0) / np.float32(1.5))
-    want = np.full(depth.shape, -np.inf, np.float32)
+    lv_map = np.floor(np.where(known, depth, 0.0) / np.float32(1.5))
+    want = np.full((h, w), -np.inf, np.float32)
     for r in range(depth.shape[0]):
         for c in range(depth.shape[1]):
             for rr, cc in ((r, c - 1), (r - 1, c)):
-                if rr >= 0 and cc >= 0 and known[r, c] and known[rr, cc] and level[r, c] != level[rr, cc]:
-                    # the crossing's level on this pixel and the thickness - 1 right of and below it
-                    lv = max(level[r, c], level[rr, cc]) * 1.5
-                    want[r:r + thickness, c:c + thickness] = np.maximum(want[r:r + thickness, c:c + thickness], lv)
-    assert np.array_equal(mask, np.isfinite(want))
-    assert np.allclose(lev[mask], want[mask])
-    with pytest.raises(ValueError, match="thickness"):
-        contour_mask(depth, 1.5, 0)
+                if rr >= 0 and cc >= 0 and known[r, c] and known[rr, cc] and lv_map[r, c] != lv_map[rr, cc]:
+                    # the crossing's level on the map pixel's stride x stride block (the far one wins)
+                    blk = want[r * stride:(r + 1) * stride, c * stride:(c + 1) * stride]
+                    np.maximum(blk, max(lv_map[r, c], lv_map[rr, cc]) * 1.5, out=blk)
+    want_index = np.flatnonzero(np.isfinite(want))
+    assert np.array_equal(index, want_index)  # raster order, each pixel once
+    assert np.allclose(level, want.ravel()[want_index])
+    mask, lev = contour_mask(depth, 1.5)
+    if stride == 1:
+        assert np.array_equal(np.flatnonzero(mask), index) and np.allclose(lev.ravel()[index], level)
+
+
+def test_depth_overlay_of_a_strided_map_equals_the_full_maps():
+    depth = np.tile(np.linspace(20.0, 40.0, 1920, dtype=np.float32), (1080, 1))
+    depth[300:420, 700:900] = np.nan
+    full = depth_overlay(depth, (15.0, 50.0), 5.0, "3D: label")
+    sub = depth_overlay(np.ascontiguousarray(depth[::2, ::2]), (15.0, 50.0), 5.0, "3D: label", (1080, 1920))
+    for a in ("index", "keep", "colour"):
+        assert np.array_equal(getattr(full, a), getattr(sub, a))
+    with pytest.raises(ValueError, match="depth_mm"):
+        depth_overlay(depth[::3, ::3], (15.0, 50.0), 5.0, None, (1080, 1920))
 
 
 def test_label_regions_composite_like_drawing_on_the_frame():

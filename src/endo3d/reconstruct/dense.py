@@ -88,7 +88,7 @@ class DenseDepth:
 
 
 def dense_depth(uv: np.ndarray, depth_mm: np.ndarray, image_shape: tuple[int, int],
-                options: DenseOptions = DenseOptions()) -> DenseDepth:
+                options: DenseOptions = DenseOptions(), stride_px: int = 1) -> DenseDepth:
     """Dense depth map from stripe points, interpolated along rows, then along columns.
 
     Parameters
@@ -101,6 +101,11 @@ def dense_depth(uv: np.ndarray, depth_mm: np.ndarray, image_shape: tuple[int, in
     image_shape : (rows, cols)
         Shape of the map.
     options : DenseOptions
+    stride_px : int
+        Make the map of every ``stride_px``-th row and column only (from 0; shape
+        ``ceil(rows / stride_px), ceil(cols / stride_px)``), from the points on those rows, with the
+        gaps and the depth-jump criterion of ``options`` kept in image pixels: what a display at that
+        scale needs (the live depth contours), at a ``stride_px**2`` smaller cost.
 
     Returns
     -------
@@ -131,13 +136,25 @@ def dense_depth(uv: np.ndarray, depth_mm: np.ndarray, image_shape: tuple[int, in
         raise ValueError(f"uv: must be (N, 2) pixel positions, got shape {uv.shape}")
     if z.shape[0] != uv.shape[0]:
         raise ValueError(f"depth_mm: must hold one depth per point ({uv.shape[0]}), got {z.shape[0]}")
+    s = int(stride_px) if not isinstance(stride_px, bool) else 0
+    if s != stride_px or s < 1:
+        raise ValueError(f"stride_px: must be an integer >= 1, got {stride_px!r}")
+    max_gap, max_vgap, jump = options.max_gap_px, options.max_vertical_gap_px, options.max_rel_jump
+    if s > 1:
+        with np.errstate(invalid="ignore"):
+            row = np.round(uv[:, 1])
+            on = np.nonzero(np.mod(row, s) == 0)[0]
+        uv = np.stack([uv[on, 0] / s, row[on] / s], axis=1)
+        z = np.ascontiguousarray(z[on])
+        # the same gaps in image pixels; the jump is per 100 px of span, and the spans are s times shorter
+        H, W, max_gap, max_vgap, jump = -(-H // s), -(-W // s), max_gap / s, max_vgap / s, jump * s
     depth = np.empty((H, W), np.float32)
     measured = np.empty((H, W), np.bool_)
     interpolated = np.empty((H, W), np.bool_)
     _k.fill_rows(np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]), z,
-                 float(options.max_gap_px), float(options.max_rel_jump), depth, measured, interpolated)
+                 float(max_gap), float(jump), depth, measured, interpolated)
     if options.max_vertical_gap_px >= 2:
-        _k.fill_columns(depth, interpolated, float(options.max_vertical_gap_px), float(options.max_rel_jump))
+        _k.fill_columns(depth, interpolated, float(max_vgap), float(jump))
     return DenseDepth(depth, measured, interpolated)
 
 

@@ -264,10 +264,11 @@ class Reconstructor:
                 out[m] = rays[m] * t[:, None]
         return out
 
-    def dense(self, rec: Reconstruction) -> DenseDepth:
-        """Dense depth map (H, W) between the stripes, with the measured/interpolated masks."""
+    def dense(self, rec: Reconstruction, stride_px: int = 1) -> DenseDepth:
+        """Dense depth map (H, W) between the stripes, with the measured/interpolated masks (of every
+        ``stride_px``-th row and column only: see :func:`~endo3d.reconstruct.dense.dense_depth`)."""
         w, h = self.image_size
-        return dense_depth(rec.uv, rec.points[:, 2], (h, w), self.options.dense)
+        return dense_depth(rec.uv, rec.points[:, 2], (h, w), self.options.dense, stride_px)
 
 
 def _faint_segments(det, min_share: float) -> np.ndarray:

@@ -8,63 +8,68 @@ import numba
 import numpy as np
 
 
-@numba.njit(cache=True, inline="always")
-def _mark(out, r, c, level, thick):
-    h, w = out.shape
-    for rr in range(r, min(h, r + thick)):
-        for cc in range(c, min(w, c + thick)):
-            cur = out[rr, cc]
-            if math.isnan(cur) or level > cur:  # where contours meet, the far one wins
-                out[rr, cc] = level
-
-
 @numba.njit(cache=True, nogil=True)
-def contour_levels(depth_mm, step_mm, thick, out):
-    """out[r, c] = the multiple of ``step_mm`` that the depth crosses between pixel (r, c) and its left
-    neighbour, or its upper neighbour (both known; the larger of the two); NaN where none is crossed.
-    Each crossing also marks the ``thick - 1`` pixels right of and below it.
+def contour_pixels(depth_mm, step_mm, stride, h, w):
+    """The iso-depth contours of a depth map as the pixels of an (h, w) frame they cover, in raster
+    order: (flat indices (K,) int64, contour depths (K,) float32).
 
-    ``depth_mm`` (H, W) float32 with NaN where unknown; ``out`` (H, W) float32.
+    ``depth_mm`` (H, W) float32, NaN where unknown, is the map of every ``stride``-th row and column
+    of the frame (H = ceil(h / stride), W = ceil(w / stride)). A map pixel is on a contour where the
+    depth crosses a multiple of ``step_mm`` between it and its left or its upper neighbour (both
+    known); its level is the multiple crossed (where two are, the far one). Each such pixel covers
+    its ``stride`` x ``stride`` block of the frame: lines ``stride`` pixels wide at the cost of the
+    strided map. One sweep finds the crossings row by row; a second writes the blocks in raster
+    order (the order compositing reads the frame in).
     """
-    h, w = depth_mm.shape
-    out[:, :] = np.nan
-    # the levels of the row above and of this one (an unknown pixel: the sentinel, never crossed)
+    hs, ws = depth_mm.shape
     unknown = np.iinfo(np.int64).min
-    up = np.full(w, unknown, np.int64)
-    cur = np.empty(w, np.int64)
-    for r in range(h):
-        for c in range(w):
+    up = np.full(ws, unknown, np.int64)
+    cur = np.empty(ws, np.int64)
+    cols = np.empty(hs * ws, np.int64)  # the crossings, in raster order of the map
+    levs = np.empty(hs * ws, np.float32)
+    row_end = np.empty(hs, np.int64)
+    n = 0
+    for r in range(hs):
+        for c in range(ws):
             z = depth_mm[r, c]
             cur[c] = math.floor(z / step_mm) if math.isfinite(z) else unknown
-        for c in range(w):
+        for c in range(ws):
             lv = cur[c]
             if lv == unknown:
                 continue
+            best = unknown
             if c > 0 and cur[c - 1] != unknown and cur[c - 1] != lv:
-                _mark(out, r, c, np.float32(max(lv, cur[c - 1]) * step_mm), thick)
+                best = max(lv, cur[c - 1])
             if up[c] != unknown and up[c] != lv:
-                _mark(out, r, c, np.float32(max(lv, up[c]) * step_mm), thick)
+                best = max(best, max(lv, up[c]))
+            if best != unknown:
+                cols[n] = c
+                levs[n] = np.float32(best * step_mm)
+                n += 1
+        row_end[r] = n
         up, cur = cur, up
-
-
-@numba.njit(cache=True, nogil=True)
-def finite_pixels(values):
-    """(flat indices (K,) int64, values (K,) float32) of the finite pixels of ``values`` (H, W) float32,
-    in raster order."""
-    flat = values.ravel()
-    n = 0
-    for i in range(flat.size):
-        if math.isfinite(flat[i]):
-            n += 1
-    index = np.empty(n, np.int64)
-    out = np.empty(n, np.float32)
-    k = 0
-    for i in range(flat.size):
-        if math.isfinite(flat[i]):
-            index[k] = i
-            out[k] = flat[i]
-            k += 1
-    return index, out
+    total = 0
+    start = 0
+    for r in range(hs):
+        nr = max(0, min(stride, h - r * stride))  # (a map larger than the frame: its excess is cut)
+        for k in range(start, row_end[r]):
+            total += nr * max(0, min(stride, w - cols[k] * stride))
+        start = row_end[r]
+    index = np.empty(total, np.int64)
+    level = np.empty(total, np.float32)
+    m = 0
+    start = 0
+    for r in range(hs):
+        for dr in range(min(stride, h - r * stride)):
+            base = (r * stride + dr) * w
+            for k in range(start, row_end[r]):
+                c0 = cols[k] * stride
+                for dc in range(min(stride, w - c0)):
+                    index[m] = base + c0 + dc
+                    level[m] = levs[k]
+                    m += 1
+        start = row_end[r]
+    return index, level
 
 
 @numba.njit(cache=True, nogil=True)

@@ -13,6 +13,7 @@ the frame would have given (to the rounding of 8-bit values). Overlays stack
 
 from __future__ import annotations
 
+import functools
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -157,7 +158,7 @@ def ruler_overlay(shape: tuple[int, int], profile: LineProfile, measurement: Mea
     return overlay_from_drawing(lambda canvas: draw_scale(canvas, profile, measurement, polyp, inplace=True), shape)
 
 
-def contour_mask(depth_mm: np.ndarray, step_mm: float, thickness: int = 1) -> tuple[np.ndarray, np.ndarray]:
+def contour_mask(depth_mm: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
     """Iso-depth contours of a depth map: pixels where the depth crosses a multiple of ``step_mm``.
 
     Parameters
@@ -165,16 +166,14 @@ def contour_mask(depth_mm: np.ndarray, step_mm: float, thickness: int = 1) -> tu
     depth_mm : (H, W) float, mm, NaN where unknown
     step_mm : float
         Spacing of the contours in depth.
-    thickness : int
-        Contour width in pixels (1-4): each crossing also marks the ``thickness - 1`` pixels right
-        of and below it; where contours meet, the far one's level wins.
 
     Returns
     -------
     mask : (H, W) bool
         The right (or lower) pixel of each crossing between known horizontal (or vertical) neighbours.
     level_mm : (H, W) float32
-        At the mask, the contour's depth (the multiple of ``step_mm`` crossed); NaN elsewhere.
+        At the mask, the contour's depth (the multiple of ``step_mm`` crossed; where two meet, the
+        far one); NaN elsewhere.
 
     Examples
     --------
@@ -182,20 +181,61 @@ def contour_mask(depth_mm: np.ndarray, step_mm: float, thickness: int = 1) -> tu
     >>> mask.astype(int).tolist(), lev[mask].tolist()
     ([[0, 0, 1, 0, 1]], [10.0, 11.0])
     """
-    if not step_mm > 0:
-        raise ValueError(f"step_mm: must be > 0, got {step_mm}")
-    if not 1 <= thickness <= 4:
-        raise ValueError(f"thickness: must be within 1-4, got {thickness}")
-    d = np.asarray(depth_mm, dtype=np.float32)
-    if d.ndim != 2:
-        raise ValueError(f"depth_mm: must be (H, W), got shape {d.shape}")
-    lev = np.empty(d.shape, np.float32)
-    _k.contour_levels(np.ascontiguousarray(d), np.float32(step_mm), int(thickness), lev)
+    d = _depth_map(depth_mm, step_mm)
+    index, level = _k.contour_pixels(d, np.float32(step_mm), 1, d.shape[0], d.shape[1])
+    lev = np.full(d.shape, np.nan, np.float32)
+    lev.ravel()[index] = level
     return ~np.isnan(lev), lev
 
 
+def _depth_map(depth_mm: np.ndarray, step_mm: float) -> np.ndarray:
+    if not step_mm > 0:
+        raise ValueError(f"step_mm: must be > 0, got {step_mm}")
+    d = np.asarray(depth_mm, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"depth_mm: must be (H, W), got shape {d.shape}")
+    return np.ascontiguousarray(d)
+
+
+def contour_stride(shape: tuple[int, int]) -> int:
+    """Width (px) of the live overlays' lines on frames of ``shape`` (rows, cols), as thick as the
+    ruler's: the stride of the depth map :func:`depth_overlay` traces its contours on.
+
+    >>> contour_stride((1080, 1920)), contour_stride((720, 1280))
+    (2, 1)
+    """
+    return max(1, int(round(max(1.0, shape[1] / 960.0))))
+
+
+@functools.lru_cache(maxsize=4)
+def _colour_bar(h: int, w: int, near_mm: float, far_mm: float) -> SparseOverlay | None:
+    """The colour bar with its near and far depths (the same on every frame of a stream: drawn once)."""
+    from endo3d.reconstruct.dense import depth_picture
+
+    scale = max(1.0, w / 960.0)
+    th = contour_stride((h, w))
+    font, fs = cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale
+    bar_w, bar_h = int(16 * scale), int(min(h * 0.4, 160 * scale))
+    x0, y0 = int(12 * scale), h - bar_h - int(24 * scale)
+    if y0 <= int(12 * scale):
+        return None
+    bar = depth_picture(np.linspace(near_mm, far_mm, bar_h)[:, None].repeat(bar_w, axis=1), (near_mm, far_mm))
+    # the region: the bar and its two depths to its right, with room above and below for the text
+    pad = int(10 * scale)
+    rw, rh = min(w - x0, bar_w + int(60 * scale)), min(h - (y0 - pad), bar_h + 2 * pad)
+
+    def draw_bar(canvas: np.ndarray) -> np.ndarray:
+        canvas[pad:pad + bar_h, :bar_w] = bar
+        for y, z in ((pad, near_mm), (pad + bar_h, far_mm)):
+            cv2.putText(canvas, f"{z:.0f} mm", (bar_w + int(4 * scale), y + int(4 * scale)), font, fs,
+                        LABEL_RGB, th, cv2.LINE_AA)
+        return canvas
+
+    return overlay_from_drawing(draw_bar, (rh, rw), (h, w), (x0, y0 - pad))
+
+
 def depth_overlay(depth_mm: np.ndarray, range_mm: tuple[float, float], step_mm: float = 2.0,
-                  label: str | None = None) -> SparseOverlay:
+                  label: str | None = None, image_shape: tuple[int, int] | None = None) -> SparseOverlay:
     """Iso-depth contours coloured by depth (the colours of ``endo3d reconstruct``'s depth pictures),
     a colour bar with its near and far depths, and a label; the white-light image stays visible between.
 
@@ -205,56 +245,41 @@ def depth_overlay(depth_mm: np.ndarray, range_mm: tuple[float, float], step_mm: 
     Parameters
     ----------
     depth_mm : (H, W) float, mm
-        Dense depth map, NaN where unknown.
+        Dense depth map, NaN where unknown: of the frame, or (with ``image_shape``) of every
+        ``contour_stride(image_shape)``-th row and column of it (``dense_depth(..., stride_px=...)``).
     range_mm : (near, far)
         Depths at the two ends of the colour map.
     step_mm : float
         Contour spacing.
     label : str, optional
         Text drawn at the top left.
+    image_shape : (rows, cols), optional
+        The frame's size, when ``depth_mm`` is the strided map.
     """
     from endo3d.reconstruct.dense import depth_picture
 
-    h, w = depth_mm.shape
-    scale = max(1.0, w / 960.0)
-    th = max(1, int(round(scale)))  # as thick as the ruler's lines at this size
-    if th > 1:
-        # contours th pixels wide are traced on the depth map taken every th pixels, each crossing
-        # then filling its th x th block: the same lines at a th^2 smaller cost (the dense depth is
-        # an interpolation between stripes tens of pixels apart: it has no finer detail to lose)
-        _, lev = contour_mask(depth_mm[::th, ::th], step_mm, 1)
-        sub, level = _k.finite_pixels(lev)
-        r, c = np.divmod(sub, lev.shape[1])
-        dr, dc = np.divmod(np.arange(th * th), th)
-        rows, cols = (r[:, None] * th + dr).ravel(), (c[:, None] * th + dc).ravel()
-        inside = (rows < h) & (cols < w)
-        order = np.argsort(rows[inside] * w + cols[inside], kind="stable")
-        index = (rows[inside] * w + cols[inside])[order]
-        level = np.repeat(level, th * th)[inside][order]
+    h, w = depth_mm.shape if image_shape is None else (int(image_shape[0]), int(image_shape[1]))
+    th = contour_stride((h, w))  # as thick as the ruler's lines at this size
+    if image_shape is None:
+        sub_map = depth_mm[::th, ::th]
+    elif depth_mm.shape == (-(-h // th), -(-w // th)):
+        sub_map = depth_mm
     else:
-        _, lev = contour_mask(depth_mm, step_mm, 1)
-        index, level = _k.finite_pixels(lev)
+        raise ValueError(f"depth_mm: expected the map of every {th}-th pixel of a {w}x{h} frame, "
+                         f"shape {(-(-h // th), -(-w // th))}, got {depth_mm.shape}")
+    # contours th pixels wide are traced on the depth map taken every th pixels, each crossing then
+    # filling its th x th block: the same lines at a th^2 smaller cost (the dense depth is an
+    # interpolation between stripes tens of pixels apart: it has no finer detail to lose)
+    index, level = _k.contour_pixels(_depth_map(sub_map, step_mm), np.float32(step_mm), th, h, w)
     colours = depth_picture(level[None, :].astype(np.float64), range_mm)[0] if index.size else np.zeros((0, 3))
     ov = SparseOverlay((h, w), index.astype(np.intp), np.zeros((index.size, 1), np.float32),
                        colours.astype(np.float32))
-    font, fs = cv2.FONT_HERSHEY_SIMPLEX, 0.4 * scale
-    bar_w, bar_h = int(16 * scale), int(min(h * 0.4, 160 * scale))
-    x0, y0 = int(12 * scale), h - bar_h - int(24 * scale)
-    if y0 > int(12 * scale):
-        bar = depth_picture(np.linspace(range_mm[0], range_mm[1], bar_h)[:, None].repeat(bar_w, axis=1), range_mm)
-        # the region: the bar and its two depths to its right, with room above and below for the text
-        pad = int(10 * scale)
-        rw, rh = min(w - x0, bar_w + int(60 * scale)), min(h - (y0 - pad), bar_h + 2 * pad)
-
-        def draw_bar(canvas: np.ndarray) -> np.ndarray:
-            canvas[pad:pad + bar_h, :bar_w] = bar
-            for y, z in ((pad, range_mm[0]), (pad + bar_h, range_mm[1])):
-                cv2.putText(canvas, f"{z:.0f} mm", (bar_w + int(4 * scale), y + int(4 * scale)), font, fs,
-                            LABEL_RGB, th, cv2.LINE_AA)
-            return canvas
-
-        ov = ov.under(overlay_from_drawing(draw_bar, (rh, rw), (h, w), (x0, y0 - pad)))
+    bar = _colour_bar(h, w, float(range_mm[0]), float(range_mm[1]))
+    if bar is not None:
+        ov = ov.under(bar)
     if label:
+        scale = max(1.0, w / 960.0)
+        font = cv2.FONT_HERSHEY_SIMPLEX
         (tw, tht), base = cv2.getTextSize(label, font, 0.5 * scale, th)
         lx, ly = int(12 * scale), int(22 * scale)
         rx, ry = max(0, lx - 2), max(0, ly - tht - 2)

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from endo3d.io.system import SystemFile
-from endo3d.video.overlay import SparseOverlay, depth_overlay, ruler_overlay
+from endo3d.video.overlay import SparseOverlay, contour_stride, depth_overlay, ruler_overlay
 
 
 @dataclass
@@ -121,13 +121,17 @@ class ReconstructProcessor:
                                                        "depth_mm", "left_out")}}
         if r.refused is not None:
             return PatternResult(record, SparseOverlay.empty(image.shape[:2]) if self.draw_overlay else None)
-        dd = self.rec.dense(r)
+        # the map at the contours' stride: all the overlay draws, and its share of the frame
+        # estimated on every stride-th pixel
+        stride = contour_stride(image.shape[:2])
+        dd = self.rec.dense(r, stride)
         record["reconstruction"]["dense_share"] = float(np.isfinite(dd.depth_mm).mean())
         overlay = None
         if self.draw_overlay:
             lo, hi = s["depth_mm"]
             label = f"3D: {s['n_points']} points, depth {lo:.1f}-{hi:.1f} mm"
-            overlay = depth_overlay(dd.depth_mm, tuple(self.system.depth_range_mm), self.contour_step_mm, label)
+            overlay = depth_overlay(dd.depth_mm, tuple(self.system.depth_range_mm), self.contour_step_mm, label,
+                                    image.shape[:2])
         return PatternResult(record, overlay, r.points, {"stripe_id": r.stripe_id, "confidence": r.confidence})
 
 
