@@ -26,6 +26,7 @@ import math
 import numba
 import numpy as np
 
+from endo3d.detect.stripes import running_median
 from endo3d.geometry._kernels import cone_hit, ray_terms
 
 
@@ -287,3 +288,70 @@ def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, 
         dX[i, 1] = tu * d1 + t * e1
         dX[i, 2] = tu * d2 + t * e2
     return outside
+
+
+# status codes of point_checks
+POINT_OK, POINT_OUT_OF_RANGE, POINT_DEPTH_JUMP, POINT_VAGUE = 0, 1, 2, 3
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def point_checks(idx, track, n_tracks, pts, dX, sigma_px, conf_id, z_lo, z_hi, tol_mm, min_conf, window,
+                 status, conf, sig_z):
+    """The checks of the triangulated stripe points, in one pass over them (the selected points only,
+    not the frame's P peaks).
+
+    Parameters
+    ----------
+    idx : (N,) int64 — the points' peak indices, ascending; track : (P,) int — each peak's track
+        (-1: none), ``n_tracks`` of them
+    pts, dX : (N, 3) float64 — points (mm) and their derivative along the row (mm/px), NaN: no hit
+    sigma_px : (P,) float64 — each peak's centre uncertainty; conf_id : (P,) float64 — its identity's
+    z_lo, z_hi : depths (mm) a point must lie within
+    tol_mm, min_conf : the confidence is ``conf_id`` times the probability of being within ``tol_mm``
+        of the surface (Gaussian, sigma = |dX| sigma_px); below ``min_conf`` the point is vague
+    window : the depth-jump test's running median window (samples along the track)
+
+    Outputs (written in place)
+    --------------------------
+    status : (N,) int8 — POINT_OK, POINT_OUT_OF_RANGE (no hit, not finite, out of range),
+        POINT_DEPTH_JUMP (its depth leaves its track's running median (the window shifted inwards
+        at the track ends) by more than 0.3 mm or 2 %; tracks with fewer than ``window`` points in
+        range are not judged), POINT_VAGUE (confidence below ``min_conf``)
+    conf, sig_z : (N,) float64 — the confidence and the 1-sigma depth uncertainty (mm)
+    """
+    N = idx.shape[0]
+    counts = np.zeros(n_tracks + 1, np.int64)
+    for i in range(N):
+        x0, x1, x2 = pts[i, 0], pts[i, 1], pts[i, 2]
+        e0, e1, e2 = dX[i, 0], dX[i, 1], dX[i, 2]
+        good = (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2) and math.isfinite(e0)
+                and math.isfinite(e1) and math.isfinite(e2) and x2 >= z_lo and x2 <= z_hi)
+        status[i] = POINT_OK if good else POINT_OUT_OF_RANGE
+        s = sigma_px[idx[i]]
+        sig_z[i] = abs(e2) * s
+        conf[i] = conf_id[idx[i]] * math.erf(tol_mm / (math.sqrt(2.0) * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) * s))
+        t = track[idx[i]]
+        if good and t >= 0:
+            counts[t + 1] += 1
+    # the points in range, grouped by track (stable: along the track), long tracks only
+    for t in range(n_tracks):
+        if counts[t + 1] < window:
+            counts[t + 1] = 0
+    cuts = np.cumsum(counts)
+    fill = cuts[:-1].copy()
+    order = np.empty(cuts[-1], np.int64)
+    for i in range(N):
+        t = track[idx[i]]
+        if status[i] == POINT_OK and t >= 0 and counts[t + 1] > 0:
+            order[fill[t]] = i
+            fill[t] += 1
+    z = np.ascontiguousarray(pts[:, 2])
+    med = running_median(z, order, cuts, window, True)
+    for i in range(N):
+        if status[i] != POINT_OK:
+            continue
+        m = med[i]
+        if m == m and abs(z[i] - m) > max(0.3, 0.02 * m):
+            status[i] = POINT_DEPTH_JUMP
+        elif conf[i] < min_conf:
+            status[i] = POINT_VAGUE

@@ -11,20 +11,20 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.special import erf
 
 from endo3d.calib.laser import DepthSpline, triangulate_spline
 from endo3d.decode.stripes import CodedModel, DecodeOptions, decode_stripes
-from endo3d.detect.stripes import (StripeDetectOptions, detect_stripes, group_by_label, relative_amplitude,
-                                   running_median)
+from endo3d.detect.stripes import StripeDetectOptions, detect_stripes, group_by_label, relative_amplitude
 from endo3d.geometry.rays import ALPHA_PLANE_TOL, PARALLEL_TOL, ConeSurface, intersect_ray_cone
 from endo3d.io.errors import InputError
 from endo3d.io.system import SystemFile, check_frame_size, pattern_fingerprint
 from endo3d.patterns.pattern import Pattern
-from endo3d.reconstruct._kernels import cone_points
+from endo3d.reconstruct._kernels import (POINT_DEPTH_JUMP, POINT_OK, POINT_OUT_OF_RANGE, POINT_VAGUE, cone_points,
+                                         point_checks)
 from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
 
 
+DEPTH_JUMP_WINDOW = 9  # points along a track: the running median a point's depth is checked against
 RAY_GRID_PX = 4  # the camera rays of the stripe points: bilinear on a grid this fine (Camera.ray_grid)
 
 
@@ -147,59 +147,58 @@ class Reconstructor:
         det = detect_stripes(image, self.weights, opt.detect)
         dec = decode_stripes(det, self.model, opt.decode)
         P = det.uv.shape[0]
-        pts = np.full((P, 3), np.nan)
         strong = det.sigma_px <= opt.max_sigma_px
         if opt.min_relative_amplitude > 0 and P:
             strong &= ~_faint_segments(det, opt.min_relative_amplitude)
         sel = (dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & strong
         sel_i = np.nonzero(sel)[0]
-        lab = dec.stripe[sel]
-        dX_du = np.full((P, 3), np.nan)
-        pts[sel_i], dX_du[sel_i] = self._points_and_slopes(det.uv[sel_i], lab)
+        lab = dec.stripe[sel_i]
+        pts, dX_du = self._points_and_slopes(det.uv[sel_i], lab)
         z0, z1 = self.system.depth_range_mm
         span = z1 - z0
-        ok = sel & np.isfinite(pts).all(axis=1) & (pts[:, 2] >= z0 - 0.1 * span) & (pts[:, 2] <= z1 + 0.1 * span)
-        ok &= np.isfinite(dX_du).all(axis=1)
-        jump = _depth_jumps(det, pts, ok)
-        ok &= ~jump
         # uncertainty: the position's derivative along the row times the centre's sigma (the larger
-        # of the noise model's and the scatter realised along the track)
+        # of the noise model's and the scatter realised along the track); confidence: the
+        # identity's, times the probability that the point is within position_tol_mm of the
+        # surface given that uncertainty (the seed's "well-positioned" measure)
         sig_px = det.sigma_px if det.scatter_px is None else np.maximum(det.sigma_px, det.scatter_px)
-        sig_pos = np.linalg.norm(dX_du, axis=1) * sig_px
-        # confidence: the identity's, times the probability that the point is within position_tol_mm
-        # of the surface given its uncertainty (the seed's "well-positioned" measure)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            conf = dec.confidence * erf(opt.position_tol_mm / (np.sqrt(2.0) * sig_pos))
-        vague = ok & (conf < opt.min_confidence)
-        ok &= ~vague
+        N = sel_i.size
+        status = np.empty(N, np.int8)
+        conf, sig_z = np.empty(N), np.empty(N)
+        point_checks(sel_i, det.track, det.n_tracks, pts, dX_du, np.ascontiguousarray(sig_px, np.float64),
+                     np.ascontiguousarray(dec.confidence, np.float64), z0 - 0.1 * span, z1 + 0.1 * span,
+                     float(opt.position_tol_mm), float(opt.min_confidence), DEPTH_JUMP_WINDOW, status, conf, sig_z)
+        good = status == POINT_OK
+        ok = np.zeros(P, bool)
+        ok[sel_i[good]] = True
+        n_status = np.bincount(status, minlength=4)
         reasons: dict[str, int] = {}
+        n_reason = np.bincount(dec.reason[~ok].astype(np.intp), minlength=len(DECODE_REASONS))
         for code, txt in DECODE_REASONS.items():
-            n = int(((dec.reason == code) & ~ok).sum()) if code else 0
-            if n:
-                reasons[txt] = n
-        n_range = int((sel & ~ok & ~jump & ~vague).sum())
-        if n_range:
-            reasons["outside the calibrated depth range or no light-surface hit"] = n_range
-        if jump.any():
-            reasons["off its track's depth trend (an occlusion edge)"] = int(jump.sum())
-        n_low = int(((dec.stripe >= 0) & (dec.confidence < opt.min_confidence)).sum() + vague.sum())
+            if code and n_reason[code]:
+                reasons[txt] = int(n_reason[code])
+        if n_status[POINT_OUT_OF_RANGE]:
+            reasons["outside the calibrated depth range or no light-surface hit"] = int(n_status[POINT_OUT_OF_RANGE])
+        if n_status[POINT_DEPTH_JUMP]:
+            reasons["off its track's depth trend (an occlusion edge)"] = int(n_status[POINT_DEPTH_JUMP])
+        n_low = int(((dec.stripe >= 0) & (dec.confidence < opt.min_confidence)).sum() + n_status[POINT_VAGUE])
         if n_low:
             reasons["confidence below the minimum"] = n_low
         n_faint = int(((dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & ~strong).sum())
         if n_faint:
             reasons[f"faint light: centre uncertainty above {opt.max_sigma_px:g} px, or below "
                     f"{opt.min_relative_amplitude:g} of its track's amplitude"] = n_faint
-        sig_z = np.abs(dX_du[ok, 2]) * sig_px[ok]
+        n_ok = int(n_status[POINT_OK])
         refused = None
         if P == 0:
             refused = "no stripe found in the frame"
-        elif ok.sum() < opt.min_identified_share * P:
-            refused = (f"no stripe decoded: {int(ok.sum())} of {P} stripe points identified "
+        elif n_ok < opt.min_identified_share * P:
+            refused = (f"no stripe decoded: {n_ok} of {P} stripe points identified "
                        "(a frame of another pattern, or the scene outside the calibrated range)")
         if refused:
             return Reconstruction(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int32), np.zeros(0),
                                   np.zeros(0), P, reasons, refused)
-        return Reconstruction(pts[ok], det.uv[ok], dec.stripe_id[ok], conf[ok], sig_z, P, reasons, None)
+        keep = sel_i[good]
+        return Reconstruction(pts[good], det.uv[keep], dec.stripe_id[keep], conf[good], sig_z[good], P, reasons, None)
 
     def _points_and_slopes(self, uv: np.ndarray, lab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points (N, 3) mm of ``uv`` (N, 2) on the light surfaces of stripes ``lab`` (N,) and their
@@ -284,21 +283,3 @@ def _faint_segments(det, min_share: float) -> np.ndarray:
     best = np.full(n_seg, np.inf)
     best[nonempty] = np.maximum.reduceat(rel[order], cuts[:-1][nonempty])
     return best[np.maximum(det.segment, 0)] < min_share
-
-
-def _depth_jumps(det, pts: np.ndarray, ok: np.ndarray, window: int = 9) -> np.ndarray:
-    """(P,) True for points whose depth leaves their track's running median by more than 0.3 mm or
-    2 % (a peak of another surface picked up at an occlusion edge, a specular glint on the stripe).
-    The window is shifted inwards at the track ends: repeating the last samples there (a centred
-    window) would let the few points past a depth step, light of the other side, set the median.
-    Tracks with fewer than ``window`` valid points are not judged."""
-    lab = np.where(ok, det.track, -1).astype(np.int64)
-    order, cuts = group_by_label(lab, det.n_tracks)
-    short = np.diff(cuts) < window
-    if short.any():  # leave those tracks out
-        lab[np.isin(lab, np.nonzero(short)[0])] = -1
-        order, cuts = group_by_label(lab, det.n_tracks)
-    z = np.ascontiguousarray(pts[:, 2])
-    med = running_median(z, order, cuts, window, True)
-    with np.errstate(invalid="ignore"):
-        return np.abs(z - med) > np.maximum(0.3, 0.02 * med)

@@ -1,0 +1,109 @@
+"""The checks of the triangulated stripe points (reconstruct._kernels.point_checks) against their
+definition: range, depth jumps along a track (running median, window shifted inwards at the ends,
+short tracks not judged), confidence and depth uncertainty."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from endo3d.reconstruct._kernels import (POINT_DEPTH_JUMP, POINT_OK, POINT_OUT_OF_RANGE, POINT_VAGUE,
+                                         point_checks)
+
+WINDOW = 9
+
+
+def reference(idx, track, pts, dX, sigma, conf_id, z_lo, z_hi, tol, min_conf, window=WINDOW):
+    """The same checks written out with NumPy, point by point."""
+    N = idx.size
+    good = np.isfinite(pts).all(axis=1) & np.isfinite(dX).all(axis=1) & (pts[:, 2] >= z_lo) & (pts[:, 2] <= z_hi)
+    status = np.where(good, POINT_OK, POINT_OUT_OF_RANGE)
+    s = sigma[idx]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        conf = conf_id[idx] * np.array([math.erf(v) for v in tol / (np.sqrt(2.0) * np.linalg.norm(dX, axis=1) * s)])
+    for t in np.unique(track[idx]):
+        if t < 0:
+            continue
+        members = np.nonzero(good & (track[idx] == t))[0]  # along the track (idx ascending)
+        n = members.size
+        if n < window:
+            continue
+        z = pts[members, 2]
+        for k in range(n):
+            lo = min(max(k - window // 2, 0), n - window)
+            med = np.median(z[lo:lo + window])
+            if abs(z[k] - med) > max(0.3, 0.02 * med):
+                status[members[k]] = POINT_DEPTH_JUMP
+    status[(status == POINT_OK) & (conf < min_conf)] = POINT_VAGUE
+    return status, conf, np.abs(dX[:, 2]) * s
+
+
+def run(idx, track, pts, dX, sigma, conf_id, z_lo=10.0, z_hi=60.0, tol=0.5, min_conf=0.5):
+    N = idx.size
+    status, conf, sig_z = np.empty(N, np.int8), np.empty(N), np.empty(N)
+    point_checks(idx, track, int(track.max()) + 1 if track.size else 0, pts, dX, sigma, conf_id, z_lo, z_hi, tol,
+                 min_conf, WINDOW, status, conf, sig_z)
+    return status, conf, sig_z
+
+
+def test_a_step_on_a_track_and_the_other_checks():
+    # one track of 30 points at 30 mm with a 3-point glint 2 mm nearer, one short track (5 points)
+    # with a jump that is not judged, a point beyond the range, one without a hit, one vague point
+    P = 40
+    track = np.r_[np.zeros(30, np.int64), np.ones(5, np.int64), -np.ones(5, np.int64)]
+    idx = np.arange(P, dtype=np.int64)
+    pts = np.column_stack([np.zeros(P), np.zeros(P), np.full(P, 30.0)])
+    pts[12:15, 2] = 28.0
+    pts[32, 2] = 25.0
+    pts[36, 2] = 80.0
+    pts[37] = np.nan
+    dX = np.tile([0.02, 0.0, 0.05], (P, 1))
+    sigma = np.full(P, 0.1)
+    conf_id = np.full(P, 0.95)
+    conf_id[39] = 0.4
+    status, conf, sig_z = run(idx, track, pts, dX, sigma, conf_id)
+    assert (status[12:15] == POINT_DEPTH_JUMP).all()
+    assert (np.delete(status[:30], [12, 13, 14]) == POINT_OK).all()
+    assert (status[30:35] == POINT_OK).all()  # too short to be judged
+    assert status[36] == status[37] == POINT_OUT_OF_RANGE
+    assert status[39] == POINT_VAGUE
+    np.testing.assert_allclose(sig_z, 0.05 * sigma)
+    want = 0.95 * math.erf(0.5 / (math.sqrt(2) * math.hypot(0.02, 0.05) * 0.1))
+    assert conf[0] == pytest.approx(want, rel=1e-12)
+    ref = reference(idx, track, pts, dX, sigma, conf_id, 10.0, 60.0, 0.5, 0.5)
+    np.testing.assert_array_equal(status, ref[0])
+    np.testing.assert_allclose(conf[np.isfinite(ref[1])], ref[1][np.isfinite(ref[1])], rtol=1e-12)
+
+
+def test_zero_uncertainty_is_full_confidence_and_empty_input():
+    status, conf, _ = run(np.array([0], np.int64), np.array([0]), np.array([[0.0, 0.0, 30.0]]),
+                          np.zeros((1, 3)), np.zeros(1), np.ones(1))
+    assert status[0] == POINT_OK and conf[0] == 1.0
+    status, conf, _ = run(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3)),
+                          np.zeros(0), np.zeros(0))
+    assert status.size == 0
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(0, 200), n_tracks=st.integers(1, 6))
+def test_matches_the_reference(seed, n, n_tracks):
+    rng = np.random.default_rng(seed)
+    P = n + 20
+    track = rng.integers(-1, n_tracks, P)
+    idx = np.sort(rng.choice(P, size=n, replace=False)).astype(np.int64)
+    z = 30.0 + np.cumsum(rng.normal(0.0, 0.05, n)) + np.where(rng.random(n) < 0.1, rng.normal(0.0, 3.0, n), 0.0)
+    pts = np.column_stack([rng.normal(0, 5, n), rng.normal(0, 5, n), z])
+    pts[rng.random(n) < 0.05] = np.nan
+    dX = rng.normal(0.0, 0.05, (n, 3))
+    sigma = rng.uniform(0.01, 0.5, P)
+    conf_id = rng.uniform(0.0, 1.0, P)
+    got = run(idx, track, pts, dX, sigma, conf_id, 25.0, 35.0)
+    ref = reference(idx, track, pts, dX, sigma, conf_id, 25.0, 35.0, 0.5, 0.5)
+    np.testing.assert_array_equal(got[0], ref[0])
+    fin = np.isfinite(ref[1])
+    np.testing.assert_allclose(got[1][fin], ref[1][fin], rtol=1e-12)
+    np.testing.assert_allclose(got[2][fin], ref[2][fin], rtol=1e-12)
