@@ -495,9 +495,9 @@ def _local_quadratic_residuals(u, v, cuts, half):
     group within +-``half`` rows (NaN where fewer than 5 peaks are there). ``u``, ``v`` (P,) are in
     group order (group g is [cuts[g], cuts[g + 1]), by row), so the windows are contiguous runs.
 
-    The window's power sums are slid along the group (O(1) per peak) in coordinates relative to
-    the group's first peak, and shifted to the window's centre by the binomial expansion (within
-    1e-7 px of the direct sums on HD frames).
+    The window's power sums are slid along the group (O(1) per peak) in coordinates relative to an
+    anchor peak (re-anchored, the sums recomputed, when the window has moved two half-widths on),
+    and shifted to the window's centre by the binomial expansion (within 1e-7 px of direct fits).
     """
     out = np.full(u.shape[0], np.nan)
     for g in range(cuts.shape[0] - 1):
@@ -537,6 +537,24 @@ def _local_quadratic_residuals(u, v, cuts, half):
                 T1 += Y * X
                 T2 += Y * X2
                 b += 1
+            if v0 - vr > 2.0 * half:
+                # re-anchored on the window's first peak, the sums recomputed: the coordinates stay
+                # within a few windows, and the add/remove rounding does not build up along the group
+                vr = v[a]
+                ur = u[a]
+                S0 = S1 = S2 = S3 = S4 = T0 = T1 = T2 = 0.0
+                for k in range(a, b):
+                    X = v[k] - vr
+                    Y = u[k] - ur
+                    X2 = X * X
+                    S0 += 1.0
+                    S1 += X
+                    S2 += X2
+                    S3 += X2 * X
+                    S4 += X2 * X2
+                    T0 += Y
+                    T1 += Y * X
+                    T2 += Y * X2
             if b - a < 5:
                 continue
             # power sums of d = X - c (c: this peak's row) and of y = Y - e (e: its u), then the
