@@ -23,9 +23,9 @@ SHAPE = (36, 64)
 class ListSource(FrameSource):
     """Frames from a list of kinds; remembers which array was which kind. ``break_at``: fail there."""
 
-    def __init__(self, kinds, rng, fps=25.0, pace=False, break_at=None, shape=SHAPE):
+    def __init__(self, kinds, rng, fps=25.0, pace=False, break_at=None, shape=SHAPE, read_only=False):
         super().__init__("list", fps, pace)
-        self.kinds, self.break_at = kinds, break_at
+        self.kinds, self.break_at, self.read_only = kinds, break_at, read_only
         self.kind_of: dict[int, str] = {}
         self._keep = []  # the arrays stay alive, so their ids stay theirs
         self.rng, self.shape = rng, shape
@@ -42,6 +42,7 @@ class ListSource(FrameSource):
                 img = tissue
             self.kind_of[id(img)] = k
             self._keep.append(img)
+            img.setflags(write=not self.read_only)
             yield i, i / self.fps, img
         self.end_reason = "end of the list"
 
@@ -102,6 +103,19 @@ def test_white_frames_out_with_the_overlay_pattern_frames_processed(tmp_path, rn
     assert len(frames) == st.pattern_in and all(x["index"] % 2 == 1 for x in frames)
     assert res.stats.clouds_written == 3 and len(list((tmp_path / "o" / "clouds").glob("*.ply"))) == 3
     assert (tmp_path / "o" / "annotated.mp4").stat().st_size > 0
+
+
+def test_read_only_source_frames_are_copied_before_the_overlay_is_drawn(rng):
+    # a source that hands out its own buffers (the simulator's clip) read-only: they stay as they
+    # were, and the white frames still go out with the overlay
+    kinds = ["white", "pattern"] * 10
+    src, rec = ListSource(kinds, rng, read_only=True), Recorder()
+    res = LivePipeline(FakeProcessor(), RunOptions(lossless=True), sinks=[rec]).run(src)
+    assert res.ok and res.stats.white_out >= 8
+    drawn = [f for f in rec.frames if (f[0, 0] == 255).all()]
+    assert drawn and all(id(f) not in src.kind_of for f in drawn)
+    assert not any((f[0, 0] == 255).all() for f in src._keep)
+    assert all(not f.flags.writeable for f in src._keep)
 
 
 def test_a_slow_worker_drops_the_oldest_pattern_frame_and_never_delays_the_passthrough(rng):

@@ -395,6 +395,8 @@ class LivePipeline:
         if d.kind == "white":
             ov = self._overlay
             if ov is not None and frame.timestamp_s - ov[1] <= self.options.overlay_max_age_s:
+                if ov[0].n_pixels and not frame.image.flags.writeable:  # a source's own buffer
+                    frame = Frame(frame.index, frame.timestamp_s, frame.image.copy())
                 ov[0].composite(frame.image)
             st.passthrough.add(time.perf_counter() - t0)
             for s in sinks:

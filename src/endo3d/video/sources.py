@@ -46,7 +46,8 @@ class Frame:
     timestamp_s : float
         Stream time of the frame, seconds.
     image : (H, W, 3) uint8
-        RGB. The pipeline draws the overlays on it in place: a source hands out a fresh array per frame.
+        RGB. The pipeline draws the overlays on it in place: a source hands out a fresh array per frame,
+        or a read-only one (its own buffer, which the pipeline copies before it draws).
     """
 
     index: int
@@ -446,6 +447,10 @@ class SimSource(FrameSource):
         super().__init__(name, float(spec.fps), options.pace)
         self.spec = spec
         self.white, self.pattern = render_clip(spec, options, progress)
+        # the frames go out as read-only views of the clip (the pipeline copies a white frame
+        # before it draws on it; a pattern frame is only read): no 6 MB copy per HD frame
+        for f in (*self.white, *self.pattern):
+            f.setflags(write=False)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -465,7 +470,7 @@ class SimSource(FrameSource):
         while True:
             if not (self.spec.drop and rng.random() < self.spec.drop):
                 frames = self.pattern if self.kind_at(slot) == "pattern" else self.white
-                yield slot, slot / self.fps, frames[(slot // 2) % n].copy()
+                yield slot, slot / self.fps, frames[(slot // 2) % n]
             slot += 1
 
 
