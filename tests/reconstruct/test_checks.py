@@ -107,3 +107,49 @@ def test_matches_the_reference(seed, n, n_tracks):
     fin = np.isfinite(ref[1])
     np.testing.assert_allclose(got[1][fin], ref[1][fin], rtol=1e-12)
     np.testing.assert_allclose(got[2][fin], ref[2][fin], rtol=1e-12)
+
+
+def faint_reference(amplitude, track, segment, window, share):
+    """Segments whose brightest peak over its track's running median (shifted-end windows) is below share."""
+    P = amplitude.size
+    rel = np.ones(P)
+    for t in np.unique(track[track >= 0]):
+        members = np.nonzero(track == t)[0]
+        n, w = members.size, min(window, members.size)
+        a = amplitude[members].astype(np.float64)
+        for k in range(n):
+            s = min(max(k - w // 2, 0), n - w)
+            med = np.sort(a[s:s + w])[(w - 1) // 2]
+            rel[members[k]] = a[k] / med
+    best = np.full(segment.max() + 1 if P else 0, -np.inf)
+    np.maximum.at(best, segment, rel)
+    return best[segment] < share
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), P=st.integers(1, 400), n_tracks=st.integers(1, 5),
+       window=st.sampled_from([5, 8, 41]), share=st.sampled_from([0.1, 0.5, 1.0]))
+def test_faint_segments_match_the_running_median_definition(seed, P, n_tracks, window, share):
+    from endo3d.reconstruct._kernels import faint_segments
+
+    rng = np.random.default_rng(seed)
+    track = rng.integers(-1, n_tracks, P)
+    # segments: runs of peaks within a track, a few of them faint (light leaking past an occluder)
+    segment = np.cumsum(rng.random(P) < 0.15)
+    amplitude = rng.uniform(50.0, 200.0, P).astype(np.float32)
+    faint_seg = rng.random(segment.max() + 1) < 0.3
+    amplitude[faint_seg[segment]] *= np.float32(rng.choice([0.01, 0.05, 0.3, 1.0]))
+    got = faint_segments(amplitude, track, n_tracks, segment, int(segment.max()) + 1, window, share)
+    np.testing.assert_array_equal(got, faint_reference(amplitude, track, segment, window, share))
+
+
+def test_faint_tail_of_a_track_is_found():
+    # a track of 60 bright peaks (segment 0) and a faint 6-peak tail past an occluder (segment 1);
+    # a third segment on no track is never faint
+    from endo3d.reconstruct._kernels import faint_segments
+
+    amplitude = np.r_[np.full(60, 120.0), np.full(6, 5.0), np.full(4, 1.0)].astype(np.float32)
+    track = np.r_[np.zeros(66, np.int64), -np.ones(4, np.int64)]
+    segment = np.r_[np.zeros(60, np.int64), np.ones(6, np.int64), np.full(4, 2)]
+    got = faint_segments(amplitude, track, 1, segment, 3, 41, 0.1)
+    assert not got[:60].any() and got[60:66].all() and not got[66:].any()

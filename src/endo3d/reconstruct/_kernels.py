@@ -26,7 +26,7 @@ import math
 import numba
 import numpy as np
 
-from endo3d.detect.stripes import running_median
+from endo3d.detect.stripes import group_by_label, running_median
 from endo3d.geometry._kernels import cone_hit, ray_terms
 
 
@@ -355,3 +355,78 @@ def point_checks(idx, track, n_tracks, pts, dX, sigma_px, conf_id, z_lo, z_hi, t
             status[i] = POINT_DEPTH_JUMP
         elif conf[i] < min_conf:
             status[i] = POINT_VAGUE
+
+
+@numba.njit(cache=True, nogil=True)
+def faint_segments(amplitude, track, n_tracks, segment, n_seg, window, share):
+    """(P,) True for the peaks of segments all of whose peaks are fainter than ``share`` times
+    their track's running median amplitude (``window`` samples along the track, the window
+    shifted inwards at the track ends, all of a shorter track, the lower middle of an even count:
+    :func:`endo3d.detect.stripes.running_median` with ``shift_ends``). Peaks on no track are
+    never faint, nor are the segments that hold one.
+
+    The median is not computed: ``a < share * median`` exactly when at most ``(w - 1) // 2`` of
+    the ``w`` window values ``m`` have ``share * m <= a``, which is certain where ``a`` is below
+    the window's smallest ``share * m`` and impossible where it is at least the largest; those
+    bounds are running minima and maxima (van Herk's blocks of the window's size), so only the
+    few peaks between them are counted. On stripe frames nearly every peak is above its window's
+    ``share`` times maximum.
+    """
+    P = amplitude.shape[0]
+    order, cuts = group_by_label(track, n_tracks)
+    below = np.zeros(P, np.bool_)
+    ca = np.empty(P)
+    hi = np.empty(P)
+    lo = np.empty(P)
+    thi = np.empty(P)
+    tlo = np.empty(P)
+    for g in range(n_tracks):
+        b0, b1 = cuts[g], cuts[g + 1]
+        n = b1 - b0
+        if n == 0:
+            continue
+        w = min(window, n)
+        h = w // 2
+        for k in range(n):
+            ca[k] = share * amplitude[order[b0 + k]]
+        for k in range(n):  # running max / min from each block's start ...
+            if k % w == 0:
+                hi[k] = ca[k]
+                lo[k] = ca[k]
+            else:
+                hi[k] = max(hi[k - 1], ca[k])
+                lo[k] = min(lo[k - 1], ca[k])
+        t_hi = -np.inf
+        t_lo = np.inf
+        for k in range(n - 1, -1, -1):  # ... and to its end
+            if k == n - 1 or (k + 1) % w == 0:
+                t_hi = ca[k]
+                t_lo = ca[k]
+            else:
+                t_hi = max(t_hi, ca[k])
+                t_lo = min(t_lo, ca[k])
+            thi[k] = t_hi
+            tlo[k] = t_lo
+        for k in range(n):
+            s = min(max(k - h, 0), n - w)  # the window [s, s + w): two blocks at most
+            e = s + w - 1
+            a = amplitude[order[b0 + k]]
+            upper = max(thi[s], hi[e])  # (one whole block when s starts one)
+            lower = min(tlo[s], lo[e])
+            if a >= upper:
+                continue
+            if a < lower:
+                below[order[b0 + k]] = True
+                continue
+            cnt = 0
+            for j in range(s, s + w):
+                cnt += ca[j] <= a
+            below[order[b0 + k]] = cnt <= (w - 1) // 2
+    seg_faint = np.ones(n_seg, np.bool_)
+    for p in range(P):
+        if not below[p]:
+            seg_faint[segment[p]] = False
+    out = np.empty(P, np.bool_)
+    for p in range(P):
+        out[p] = seg_faint[segment[p]]
+    return out

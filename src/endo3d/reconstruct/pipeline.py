@@ -14,16 +14,17 @@ import numpy as np
 
 from endo3d.calib.laser import DepthSpline, triangulate_spline
 from endo3d.decode.stripes import CodedModel, DecodeOptions, decode_stripes
-from endo3d.detect.stripes import StripeDetectOptions, detect_stripes, group_by_label, relative_amplitude
+from endo3d.detect.stripes import StripeDetectOptions, detect_stripes
 from endo3d.geometry.rays import ALPHA_PLANE_TOL, PARALLEL_TOL, ConeSurface, intersect_ray_cone
 from endo3d.io.errors import InputError
 from endo3d.io.system import SystemFile, check_frame_size, pattern_fingerprint
 from endo3d.patterns.pattern import Pattern
 from endo3d.reconstruct._kernels import (POINT_DEPTH_JUMP, POINT_OK, POINT_OUT_OF_RANGE, POINT_VAGUE, cone_points,
-                                         point_checks)
+                                         faint_segments, point_checks)
 from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
 
 
+FAINT_WINDOW = 41  # peaks along a track: the running median amplitude a segment is compared with
 DEPTH_JUMP_WINDOW = 9  # points along a track: the running median a point's depth is checked against
 RAY_GRID_PX = 4  # the camera rays of the stripe points: bilinear on a grid this fine (Camera.ray_grid)
 
@@ -149,7 +150,8 @@ class Reconstructor:
         P = det.uv.shape[0]
         strong = det.sigma_px <= opt.max_sigma_px
         if opt.min_relative_amplitude > 0 and P:
-            strong &= ~_faint_segments(det, opt.min_relative_amplitude)
+            strong &= ~faint_segments(det.amplitude, det.track, det.n_tracks, det.segment, int(det.segment.max()) + 1,
+                                      FAINT_WINDOW, float(opt.min_relative_amplitude))
         sel = (dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & strong
         sel_i = np.nonzero(sel)[0]
         lab = dec.stripe[sel_i]
@@ -268,18 +270,3 @@ class Reconstructor:
         ``stride_px``-th row and column only: see :func:`~endo3d.reconstruct.dense.dense_depth`)."""
         w, h = self.image_size
         return dense_depth(rec.uv, rec.points[:, 2], (h, w), self.options.dense, stride_px)
-
-
-def _faint_segments(det, min_share: float) -> np.ndarray:
-    """(P,) True for the peaks of segments whose brightest peak is below ``min_share`` of its
-    track's running median amplitude (the median's window shifted inwards at the track ends, so
-    that a faint tail is compared with the track)."""
-    rel = relative_amplitude(det, shift_ends=True)
-    n_seg = int(det.segment.max()) + 1 if det.segment.size else 0
-    order, cuts = group_by_label(det.segment, n_seg)
-    if order.size == 0:
-        return np.zeros(det.uv.shape[0], bool)
-    nonempty = cuts[1:] > cuts[:-1]
-    best = np.full(n_seg, np.inf)
-    best[nonempty] = np.maximum.reduceat(rel[order], cuts[:-1][nonempty])
-    return best[np.maximum(det.segment, 0)] < min_share
