@@ -5,8 +5,10 @@ system is calibrated from its own simulated board views (cached in the work fold
 simulator (:class:`endo3d.video.sources.SimSource`) is played through :class:`LivePipeline`:
 
 * throughput: the stream rate sustained in lossless mode (no pacing, nothing dropped: every pattern
-  frame processed), frames per second after the first 40 % of the run, with the process on one core (one worker thread) and on two
-  (two worker processes, :mod:`endo3d.video.workers`);
+  frame processed): stream frames per second whose pattern frames were processed, from 40 % of the
+  run until the source loop ends (the start-up and the workers' shutdown left out), with the
+  process on one core (one worker thread) and on two (two worker processes,
+  :mod:`endo3d.video.workers`);
 * real time: the HD stream paced at 25 frames/s for a while, two worker processes on two cores:
   pattern frames dropped, the latency
   the passthrough adds to a white-light frame (classification and overlay), the headroom (the
@@ -58,15 +60,21 @@ def _ensure_system(work: Path, pattern: str, width: int, log) -> Path:
     return sysj
 
 
-def _sustained_fps(trace: list[tuple[float, int]], stats) -> float:
-    """Frames per second after the first 40 % of the run (the start-up left out: a worker process's
-    first pattern frames load its compiled kernels); the whole run's rate when the trace is too short."""
-    trace = trace + [(stats.elapsed_s, stats.frames_in)]
-    t0, n0 = next(((t, n) for t, n in trace if n >= 0.4 * stats.frames_in), trace[0])
-    t1, n1 = trace[-1]
-    if t1 - t0 < 0.5 or n1 <= n0:
+def _sustained_fps(trace: list[tuple[float, int, int]], stats) -> float:
+    """Stream frames per second whose pattern frames were processed, after the first 40 % of the run
+    (the start-up left out: a worker process's first pattern frames load its compiled kernels) and
+    before the source loop ended (the drain and the shutdown of the worker processes left out).
+
+    ``trace``: (elapsed_s, frames_in, pattern_processed) at each progress report. Counting processed
+    pattern frames, not frames handed in, keeps the frames waiting in the queue out of the rate. The
+    whole run's rate when the trace is too short.
+    """
+    live = [x for x in trace if x[0] <= stats.streaming_s]
+    start = next((x for x in live if x[1] >= 0.4 * stats.frames_in), None)
+    per_pattern = stats.frames_in / max(stats.pattern_in, 1)  # stream frames per pattern frame (~2)
+    if start is None or live[-1][0] - start[0] < 0.5 or live[-1][2] <= start[2]:
         return stats.frames_in / stats.elapsed_s
-    return (n1 - n0) / (t1 - t0)
+    return (live[-1][2] - start[2]) * per_pattern / (live[-1][0] - start[0])
 
 
 def _rss_mb() -> float:
@@ -126,7 +134,7 @@ def run_live_bench(work: Path, quick: bool = False, progress=None) -> BenchResul
         configs = [("ruler", "line", 1280)]
         if (work / "quick_3d_direct_system.json").is_file():
             configs.append(("3d", "direct", 1280))
-    n_thr = 200 if quick else 480
+    n_thr = 200 if quick else 960
     through: dict[tuple[str, int, int], float] = {}
     lives: dict[tuple[str, int], _Live] = {}
     for kind, pattern, width in configs:
@@ -136,11 +144,11 @@ def run_live_bench(work: Path, quick: bool = False, progress=None) -> BenchResul
         w, h = live.size
         for n_cores in (1, 2):
             log(f"live: {kind} {w}x{h} throughput on {n_cores} core(s)")
-            trace: list[tuple[float, int]] = []
+            trace: list[tuple[float, int, int]] = []
             with cores(n_cores):
                 live.run(8, pace=False)  # warm-up: compiled kernels, caches
                 r = live.run(n_thr, pace=False, workers=n_cores,
-                             progress=lambda st: trace.append((st.elapsed_s, st.frames_in)))
+                             progress=lambda st: trace.append((st.elapsed_s, st.frames_in, st.pattern_processed)))
             st = r.stats
             fps = _sustained_fps(trace, st)
             through[kind, width, n_cores] = fps

@@ -142,6 +142,9 @@ class RunStats:
     video_dropped: int = 0
     clouds_written: int = 0
     elapsed_s: float = 0.0
+    # seconds until the source loop ended; the rest of elapsed_s is the drain of the pattern queue
+    # and the shutdown of the workers
+    streaming_s: float = 0.0
     passthrough: Samples = field(default_factory=Samples)  # arrival to hand-over of a white frame, s
     processing: Samples = field(default_factory=Samples)  # one pattern frame in the worker, s
 
@@ -151,7 +154,7 @@ class RunStats:
                 "pattern_processed": self.pattern_processed, "pattern_dropped": self.pattern_dropped,
                 "held_back": self.held_back, "phase_flips": self.phase_flips, "video_written": self.video_written,
                 "video_dropped": self.video_dropped, "clouds_written": self.clouds_written,
-                "elapsed_s": self.elapsed_s,
+                "elapsed_s": self.elapsed_s, "streaming_s": self.streaming_s,
                 "input_fps": self.frames_in / self.elapsed_s if self.elapsed_s > 0 else None,
                 "passthrough_ms": self.passthrough.summary_ms(), "processing_ms": self.processing.summary_ms()}
 
@@ -325,6 +328,7 @@ class LivePipeline:
         except KeyboardInterrupt:
             reason, interrupted = "interrupted (Ctrl-C)", True
         finally:
+            st.streaming_s = time.perf_counter() - t_start
             close = getattr(it, "close", None)
             if close is not None:
                 close()
