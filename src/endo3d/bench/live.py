@@ -195,22 +195,28 @@ def run_live_bench(work: Path, quick: bool = False, progress=None) -> BenchResul
     res.add("live", f"{label} with the annotated MPEG-4 video written, 2 cores", r.stats.frames_in / r.stats.elapsed_s,
             "frames/s")
 
-    # memory over a long run: 10 minutes of stream at 25 frames/s (quick: 30 s)
+    # memory over a long run: 10 minutes of stream at 25 frames/s for each kind (quick: 30 s, the ruler)
     n_long = int((30 if quick else 600) * STREAM_FPS)
-    log(f"live: memory over {n_long} frames")
-    trace: list[tuple[int, float]] = []
-    with cores(2):
-        # one process (the worker a thread in it), so that its resident set is the whole pipeline's
-        r = live.run(n_long, pace=False, workers=1, progress=lambda st: trace.append((st.frames_in, _rss_mb())))
-    trace.append((r.stats.frames_in, _rss_mb()))
-    fr = np.array([t[0] for t in trace], float)
-    mb = np.array([t[1] for t in trace], float)
-    warm = fr >= 0.2 * fr[-1]
-    if warm.sum() >= 2 and np.isfinite(mb[warm]).all():
-        growth = float(mb[warm][-1] - mb[warm][0])
-        minutes = r.stats.frames_in / STREAM_FPS / 60
-        res.add("live", f"{label}, one process: memory over {r.stats.frames_in} frames ({minutes:.1f} min at 25 frames/s), growth "
-                f"after the first 20 % (resident {mb[-1]:.0f} MB)", growth, "MB", "flat (< 20)", abs(growth) < 20)
-    res.series["memory"] = [{"frames": int(f), "rss_mb": float(m)} for f, m in zip(fr, mb)]
+    res.series["memory"] = []
+    for (kind, wd), live in lives.items():
+        if wd != width or (quick and kind != "ruler"):
+            continue
+        label = f"{kind} {live.size[0]}x{live.size[1]}"
+        log(f"live: {label} memory over {n_long} frames")
+        trace: list[tuple[int, float]] = []
+        with cores(2):
+            # one process (the worker a thread in it), so that its resident set is the whole pipeline's
+            r = live.run(n_long, pace=False, workers=1, progress=lambda st: trace.append((st.frames_in, _rss_mb())))
+        trace.append((r.stats.frames_in, _rss_mb()))
+        fr = np.array([t[0] for t in trace], float)
+        mb = np.array([t[1] for t in trace], float)
+        warm = fr >= 0.2 * fr[-1]
+        if warm.sum() >= 2 and np.isfinite(mb[warm]).all():
+            growth = float(mb[warm][-1] - mb[warm][0])
+            minutes = r.stats.frames_in / STREAM_FPS / 60
+            res.add("live", f"{label}, one process: memory over {r.stats.frames_in} frames ({minutes:.1f} min at 25 "
+                    f"frames/s), growth after the first 20 % (resident {mb[-1]:.0f} MB)", growth, "MB", "flat (< 20)",
+                    abs(growth) < 20)
+        res.series["memory"] += [{"kind": kind, "frames": int(f), "rss_mb": float(m)} for f, m in zip(fr, mb)]
     (work / "live_bench.json").write_text(json.dumps(json_ready({"version": 1, "series": res.series}), indent=1) + "\n")
     return res

@@ -141,10 +141,12 @@ def _plot_memory(series: dict, path: Path) -> bool:
     if not rows or len(rows) < 2:
         return False
     fig, ax = _fig()
-    ax.plot([r["frames"] / 25.0 / 60.0 for r in rows], [r["rss_mb"] for r in rows])
+    for kind in dict.fromkeys(r.get("kind", "ruler") for r in rows):
+        mine = [r for r in rows if r.get("kind", "ruler") == kind]
+        ax.plot([r["frames"] / 25.0 / 60.0 for r in mine], [r["rss_mb"] for r in mine], label=kind)
     ax.set(xlabel="stream time at 25 frames/s (min)", ylabel="resident memory (MB)",
            title="Live pipeline: memory over a long run")
-    return _save(fig, ax, path)
+    return _save(fig, ax, path, _LEGEND)
 
 
 def bench_json(result: BenchResult, **extra) -> dict:
