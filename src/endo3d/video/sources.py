@@ -447,10 +447,6 @@ class SimSource(FrameSource):
         super().__init__(name, float(spec.fps), options.pace)
         self.spec = spec
         self.white, self.pattern = render_clip(spec, options, progress)
-        # the frames go out as read-only views of the clip (the pipeline copies a white frame
-        # before it draws on it; a pattern frame is only read): no 6 MB copy per HD frame
-        for f in (*self.white, *self.pattern):
-            f.setflags(write=False)
 
     @property
     def size(self) -> tuple[int, int]:
@@ -470,7 +466,9 @@ class SimSource(FrameSource):
         while True:
             if not (self.spec.drop and rng.random() < self.spec.drop):
                 frames = self.pattern if self.kind_at(slot) == "pattern" else self.white
-                yield slot, slot / self.fps, frames[(slot // 2) % n]
+                # a fresh buffer per frame, as a device delivers (its cost is the capture's, outside
+                # the passthrough latency)
+                yield slot, slot / self.fps, frames[(slot // 2) % n].copy()
             slot += 1
 
 
