@@ -291,12 +291,33 @@ def _along_taps(sigma: float) -> np.ndarray:
     return cv2.getGaussianKernel(k, sigma).ravel().astype(np.float32)
 
 
+@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _max16(s, b0):
+    """max(s[b0:b0 + 16]): a fixed-length reduction that LLVM vectorises (the signal is finite)."""
+    m = s[b0]
+    for u in range(b0, b0 + 16):
+        m = max(m, s[u])
+    return m
+
+
+@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _tops16(s, b0, thr):
+    """Bit k set where s[b0 + k] >= thr is a local maximum (>= its left, > its right neighbour),
+    for k < 16: compared branch-free over the block."""
+    mask = np.int64(0)
+    for k in range(16):
+        x = s[b0 + k]
+        f = (x >= thr) & (x >= s[b0 + k - 1]) & (x > s[b0 + k + 1])
+        mask |= np.int64(f) << k
+    return mask
+
+
 @numba.njit(cache=True, nogil=True)
 def _row_peaks(s, thr, half, max_w2, out_u, out_a, out_w, out_s, noise, n0):
     """Peaks of one row of the background-free signal ``s`` (W,): COG centre, RMS width, sigma.
 
     Blocks of 16 pixels whose maximum is below ``thr`` are skipped after one vectorised max: few
-    pixels are stripe tops.
+    pixels are stripe tops; in the others the local maxima are found branch-free first.
     """
     W = s.shape[0]
     n = n0
@@ -304,14 +325,20 @@ def _row_peaks(s, thr, half, max_w2, out_u, out_a, out_w, out_s, noise, n0):
     hi = W - half - 1
     for b0 in range(lo, hi, 16):
         b1 = min(b0 + 16, hi)
-        m = s[b0]
-        for u in range(b0 + 1, b1):
-            m = max(m, s[u])
-        if m < thr:
-            continue
+        if b1 - b0 == 16:
+            if _max16(s, b0) < thr:
+                continue
+            mask = _tops16(s, b0, thr)
+            if mask == 0:
+                continue
+        else:
+            mask = np.int64(0)
+            for k in range(b1 - b0):
+                x = s[b0 + k]
+                if x >= thr and x >= s[b0 + k - 1] and x > s[b0 + k + 1]:
+                    mask |= np.int64(1) << k
         for u in range(b0, b1):
-            x = s[u]
-            if x < thr or x < s[u - 1] or x <= s[u + 1]:
+            if not (mask >> (u - b0)) & 1:
                 continue
             x = s[u]
             # the highest within +-half (noise and speckle split a stripe's top into two local maxima)
