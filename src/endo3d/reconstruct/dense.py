@@ -12,6 +12,7 @@ z in mm in the camera frame, NaN where unknown.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from dataclasses import dataclass
@@ -306,6 +307,16 @@ def _depth_range(depth: np.ndarray, range_mm: tuple[float, float] | None) -> tup
     return lo, hi
 
 
+@functools.lru_cache(maxsize=8)
+def _colour_table(cmap: str) -> np.ndarray:
+    """(256, 3) uint8 RGB of a matplotlib colour map (looked up once per map)."""
+    import matplotlib
+
+    lut = np.round(matplotlib.colormaps[cmap](np.linspace(0.0, 1.0, 256))[:, :3] * 255.0).astype(np.uint8)
+    lut.setflags(write=False)
+    return lut
+
+
 def depth_picture(depth_mm: np.ndarray, range_mm: tuple[float, float] | None = None,
                   measured: np.ndarray | None = None, cmap: str = "turbo") -> np.ndarray:
     """Colour picture of a depth map.
@@ -333,13 +344,11 @@ def depth_picture(depth_mm: np.ndarray, range_mm: tuple[float, float] | None = N
     >>> pic.shape, pic.dtype.name, pic[0, 1].tolist()
     ((1, 3, 3), 'uint8', [0, 0, 0])
     """
-    import matplotlib
-
     depth = np.asarray(depth_mm, dtype=np.float64)
     if depth.ndim != 2:
         raise ValueError(f"depth_mm: must be (H, W), got shape {depth.shape}")
     lo, hi = _depth_range(depth, range_mm)
-    lut = np.round(matplotlib.colormaps[cmap](np.linspace(0.0, 1.0, 256))[:, :3] * 255.0).astype(np.uint8)
+    lut = _colour_table(cmap)
     finite = np.isfinite(depth)
     with np.errstate(invalid="ignore"):
         k = np.clip(np.round((depth - lo) * (255.0 / (hi - lo))), 0, 255)

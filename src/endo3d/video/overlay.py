@@ -271,7 +271,15 @@ def depth_overlay(depth_mm: np.ndarray, range_mm: tuple[float, float], step_mm: 
     # filling its th x th block: the same lines at a th^2 smaller cost (the dense depth is an
     # interpolation between stripes tens of pixels apart: it has no finer detail to lose)
     index, level = _k.contour_pixels(_depth_map(sub_map, step_mm), np.float32(step_mm), th, h, w)
-    colours = depth_picture(level[None, :].astype(np.float64), range_mm)[0] if index.size else np.zeros((0, 3))
+    # the contours hold a few distinct depths (multiples of step_mm): each coloured once
+    if index.size:
+        k = np.rint(level / np.float32(step_mm)).astype(np.int64)
+        k0 = int(k.min())
+        table = depth_picture((np.arange(k0, int(k.max()) + 1, dtype=np.float64) * np.float32(step_mm))[None, :].astype(
+            np.float32).astype(np.float64), range_mm)[0]
+        colours = table[k - k0]
+    else:
+        colours = np.zeros((0, 3))
     ov = SparseOverlay((h, w), index.astype(np.intp), np.zeros((index.size, 1), np.float32),
                        colours.astype(np.float32))
     bar = _colour_bar(h, w, float(range_mm[0]), float(range_mm[1]))
