@@ -157,6 +157,31 @@ def _open_row(row, out, pad, mid, b1, b2, ero, w):
         out[u] = row[u] + out[u]
 
 
+@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _open9_row(pad1, pad2, b1, b2, out):
+    """out (W,) = the row minus its grey opening with a flat 9-px element, in six vectorised passes.
+
+    ``pad1`` (W + 8) holds the row between 4 +inf on each side, ``pad2`` (W + 8) has +inf at its
+    ends. The erosion is the minimum of 9 = 4 + 4 + 1 (spans of 2, then 4, then two of 4 and the
+    last sample), its last pass writing minus the erosion into ``pad2``; the dilation is minus
+    the erosion of that, its last pass adding it to the row. The same minima as the general
+    :func:`_open_row`, with the copy, negation and sum folded into the passes."""
+    W = out.shape[0]
+    n = pad1.shape[0]
+    for u in range(n - 1):
+        b1[u] = min(pad1[u], pad1[u + 1])
+    for u in range(n - 3):
+        b2[u] = min(b1[u], b1[u + 2])
+    for u in range(W):
+        pad2[4 + u] = -min(min(b2[u], b2[u + 4]), pad1[u + 8])
+    for u in range(n - 1):
+        b1[u] = min(pad2[u], pad2[u + 1])
+    for u in range(n - 3):
+        b2[u] = min(b1[u], b1[u + 2])
+    for u in range(W):
+        out[u] = pad1[4 + u] + min(min(b2[u], b2[u + 4]), pad2[u + 8])
+
+
 @numba.njit(cache=True, fastmath=True, nogil=True)
 def _stripe_signal(flat, C, p, taps, bh):
     """(H, W) float32: laser signal of ``flat`` (H, W * C), smoothed along the columns (``taps``,
@@ -165,8 +190,8 @@ def _stripe_signal(flat, C, p, taps, bh):
 
     One pass over the frame with a ring of ``len(taps)`` signal rows, so each pixel is read once;
     every inner loop runs over a whole row between distinct buffers, so that it vectorises. The
-    default element (9 px) has its own compiled copy of the opening (literal shifts throughout:
-    twice as fast as the general one).
+    default element (9 px) has an opening of its own (:func:`_open9_row`: literal shifts, the
+    smoothed row written straight into its buffer, six passes instead of twelve).
     """
     H = flat.shape[0]
     W = flat.shape[1] // C
@@ -187,6 +212,12 @@ def _stripe_signal(flat, C, p, taps, bh):
         pad[u] = np.inf
         pad[W + bh + u] = np.inf
     mid = pad[bh:bh + W]
+    if w == 9:  # the smoothed row goes straight between the +inf of the opening's first buffer
+        pad2 = np.empty(W + 2 * bh, np.float32)
+        for u in range(bh):
+            pad2[u] = np.inf
+            pad2[W + bh + u] = np.inf
+        row = mid
     filled = -1  # the last image row in the ring (row i sits in slot i % K)
     for r in range(H):
         top = min(r + R, H - 1)
@@ -216,7 +247,7 @@ def _stripe_signal(flat, C, p, taps, bh):
                 for u in range(W):
                     row[u] += t * src[u]
         if w == 9:
-            _open_row(row, sig[r], pad, mid, b1, b2, ero, 9)
+            _open9_row(pad, pad2, b1, b2, sig[r])
         else:
             _open_row(row, sig[r], pad, mid, b1, b2, ero, w)
     return sig
