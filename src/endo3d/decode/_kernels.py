@@ -346,6 +346,33 @@ def _camera_ray_hit(terms, al, rays, i, apex, axis, front, tols):
 # ------------------------------------------------------------------------------------------------
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def block_extrema(x, n, size, hi, lo, tail_hi, tail_lo):
+    """Van Herk's running extrema of ``x[:n]`` over blocks of ``size`` values, written into the
+    (>= n) buffers: ``hi[i]``, ``lo[i]`` the max and min from the start of i's block to i;
+    ``tail_hi[i]``, ``tail_lo[i]`` from i to the end of its block (or of ``x``). A window of
+    ``size`` values starting at s spans at most two blocks, so its max is
+    ``max(tail_hi[s], hi[s + size - 1])`` (its min likewise): O(1) per window, whatever its size."""
+    for i in range(n):
+        if i % size == 0:
+            hi[i] = x[i]
+            lo[i] = x[i]
+        else:
+            hi[i] = max(hi[i - 1], x[i])
+            lo[i] = min(lo[i - 1], x[i])
+    t_hi = -np.inf
+    t_lo = np.inf
+    for i in range(n - 1, -1, -1):
+        if i == n - 1 or (i + 1) % size == 0:
+            t_hi = x[i]
+            t_lo = x[i]
+        else:
+            t_hi = max(t_hi, x[i])
+            t_lo = min(t_lo, x[i])
+        tail_hi[i] = t_hi
+        tail_lo[i] = t_lo
+
+
 @numba.njit(cache=True, nogil=True)
 def _above_running_median(a, ca, n, out, scratch):
     """``out[:n] = a >= rel * median_filter(a, size, mode="nearest")`` with
@@ -361,27 +388,9 @@ def _above_running_median(a, ca, n, out, scratch):
     h = min(41, 2 * (n // 2) + 1) // 2
     size = 2 * h + 1
     hi, lo, tails_hi, tails_lo = scratch[0], scratch[1], scratch[2], scratch[3]
-    # within each block of `size` values: running max/min from the block start (hi, lo) ...
-    for i in range(n):
-        if i % size == 0:
-            hi[i] = ca[i]
-            lo[i] = ca[i]
-        else:
-            hi[i] = max(hi[i - 1], ca[i])
-            lo[i] = min(lo[i - 1], ca[i])
-    # ... and, combined on the fly, to the block end (the window [i - h, i + h] spans at most two
-    # blocks: its left part is a block's tail, its right part the next block's head)
-    tail_hi = -np.inf
-    tail_lo = np.inf
-    for i in range(n - 1, -1, -1):
-        if i == n - 1 or (i + 1) % size == 0:
-            tail_hi = ca[i]
-            tail_lo = ca[i]
-        else:
-            tail_hi = max(tail_hi, ca[i])
-            tail_lo = min(tail_lo, ca[i])
-        tails_hi[i] = tail_hi
-        tails_lo[i] = tail_lo
+    # the window [i - h, i + h] spans at most two blocks: its left part is a block's tail, its
+    # right part the next block's head
+    block_extrema(ca, n, size, hi, lo, tails_hi, tails_lo)
     for i in range(n):
         left, right = max(i - h, 0), min(i + h, n - 1)
         upper = max(tails_hi[left], hi[right])

@@ -582,6 +582,13 @@ def _local_quadratic_residuals(u, v, cuts, half):
                 T1 -= Y * X
                 T2 -= Y * X2
                 a += 1
+            if v0 - vr > 2.0 * half:
+                # re-anchored on the window's first peak and the window re-added: the coordinates
+                # stay within a few windows, and the add/remove rounding does not build up
+                vr = v[a]
+                ur = u[a]
+                S0 = S1 = S2 = S3 = S4 = T0 = T1 = T2 = 0.0
+                b = a
             while b < hi and v[b] <= v0 + half:
                 X = v[b] - vr
                 Y = u[b] - ur
@@ -595,24 +602,6 @@ def _local_quadratic_residuals(u, v, cuts, half):
                 T1 += Y * X
                 T2 += Y * X2
                 b += 1
-            if v0 - vr > 2.0 * half:
-                # re-anchored on the window's first peak, the sums recomputed: the coordinates stay
-                # within a few windows, and the add/remove rounding does not build up along the group
-                vr = v[a]
-                ur = u[a]
-                S0 = S1 = S2 = S3 = S4 = T0 = T1 = T2 = 0.0
-                for k in range(a, b):
-                    X = v[k] - vr
-                    Y = u[k] - ur
-                    X2 = X * X
-                    S0 += 1.0
-                    S1 += X
-                    S2 += X2
-                    S3 += X2 * X
-                    S4 += X2 * X2
-                    T0 += Y
-                    T1 += Y * X
-                    T2 += Y * X2
             if b - a < 5:
                 continue
             # power sums of d = X - c (c: this peak's row) and of y = Y - e (e: its u), then the

@@ -26,6 +26,7 @@ import math
 import numba
 import numpy as np
 
+from endo3d.decode._kernels import block_extrema
 from endo3d.detect.stripes import group_by_label, running_median
 from endo3d.geometry._kernels import cone_hit, ray_terms
 
@@ -389,24 +390,7 @@ def faint_segments(amplitude, track, n_tracks, segment, n_seg, window, share):
         h = w // 2
         for k in range(n):
             ca[k] = share * amplitude[order[b0 + k]]
-        for k in range(n):  # running max / min from each block's start ...
-            if k % w == 0:
-                hi[k] = ca[k]
-                lo[k] = ca[k]
-            else:
-                hi[k] = max(hi[k - 1], ca[k])
-                lo[k] = min(lo[k - 1], ca[k])
-        t_hi = -np.inf
-        t_lo = np.inf
-        for k in range(n - 1, -1, -1):  # ... and to its end
-            if k == n - 1 or (k + 1) % w == 0:
-                t_hi = ca[k]
-                t_lo = ca[k]
-            else:
-                t_hi = max(t_hi, ca[k])
-                t_lo = min(t_lo, ca[k])
-            thi[k] = t_hi
-            tlo[k] = t_lo
+        block_extrema(ca, n, w, hi, lo, thi, tlo)
         for k in range(n):
             s = min(max(k - h, 0), n - w)  # the window [s, s + w): two blocks at most
             e = s + w - 1
