@@ -323,108 +323,110 @@ def _along_taps(sigma: float) -> np.ndarray:
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
-def _max16(s, b0):
-    """max(s[b0:b0 + 16]): a fixed-length reduction that LLVM vectorises (the signal is finite)."""
-    m = s[b0]
-    for u in range(b0, b0 + 16):
-        m = max(m, s[u])
-    return m
-
-
-@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
-def _tops16(s, b0, thr):
-    """Bit k set where s[b0 + k] >= thr is a local maximum (>= its left, > its right neighbour),
-    for k < 16: compared branch-free over the block."""
-    mask = np.int64(0)
-    for k in range(16):
-        x = s[b0 + k]
-        f = (x >= thr) & (x >= s[b0 + k - 1]) & (x > s[b0 + k + 1])
-        mask |= np.int64(f) << k
-    return mask
+def _top_flags(s, thr, half, f):
+    """f[u] = 1 where s[u] >= thr is the highest within +-half (>= those before, > those after), for
+    half < u < W - half - 1 (the rest of ``f`` is left as it is). Branch-free over the row so that
+    it vectorises (with the caller's fastmath: the signal is finite). The default half (3) has
+    literal shifts and bounds: with a bound known only at run time LLVM cannot see that u - 3 >= 0,
+    and the test for negative indices that it then keeps stops the vectorisation (4x slower)."""
+    W = s.shape[0]
+    if half == 3:
+        for u in range(4, W - 4):
+            x = s[u]
+            left = max(max(s[u - 1], s[u - 2]), s[u - 3])
+            right = max(max(s[u + 1], s[u + 2]), s[u + 3])
+            f[u] = (x >= thr) & (x >= left) & (x > right)
+    else:
+        for u in range(half + 1, W - half - 1):
+            x = s[u]
+            left = s[u - 1]
+            right = s[u + 1]
+            for k in range(2, half + 1):
+                left = max(left, s[u - k])
+                right = max(right, s[u + k])
+            f[u] = (x >= thr) & (x >= left) & (x > right)
 
 
 @numba.njit(cache=True, nogil=True)
-def _row_peaks(s, thr, half, max_w2, out_u, out_a, out_w, out_s, noise, n0):
-    """Peaks of one row of the background-free signal ``s`` (W,): COG centre, RMS width, sigma.
+def _top_peak(s, u, half, max_w2, noise):
+    """(ok, c, width, sigma) of the top at s[u]: the centre of gravity (offset c from u) of the
+    positive signal over +-half, its RMS width and the centre's sigma for white noise ``noise``;
+    ok is False when there is no positive signal or the peak is wider than sqrt(max_w2).
+    Compiled on its own, without fastmath, so that the centres stay IEEE-exact."""
+    m0 = 0.0
+    m1 = 0.0
+    s2 = 0.0
+    for k in range(-half, half + 1):
+        y = max(s[u + k], 0.0)
+        m0 += y
+        m1 += y * k
+        s2 += y * k * k
+    if m0 <= 0:
+        return False, 0.0, 0.0, 0.0
+    # the second moments in closed form
+    c = m1 / m0
+    m2 = max(s2 - c * m1, 0.0)  # sum y (k - c)^2
+    e2 = half * (half + 1) * (2 * half + 1) / 3.0 + (2 * half + 1) * c * c  # sum (k - c)^2
+    w2 = m2 / m0
+    if w2 > max_w2:
+        return False, 0.0, 0.0, 0.0
+    return True, c, math.sqrt(w2) if w2 > 0 else 0.0, noise * math.sqrt(e2) / m0
 
-    Blocks of 16 pixels whose maximum is below ``thr`` are skipped after one vectorised max: few
-    pixels are stripe tops; in the others the local maxima are found branch-free first.
-    """
-    W = s.shape[0]
-    n = n0
-    lo = half + 1
-    hi = W - half - 1
-    for b0 in range(lo, hi, 16):
-        b1 = min(b0 + 16, hi)
-        if b1 - b0 == 16:
-            if _max16(s, b0) < thr:
-                continue
-            mask = _tops16(s, b0, thr)
-            if mask == 0:
-                continue
-        else:
-            mask = np.int64(0)
-            for k in range(b1 - b0):
-                x = s[b0 + k]
-                if x >= thr and x >= s[b0 + k - 1] and x > s[b0 + k + 1]:
-                    mask |= np.int64(1) << k
-        for u in range(b0, b1):
-            if not (mask >> (u - b0)) & 1:
-                continue
-            x = s[u]
-            # the highest within +-half (noise and speckle split a stripe's top into two local maxima)
-            top = True
-            for k in range(2, half + 1):
-                if s[u - k] > x or s[u + k] >= x:
-                    top = False
-                    break
-            if not top:
-                continue
-            # centre of gravity of the positive signal over +-half; the second moments in closed form
-            # (one branch-free loop: the tops are few but their data-dependent branches are not cheap)
-            m0 = 0.0
-            m1 = 0.0
-            s2 = 0.0
-            for k in range(-half, half + 1):
-                y = max(s[u + k], 0.0)
-                m0 += y
-                m1 += y * k
-                s2 += y * k * k
-            if m0 <= 0:
-                continue
-            c = m1 / m0
-            m2 = max(s2 - c * m1, 0.0)  # sum y (k - c)^2
-            e2 = half * (half + 1) * (2 * half + 1) / 3.0 + (2 * half + 1) * c * c  # sum (k - c)^2
-            w2 = m2 / m0
-            if w2 > max_w2:
-                continue
-            if n >= out_u.shape[0]:
-                return n
-            out_u[n] = u + c
-            out_a[n] = x
-            out_w[n] = math.sqrt(w2) if w2 > 0 else 0.0
-            out_s[n] = noise * math.sqrt(e2) / m0
-            n += 1
-    return n
+
+@numba.njit(cache=True, fastmath=True, nogil=True)
+def _top_flag_image(sig, thr, half):
+    """(H, 8 ceil(W / 8)) uint8: :func:`_top_flags` of every row of ``sig`` (H, W), 0 elsewhere.
+    A kernel of its own, with fastmath, and the flags in an array it allocates: LLVM vectorises
+    the row pass only when it knows the flags cannot alias the signal."""
+    H, W = sig.shape
+    flags = np.zeros((H, 8 * ((W + 7) // 8)), np.uint8)
+    if W >= 2 * half + 3:
+        for r in range(H):
+            _top_flags(sig[r], thr, half, flags[r])
+    return flags
 
 
 @numba.njit(cache=True, nogil=True)
 def _all_peaks(sig, thr, half, max_w2, noise, cap):
+    """Peaks of the background-free signal ``sig`` (H, W), in row order then u: COG centre ``u``,
+    row ``v``, amplitude, RMS width and centre sigma (at most ``cap``).
+
+    A peak is a pixel >= ``thr`` that is the highest within +-``half`` (noise and speckle split a
+    stripe's top into two local maxima). The tops are flagged in one vectorised pass
+    (:func:`_top_flag_image`) and then looked for 8 flags at a time, since few pixels are stripe
+    tops; each top's centre and width come from :func:`_top_peak`.
+    """
     H, W = sig.shape
-    u = np.empty(cap)
-    a = np.empty(cap, np.float32)
-    w = np.empty(cap, np.float32)
-    sg = np.empty(cap)
-    v = np.empty(cap, np.int32)
+    out_u = np.empty(cap)
+    out_a = np.empty(cap, np.float32)
+    out_w = np.empty(cap, np.float32)
+    out_s = np.empty(cap)
+    out_v = np.empty(cap, np.int32)
+    flags = _top_flag_image(sig, thr, half)
+    n_words = flags.shape[1] // 8
     n = 0
     for r in range(H):
-        m = _row_peaks(sig[r], thr, half, max_w2, u, a, w, sg, noise, n)
-        for i in range(n, m):
-            v[i] = r
-        n = m
-        if n >= cap:
-            break
-    return u[:n], v[:n], a[:n], w[:n], sg[:n]
+        s = sig[r]
+        f = flags[r]
+        words = f.view(np.uint64)
+        for j in range(n_words):
+            if words[j] == 0:
+                continue
+            for u in range(8 * j, 8 * j + 8):
+                if f[u] == 0:
+                    continue
+                ok, c, wid, sg = _top_peak(s, u, half, max_w2, noise)
+                if not ok:
+                    continue
+                if n >= cap:
+                    return out_u[:n], out_v[:n], out_a[:n], out_w[:n], out_s[:n]
+                out_u[n] = u + c
+                out_v[n] = r
+                out_a[n] = s[u]
+                out_w[n] = wid
+                out_s[n] = sg
+                n += 1
+    return out_u[:n], out_v[:n], out_a[:n], out_w[:n], out_s[:n]
 
 
 @numba.njit(cache=True, nogil=True)
