@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from endo3d.detect.stripes import _all_peaks
+from endo3d.detect.stripes import _all_peaks, _segments
 
 
 def _reference_peaks(sig, thr, half, max_w2, noise):
@@ -55,3 +55,35 @@ def test_peaks_stop_at_the_capacity_and_on_narrow_rows():
     u, v, *_ = _all_peaks(sig, np.float32(1.0), 3, 9.0, 0.1, 3)
     assert u.size == 3 and (v == [0, 0, 1]).all() and np.allclose(u, [10, 25, 10])
     assert _all_peaks(sig[:, :8], np.float32(1.0), 3, 9.0, 0.1, 10)[0].size == 0
+
+
+def _reference_segments(u, v, link_px):
+    """The linking rule by brute force: nearest peak of the previous row (the lower index on a tie),
+    kept when it is within link_px and no peak of this row is nearer to it."""
+    seg = np.full(u.size, -1)
+    n = 0
+    for k in range(u.size):
+        prev = np.nonzero(v == v[k] - 1)[0]
+        this = np.nonzero(v == v[k])[0]
+        if prev.size:
+            best = prev[np.argmin(np.abs(u[prev] - u[k]))]
+            bd = abs(u[best] - u[k])
+            if bd <= link_px and np.abs(u[this] - u[best]).min() >= bd:
+                seg[k] = seg[best]
+                continue
+        seg[k] = n
+        n += 1
+    return seg, n
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 6), st.integers(0, 40)), max_size=60), st.floats(0.5, 6.0))
+def test_segments_link_mutual_nearest_peaks(peaks, link_px):
+    # quarter-pixel positions: ties between two candidates happen, and the rule must break them alike
+    pk = sorted({(r, x / 4) for r, x in peaks})
+    v = np.array([p[0] for p in pk], np.int32)
+    u = np.array([p[1] for p in pk], float)
+    seg, n = _segments(u, v, link_px)
+    ref, n_ref = _reference_segments(u, v, link_px)
+    assert n == n_ref
+    np.testing.assert_array_equal(seg, ref)

@@ -429,28 +429,27 @@ def _all_peaks(sig, thr, half, max_w2, noise, cap):
     return out_u[:n], out_v[:n], out_a[:n], out_w[:n], out_s[:n]
 
 
-@numba.njit(cache=True, nogil=True)
-def _nearest_in(u, lo, hi, x):
-    """Index in [lo, hi) of the value of the sorted u[lo:hi] nearest to x (-1 if the range is empty)."""
-    if hi <= lo:
-        return -1
-    a, b = lo, hi
-    while b - a > 1:  # u[a] <= x < u[b] (or the ends)
-        m = (a + b) // 2
-        if u[m] <= x:
-            a = m
-        else:
-            b = m
+@numba.njit(cache=True, nogil=True, inline="always")
+def _advance_nearest(u, a, hi, x):
+    """(a', nearest): a' the last index in [a, hi) with u[a'] <= x (a itself if none), for sorted
+    u[a:hi]; nearest is a' + 1 when that is strictly nearer to x, else a'. Called with x
+    non-decreasing, a' is where the next search starts (a merge walk, not a binary search)."""
+    while a + 1 < hi and u[a + 1] <= x:
+        a += 1
     if a + 1 < hi and abs(u[a + 1] - x) < abs(u[a] - x):
-        return a + 1
-    return a
+        return a, a + 1
+    return a, a
 
 
 @numba.njit(cache=True, nogil=True)
 def _segments(u, v, link_px):
     """Segment label of each peak (peaks sorted by row, then u): a peak continues the segment of its
     nearest peak in the previous row when that is within ``link_px`` and has no nearer peak in this
-    row (mutual nearest); else it starts a new segment."""
+    row (mutual nearest); else it starts a new segment.
+
+    Both nearest-peak searches walk forward with the peaks (u grows along a row, and so does the
+    nearest peak of the previous row), so a row pair costs the sum of their lengths.
+    """
     P = u.shape[0]
     seg = np.full(P, -1, np.int32)
     n_seg = 0
@@ -464,12 +463,14 @@ def _segments(u, v, link_px):
             j += 1
         if r != last_row + 1:
             prev_lo, prev_hi = i, i  # no previous row
+        a = prev_lo  # walk in the previous row
+        q0 = i  # walk in this row
         for k in range(i, j):
-            best = _nearest_in(u, prev_lo, prev_hi, u[k])
-            if best >= 0:
+            if prev_hi > prev_lo:
+                a, best = _advance_nearest(u, a, prev_hi, u[k])
                 bd = abs(u[best] - u[k])
                 # mutual: the peak of this row nearest to ``best`` is k itself (or as near)
-                q = _nearest_in(u, i, j, u[best])
+                q0, q = _advance_nearest(u, q0, j, u[best])
                 if bd <= link_px and abs(u[q] - u[best]) >= bd and seg[best] >= 0:
                     seg[k] = seg[best]
                     continue
