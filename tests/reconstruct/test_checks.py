@@ -153,3 +153,30 @@ def test_faint_tail_of_a_track_is_found():
     segment = np.r_[np.zeros(60, np.int64), np.ones(6, np.int64), np.full(4, 2)]
     got = faint_segments(amplitude, track, 1, segment, 3, 41, 0.1)
     assert not got[:60].any() and got[60:66].all() and not got[66:].any()
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 60), st.integers(0, 2**31 - 1))
+def test_point_selection_and_tally_are_the_numpy_masks(P, seed):
+    from endo3d.reconstruct._kernels import kept_points, select_points
+
+    rng = np.random.default_rng(seed)
+    stripe = rng.integers(-1, 4, P).astype(np.int32)
+    conf_id = rng.uniform(0, 1, P)
+    conf_id[rng.uniform(size=P) < 0.1] = np.nan
+    sigma = rng.uniform(0, 0.5, P)
+    faint = rng.uniform(size=P) < 0.2
+    reason = rng.integers(0, 7, P).astype(np.int8)
+    idx, n_vague, n_faint = select_points(stripe, conf_id, sigma, faint, 0.25, 0.5)
+    strong = (sigma <= 0.25) & ~faint
+    with np.errstate(invalid="ignore"):
+        np.testing.assert_array_equal(idx, np.nonzero((stripe >= 0) & (conf_id >= 0.5) & strong)[0])
+        assert n_vague == ((stripe >= 0) & (conf_id < 0.5)).sum()
+        assert n_faint == ((stripe >= 0) & (conf_id >= 0.5) & ~strong).sum()
+    status = rng.integers(0, 4, idx.size).astype(np.int8)
+    rows, n_left, n_status = kept_points(idx, status, reason, 7)
+    np.testing.assert_array_equal(rows, np.nonzero(status == POINT_OK)[0])
+    ok = np.zeros(P, bool)
+    ok[idx[rows]] = True
+    np.testing.assert_array_equal(n_left, np.bincount(reason[~ok], minlength=7))
+    np.testing.assert_array_equal(n_status, np.bincount(status, minlength=4))

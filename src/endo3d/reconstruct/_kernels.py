@@ -414,3 +414,55 @@ def faint_segments(amplitude, track, n_tracks, segment, n_seg, window, share):
     for p in range(P):
         out[p] = seg_faint[segment[p]]
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def select_points(stripe, conf_id, sigma_px, faint, max_sigma, min_conf):
+    """The peaks to triangulate, in one pass: identified (``stripe`` >= 0) with an identity
+    confidence >= ``min_conf``, a centre sigma <= ``max_sigma`` px and not in a faint segment.
+
+    Returns (idx, n_vague, n_faint): idx (N,) int64 the selected peaks, ascending; n_vague the
+    identified peaks below ``min_conf``; n_faint the identified, confident ones left out as faint
+    (sigma or ``faint``). NaN fails every comparison, as in numpy's masks.
+    """
+    P = stripe.shape[0]
+    idx = np.empty(P, np.int64)
+    n = 0
+    n_vague = 0
+    n_faint = 0
+    for p in range(P):
+        if stripe[p] < 0:
+            continue
+        c = conf_id[p]
+        if c < min_conf:
+            n_vague += 1
+        if not c >= min_conf:
+            continue
+        if sigma_px[p] <= max_sigma and not faint[p]:
+            idx[n] = p
+            n += 1
+        else:
+            n_faint += 1
+    return idx[:n], n_vague, n_faint
+
+
+@numba.njit(cache=True, nogil=True)
+def kept_points(idx, status, reason, n_reasons):
+    """(rows, n_left, n_status): ``rows`` (K,) int64 the positions in ``idx`` (N,) whose ``status``
+    is POINT_OK; ``n_left`` (n_reasons,) the decode ``reason`` (P,) codes of every other peak;
+    ``n_status`` (4,) the count of each status among the N."""
+    N = idx.shape[0]
+    rows = np.empty(N, np.int64)
+    n_status = np.zeros(4, np.int64)
+    n_left = np.zeros(n_reasons, np.int64)
+    for p in range(reason.shape[0]):
+        n_left[reason[p]] += 1
+    k = 0
+    for i in range(N):
+        s = status[i]
+        n_status[s] += 1
+        if s == POINT_OK:
+            rows[k] = i
+            k += 1
+            n_left[reason[idx[i]]] -= 1
+    return rows[:k], n_left, n_status

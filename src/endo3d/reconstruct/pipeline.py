@@ -20,7 +20,7 @@ from endo3d.io.errors import InputError
 from endo3d.io.system import SystemFile, check_frame_size, pattern_fingerprint
 from endo3d.patterns.pattern import Pattern
 from endo3d.reconstruct._kernels import (POINT_DEPTH_JUMP, POINT_OK, POINT_OUT_OF_RANGE, POINT_VAGUE, cone_points,
-                                         faint_segments, point_checks)
+                                         faint_segments, kept_points, point_checks, select_points)
 from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
 
 
@@ -148,12 +148,14 @@ class Reconstructor:
         det = detect_stripes(image, self.weights, opt.detect)
         dec = decode_stripes(det, self.model, opt.decode)
         P = det.uv.shape[0]
-        strong = det.sigma_px <= opt.max_sigma_px
         if opt.min_relative_amplitude > 0 and P:
-            strong &= ~faint_segments(det.amplitude, det.track, det.n_tracks, det.segment, int(det.segment.max()) + 1,
-                                      FAINT_WINDOW, float(opt.min_relative_amplitude))
-        sel = (dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & strong
-        sel_i = np.nonzero(sel)[0]
+            faint = faint_segments(det.amplitude, det.track, det.n_tracks, det.segment, int(det.segment.max()) + 1,
+                                   FAINT_WINDOW, float(opt.min_relative_amplitude))
+        else:
+            faint = np.zeros(P, bool)
+        conf_id = np.ascontiguousarray(dec.confidence, np.float64)
+        sel_i, n_vague_id, n_faint = select_points(dec.stripe, conf_id, det.sigma_px, faint, float(opt.max_sigma_px),
+                                                   float(opt.min_confidence))
         lab = dec.stripe[sel_i]
         pts, dX_du = self._points_and_slopes(det.uv[sel_i], lab)
         z0, z1 = self.system.depth_range_mm
@@ -167,14 +169,10 @@ class Reconstructor:
         status = np.empty(N, np.int8)
         conf, sig_z = np.empty(N), np.empty(N)
         point_checks(sel_i, det.track, det.n_tracks, pts, dX_du, np.ascontiguousarray(sig_px, np.float64),
-                     np.ascontiguousarray(dec.confidence, np.float64), z0 - 0.1 * span, z1 + 0.1 * span,
+                     conf_id, z0 - 0.1 * span, z1 + 0.1 * span,
                      float(opt.position_tol_mm), float(opt.min_confidence), DEPTH_JUMP_WINDOW, status, conf, sig_z)
-        good = status == POINT_OK
-        ok = np.zeros(P, bool)
-        ok[sel_i[good]] = True
-        n_status = np.bincount(status, minlength=4)
+        good, n_reason, n_status = kept_points(sel_i, status, dec.reason, len(DECODE_REASONS))
         reasons: dict[str, int] = {}
-        n_reason = np.bincount(dec.reason[~ok].astype(np.intp), minlength=len(DECODE_REASONS))
         for code, txt in DECODE_REASONS.items():
             if code and n_reason[code]:
                 reasons[txt] = int(n_reason[code])
@@ -182,13 +180,12 @@ class Reconstructor:
             reasons["outside the calibrated depth range or no light-surface hit"] = int(n_status[POINT_OUT_OF_RANGE])
         if n_status[POINT_DEPTH_JUMP]:
             reasons["off its track's depth trend (an occlusion edge)"] = int(n_status[POINT_DEPTH_JUMP])
-        n_low = int(((dec.stripe >= 0) & (dec.confidence < opt.min_confidence)).sum() + n_status[POINT_VAGUE])
+        n_low = int(n_vague_id + n_status[POINT_VAGUE])
         if n_low:
             reasons["confidence below the minimum"] = n_low
-        n_faint = int(((dec.stripe >= 0) & (dec.confidence >= opt.min_confidence) & ~strong).sum())
         if n_faint:
             reasons[f"faint light: centre uncertainty above {opt.max_sigma_px:g} px, or below "
-                    f"{opt.min_relative_amplitude:g} of its track's amplitude"] = n_faint
+                    f"{opt.min_relative_amplitude:g} of its track's amplitude"] = int(n_faint)
         n_ok = int(n_status[POINT_OK])
         refused = None
         if P == 0:
