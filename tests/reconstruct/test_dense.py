@@ -379,3 +379,57 @@ def test_depth_figure_writes_a_png(tmp_path):
     img = read_image(out)
     assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
     assert [p.name for p in out.parent.iterdir()] == ["depth.png"]
+
+
+def _reference_column_pass(depth, interp, max_gap, jump):
+    """The column pass written out column by column: consecutive known pixels 2..max_gap rows apart
+    whose inverse depths pass the jump test are joined linearly in inverse depth (float32, as the
+    map is)."""
+    depth, interp = depth.copy(), interp.copy()
+    H, W = depth.shape
+    for c in range(W):
+        rows = np.nonzero(np.isfinite(depth[:, c]))[0]
+        for r0, r1 in zip(rows[:-1], rows[1:]):
+            span = float(r1 - r0)
+            if not 2 <= r1 - r0 <= max_gap:
+                continue
+            w0, w1 = 1.0 / float(depth[r0, c]), 1.0 / float(depth[r1, c])
+            if abs(w1 - w0) * 100.0 > jump * min(w0, w1) * span:
+                continue
+            a, b = np.float32(w0), np.float32((w1 - w0) / span)
+            for rr in range(r0 + 1, r1):
+                depth[rr, c] = np.float32(1.0) / (a + np.float32(rr - r0) * b)
+                interp[rr, c] = True
+    return depth, interp
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), max_vgap=st.floats(0.0, 30.0), jump=st.floats(0.0, 3.0),
+       known_share=st.floats(0.05, 0.9), W=st.integers(1, 70))
+def test_column_pass_is_the_column_by_column_fill(seed, max_vgap, jump, known_share, W):
+    from endo3d.reconstruct._kernels import fill_columns, fill_rows
+
+    rng = np.random.default_rng(seed)
+    H = 40
+    # runs of known rows across neighbouring columns (a dash gap ends in many columns at once),
+    # with gaps of many lengths, and depths that sometimes jump
+    known = rng.uniform(size=(H, W)) < known_share
+    known |= np.repeat(rng.uniform(size=(H, 1)) < known_share, W, axis=1) & (rng.uniform(size=(H, W)) < 0.9)
+    depth = np.where(known, rng.choice([20.0, 21.0, 35.0], size=(H, W)) + rng.uniform(0, 0.5, (H, W)),
+                     np.nan).astype(np.float32)
+    interp = rng.uniform(size=(H, W)) < 0.1
+    ref_d, ref_i = _reference_column_pass(depth, interp, max_vgap, jump)
+    d, i = depth.copy(), interp.copy()
+    fill_columns(d, i, max_vgap, jump)
+    np.testing.assert_array_equal(d, ref_d)
+    np.testing.assert_array_equal(i, ref_i)
+    # the sweep inside the row pass: rows written from the known pixels as points, then the columns
+    v, u = np.nonzero(known)
+    d2, m2, i2 = np.empty((H, W), np.float32), np.empty((H, W), bool), np.empty((H, W), bool)
+    fill_rows(u.astype(float), v.astype(float), depth[v, u].astype(float), 0.0, jump, d2, m2, i2, True, max_vgap)
+    d3, m3, i3 = np.empty((H, W), np.float32), np.empty((H, W), bool), np.empty((H, W), bool)
+    fill_rows(u.astype(float), v.astype(float), depth[v, u].astype(float), 0.0, jump, d3, m3, i3)
+    ref_d3, ref_i3 = _reference_column_pass(d3, i3, max_vgap, jump)
+    np.testing.assert_array_equal(d2, ref_d3)
+    np.testing.assert_array_equal(i2, ref_i3)
+    np.testing.assert_array_equal(m2, m3)

@@ -59,12 +59,17 @@ def _fill_segment(dseg, iseg, w_first, dw):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp):
+def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp, columns=False, max_vgap=0.0):
     """Write every row of ``depth`` / ``measured`` / ``interp`` (H, W) from stripe points.
 
     Points (``u``, ``v``, ``z`` > 0, finite) are rounded to the nearest pixel; points landing on
     the same pixel are merged (mean u, mean inverse depth). Consecutive points of a row (by u) are
     joined when ``_bridge`` allows it. Returns the number of points used.
+
+    With ``columns``, the column pass (:func:`fill_columns`, gaps up to ``max_vgap``) runs in the same sweep, one row
+    behind the rows: each row is scanned for column gaps while it is still in the cache, and the
+    result is the same as the two passes one after the other (a column fill only writes the rows
+    above the one it ends at, which the row pass has finished).
     """
     H, W = depth.shape
     n = u.shape[0]
@@ -98,7 +103,15 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp):
     bw = np.empty(longest, np.float64)
     bc = np.empty(longest, np.int64)
     nan32 = np.float32(np.nan)
+    col = columns
+    Wc = W if col else 0
+    last = np.full(Wc, NO_ROW, np.int32)
+    ends = np.empty(Wc, np.uint32)
+    gc, g0 = np.empty(Wc, np.int64), np.empty(Wc, np.int32)
+    ga, gb = np.empty(Wc, np.float32), np.empty(Wc, np.float32)
     for r in range(H):
+        if col and r > 0:  # the column pass, one row behind: row r - 1 is final along its row
+            _column_step(depth, interp, r - 1, last, ends, gc, g0, ga, gb, max_vgap, max_jump100)
         drow = depth[r]
         mrow = measured[r]
         irow = interp[r]
@@ -158,48 +171,115 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp):
                 continue
             dw = (w1 - w0) / span
             _fill_segment(drow[c0 + 1:c1], irow[c0 + 1:c1], w0 + (c0 + 1 - u0) * dw, dw)
+    if col and H > 0:
+        _column_step(depth, interp, H - 1, last, ends, gc, g0, ga, gb, max_vgap, max_jump100)
     return used
+
+
+NO_ROW = -(1 << 30)  # the column pass's "no known pixel yet in this column"
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _gap_entry(depth, drow, r, c, end, max_gap, max_jump100, gc, g0, ga, gb, n):
+    """Append the gap of column ``c`` ending at row ``r`` (``end``: its first row plus one) to the
+    bridged gaps when :func:`_bridge` allows it; returns their new count."""
+    r0 = np.int32(end - 1)
+    w0 = 1.0 / np.float64(depth[r0, c])
+    w1 = 1.0 / np.float64(drow[c])
+    span = np.float64(r - r0)
+    if not _bridge(w0, w1, span, max_gap, max_jump100):
+        return n
+    gc[n] = c
+    g0[n] = r0
+    ga[n] = np.float32(w0)
+    gb[n] = np.float32((w1 - w0) / span)
+    return n + 1
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, max_gap, max_jump100):
+    """Row ``r`` of the column pass: bridge the gaps along the columns that end at this row (from
+    each column's ``last`` known row, NO_ROW for none), then update ``last``. Returns the number of
+    pixels filled.
+
+    One branch-free pass over the row flags the columns where a gap ends (``ends[c]``: the gap's
+    first row, plus one; 0: none) and updates ``last``; it is in uint32 so that it vectorises
+    (2 <= r - last <= max_gap as one unsigned compare). Only the flagged columns are then filled.
+    """
+    W = depth.shape[1]
+    drow = depth[r]
+    r32 = np.int32(r)
+    gap32 = np.int32(min(math.floor(max_gap), 2 ** 30))
+    allow = np.uint32(gap32 >= 2)
+    g = np.uint32(max(gap32 - 2, 0))
+    any_end = np.uint32(0)
+    for c in range(W):
+        x = drow[c]
+        known = x == x
+        lc = last[c]
+        e = np.uint32(known) & np.uint32(np.uint32(r32 - lc - np.int32(2)) <= g) & allow
+        ends[c] = e * np.uint32(lc + 1)
+        any_end |= e
+        last[c] = r32 if known else lc
+    filled = 0
+    if not any_end:
+        return 0
+    # the bridged gaps, in column order: first row, 1 / z there and its step per row (float32)
+    n = 0
+    for b in range(0, W, 16):  # blocks of 16 columns without an end are skipped after one OR
+        blk = ends[b:min(b + 16, W)]  # a 0-based view: no negative-index test, the OR vectorises
+        acc = np.uint32(0)
+        for k in range(blk.shape[0]):
+            acc |= blk[k]
+        if acc == 0:
+            continue
+        for k in range(blk.shape[0]):
+            if blk[k] != 0:
+                n = _gap_entry(depth, drow, r, b + k, blk[k], max_gap, max_jump100, gc, g0, ga, gb, n)
+    for k in range(n):
+        filled += r - g0[k] - 1
+    # filled row by row over runs of adjacent columns (a dash gap ends in many columns at once),
+    # so that the writes go along the rows and vectorise; a column whose gap starts lower keeps its
+    # pixel (the select), so every pixel gets what the column-by-column fill would write
+    k0 = 0
+    while k0 < n:
+        k1 = k0 + 1
+        top = g0[k0]
+        while k1 < n and gc[k1] == gc[k1 - 1] + 1:
+            top = min(top, g0[k1])
+            k1 += 1
+        c0 = gc[k0]
+        m = k1 - k0
+        # 0-based views, so that LLVM sees no negative index (its wraparound test stops vectorising)
+        r0s, a_s, b_s = g0[k0:k1], ga[k0:k1], gb[k0:k1]
+        for rr in range(top + 1, r):
+            dseg = depth[rr, c0:c0 + m]
+            iseg = interp[rr, c0:c0 + m]
+            rr32 = np.int32(rr)
+            for k in range(m):
+                on = rr32 > r0s[k]
+                val = np.float32(1.0) / (a_s[k] + np.float32(rr32 - r0s[k]) * b_s[k])
+                dseg[k] = val if on else dseg[k]
+                iseg[k] = iseg[k] | on
+        k0 = k1
+    return filled
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def fill_columns(depth, interp, max_gap, max_jump100):
     """Bridge short gaps along the columns of ``depth`` (in place), between any two known pixels.
 
-    Returns the number of pixels filled. Per row, a branch-free (vectorised) pass flags the columns
-    where a gap ends; only those are looked at one by one, and ``last`` is updated branch-free.
+    Returns the number of pixels filled. The rows are swept top to bottom, each column keeping its
+    last known row (:func:`_column_step`); :func:`fill_rows` runs the same sweep as it goes.
     """
     H, W = depth.shape
-    last = np.full(W, -1, np.int32)  # -1: no known pixel yet in this column
-    ends = np.empty(W, np.uint8)
+    last = np.full(W, NO_ROW, np.int32)
+    ends = np.empty(W, np.uint32)
+    gc, g0 = np.empty(W, np.int64), np.empty(W, np.int32)
+    ga, gb = np.empty(W, np.float32), np.empty(W, np.float32)
     filled = 0
     for r in range(H):
-        drow = depth[r]
-        r32 = np.int32(r)
-        n_ends = 0
-        for c in range(W):
-            lc = last[c]
-            e = (drow[c] == drow[c]) & (lc >= 0) & (r32 - lc >= 2) & (r32 - lc <= max_gap)
-            ends[c] = e
-            n_ends += e
-        if n_ends:
-            for c in range(W):
-                if not ends[c]:
-                    continue
-                r0 = last[c]
-                w0 = 1.0 / np.float64(depth[r0, c])
-                w1 = 1.0 / np.float64(drow[c])
-                span = np.float64(r - r0)
-                if not _bridge(w0, w1, span, max_gap, max_jump100):
-                    continue
-                dw = (w1 - w0) / span
-                a = np.float32(w0)
-                b = np.float32(dw)
-                for rr in range(r0 + 1, r):
-                    depth[rr, c] = np.float32(1.0) / (a + np.float32(rr - r0) * b)
-                    interp[rr, c] = True
-                filled += r - r0 - 1
-        for c in range(W):
-            last[c] = r32 if drow[c] == drow[c] else last[c]
+        filled += _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, max_gap, max_jump100)
     return filled
 
 

@@ -152,10 +152,10 @@ def dense_depth(uv: np.ndarray, depth_mm: np.ndarray, image_shape: tuple[int, in
     depth = np.empty((H, W), np.float32)
     measured = np.empty((H, W), np.bool_)
     interpolated = np.empty((H, W), np.bool_)
+    # the column pass is on when max_vertical_gap_px >= 2 (in image pixels, whatever the stride)
     _k.fill_rows(np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]), z,
-                 float(max_gap), float(jump), depth, measured, interpolated)
-    if options.max_vertical_gap_px >= 2:
-        _k.fill_columns(depth, interpolated, float(max_vgap), float(jump))
+                 float(max_gap), float(jump), depth, measured, interpolated,
+                 options.max_vertical_gap_px >= 2, float(max_vgap))
     return DenseDepth(depth, measured, interpolated)
 
 
