@@ -157,7 +157,8 @@ class Reconstructor:
         sel_i, n_vague_id, n_faint = select_points(dec.stripe, conf_id, det.sigma_px, faint, float(opt.max_sigma_px),
                                                    float(opt.min_confidence))
         lab = dec.stripe[sel_i]
-        pts, dX_du = self._points_and_slopes(det.uv[sel_i], lab)
+        # np.take: numpy's fancy indexing of rows of a 2D array is ~10x slower
+        pts, dX_du = self._points_and_slopes(np.take(det.uv, sel_i, axis=0), lab)
         z0, z1 = self.system.depth_range_mm
         span = z1 - z0
         # uncertainty: the position's derivative along the row times the centre's sigma (the larger
@@ -197,7 +198,8 @@ class Reconstructor:
             return Reconstruction(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int32), np.zeros(0),
                                   np.zeros(0), P, reasons, refused)
         keep = sel_i[good]
-        return Reconstruction(pts[good], det.uv[keep], dec.stripe_id[keep], conf[good], sig_z[good], P, reasons, None)
+        return Reconstruction(np.take(pts, good, axis=0), np.take(det.uv, keep, axis=0), dec.stripe_id[keep], conf[good],
+                              sig_z[good], P, reasons, None)
 
     def _points_and_slopes(self, uv: np.ndarray, lab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points (N, 3) mm of ``uv`` (N, 2) on the light surfaces of stripes ``lab`` (N,) and their
