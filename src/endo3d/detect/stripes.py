@@ -434,11 +434,15 @@ def _advance_nearest(u, a, hi, x):
     """(a', nearest): a' the last index in [a, hi) with u[a'] <= x (a itself if none), for sorted
     u[a:hi]; nearest is a' + 1 when that is strictly nearer to x, else a'. Called with x
     non-decreasing, a' is where the next search starts (a merge walk, not a binary search)."""
-    while a + 1 < hi and u[a + 1] <= x:
+    # the first two steps branch-free (the walk usually moves by one peak, and a branch on it is
+    # mispredicted often), the rest in a loop that is rarely entered
+    top = hi - 1
+    a += (a < top) & (u[min(a + 1, top)] <= x)
+    a += (a < top) & (u[min(a + 1, top)] <= x)
+    while a < top and u[a + 1] <= x:
         a += 1
-    if a + 1 < hi and abs(u[a + 1] - x) < abs(u[a] - x):
-        return a, a + 1
-    return a, a
+    b = min(a + 1, top)
+    return a, a + ((b > a) & (abs(u[b] - x) < abs(u[a] - x)))
 
 
 @numba.njit(cache=True, nogil=True)
