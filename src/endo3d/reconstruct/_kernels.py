@@ -321,16 +321,6 @@ def _grid_ray(grid, nu, nv, step, u, v):
     return d0, d1, d2, (g0 - d0 * dg) * s, (g1 - d1 * dg) * s, (g2 - d2 * dg) * s, True
 
 
-@numba.njit(cache=True, inline="always", error_model="numpy")
-def _cone_t(d0, d1, d2, al, apex, axis, front, parallel_tol, plane_tol):
-    """Ray parameter of the hit of the camera ray (origin 0) ``d`` with the cone ``al`` (NaN if none)."""
-    w0, w1, w2 = -apex[0], -apex[1], -apex[2]
-    a0, a1, a2 = axis[0], axis[1], axis[2]
-    terms = ray_terms(w0, w1, w2, d0, d1, d2, a0, a1, a2)
-    return cone_hit(terms, al, w0, w1, w2, d0, d1, d2, a0, a1, a2, front[0], front[1], front[2], True,
-                    parallel_tol, plane_tol)
-
-
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, plane_tol, pts, dX):
     """Points of stripe centres on their cones and the points' derivative along the image row.
@@ -344,18 +334,41 @@ def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, 
 
     Returns (N,) bool: True where ``uv[i]`` is outside the grid's hull (the pixel centres') (``pts[i]`` and
     ``dX[i]`` left untouched for the caller's exact lens inversion).
+
+    Three passes over the points, each over contiguous per-point arrays: the rays (gathers from the
+    grid), the hits (the branch-free :func:`~endo3d.geometry._kernels.cone_hit`, which vectorises),
+    and the points with their derivative. One fused loop was latency-bound (a chain of square roots
+    and divisions per point) and 2-3x slower.
     """
     N = uv.shape[0]
     outside = np.zeros(N, np.bool_)
-    a0, a1, a2 = axis[0], axis[1], axis[2]
+    rays = np.empty((6, N))
     for i in range(N):
-        al = alpha[i]
         d0, d1, d2, e0, e1, e2, ok = _grid_ray(grid, nu, nv, step, uv[i, 0], uv[i, 1])
-        if not ok:
-            outside[i] = True
+        outside[i] = not ok
+        rays[0, i] = d0
+        rays[1, i] = d1
+        rays[2, i] = d2
+        rays[3, i] = e0
+        rays[4, i] = e1
+        rays[5, i] = e2
+    D0, D1, D2, E0, E1, E2 = rays[0], rays[1], rays[2], rays[3], rays[4], rays[5]
+    w0, w1, w2 = -apex[0], -apex[1], -apex[2]
+    a0, a1, a2 = axis[0], axis[1], axis[2]
+    f0, f1, f2 = front[0], front[1], front[2]
+    t = np.empty(N)
+    for i in range(N):  # (rays outside the grid are zero: their t is NaN and never used)
+        d0, d1, d2 = D0[i], D1[i], D2[i]
+        terms = ray_terms(w0, w1, w2, d0, d1, d2, a0, a1, a2)
+        t[i] = cone_hit(terms, alpha[i], w0, w1, w2, d0, d1, d2, a0, a1, a2, f0, f1, f2, True, parallel_tol,
+                        plane_tol)
+    for i in range(N):
+        if outside[i]:
             continue
-        t = _cone_t(d0, d1, d2, al, apex, axis, front, parallel_tol, plane_tol)
-        X0, X1, X2 = t * d0, t * d1, t * d2
+        al = alpha[i]
+        ti = t[i]
+        d0, d1, d2, e0, e1, e2 = D0[i], D1[i], D2[i], E0[i], E1[i], E2[i]
+        X0, X1, X2 = ti * d0, ti * d1, ti * d2
         pts[i, 0] = X0
         pts[i, 1] = X1
         pts[i, 2] = X2
@@ -364,10 +377,10 @@ def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, 
         n0 = a0 - al * q0 / qn
         n1 = a1 - al * q1 / qn
         n2 = a2 - al * q2 / qn
-        tu = -t * (n0 * e0 + n1 * e1 + n2 * e2) / (n0 * d0 + n1 * d1 + n2 * d2)
-        dX[i, 0] = tu * d0 + t * e0
-        dX[i, 1] = tu * d1 + t * e1
-        dX[i, 2] = tu * d2 + t * e2
+        tu = -ti * (n0 * e0 + n1 * e1 + n2 * e2) / (n0 * d0 + n1 * d1 + n2 * d2)
+        dX[i, 0] = tu * d0 + ti * e0
+        dX[i, 1] = tu * d1 + ti * e1
+        dX[i, 2] = tu * d2 + ti * e2
     return outside
 
 
