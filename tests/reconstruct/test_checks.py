@@ -180,3 +180,23 @@ def test_point_selection_and_tally_are_the_numpy_masks(P, seed):
     ok[idx[rows]] = True
     np.testing.assert_array_equal(n_left, np.bincount(reason[~ok], minlength=7))
     np.testing.assert_array_equal(n_status, np.bincount(status, minlength=4))
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.lists(st.integers(0, 30), min_size=1, max_size=6), st.integers(0, 2**31 - 1), st.booleans())
+def test_median9_network_is_the_running_median(sizes, seed, ties):
+    from endo3d.detect.stripes import group_by_label, running_median
+    from endo3d.reconstruct._kernels import running_median9
+
+    rng = np.random.default_rng(seed)
+    n = sum(sizes)
+    x = rng.integers(0, 4, n).astype(float) if ties else rng.normal(size=n)
+    labels = np.repeat(np.arange(len(sizes)), sizes)
+    perm = rng.permutation(n)  # groups scattered through the samples, as tracks are through the peaks
+    labels = labels[perm]
+    order, cuts = group_by_label(labels.astype(np.int32), len(sizes))
+    got = running_median9(x, order, cuts)
+    ref = running_median(x, order, cuts, 9, True)
+    long_ = np.isin(labels, np.nonzero(np.array(sizes) >= 9)[0])
+    np.testing.assert_array_equal(got[long_], ref[long_])
+    assert np.isnan(got[~long_]).all()

@@ -388,6 +388,48 @@ def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, 
 POINT_OK, POINT_OUT_OF_RANGE, POINT_DEPTH_JUMP, POINT_VAGUE = 0, 1, 2, 3
 
 
+@numba.njit(cache=True, inline="always")
+def _sort3(a, b, c):
+    """(min, middle, max) of three values by min/max only (branch-free)."""
+    s1 = min(a, b)
+    s2 = max(a, b)
+    s3 = min(s2, c)
+    return min(s1, s3), max(s1, s3), max(s2, c)
+
+
+@numba.njit(cache=True, inline="always")
+def _median9(x, s):
+    """Median of x[s:s + 9]: sort the three triples, then it is the median of the largest of their
+    minima, the median of their middles and the smallest of their maxima (a 3 x 3 grid sorted by
+    rows and columns has the median on its anti-diagonal). min/max only, so exact and branch-free."""
+    l0, m0, h0 = _sort3(x[s], x[s + 1], x[s + 2])
+    l1, m1, h1 = _sort3(x[s + 3], x[s + 4], x[s + 5])
+    l2, m2, h2 = _sort3(x[s + 6], x[s + 7], x[s + 8])
+    return _sort3(max(max(l0, l1), l2), _sort3(m0, m1, m2)[1], min(min(h0, h1), h2))[1]
+
+
+@numba.njit(cache=True, nogil=True)
+def running_median9(x, order, cuts):
+    """:func:`endo3d.detect.stripes.running_median` with a window of 9 and ``shift_ends``, for
+    groups of 9 samples or more (shorter groups keep NaN): each sample's median of the 9 samples
+    around it, the window shifted inwards at the ends. By a median network (:func:`_median9`)
+    instead of a sorted sliding window: no data-dependent branches."""
+    out = np.full(x.shape[0], np.nan)
+    longest = 0
+    for g in range(cuts.shape[0] - 1):
+        longest = max(longest, cuts[g + 1] - cuts[g])
+    buf = np.empty(longest)
+    for g in range(cuts.shape[0] - 1):
+        lo, n = cuts[g], cuts[g + 1] - cuts[g]
+        if n < 9:
+            continue
+        for k in range(n):
+            buf[k] = x[order[lo + k]]
+        for k in range(n):
+            out[order[lo + k]] = _median9(buf, min(max(k - 4, 0), n - 9))
+    return out
+
+
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def point_checks(idx, track, n_tracks, pts, dX, sigma_px, conf_id, z_lo, z_hi, tol_mm, min_conf, window,
                  status, conf, sig_z):
@@ -440,7 +482,7 @@ def point_checks(idx, track, n_tracks, pts, dX, sigma_px, conf_id, z_lo, z_hi, t
             order[fill[t]] = i
             fill[t] += 1
     z = np.ascontiguousarray(pts[:, 2])
-    med = running_median(z, order, cuts, window, True)
+    med = running_median9(z, order, cuts) if window == 9 else running_median(z, order, cuts, window, True)
     for i in range(N):
         if status[i] != POINT_OK:
             continue
