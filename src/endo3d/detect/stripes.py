@@ -554,7 +554,7 @@ def running_median(x, order, cuts, window, shift_ends=False):
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _local_quadratic_residuals(u, v, cuts, half):
     """(P,) residual of each peak's u about the least-squares quadratic u(v) through the peaks of its
     group within +-``half`` rows (NaN where fewer than 5 peaks are there). ``u``, ``v`` (P,) are in
@@ -565,6 +565,7 @@ def _local_quadratic_residuals(u, v, cuts, half):
     and shifted to the window's centre by the binomial expansion (within 1e-7 px of direct fits).
     """
     out = np.full(u.shape[0], np.nan)
+    sums = np.zeros((11, u.shape[0]))  # per peak: the 8 sums, its row and u, and 1 if it is fitted
     for g in range(cuts.shape[0] - 1):
         lo, hi = cuts[g], cuts[g + 1]
         if hi - lo < 5:
@@ -611,33 +612,49 @@ def _local_quadratic_residuals(u, v, cuts, half):
                 b += 1
             if b - a < 5:
                 continue
-            # power sums of d = X - c (c: this peak's row) and of y = Y - e (e: its u), then the
-            # normal equations in x = d / half (in [-1, 1]) for conditioning
-            c = v0 - vr
-            e = u[i] - ur
-            c2 = c * c
-            d1 = S1 - c * S0
-            d2 = S2 - 2 * c * S1 + c2 * S0
-            d3 = S3 - 3 * c * S2 + 3 * c2 * S1 - c2 * c * S0
-            d4 = S4 - 4 * c * S3 + 6 * c2 * S2 - 4 * c2 * c * S1 + c2 * c2 * S0
-            y0 = T0 - e * S0
-            y1 = (T1 - c * T0) - e * d1
-            y2 = (T2 - 2 * c * T1 + c2 * T0) - e * d2
-            ih = 1.0 / half
-            s0 = S0
-            s1 = d1 * ih
-            s2 = d2 * ih * ih
-            s3 = d3 * ih * ih * ih
-            s4 = d4 * ih * ih * ih * ih
-            t0 = y0
-            t1 = y1 * ih
-            t2 = y2 * ih * ih
-            # the fit's value at x = 0 (Cramer's rule on the 3 x 3 system)
-            det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
-            if abs(det) < 1e-12:
-                continue
-            c0 = (t0 * (s2 * s4 - s3 * s3) - s1 * (t1 * s4 - s3 * t2) + s2 * (t1 * s3 - s2 * t2)) / det
-            out[i] = -c0
+            sums[0, i] = S0
+            sums[1, i] = S1
+            sums[2, i] = S2
+            sums[3, i] = S3
+            sums[4, i] = S4
+            sums[5, i] = T0
+            sums[6, i] = T1
+            sums[7, i] = T2
+            sums[8, i] = v0 - vr
+            sums[9, i] = u[i] - ur
+            sums[10, i] = 1.0
+    # the fits in a loop of their own: no branches, so that the divisions of successive peaks
+    # overlap (and vectorise) instead of waiting behind the sliding loop's
+    S0s, S1s, S2s, S3s, S4s = sums[0], sums[1], sums[2], sums[3], sums[4]
+    T0s, T1s, T2s, cs, es, fit = sums[5], sums[6], sums[7], sums[8], sums[9], sums[10]
+    ih = 1.0 / half
+    for i in range(u.shape[0]):
+        S0, S1, S2, S3, S4 = S0s[i], S1s[i], S2s[i], S3s[i], S4s[i]
+        T0, T1, T2 = T0s[i], T1s[i], T2s[i]
+        # power sums of d = X - c (c: this peak's row) and of y = Y - e (e: its u), then the
+        # normal equations in x = d / half (in [-1, 1]) for conditioning
+        c = cs[i]
+        e = es[i]
+        c2 = c * c
+        d1 = S1 - c * S0
+        d2 = S2 - 2 * c * S1 + c2 * S0
+        d3 = S3 - 3 * c * S2 + 3 * c2 * S1 - c2 * c * S0
+        d4 = S4 - 4 * c * S3 + 6 * c2 * S2 - 4 * c2 * c * S1 + c2 * c2 * S0
+        y0 = T0 - e * S0
+        y1 = (T1 - c * T0) - e * d1
+        y2 = (T2 - 2 * c * T1 + c2 * T0) - e * d2
+        s0 = S0
+        s1 = d1 * ih
+        s2 = d2 * ih * ih
+        s3 = d3 * ih * ih * ih
+        s4 = d4 * ih * ih * ih * ih
+        t0 = y0
+        t1 = y1 * ih
+        t2 = y2 * ih * ih
+        # the fit's value at x = 0 (Cramer's rule on the 3 x 3 system)
+        det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
+        c0 = (t0 * (s2 * s4 - s3 * s3) - s1 * (t1 * s4 - s3 * t2) + s2 * (t1 * s3 - s2 * t2)) / det
+        out[i] = -c0 if (fit[i] > 0) & (abs(det) >= 1e-12) else np.nan
     return out
 
 
