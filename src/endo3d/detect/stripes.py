@@ -843,35 +843,77 @@ def _chain(S, ok, cost, ca, cb):
 _FIELD_CELL = 64
 
 
-def _slope_field(ends: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Median du/dv of the segments of 40 rows or more in cells of 64 x 64 px (NaN-free: empty cells
-    take the nearest filled one, or 0 when there is none)."""
-    H, W = shape
-    gh, gw = -(-H // _FIELD_CELL), -(-W // _FIELD_CELL)
-    long_ = ends[:, 6] >= 40
-    f = np.full((gh, gw), np.nan)
-    if long_.any():
-        vm = 0.5 * (ends[long_, 0] + ends[long_, 3])
-        um = 0.5 * (ends[long_, 1] + ends[long_, 4])
-        sl = (ends[long_, 4] - ends[long_, 1]) / np.maximum(ends[long_, 3] - ends[long_, 0], 1.0)
-        ci = np.clip((vm // _FIELD_CELL).astype(np.int64), 0, gh - 1) * gw + \
-            np.clip((um // _FIELD_CELL).astype(np.int64), 0, gw - 1)
-        f = _cell_medians(ci, sl, gh * gw).reshape(gh, gw)
+@numba.njit(cache=True, nogil=True)
+def _segment_field(u, v, seg, n_seg, shape_h, shape_w):
+    """(ends, field): the ends of every segment (:func:`_segment_ends`, 12 peaks fitted at each end)
+    and the median du/dv of the segments of 40 rows or more in cells of 64 x 64 px (NaN where a cell
+    has none), from the peaks (``u``, ``v`` in row order, segment labels ``seg``)."""
+    order, cuts = group_by_label(seg, n_seg)  # peaks are in row order, so each segment stays in row order
+    P = order.shape[0]
+    vo = np.empty(P)
+    uo = np.empty(P)
+    for k in range(P):
+        vo[k] = np.float64(v[order[k]])
+        uo[k] = u[order[k]]
+    ends = _segment_ends(vo, uo, cuts, 12)
+    gh = -(-shape_h // _FIELD_CELL)
+    gw = -(-shape_w // _FIELD_CELL)
+    n_long = 0
+    for s in range(n_seg):
+        n_long += ends[s, 6] >= 40
+    ci = np.empty(n_long, np.int64)
+    sl = np.empty(n_long)
+    k = 0
+    for s in range(n_seg):
+        if ends[s, 6] >= 40:
+            vm = 0.5 * (ends[s, 0] + ends[s, 3])
+            um = 0.5 * (ends[s, 1] + ends[s, 4])
+            sl[k] = (ends[s, 4] - ends[s, 1]) / max(ends[s, 3] - ends[s, 0], 1.0)
+            ci[k] = (min(max(np.int64(vm // _FIELD_CELL), 0), gh - 1) * gw
+                     + min(max(np.int64(um // _FIELD_CELL), 0), gw - 1))
+            k += 1
+    field = _cell_medians(ci, sl, gh * gw).reshape(gh, gw)
+    return ends, field
+
+
+@numba.njit(cache=True, nogil=True)
+def _link_tracks(ends, field, seg, min_rows, max_gap, tol0, tol_rel):
+    """(track (P,) int32, n_tracks): the segments chained into tracks across gaps. A short
+    segment's (< 40 rows) end slopes are replaced by the slope ``field`` (NaN-free) at its ends:
+    across a gap, the local direction of the stripes (from the long segments around) is followed,
+    not a short dash's own slope, which is too noisy to bridge 50 rows."""
+    S = ends.shape[0]
+    gh, gw = field.shape
+    seg_ok = np.empty(S, np.bool_)
+    for s in range(S):
+        seg_ok[s] = ends[s, 6] >= min_rows
+        if ends[s, 6] < 40:
+            for col, rc, uc in ((2, 0, 1), (5, 3, 4)):
+                i = min(max(np.int64(ends[s, rc] // _FIELD_CELL), 0), gh - 1)
+                j = min(max(np.int64(ends[s, uc] // _FIELD_CELL), 0), gw - 1)
+                ends[s, col] = field[i, j]
+    st_order = np.argsort(ends[:, 0], kind="mergesort")  # stable
+    st_rows = np.empty(S)
+    for k in range(S):
+        st_rows[k] = ends[st_order[k], 0]
+    cost, ca, cb = _gap_candidates(ends, seg_ok, st_order, st_rows, max_gap, tol0, tol_rel)
+    seg_track, n_tracks = _chain(S, seg_ok, cost, ca, cb)
+    track = np.empty(seg.shape[0], np.int32)
+    for p in range(seg.shape[0]):
+        track[p] = seg_track[seg[p]]
+    return track, n_tracks
+
+
+def _fill_field(f: np.ndarray) -> np.ndarray:
+    """The slope field NaN-free: empty cells take the nearest filled one, or 0 when there is none."""
     if np.isnan(f).all():
-        return np.zeros((gh, gw))
+        return np.zeros(f.shape)
     if np.isnan(f).any():
         from scipy.ndimage import distance_transform_edt
 
         _, (ii, jj) = distance_transform_edt(np.isnan(f), return_indices=True)
         f = f[ii, jj]
     return f
-
-
-def _sample_field(f: np.ndarray, u: np.ndarray, v: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    gh, gw = f.shape
-    i = np.clip((v // _FIELD_CELL).astype(int), 0, gh - 1)
-    j = np.clip((u // _FIELD_CELL).astype(int), 0, gw - 1)
-    return f[i, j]
 
 
 def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
@@ -901,22 +943,9 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
     sgm = np.sqrt(sgm ** 2 + 0.02 ** 2)  # a floor: the sub-pixel estimator's own bias
     seg, n_seg = _segments(u, v, float(opt.link_px))
     if n_seg:
-        order, cuts = group_by_label(seg, n_seg)  # peaks are in row order, so each segment stays in row order
-        ends = _segment_ends(v[order].astype(np.float64), u[order], cuts, 12)
-        seg_ok = ends[:, 6] >= opt.min_segment_rows
-        # across a gap, follow the local direction of the stripes (from the long segments around),
-        # not a short dash's own slope, which is too noisy to bridge 50 rows
-        field_slope = _slope_field(ends, sig.shape)
-        for col in (2, 5):
-            short = ends[:, 6] < 40
-            r = ends[short, 0 if col == 2 else 3]
-            uu = ends[short, 1 if col == 2 else 4]
-            ends[short, col] = _sample_field(field_slope, uu, r, sig.shape)
-        st_order = np.argsort(ends[:, 0], kind="stable")
-        cost, ca, cb = _gap_candidates(ends, seg_ok, st_order, ends[st_order, 0], float(opt.max_gap_rows),
-                                       float(opt.gap_tol_px), 0.02)
-        seg_track, n_tracks = _chain(n_seg, seg_ok, cost, ca, cb)
-        track = seg_track[seg]
+        ends, field = _segment_field(u, v, seg, n_seg, sig.shape[0], sig.shape[1])
+        track, n_tracks = _link_tracks(ends, _fill_field(field), seg, opt.min_segment_rows,
+                                       float(opt.max_gap_rows), float(opt.gap_tol_px), 0.02)
         scatter = track_scatter_px(u, v, track, int(n_tracks))
     else:
         track = np.zeros(0, np.int32)
