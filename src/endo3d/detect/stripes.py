@@ -699,21 +699,52 @@ def track_scatter_px(u: np.ndarray, v: np.ndarray, track: np.ndarray, n_tracks: 
     +-``rows`` rows and corrected for the fit's three degrees of freedom, they are a floor for
     sigma. Peaks on no track, or with too few neighbours, get 0.
     """
-    order, cuts = group_by_label(track, n_tracks)
-    out = np.zeros(u.shape[0])
-    # in track order (each track by row), so that the windows below are contiguous runs
-    u_t = u[order].astype(np.float64)
-    v_t = v[order].astype(np.float64)
-    r = _local_quadratic_residuals(u_t, v_t, cuts, float(half))
-    ok = np.isfinite(r)
-    if not ok.any():
-        return out
-    a = np.abs(r[ok])
+    order, cuts, v_t, r, a = _track_residuals(np.ascontiguousarray(u, np.float64), v, track, int(n_tracks),
+                                              float(half))
+    if a.size == 0:
+        return np.zeros(u.shape[0])
+    # numpy's selection (numba's np.partition is ~9x slower)
     clip = 4.0 * 1.4826 * float(np.partition(a, a.size // 2)[a.size // 2]) + 1e-9
-    r2 = np.where(ok, np.minimum(r * r, clip * clip), np.nan)
-    var = _windowed_rms(r2, v_t, cuts, float(rows))
-    good = np.isfinite(var)
-    out[order[good]] = np.sqrt(var[good] / (1.0 - 3.0 / (2 * half + 1)))
+    return _track_scatter(u.shape[0], order, cuts, v_t, r, clip, float(half), float(rows))
+
+
+@numba.njit(cache=True, nogil=True)
+def _track_residuals(u, v, track, n_tracks, half):
+    """(order, cuts, v_t, r, a): the peaks grouped by track (each track by row, so that the windows
+    are contiguous runs), their rows, the residuals of :func:`_local_quadratic_residuals` and the
+    finite residuals' absolute values."""
+    order, cuts = group_by_label(track, n_tracks)
+    n = order.shape[0]
+    u_t = np.empty(n)
+    v_t = np.empty(n)
+    for k in range(n):
+        u_t[k] = u[order[k]]
+        v_t[k] = np.float64(v[order[k]])
+    r = _local_quadratic_residuals(u_t, v_t, cuts, half)
+    a = np.empty(n)
+    m = 0
+    for k in range(n):
+        if r[k] == r[k]:
+            a[m] = abs(r[k])
+            m += 1
+    return order, cuts, v_t, r, a[:m]
+
+
+@numba.njit(cache=True, nogil=True)
+def _track_scatter(P, order, cuts, v_t, r, clip, half, rows):
+    """The residuals clipped at ``clip``, their windowed mean square over +-``rows`` rows, corrected
+    for the fit's degrees of freedom: the scatter (P,) (0 off tracks)."""
+    out = np.zeros(P)
+    n = order.shape[0]
+    clip2 = clip * clip
+    r2 = np.empty(n)
+    for k in range(n):
+        r2[k] = min(r[k] * r[k], clip2) if r[k] == r[k] else np.nan
+    var = _windowed_rms(r2, v_t, cuts, rows)
+    dof = 1.0 - 3.0 / (2 * half + 1)
+    for k in range(n):
+        if var[k] == var[k]:
+            out[order[k]] = math.sqrt(var[k] / dof)
     return out
 
 
