@@ -322,13 +322,14 @@ def _along_taps(sigma: float) -> np.ndarray:
     return cv2.getGaussianKernel(k, sigma).ravel().astype(np.float32)
 
 
-@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True, inline="always")
 def _top_flags(s, thr, half, f):
     """f[u] = 1 where s[u] >= thr is the highest within +-half (>= those before, > those after), for
     half < u < W - half - 1 (the rest of ``f`` is left as it is). Branch-free over the row so that
-    it vectorises (with the caller's fastmath: the signal is finite). The default half (3) has
-    literal shifts and bounds: with a bound known only at run time LLVM cannot see that u - 3 >= 0,
-    and the test for negative indices that it then keeps stops the vectorisation (4x slower)."""
+    it vectorises (inlined into a kernel that allocates ``f``: LLVM vectorises only when it knows
+    that the flags cannot alias the signal). The default half (3) has literal shifts and bounds:
+    with a bound known only at run time LLVM cannot see that u - 3 >= 0, and the test for negative
+    indices that it then keeps stops the vectorisation (4x slower)."""
     W = s.shape[0]
     if half == 3:
         for u in range(4, W - 4):
@@ -352,7 +353,7 @@ def _top_peak(s, u, half, max_w2, noise):
     """(ok, c, width, sigma) of the top at s[u]: the centre of gravity (offset c from u) of the
     positive signal over +-half, its RMS width and the centre's sigma for white noise ``noise``;
     ok is False when there is no positive signal or the peak is wider than sqrt(max_w2).
-    Compiled on its own, without fastmath, so that the centres stay IEEE-exact."""
+    Without fastmath (nor is its caller), so that the centres stay IEEE-exact."""
     m0 = 0.0
     m1 = 0.0
     s2 = 0.0
@@ -373,28 +374,15 @@ def _top_peak(s, u, half, max_w2, noise):
     return True, c, math.sqrt(w2) if w2 > 0 else 0.0, noise * math.sqrt(e2) / m0
 
 
-@numba.njit(cache=True, fastmath=True, nogil=True)
-def _top_flag_image(sig, thr, half):
-    """(H, 8 ceil(W / 8)) uint8: :func:`_top_flags` of every row of ``sig`` (H, W), 0 elsewhere.
-    A kernel of its own, with fastmath, and the flags in an array it allocates: LLVM vectorises
-    the row pass only when it knows the flags cannot alias the signal."""
-    H, W = sig.shape
-    flags = np.zeros((H, 8 * ((W + 7) // 8)), np.uint8)
-    if W >= 2 * half + 3:
-        for r in range(H):
-            _top_flags(sig[r], thr, half, flags[r])
-    return flags
-
-
 @numba.njit(cache=True, nogil=True)
 def _all_peaks(sig, thr, half, max_w2, noise, cap):
     """Peaks of the background-free signal ``sig`` (H, W), in row order then u: COG centre ``u``,
     row ``v``, amplitude, RMS width and centre sigma (at most ``cap``).
 
     A peak is a pixel >= ``thr`` that is the highest within +-``half`` (noise and speckle split a
-    stripe's top into two local maxima). The tops are flagged in one vectorised pass
-    (:func:`_top_flag_image`) and then looked for 8 flags at a time, since few pixels are stripe
-    tops; each top's centre and width come from :func:`_top_peak`.
+    stripe's top into two local maxima). A row's tops are flagged in one vectorised pass
+    (:func:`_top_flags`) and then looked for 8 flags at a time, since few pixels are stripe tops;
+    each top's centre and width come from :func:`_top_peak`.
     """
     H, W = sig.shape
     out_u = np.empty(cap)
@@ -402,13 +390,15 @@ def _all_peaks(sig, thr, half, max_w2, noise, cap):
     out_w = np.empty(cap, np.float32)
     out_s = np.empty(cap)
     out_v = np.empty(cap, np.int32)
-    flags = _top_flag_image(sig, thr, half)
-    n_words = flags.shape[1] // 8
+    n_words = (W + 7) // 8
+    f = np.zeros(8 * n_words, np.uint8)  # 0 where no top can be
+    words = f.view(np.uint64)
     n = 0
     for r in range(H):
+        if W < 2 * half + 3:
+            break
         s = sig[r]
-        f = flags[r]
-        words = f.view(np.uint64)
+        _top_flags(s, thr, half, f)
         for j in range(n_words):
             if words[j] == 0:
                 continue

@@ -537,9 +537,10 @@ def faint_segments(amplitude, track, n_tracks, segment, n_seg, window, share):
             if a < lower:
                 below[order[b0 + k]] = True
                 continue
+            win = ca[s:s + w]  # a 0-based view: no negative-index test, so the count vectorises
             cnt = 0
-            for j in range(s, s + w):
-                cnt += ca[j] <= a
+            for j in range(w):
+                cnt += win[j] <= a
             below[order[b0 + k]] = cnt <= (w - 1) // 2
     seg_faint = np.ones(n_seg, np.bool_)
     for p in range(P):
