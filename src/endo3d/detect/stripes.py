@@ -348,7 +348,7 @@ def _top_flags(s, thr, half, f):
             f[u] = (x >= thr) & (x >= left) & (x > right)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _top_peak(s, u, half, max_w2, noise):
     """(ok, c, width, sigma) of the top at s[u]: the centre of gravity (offset c from u) of the
     positive signal over +-half, its RMS width and the centre's sigma for white noise ``noise``;
