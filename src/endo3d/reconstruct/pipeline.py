@@ -213,12 +213,14 @@ class Reconstructor:
         :meth:`_triangulate`, the derivative from the ray half a pixel on (or, where that ray
         leaves the surface, half a pixel back)."""
         N = uv.shape[0]
-        pts = np.full((N, 3), np.nan)
-        dX = np.full((N, 3), np.nan)
-        if N == 0:
-            return pts, dX
         slow = ~self._cone_group[lab]
         everyone = not slow.any()
+        # every row is written below when all the stripes are on the shared cones (by the kernel, or
+        # for the points outside its grid by _triangulate)
+        pts = np.empty((N, 3)) if everyone else np.full((N, 3), np.nan)
+        dX = np.empty((N, 3)) if everyone else np.full((N, 3), np.nan)
+        if N == 0:
+            return pts, dX
         fast = np.arange(N) if everyone else np.nonzero(~slow)[0]
         if fast.size:
             apex, axis, front = self._cone_common
