@@ -167,3 +167,32 @@ def test_sliding_quadratic_residuals_match_direct_fits(seed, n_groups, half):
                 want[i] = -c[-1]
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
     np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(1, 25), st.integers(1, 40), st.integers(1, 8), st.integers(0, 2**31 - 1),
+       st.sampled_from(["normal", "rounded", "zero", "stripes"]))
+def test_noise_sigma_is_the_two_medians(H, W, row_step, seed, kind):
+    # the definition: the median of |second differences|, then the median of those below 5 times it
+    rng = np.random.default_rng(seed)
+    sig = rng.normal(0, 1, (H, W)).astype(np.float32)
+    if kind == "rounded":  # ties
+        sig = np.round(sig, 1)
+    elif kind == "zero":
+        sig[:] = 0
+    elif kind == "stripes":  # many flanks beyond the cut
+        sig[:, ::3] += 50
+    rows = sig[::row_step].astype(np.float64)
+    d = np.abs(rows[:, 2:] - 2.0 * rows[:, 1:-1] + rows[:, :-2]).astype(np.float32).ravel()
+    if d.size == 0:
+        assert noise_sigma(sig, row_step) == 1e-6
+        return
+
+    def median(x):
+        n, k = x.size, x.size // 2
+        s = np.sort(x)
+        return float(s[k]) if n % 2 else 0.5 * float(s[k - 1] + s[k])
+
+    d2 = d[d < 5 * (median(d) + 1e-6)]
+    ref = (1.4826 * median(d2) / np.sqrt(6.0) if d2.size else 0.0) + 1e-6
+    assert noise_sigma(sig, row_step) == ref

@@ -269,23 +269,41 @@ def _abs_second_differences(sig, row_step):
     return d
 
 
-def _median(x: np.ndarray) -> float:
-    """Median by partition (np.median sorts more than it needs to for large arrays)."""
-    n = x.size
-    k = n // 2
-    part = np.partition(x, k)
-    return float(part[k]) if n % 2 else 0.5 * float(part[:k].max() + part[k])
+def _middle(lo, hi, odd: bool) -> float:
+    """A median from its middle order statistics (float32 values summed in float32, as numpy does)."""
+    return float(hi) if odd else 0.5 * float(lo + hi)
 
 
 def noise_sigma(sig: np.ndarray, row_step: int = 8) -> float:
     """Robust noise sigma of a background-free signal (H, W): the MAD of horizontal second
     differences in every ``row_step``-th row, leaving out those beyond 5 times their median (stripe
-    flanks), divided by sqrt(6) (the second difference of white noise has 6 times its variance)."""
+    flanks), divided by sqrt(6) (the second difference of white noise has 6 times its variance).
+
+    The values below the cut are the m smallest, so the second median is an order statistic of
+    them all: it is selected among the lower half that the first median's partition left, with no
+    masked copy (exactly the medians of the values and of the values below the cut).
+    """
     d = _abs_second_differences(sig, int(row_step))
-    if d.size == 0:
+    n = d.size
+    if n == 0:
         return 1e-6
-    d = d[d < 5 * (_median(d) + 1e-6)]
-    return (1.4826 * _median(d) / math.sqrt(6.0) if d.size else 0.0) + 1e-6
+    k = n // 2
+    # (one kth each: numpy's partition at two is ~10x slower than at one and a max)
+    part = np.partition(d, k)  # part[:k]: the k smallest
+    med = _middle(part[:k].max() if n % 2 == 0 else None, part[k], n % 2 == 1)
+    # (a float32 array against a Python float: compared in float32)
+    m = int(np.count_nonzero(d < 5 * (med + 1e-6)))
+    if m == 0:
+        return 1e-6
+    k2 = m // 2  # <= k
+    if k2 < k:
+        low = np.partition(part[:k], k2)
+        hi = low[k2]
+        lo = low[:k2].max() if m % 2 == 0 else None
+    else:
+        hi = part[k]
+        lo = part[:k].max() if m % 2 == 0 else None
+    return 1.4826 * _middle(lo, hi, m % 2 == 1) / math.sqrt(6.0) + 1e-6
 
 
 def stripe_signal(image: np.ndarray, weights: np.ndarray | None, options: "StripeDetectOptions") -> np.ndarray:
