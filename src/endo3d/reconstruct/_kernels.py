@@ -43,6 +43,12 @@ def _bridge(w0, w1, span, max_span, max_jump100):
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
+def _bridge_ok(w0, w1, span, max_span, max_jump100):
+    """:func:`_bridge` without branches."""
+    return (span <= max_span) & (abs(w1 - w0) * 100.0 <= max_jump100 * min(w0, w1) * span)
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
 def _fill_segment(dseg, iseg, w_first, dw):
     """dseg[k] = 1 / (w_first + k dw), iseg[k] = True.
 
@@ -109,9 +115,10 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp, columns=Fa
     ends = np.empty(Wc, np.uint32)
     gc, g0 = np.empty(Wc, np.int64), np.empty(Wc, np.int32)
     ga, gb = np.empty(Wc, np.float32), np.empty(Wc, np.float32)
+    gok = np.empty(Wc, np.bool_)
     for r in range(H):
         if col and r > 0:  # the column pass, one row behind: row r - 1 is final along its row
-            _column_step(depth, interp, r - 1, last, ends, gc, g0, ga, gb, max_vgap, max_jump100)
+            _column_step(depth, interp, r - 1, last, ends, gc, g0, ga, gb, gok, max_vgap, max_jump100)
         drow = depth[r]
         mrow = measured[r]
         irow = interp[r]
@@ -172,7 +179,7 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp, columns=Fa
             dw = (w1 - w0) / span
             _fill_segment(drow[c0 + 1:c1], irow[c0 + 1:c1], w0 + (c0 + 1 - u0) * dw, dw)
     if col and H > 0:
-        _column_step(depth, interp, H - 1, last, ends, gc, g0, ga, gb, max_vgap, max_jump100)
+        _column_step(depth, interp, H - 1, last, ends, gc, g0, ga, gb, gok, max_vgap, max_jump100)
     return used
 
 
@@ -180,24 +187,7 @@ NO_ROW = -(1 << 30)  # the column pass's "no known pixel yet in this column"
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _gap_entry(depth, drow, r, c, end, max_gap, max_jump100, gc, g0, ga, gb, n):
-    """Append the gap of column ``c`` ending at row ``r`` (``end``: its first row plus one) to the
-    bridged gaps when :func:`_bridge` allows it; returns their new count."""
-    r0 = np.int32(end - 1)
-    w0 = 1.0 / np.float64(depth[r0, c])
-    w1 = 1.0 / np.float64(drow[c])
-    span = np.float64(r - r0)
-    if not _bridge(w0, w1, span, max_gap, max_jump100):
-        return n
-    gc[n] = c
-    g0[n] = r0
-    ga[n] = np.float32(w0)
-    gb[n] = np.float32((w1 - w0) / span)
-    return n + 1
-
-
-@numba.njit(cache=True, inline="always", error_model="numpy")
-def _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, max_gap, max_jump100):
+def _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, gok, max_gap, max_jump100):
     """Row ``r`` of the column pass: bridge the gaps along the columns that end at this row (from
     each column's ``last`` known row, NO_ROW for none), then update ``last``. Returns the number of
     pixels filled.
@@ -225,6 +215,8 @@ def _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, max_gap, max_jump
     if not any_end:
         return 0
     # the bridged gaps, in column order: first row, 1 / z there and its step per row (float32)
+    # (three loops: the ends listed branch-free, their bridging computed, the bridged ones kept:
+    # the divisions of successive ends then overlap instead of queueing behind branches)
     n = 0
     for b in range(0, W, 16):  # blocks of 16 columns without an end are skipped after one OR
         blk = ends[b:min(b + 16, W)]  # a 0-based view: no negative-index test, the OR vectorises
@@ -234,8 +226,26 @@ def _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, max_gap, max_jump
         if acc == 0:
             continue
         for k in range(blk.shape[0]):
-            if blk[k] != 0:
-                n = _gap_entry(depth, drow, r, b + k, blk[k], max_gap, max_jump100, gc, g0, ga, gb, n)
+            gc[n] = b + k
+            g0[n] = np.int32(blk[k]) - 1
+            n += blk[k] != 0
+    for k in range(n):
+        c = gc[k]
+        r0 = g0[k]
+        w0 = 1.0 / np.float64(depth[r0, c])
+        w1 = 1.0 / np.float64(drow[c])
+        span = np.float64(r - r0)
+        ga[k] = np.float32(w0)
+        gb[k] = np.float32((w1 - w0) / span)
+        gok[k] = _bridge_ok(w0, w1, span, max_gap, max_jump100)
+    m = 0
+    for k in range(n):
+        gc[m] = gc[k]
+        g0[m] = g0[k]
+        ga[m] = ga[k]
+        gb[m] = gb[k]
+        m += gok[k]
+    n = m
     for k in range(n):
         filled += r - g0[k] - 1
     # filled row by row over runs of adjacent columns (a dash gap ends in many columns at once),
@@ -277,9 +287,10 @@ def fill_columns(depth, interp, max_gap, max_jump100):
     ends = np.empty(W, np.uint32)
     gc, g0 = np.empty(W, np.int64), np.empty(W, np.int32)
     ga, gb = np.empty(W, np.float32), np.empty(W, np.float32)
+    gok = np.empty(W, np.bool_)
     filled = 0
     for r in range(H):
-        filled += _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, max_gap, max_jump100)
+        filled += _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, gok, max_gap, max_jump100)
     return filled
 
 
