@@ -13,7 +13,8 @@ Against the simulator's ground truth (``depth.npy``, read here only):
   depth range* and give a 3D point;
 * on the adverse set: the share within 0.5 mm and the points more than 2 mm off with a confidence of
   0.9 or more;
-* speed: pattern frame to point cloud, and with the dense depth map, median on one core.
+* speed: pattern frame to point cloud, and with the dense depth map, on one core: the median of 21
+  frames after 3 warm-up frames (3 after 1 with ``--quick``).
 
 Pixels at a depth edge of the true depth map (over 0.5 mm across 3 x 3 pixels) are left out of the
 comparison: the true point of such a pixel is ambiguous.
@@ -209,10 +210,13 @@ def run_3d_bench(work: Path, quick: bool = False, progress=None, patterns=None) 
         # speed, one core
         log(f"{pname}: speed")
         img = read_image(std / "scenes" / "polyp_cap_8mm" / "pattern.png")
-        n = 3 if quick else 7
+        # steady state, as in a stream of frames: a few frames (with their dense maps) first, then
+        # the median of many, which a shared machine's bursts of load do not move
+        n, n_warm = (3, 1) if quick else (21, 3)
         ts, td = [], []
         with cores(1):
-            rec.reconstruct(img)
+            for _ in range(n_warm):
+                rec.dense(rec.reconstruct(img))
             for _ in range(n):
                 t0 = time.perf_counter()
                 r = rec.reconstruct(img)
