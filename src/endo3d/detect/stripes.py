@@ -882,6 +882,12 @@ def _chain(S, ok, cost, ca, cb):
 _FIELD_CELL = 64
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _field_cell(x, n):
+    """The slope field's cell (of ``n`` along that axis) holding coordinate ``x`` px."""
+    return min(max(np.int64(x // _FIELD_CELL), 0), n - 1)
+
+
 @numba.njit(cache=True, nogil=True)
 def _segment_field(u, v, seg, n_seg, shape_h, shape_w):
     """(ends, field): the ends of every segment (:func:`_segment_ends`, 12 peaks fitted at each end)
@@ -908,8 +914,7 @@ def _segment_field(u, v, seg, n_seg, shape_h, shape_w):
             vm = 0.5 * (ends[s, 0] + ends[s, 3])
             um = 0.5 * (ends[s, 1] + ends[s, 4])
             sl[k] = (ends[s, 4] - ends[s, 1]) / max(ends[s, 3] - ends[s, 0], 1.0)
-            ci[k] = (min(max(np.int64(vm // _FIELD_CELL), 0), gh - 1) * gw
-                     + min(max(np.int64(um // _FIELD_CELL), 0), gw - 1))
+            ci[k] = _field_cell(vm, gh) * gw + _field_cell(um, gw)
             k += 1
     field = _cell_medians(ci, sl, gh * gw).reshape(gh, gw)
     return ends, field
@@ -928,9 +933,7 @@ def _link_tracks(ends, field, seg, min_rows, max_gap, tol0, tol_rel):
         seg_ok[s] = ends[s, 6] >= min_rows
         if ends[s, 6] < 40:
             for col, rc, uc in ((2, 0, 1), (5, 3, 4)):
-                i = min(max(np.int64(ends[s, rc] // _FIELD_CELL), 0), gh - 1)
-                j = min(max(np.int64(ends[s, uc] // _FIELD_CELL), 0), gw - 1)
-                ends[s, col] = field[i, j]
+                ends[s, col] = field[_field_cell(ends[s, rc], gh), _field_cell(ends[s, uc], gw)]
     st_order = np.argsort(ends[:, 0], kind="mergesort")  # stable
     st_rows = np.empty(S)
     for k in range(S):

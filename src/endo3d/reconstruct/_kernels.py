@@ -35,16 +35,9 @@ from endo3d.geometry._kernels import cone_hit, ray_terms
 def _bridge(w0, w1, span, max_span, max_jump100):
     """True when two samples of inverse depth ``w0``, ``w1``, ``span`` px apart may be joined.
 
-    |z1 - z0| / min(z0, z1) == |w1 - w0| / min(w0, w1); divided by the span, per 100 px.
+    |z1 - z0| / min(z0, z1) == |w1 - w0| / min(w0, w1); divided by the span, per 100 px. Without
+    branches (the spans are finite), so that a loop over many gaps does not stall on them.
     """
-    if span > max_span:
-        return False
-    return abs(w1 - w0) * 100.0 <= max_jump100 * min(w0, w1) * span
-
-
-@numba.njit(cache=True, inline="always", error_model="numpy")
-def _bridge_ok(w0, w1, span, max_span, max_jump100):
-    """:func:`_bridge` without branches."""
     return (span <= max_span) & (abs(w1 - w0) * 100.0 <= max_jump100 * min(w0, w1) * span)
 
 
@@ -237,7 +230,7 @@ def _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, gok, max_gap, max
         span = np.float64(r - r0)
         ga[k] = np.float32(w0)
         gb[k] = np.float32((w1 - w0) / span)
-        gok[k] = _bridge_ok(w0, w1, span, max_gap, max_jump100)
+        gok[k] = _bridge(w0, w1, span, max_gap, max_jump100)
     m = 0
     for k in range(n):
         gc[m] = gc[k]
