@@ -1,7 +1,8 @@
 """The decoder's Numba kernels against the numpy computations they stand for.
 
 The kernels promise numpy's results bit for bit (see :mod:`endo3d.decode._kernels`): these checks
-compare each helper with its plain numpy (or scipy) definition, with exact equality.
+compare each helper with its plain numpy (or scipy) definition, with exact equality; exp and log,
+which numpy itself rounds differently from one CPU to another, within a few ulp.
 """
 
 from __future__ import annotations
@@ -23,6 +24,48 @@ def test_py_mod_is_numpys_remainder(rng):
     for p in (0.025, 0.0123, 1.0, 0.1):
         got = np.array([K.py_mod(v, p) for v in x])
         np.testing.assert_array_equal(got, x % p)
+
+
+def test_exp_inplace_is_exp_within_2_ulp(rng):
+    x = np.concatenate([rng.uniform(-5.0, 5.0, 50000), rng.uniform(-708.0, 708.0, 20000),
+                        np.arange(-2000, 2001) * np.log(2.0) / 2, [0.0, -0.0, 1e-300, -1e-300, 708.0, -708.0]])
+    got = x.copy()
+    K.exp_inplace(got)
+    # math.exp (libm) is itself within 1 ulp: 3 between the two
+    np.testing.assert_array_max_ulp(got, np.array([np.exp(v) for v in x]), maxulp=3)
+    assert K.exp_inplace(np.zeros(0)) is None
+
+
+@pytest.mark.parametrize("special", [np.nan, np.inf, -np.inf, 709.5, -744.0, 1000.0])
+def test_exp_inplace_outside_its_range_is_libms(rng, special):
+    x = np.concatenate([rng.uniform(-5.0, 5.0, 100), [special]])
+    got = x.copy()
+    with np.errstate(over="ignore"):
+        K.exp_inplace(got)
+        ref = np.exp(x)
+    np.testing.assert_array_max_ulp(got, ref, maxulp=1)
+    assert np.isnan(got[-1]) == np.isnan(special)
+
+
+def test_log_inplace_is_log_within_2_ulp(rng):
+    y = np.concatenate([rng.uniform(0.08, 1.0, 50000), np.exp(rng.uniform(-700.0, 700.0, 20000)),
+                        1.0 + rng.normal(0.0, 1e-9, 1000), [1.0, 0.5, 2.0, np.sqrt(2.0), np.sqrt(0.5),
+                                                            2.2250738585072014e-308, 1.7976931348623157e308]])
+    got = y.copy()
+    K.log_inplace(got)
+    np.testing.assert_array_max_ulp(got, np.log(y), maxulp=3)
+    assert got[y == 1.0].tolist() == [0.0] * int((y == 1.0).sum())
+
+
+@pytest.mark.parametrize("special", [0.0, -1.0, 1e-310, np.inf, np.nan])
+def test_log_inplace_outside_its_range_is_libms(rng, special):
+    y = np.concatenate([rng.uniform(0.08, 1.0, 100), [special]])
+    got = y.copy()
+    with np.errstate(divide="ignore", invalid="ignore"):
+        K.log_inplace(got)
+        ref = np.log(y)
+    np.testing.assert_array_max_ulp(got[:-1], ref[:-1], maxulp=1)
+    np.testing.assert_array_equal(got[-1], ref[-1])
 
 
 @pytest.mark.parametrize("n", [1, 3, 7, 8, 9, 100, 128, 129, 130, 255, 256, 257, 1000, 4099])

@@ -19,10 +19,10 @@ formulas are evaluated in the same order as its numpy expressions, without ``fas
 intersections are :mod:`endo3d.geometry._kernels`' (what ``CodedModel.cone_points`` uses), sums
 along a track are added in numpy's order (:func:`_candidate_sums`, :func:`pairwise_sum`),
 remainders round as numpy's ``%`` (:func:`py_mod`), medians and percentiles are numpy's. ``exp``
-and ``log`` are left to numpy between the kernels: its SIMD versions are several times faster than
-the scalar libm calls a kernel would make (and round differently). That the order of the decisions
-does not depend on rounding noise keeps the identities the same; it is checked on simulated
-frames by ``tools/decode_harness.py``.
+and ``log`` of the per-row soft steps and likelihoods run in vectorised passes of their own
+(:func:`exp_inplace`, :func:`log_inplace`, within 2 ulp of numpy's, which rounds differently from
+one CPU to another anyway). That the order of the decisions does not depend on rounding noise
+keeps the identities the same; it is checked on simulated frames by ``tools/decode_harness.py``.
 """
 
 from __future__ import annotations
@@ -63,6 +63,113 @@ def _fma(typingctx, x, y, z):
                                  for a, t in zip(args, signature.args)])
 
     return sig, codegen
+
+
+@intrinsic
+def _bits(typingctx, x):
+    """The IEEE bits of a float64, as an int64 (a bit cast, no conversion)."""
+    sig = types.int64(types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.IntType(64))
+
+    return sig, codegen
+
+
+@intrinsic
+def _from_bits(typingctx, b):
+    """The float64 whose IEEE bits are the int64 ``b`` (a bit cast, no conversion)."""
+    sig = types.float64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.DoubleType())
+
+    return sig, codegen
+
+
+# exp and log in loops that vectorise (see exp_inplace, log_inplace)
+_LN2_HI = 6.93147180369123816490e-01  # ln 2 in its 32 leading bits (k * _LN2_HI is exact)
+_LN2_LO = 1.90821492927058770002e-10  # ln 2 - _LN2_HI
+_INV_LN2 = 1.4426950408889634
+_ROUND = 6755399441055744.0  # 1.5 * 2**52: x + _ROUND rounds x to an integer held in the low bits
+_ROUND_BITS = 0x4338000000000000  # the bits of _ROUND
+_MANTISSA = 0x000FFFFFFFFFFFFF
+_ONE_BITS = 0x3FF0000000000000  # exponent bits of [1, 2)
+_HALF_BITS = 0x3FE0000000000000  # exponent bits of [1/2, 1)
+_SQRT2_MANTISSA = 0x6A09E667F3BCD  # mantissa bits of sqrt(2)
+_E = tuple(1.0 / math.factorial(k) for k in range(14))  # exp's Taylor coefficients
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def exp_inplace(a):
+    """a[:] = exp(a), within 2 ulp of the correctly rounded value, in a loop that vectorises.
+
+    Numba without SVML calls the scalar libm exp, and numpy's SIMD exp needs AVX-512 (elsewhere it
+    is libm's too): on the decoder's ~1e5 soft-step arguments either costs ~1 ms on an AVX2 CPU,
+    this ~0.6 ms. exp(x) = 2^k exp(r), k = round(x / ln 2), |r| <= ln(2) / 2 (Cody-Waite: ln 2 in
+    two parts), exp(r) by its Taylor polynomial of degree 13 (truncation < 1e-17) evaluated by
+    Estrin's scheme with fused multiply-adds, 2^k from its bits. Arrays with a value outside
+    [-708, 709] (or NaN) go through math.exp throughout, which handles overflow, underflow to the
+    subnormals and NaN.
+    """
+    n = a.shape[0]
+    ok = True
+    for i in range(n):
+        ok &= abs(a[i]) <= 708.0  # False for NaN
+    if not ok:
+        for i in range(n):
+            a[i] = math.exp(a[i])
+        return
+    c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13 = _E
+    for i in range(n):
+        x = a[i]
+        kf = _fma(x, _INV_LN2, _ROUND)
+        k = kf - _ROUND
+        r = _fma(-k, _LN2_LO, _fma(-k, _LN2_HI, x))
+        r2 = r * r
+        r4 = r2 * r2
+        q0 = _fma(r2, _fma(r, c3, c2), _fma(r, c1, c0))
+        q1 = _fma(r2, _fma(r, c7, c6), _fma(r, c5, c4))
+        q2 = _fma(r2, _fma(r, c11, c10), _fma(r, c9, c8))
+        p = _fma(r4 * r4, _fma(r4, _fma(r, c13, c12), q2), _fma(r4, q1, q0))
+        a[i] = p * _from_bits((_bits(kf) - _ROUND_BITS + 1023) << 52)
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def log_inplace(a):
+    """a[:] = log(a), within 2 ulp of the correctly rounded value, in a loop that vectorises (see
+    :func:`exp_inplace` for why).
+
+    log(y) = e ln 2 + log(m), y = m 2^e with m in [sqrt(1/2), sqrt(2)) from the bits;
+    log(m) = 2 atanh(s), s = (m - 1) / (m + 1), |s| < 0.172, by its series to s^21 (truncation
+    < 1e-17). Arrays with a value that is not a positive normal number (0, negative, subnormal,
+    inf, NaN) go through math.log throughout.
+    """
+    n = a.shape[0]
+    ok = True
+    for i in range(n):
+        y = a[i]
+        ok &= (y >= 2.2250738585072014e-308) & (y <= 1.7976931348623157e308)
+    if not ok:
+        for i in range(n):
+            a[i] = math.log(a[i])
+        return
+    for i in range(n):
+        b = _bits(a[i])
+        mant = b & _MANTISSA
+        big = mant > _SQRT2_MANTISSA
+        m = _from_bits(mant | (_HALF_BITS if big else _ONE_BITS))
+        # the exponent as a float through the bits of _ROUND (AVX2 has no int64 -> float64)
+        e = _from_bits(_ROUND_BITS + (b >> 52) - 1023 + (1 if big else 0)) - _ROUND
+        s = (m - 1.0) / (m + 1.0)
+        z = s * s
+        z2 = z * z
+        z4 = z2 * z2
+        # sum_k 2 z^k / (2k + 3) for k = 0..9, by Estrin's scheme
+        b0 = _fma(z2, _fma(z, 2.0 / 9.0, 2.0 / 7.0), _fma(z, 2.0 / 5.0, 2.0 / 3.0))
+        b1 = _fma(z2, _fma(z, 2.0 / 17.0, 2.0 / 15.0), _fma(z, 2.0 / 13.0, 2.0 / 11.0))
+        p = _fma(z4 * z4, _fma(z, 2.0 / 21.0, 2.0 / 19.0), _fma(z4, b1, b0))
+        a[i] = _fma(e, _LN2_HI, _fma(s * z, p, _fma(e, _LN2_LO, 2.0 * s)))
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)

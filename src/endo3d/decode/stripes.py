@@ -204,16 +204,15 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     eoff, c_row, n_dashed, state, step, good = K.element_states(
         roff, soff, sub_j, sub_f, coff, cand, c_sub, sub_beta, sub_z, tab.prm, zlo, zhi,
         opt.min_periods * tab.longest_period, 0.5 * opt.edge_tol_beta)
-    # exp and log by numpy between the kernels (its SIMD versions are several times faster than the
-    # scalar libm calls a kernel makes), on the rows of the dashed stripes: the continuous ones'
-    # predictions are sharp, their rows' log-likelihoods one of two values
+    # exp and log in passes of their own (K.exp_inplace, K.log_inplace: they vectorise), on the rows
+    # of the dashed stripes: the continuous ones' predictions are sharp, their rows'
+    # log-likelihoods one of two values
     gain = 1 - 2 * opt.error_rate
     log_disagree, log_agree = np.log(np.array([opt.error_rate + gain * 0.0, opt.error_rate + gain * 1.0]))
-    with np.errstate(over="ignore"):
-        np.exp(step[:n_dashed], out=step[:n_dashed])
+    K.exp_inplace(step[:n_dashed])
     score = K.code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, opt.error_rate, log_disagree,
                           log_agree)
-    np.log(step[:n_dashed], out=step[:n_dashed])
+    K.log_inplace(step[:n_dashed])
     decoded, koff, kidx, logl = K.code_loglik(step, roff, coff, c_row, good, opt.row_step / opt.rows_per_observation)
     track_reason[sampled & ~decoded] = K.NO_STRIPE
 
@@ -232,8 +231,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     # badly with the code of its dash; it lowers the confidence of those points only
     seg_odds, on_dash = K.segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_beta, koff, kidx,
                                         tab.prm, track_label, 0.5 * opt.edge_tol_beta)
-    with np.errstate(over="ignore", invalid="ignore"):
-        np.exp(seg_odds, out=seg_odds)
+    K.exp_inplace(seg_odds)
     stripe, stripe_id, conf, reason = K.point_outputs(seg_odds, tidx, toff, np.ascontiguousarray(det.segment), on_dash,
                                                       track_label, track_score, track_post, track_reason, tab.ids)
     return Decoded(stripe, stripe_id, conf, reason, track_label, track_score, track_post, track_reason, track_best)
