@@ -665,3 +665,25 @@ def test_rays_at_interpolates_the_per_pixel_rays():
     np.testing.assert_allclose(np.linalg.norm(rays[good], axis=1), 1.0, atol=1e-12)
     # bilinear between pixel centres: the rays' curvature across one pixel, ~1e-6 rad at this size
     assert np.degrees(np.arccos(np.clip((rays[good] * ref[good]).sum(axis=1), -1, 1))).max() < 1e-3
+
+
+@pytest.mark.parametrize("grid_px", [2, 4, 7])
+def test_rays_at_on_a_coarser_grid(grid_px):
+    cam = fisheye_with_fov(120.0, FISHEYE_120_DIST, 160, 90)
+    rng = np.random.default_rng(12)
+    uv = np.c_[rng.uniform(-0.5, 159.5, 400), rng.uniform(-0.5, 89.5, 400)]
+    uv[:4] = [[0.0, 0.0], [159.0, 89.0], [-0.4, 40.0], [159.3, 89.4]]  # the grid's corners and beyond
+    uv[4] = np.nan
+    rays = cam.rays_at(uv, grid_px)
+    ref = cam.unproject(uv)
+    assert np.all(np.isnan(rays[4]))
+    good = np.isfinite(uv).all(axis=1)
+    np.testing.assert_allclose(np.linalg.norm(rays[good], axis=1), 1.0, atol=1e-12)
+    # exact at the nodes and beyond them (the lens inverted there)
+    np.testing.assert_allclose(rays[:4], ref[:4], atol=1e-12)
+    # bilinear across grid_px pixels: the error grows with the square of the step
+    err = np.arccos(np.clip((rays[good] * ref[good]).sum(axis=1), -1, 1))
+    assert err.max() < 2e-5 * grid_px ** 2
+    # the grid is computed once, read-only
+    assert cam.ray_grid(grid_px)[0] is cam.ray_grid(grid_px)[0]
+    assert not cam.ray_grid(grid_px)[0].flags.writeable

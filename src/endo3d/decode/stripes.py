@@ -125,6 +125,10 @@ class Decoded:
 #: Neighbouring pairs of tracks within this distance (px, in row and in u) give the typical gap
 #: between neighbours that a pair's gap is read against.
 _NEAR_PX = 250.0
+#: The camera rays of scattered stripe points (the tracks' sub-sampled rows here, the identified
+#: points in :mod:`endo3d.reconstruct`): bilinear on the camera's ray grid this fine, which stays in
+#: the cache where the per-pixel table does not (:meth:`~endo3d.geometry.camera.Camera.ray_grid`).
+RAY_GRID_PX = 4
 #: The parallel and planar tolerances of the cone intersection, as the kernels take them.
 _CONE_TOLS = np.array([PARALLEL_TOL, ALPHA_PLANE_TOL])
 
@@ -197,7 +201,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     # every 8th row (beta and depth vary smoothly along a track) for the code score
     sampled, roff, rows, u, lit, soff, sub_j, sub_f, query_uv = K.sample_tracks(
         uv, np.ascontiguousarray(det.amplitude), tidx, toff, opt.min_track_rows, opt.row_step, opt.rel_lit)
-    rays = np.ascontiguousarray(model.camera.rays_at(query_uv))
+    rays = np.ascontiguousarray(model.camera.rays_at(query_uv, RAY_GRID_PX))
     alphas = tab.alpha * model.alpha_scale
     coff, cand = K.candidates(rays, sampled, alphas, apex, axis, front, _CONE_TOLS, zlo, zhi)
     c_sub, sub_beta, sub_z = K.sub_geometry(rays, coff, cand, soff, alphas, apex, axis, front, R, _CONE_TOLS)

@@ -136,3 +136,54 @@ def bilinear_rays(lut, uv, out):
         for k in range(3):
             out[i, k] *= s
     return rest
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def grid_ray(grid, nu, nv, step, u, v):
+    """Unit ray ``d`` at (u, v) px by bilinear interpolation of the rays ``grid`` (Gv, Gu, 3) at the
+    nodes ``nu`` (Gu,), ``nv`` (Gv,) (every ``step`` px, then the last pixel centre; see
+    :meth:`endo3d.geometry.camera.Camera.ray_grid`), and its derivative along the row, dd/du
+    (1/px); ``ok`` False outside the nodes' hull."""
+    Gu, Gv = nu.shape[0], nv.shape[0]
+    if not (u >= 0 and u <= nu[Gu - 1] and v >= 0 and v <= nv[Gv - 1]):
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
+    i = min(int(u / step), Gu - 2)
+    j = min(int(v / step), Gv - 2)
+    iw = 1.0 / (nu[i + 1] - nu[i])
+    fu = (u - nu[i]) * iw
+    fv = (v - nv[j]) / (nv[j + 1] - nv[j])
+    # the two node rows' values at u, and their slopes along u, blended in v
+    a0 = grid[j, i, 0] + fu * (grid[j, i + 1, 0] - grid[j, i, 0])
+    a1 = grid[j, i, 1] + fu * (grid[j, i + 1, 1] - grid[j, i, 1])
+    a2 = grid[j, i, 2] + fu * (grid[j, i + 1, 2] - grid[j, i, 2])
+    b0 = grid[j + 1, i, 0] + fu * (grid[j + 1, i + 1, 0] - grid[j + 1, i, 0])
+    b1 = grid[j + 1, i, 1] + fu * (grid[j + 1, i + 1, 1] - grid[j + 1, i, 1])
+    b2 = grid[j + 1, i, 2] + fu * (grid[j + 1, i + 1, 2] - grid[j + 1, i, 2])
+    x0 = a0 + fv * (b0 - a0)
+    x1 = a1 + fv * (b1 - a1)
+    x2 = a2 + fv * (b2 - a2)
+    g0 = ((1 - fv) * (grid[j, i + 1, 0] - grid[j, i, 0]) + fv * (grid[j + 1, i + 1, 0] - grid[j + 1, i, 0])) * iw
+    g1 = ((1 - fv) * (grid[j, i + 1, 1] - grid[j, i, 1]) + fv * (grid[j + 1, i + 1, 1] - grid[j + 1, i, 1])) * iw
+    g2 = ((1 - fv) * (grid[j, i + 1, 2] - grid[j, i, 2]) + fv * (grid[j + 1, i + 1, 2] - grid[j + 1, i, 2])) * iw
+    s = 1.0 / math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    d0, d1, d2 = x0 * s, x1 * s, x2 * s
+    # derivative of r / |r|: (r' - d (d . r')) / |r|
+    dg = d0 * g0 + d1 * g1 + d2 * g2
+    return d0, d1, d2, (g0 - d0 * dg) * s, (g1 - d1 * dg) * s, (g2 - d2 * dg) * s, True
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def grid_rays(grid, nu, nv, step, uv, out):
+    """Unit rays (N, 3) into ``out`` by :func:`grid_ray` at ``uv`` (N, 2); returns (N,) bool: True
+    where ``uv`` is outside the grid nodes' hull (or not finite) and ``out`` was left untouched."""
+    N = uv.shape[0]
+    rest = np.zeros(N, np.bool_)
+    for i in range(N):
+        d0, d1, d2, _, _, _, ok = grid_ray(grid, nu, nv, step, uv[i, 0], uv[i, 1])
+        if ok:
+            out[i, 0] = d0
+            out[i, 1] = d1
+            out[i, 2] = d2
+        else:
+            rest[i] = True
+    return rest

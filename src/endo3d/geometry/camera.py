@@ -17,7 +17,7 @@ from typing import Literal
 
 import numpy as np
 
-from endo3d.geometry._kernels import bilinear_rays
+from endo3d.geometry._kernels import bilinear_rays, grid_rays
 
 CameraModelName = Literal["radtan", "fisheye"]
 
@@ -435,28 +435,45 @@ class Camera:
         """Unit rays on a grid of pixel centres every ``step_px`` pixels (and the last column and row).
 
         Returns ``(rays, nodes_u, nodes_v)``: rays (Gv, Gu, 3) float64 at the nodes (nodes_u[i],
-        nodes_v[j]) px. Bilinear interpolation on the 4-px grid is within 1.5e-6 rad of the lens
-        model on the HD endoscope (0.002 px, a tenth of the detector's sigma floor) and small enough
-        (3 MB) to stay in the cache where a per-pixel table (50 MB at HD) does not.
+        nodes_v[j]) px (computed once per step, read-only). Bilinear interpolation on the 4-px grid
+        is within 1.5e-6 rad of the lens model on the HD endoscope (0.002 px, a tenth of the
+        detector's sigma floor) and small enough (3 MB) to stay in the cache where a per-pixel
+        table (50 MB at HD) does not.
         """
         if step_px < 1:
             raise ValueError(f"step_px: must be >= 1, got {step_px}")
-        nu = np.unique(np.r_[np.arange(0, self.width - 1, step_px), self.width - 1]).astype(np.float64)
-        nv = np.unique(np.r_[np.arange(0, self.height - 1, step_px), self.height - 1]).astype(np.float64)
-        uu, vv = np.meshgrid(nu, nv)
-        rays = self.unproject(np.c_[uu.ravel(), vv.ravel()]).reshape(nv.size, nu.size, 3)
-        return np.ascontiguousarray(rays), nu, nv
+        step_px = int(step_px)
+        if step_px not in self._ray_grids:
+            nu = np.unique(np.r_[np.arange(0, self.width - 1, step_px), self.width - 1]).astype(np.float64)
+            nv = np.unique(np.r_[np.arange(0, self.height - 1, step_px), self.height - 1]).astype(np.float64)
+            uu, vv = np.meshgrid(nu, nv)
+            rays = np.ascontiguousarray(self.unproject(np.c_[uu.ravel(), vv.ravel()]).reshape(nv.size, nu.size, 3))
+            for a in (rays, nu, nv):
+                a.setflags(write=False)
+            self._ray_grids[step_px] = (rays, nu, nv)
+        return self._ray_grids[step_px]
 
-    def rays_at(self, uv: np.ndarray) -> np.ndarray:
-        """(N, 3) unit rays of pixels, interpolated from the camera's per-pixel rays (computed once).
+    @cached_property
+    def _ray_grids(self) -> dict:
+        return {}
 
-        Bilinear interpolation between pixel centres is exact to ~1e-7 rad for lens distortions of
-        endoscopes (the rays' second derivative across one pixel), far below the detection noise,
-        and much faster than inverting the lens model for every frame.
+    def rays_at(self, uv: np.ndarray, grid_px: int = 1) -> np.ndarray:
+        """(N, 3) unit rays of pixels ``uv`` (N, 2), interpolated from rays computed once.
+
+        ``grid_px`` 1: bilinear between the per-pixel rays (:attr:`pixel_rays`), exact to ~1e-7 rad
+        for lens distortions of endoscopes (the rays' second derivative across one pixel), far
+        below the detection noise, and much faster than inverting the lens model for every frame.
+        ``grid_px`` > 1: bilinear on :meth:`ray_grid` of that step (to ~1.5e-6 rad at 4 px on the
+        HD endoscope), whose table stays in the cache: for a few thousand scattered pixels per
+        frame. Beyond the outer pixel centres the lens is inverted; NaN where ``uv`` is not finite.
         """
         uv = np.ascontiguousarray(np.asarray(uv, dtype=np.float64).reshape(-1, 2))
         out = np.full((uv.shape[0], 3), np.nan)
-        outside = bilinear_rays(self.pixel_rays, uv, out)
+        if grid_px == 1:
+            outside = bilinear_rays(self.pixel_rays, uv, out)
+        else:
+            grid, nu, nv = self.ray_grid(grid_px)
+            outside = grid_rays(grid, nu, nv, float(grid_px), uv, out)
         rest = outside & np.isfinite(uv).all(axis=1)
         if rest.any():  # the outer half pixel: invert the lens
             out[rest] = self.unproject(uv[rest])

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from endo3d.calib.laser import DepthSpline, triangulate_spline
-from endo3d.decode.stripes import CodedModel, DecodeOptions, decode_stripes
+from endo3d.decode.stripes import RAY_GRID_PX, CodedModel, DecodeOptions, decode_stripes
 from endo3d.detect.stripes import StripeDetectOptions, detect_stripes
 from endo3d.geometry.rays import ALPHA_PLANE_TOL, PARALLEL_TOL, ConeSurface, intersect_ray_cone
 from endo3d.io.errors import InputError
@@ -26,7 +26,6 @@ from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
 
 FAINT_WINDOW = 41  # peaks along a track: the running median amplitude a segment is compared with
 DEPTH_JUMP_WINDOW = 9  # points along a track: the running median a point's depth is checked against
-RAY_GRID_PX = 4  # the camera rays of the stripe points: bilinear on a grid this fine (Camera.ray_grid)
 
 
 @dataclass(frozen=True)
