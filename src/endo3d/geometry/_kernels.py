@@ -138,20 +138,35 @@ def bilinear_rays(lut, uv, out):
     return rest
 
 
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def grid_steps(nodes, step):
+    """(1 / step, 1 / (nodes[k + 1] - nodes[k]) for each cell k): what :func:`grid_ray_raw` multiplies
+    by instead of dividing (the spacing is ``step`` but in the last cell; for a power-of-two step
+    the products are the quotients to the bit)."""
+    n = nodes.shape[0]
+    inv = np.empty(max(n - 1, 0))
+    for k in range(n - 1):
+        inv[k] = 1.0 / (nodes[k + 1] - nodes[k])
+    return 1.0 / step, inv
+
+
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def grid_ray(grid, nu, nv, step, u, v):
-    """Unit ray ``d`` at (u, v) px by bilinear interpolation of the rays ``grid`` (Gv, Gu, 3) at the
+def grid_ray_raw(grid, nu, nv, inv_step, inv_du, inv_dv, u, v):
+    """The ray ``x`` at (u, v) px by bilinear interpolation of the rays ``grid`` (Gv, Gu, 3) at the
     nodes ``nu`` (Gu,), ``nv`` (Gv,) (every ``step`` px, then the last pixel centre; see
-    :meth:`endo3d.geometry.camera.Camera.ray_grid`), and its derivative along the row, dd/du
-    (1/px); ``ok`` False outside the nodes' hull."""
+    :meth:`endo3d.geometry.camera.Camera.ray_grid`), and its derivative along the row, dx/du
+    (1/px), before normalisation (:func:`unit_ray`); ``ok`` False outside the nodes' hull.
+    ``inv_step``, ``inv_du``, ``inv_dv``: :func:`grid_steps` of ``nu`` and ``nv``. No divisions
+    or square roots: a loop of these gathers is not held up by them, and the normalisation
+    vectorises in a pass of its own."""
     Gu, Gv = nu.shape[0], nv.shape[0]
     if not (u >= 0 and u <= nu[Gu - 1] and v >= 0 and v <= nv[Gv - 1]):
         return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
-    i = min(int(u / step), Gu - 2)
-    j = min(int(v / step), Gv - 2)
-    iw = 1.0 / (nu[i + 1] - nu[i])
+    i = min(int(u * inv_step), Gu - 2)
+    j = min(int(v * inv_step), Gv - 2)
+    iw = inv_du[i]
     fu = (u - nu[i]) * iw
-    fv = (v - nv[j]) / (nv[j + 1] - nv[j])
+    fv = (v - nv[j]) * inv_dv[j]
     # the two node rows' values at u, and their slopes along u, blended in v
     a0 = grid[j, i, 0] + fu * (grid[j, i + 1, 0] - grid[j, i, 0])
     a1 = grid[j, i, 1] + fu * (grid[j, i + 1, 1] - grid[j, i, 1])
@@ -165,22 +180,31 @@ def grid_ray(grid, nu, nv, step, u, v):
     g0 = ((1 - fv) * (grid[j, i + 1, 0] - grid[j, i, 0]) + fv * (grid[j + 1, i + 1, 0] - grid[j + 1, i, 0])) * iw
     g1 = ((1 - fv) * (grid[j, i + 1, 1] - grid[j, i, 1]) + fv * (grid[j + 1, i + 1, 1] - grid[j + 1, i, 1])) * iw
     g2 = ((1 - fv) * (grid[j, i + 1, 2] - grid[j, i, 2]) + fv * (grid[j + 1, i + 1, 2] - grid[j + 1, i, 2])) * iw
+    return x0, x1, x2, g0, g1, g2, True
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def unit_ray(x0, x1, x2, g0, g1, g2):
+    """The unit ray ``d = x / |x|`` and its derivative ``(g - d (d . g)) / |x|`` from a ray ``x`` and
+    its derivative ``g`` (:func:`grid_ray_raw`)."""
     s = 1.0 / math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
     d0, d1, d2 = x0 * s, x1 * s, x2 * s
-    # derivative of r / |r|: (r' - d (d . r')) / |r|
     dg = d0 * g0 + d1 * g1 + d2 * g2
-    return d0, d1, d2, (g0 - d0 * dg) * s, (g1 - d1 * dg) * s, (g2 - d2 * dg) * s, True
+    return d0, d1, d2, (g0 - d0 * dg) * s, (g1 - d1 * dg) * s, (g2 - d2 * dg) * s
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def grid_rays(grid, nu, nv, step, uv, out):
-    """Unit rays (N, 3) into ``out`` by :func:`grid_ray` at ``uv`` (N, 2); returns (N,) bool: True
+    """Unit rays (N, 3) into ``out`` by :func:`grid_ray_raw` at ``uv`` (N, 2); returns (N,) bool: True
     where ``uv`` is outside the grid nodes' hull (or not finite) and ``out`` was left untouched."""
     N = uv.shape[0]
     rest = np.zeros(N, np.bool_)
+    inv_step, inv_du = grid_steps(nu, step)
+    inv_dv = grid_steps(nv, step)[1]
     for i in range(N):
-        d0, d1, d2, _, _, _, ok = grid_ray(grid, nu, nv, step, uv[i, 0], uv[i, 1])
+        x0, x1, x2, g0, g1, g2, ok = grid_ray_raw(grid, nu, nv, inv_step, inv_du, inv_dv, uv[i, 0], uv[i, 1])
         if ok:
+            d0, d1, d2, _, _, _ = unit_ray(x0, x1, x2, g0, g1, g2)
             out[i, 0] = d0
             out[i, 1] = d1
             out[i, 2] = d2

@@ -28,7 +28,7 @@ import numpy as np
 
 from endo3d.decode._kernels import block_extrema
 from endo3d.detect.stripes import group_by_label, running_median
-from endo3d.geometry._kernels import cone_hit, grid_ray, ray_terms
+from endo3d.geometry._kernels import cone_hit, grid_ray_raw, grid_steps, ray_terms, unit_ray
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
@@ -291,6 +291,8 @@ def fill_columns(depth, interp, max_gap, max_jump100):
 # triangulation of the identified stripe points on the projector's cones
 # --------------------------------------------------------------------------------------------
 
+CONE_BLOCK = 512  # points per block of cone_points' passes (13 doubles each: 53 kB of scratch)
+
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, plane_tol, pts, dX):
     """Points of stripe centres on their cones and the points' derivative along the image row.
@@ -305,52 +307,66 @@ def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, 
     Returns (N,) bool: True where ``uv[i]`` is outside the grid's hull (the pixel centres') (``pts[i]`` and
     ``dX[i]`` left untouched for the caller's exact lens inversion).
 
-    Three passes over the points, each over contiguous per-point arrays: the rays (gathers from the
-    grid), the hits (the branch-free :func:`~endo3d.geometry._kernels.cone_hit`, which vectorises),
+    Passes over the points, each over contiguous per-point arrays: the rays (gathers from the grid,
+    then their normalisation), the hits (the branch-free :func:`~endo3d.geometry._kernels.cone_hit`, which vectorises),
     and the points with their derivative. One fused loop was latency-bound (a chain of square roots
     and divisions per point) and 2-3x slower.
     """
     N = uv.shape[0]
     outside = np.zeros(N, np.bool_)
-    rays = np.empty((6, N))
-    for i in range(N):
-        d0, d1, d2, e0, e1, e2, ok = grid_ray(grid, nu, nv, step, uv[i, 0], uv[i, 1])
-        outside[i] = not ok
-        rays[0, i] = d0
-        rays[1, i] = d1
-        rays[2, i] = d2
-        rays[3, i] = e0
-        rays[4, i] = e1
-        rays[5, i] = e2
-    D0, D1, D2, E0, E1, E2 = rays[0], rays[1], rays[2], rays[3], rays[4], rays[5]
+    inv_step, inv_du = grid_steps(nu, step)
+    inv_dv = grid_steps(nv, step)[1]
     w0, w1, w2 = -apex[0], -apex[1], -apex[2]
     a0, a1, a2 = axis[0], axis[1], axis[2]
     f0, f1, f2 = front[0], front[1], front[2]
-    t = np.empty(N)
-    for i in range(N):  # (rays outside the grid are zero: their t is NaN and never used)
-        d0, d1, d2 = D0[i], D1[i], D2[i]
-        terms = ray_terms(w0, w1, w2, d0, d1, d2, a0, a1, a2)
-        t[i] = cone_hit(terms, alpha[i], w0, w1, w2, d0, d1, d2, a0, a1, a2, f0, f1, f2, True, parallel_tol,
-                        plane_tol)
-    for i in range(N):
-        if outside[i]:
-            continue
-        al = alpha[i]
-        ti = t[i]
-        d0, d1, d2, e0, e1, e2 = D0[i], D1[i], D2[i], E0[i], E1[i], E2[i]
-        X0, X1, X2 = ti * d0, ti * d1, ti * d2
-        pts[i, 0] = X0
-        pts[i, 1] = X1
-        pts[i, 2] = X2
-        q0, q1, q2 = X0 - apex[0], X1 - apex[1], X2 - apex[2]
-        qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
-        n0 = a0 - al * q0 / qn
-        n1 = a1 - al * q1 / qn
-        n2 = a2 - al * q2 / qn
-        tu = -ti * (n0 * e0 + n1 * e1 + n2 * e2) / (n0 * d0 + n1 * d1 + n2 * d2)
-        dX[i, 0] = tu * d0 + ti * e0
-        dX[i, 1] = tu * d1 + ti * e1
-        dX[i, 2] = tu * d2 + ti * e2
+    # the passes run block by block, so that their scratch stays in the L1/L2 cache (between
+    # passes over the whole frame, 13 arrays of N doubles go through memory)
+    B = CONE_BLOCK
+    raw = np.empty((6, B))
+    rays = np.empty((6, B))
+    t = np.empty(B)
+    X0, X1, X2, G0, G1, G2 = raw[0], raw[1], raw[2], raw[3], raw[4], raw[5]
+    D0, D1, D2, E0, E1, E2 = rays[0], rays[1], rays[2], rays[3], rays[4], rays[5]
+    for b0 in range(0, N, B):
+        n = min(B, N - b0)
+        for k in range(n):
+            i = b0 + k
+            x0, x1, x2, g0, g1, g2, ok = grid_ray_raw(grid, nu, nv, inv_step, inv_du, inv_dv, uv[i, 0], uv[i, 1])
+            outside[i] = not ok
+            X0[k] = x0
+            X1[k] = x1
+            X2[k] = x2
+            G0[k] = g0
+            G1[k] = g1
+            G2[k] = g2
+        for k in range(n):  # vectorises (rays outside the grid are zero: NaN here, never used)
+            D0[k], D1[k], D2[k], E0[k], E1[k], E2[k] = unit_ray(X0[k], X1[k], X2[k], G0[k], G1[k], G2[k])
+        al_b = alpha[b0:b0 + n]
+        for k in range(n):  # vectorises (rays outside the grid: their t is NaN and never used)
+            d0, d1, d2 = D0[k], D1[k], D2[k]
+            terms = ray_terms(w0, w1, w2, d0, d1, d2, a0, a1, a2)
+            t[k] = cone_hit(terms, al_b[k], w0, w1, w2, d0, d1, d2, a0, a1, a2, f0, f1, f2, True, parallel_tol,
+                            plane_tol)
+        for k in range(n):
+            i = b0 + k
+            if outside[i]:
+                continue
+            al = al_b[k]
+            ti = t[k]
+            d0, d1, d2, e0, e1, e2 = D0[k], D1[k], D2[k], E0[k], E1[k], E2[k]
+            X0_, X1_, X2_ = ti * d0, ti * d1, ti * d2
+            pts[i, 0] = X0_
+            pts[i, 1] = X1_
+            pts[i, 2] = X2_
+            q0, q1, q2 = X0_ - apex[0], X1_ - apex[1], X2_ - apex[2]
+            qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
+            n0 = a0 - al * q0 / qn
+            n1 = a1 - al * q1 / qn
+            n2 = a2 - al * q2 / qn
+            tu = -ti * (n0 * e0 + n1 * e1 + n2 * e2) / (n0 * d0 + n1 * d1 + n2 * d2)
+            dX[i, 0] = tu * d0 + ti * e0
+            dX[i, 1] = tu * d1 + ti * e1
+            dX[i, 2] = tu * d2 + ti * e2
     return outside
 
 
