@@ -906,11 +906,11 @@ def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error
     state, roff, coff, eoff, c_row, n_dashed, good : see :func:`element_states`
     lit : (R,) bool — see :func:`sample_tracks`; error_rate : float
     log_disagree, log_agree : float — numpy's logs of the likelihoods of agreement 0 and 1
-    step : (E,) float64 — :func:`element_states`' ``arg`` with its dashed rows ``[:n_dashed]``
-        through exp. Overwritten with what :func:`code_loglik` sums once numpy's log has been
-        applied to ``[:n_dashed]``: on a dashed row its likelihood (1 out of range, whose log adds
-        nothing); on a continuous row, whose agreement is 0 or 1, the log of its likelihood,
-        ``log_disagree`` or ``log_agree`` (0 out of range).
+    step : (E,) float64 — :func:`element_states`' ``arg``. Overwritten with what
+        :func:`code_loglik` sums: on a dashed row the log of its likelihood (0 out of range); on a
+        continuous row, whose agreement is 0 or 1, ``log_disagree`` or ``log_agree`` (0 out of
+        range). The exp of the soft step and the log of the likelihood are taken candidate by
+        candidate (:func:`exp_inplace`, :func:`log_inplace`), while its rows are in the cache.
 
     Returns
     -------
@@ -942,6 +942,7 @@ def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error
                     perfect[i] = 1.0 if use else 0.0
                     el_step[i] = (log_agree if met else log_disagree) if use else 0.0
                 continue
+            exp_inplace(el_step)  # (here, where the rows are in the cache)
             for i in range(m):  # vectorises
                 st = el_state[i]
                 x = 1.0 / (1.0 + el_step[i]) if st == _DASHED else 0.0
@@ -951,6 +952,7 @@ def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error
             # (a separate loop: LLVM vectorises a loop only while few arrays may overlap)
             for i in range(m):
                 el_step[i] = error_rate + gain * agree[i] if el_state[i] != _OUTSIDE else 1.0
+            log_inplace(el_step)
         _candidate_sums(agree_tab, tab_rows[:k], m, agree_sum)
         _candidate_sums(perfect_tab, tab_rows[:k], m, perfect_sum)
         for j in range(k):

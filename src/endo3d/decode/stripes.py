@@ -58,7 +58,10 @@ class DecodeOptions:
     # the first, farther: times the second), so that a surface out of range is recognised as such and
     # not taken for another stripe in range; such points are identified but left out of the 3D result
     hypothesis_range: tuple[float, float] = (0.5, 1.4)
-    row_step: int = 2  # rows sampled along a track for the code score
+    # rows sampled along a track for the code score: every 4th, within the ~6 rows over which
+    # neighbouring rows are correlated (rows_per_observation); every 2nd gives the same identities
+    # on the bench sets at ~1.6x the cost of the code score
+    row_step: int = 4
     rel_lit: float = 0.35  # a row is lit if its peak is at least this share of the track's running median
     edge_tol_beta: float = 0.0035  # width (direction cosines) of the soft step at a predicted dash end
     error_rate: float = 0.08  # share of rows expected to disagree on the right stripe (noise, texture)
@@ -208,15 +211,11 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     eoff, c_row, n_dashed, state, step, good = K.element_states(
         roff, soff, sub_j, sub_f, coff, cand, c_sub, sub_beta, sub_z, tab.prm, zlo, zhi,
         opt.min_periods * tab.longest_period, 0.5 * opt.edge_tol_beta)
-    # exp and log in passes of their own (K.exp_inplace, K.log_inplace: they vectorise), on the rows
-    # of the dashed stripes: the continuous ones' predictions are sharp, their rows'
-    # log-likelihoods one of two values
+    # the continuous stripes' predictions are sharp: their rows' log-likelihoods are one of two values
     gain = 1 - 2 * opt.error_rate
     log_disagree, log_agree = np.log(np.array([opt.error_rate + gain * 0.0, opt.error_rate + gain * 1.0]))
-    K.exp_inplace(step[:n_dashed])
     score = K.code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, opt.error_rate, log_disagree,
                           log_agree)
-    K.log_inplace(step[:n_dashed])
     decoded, koff, kidx, logl = K.code_loglik(step, roff, coff, c_row, good, opt.row_step / opt.rows_per_observation)
     track_reason[sampled & ~decoded] = K.NO_STRIPE
 
