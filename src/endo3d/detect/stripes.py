@@ -288,8 +288,9 @@ def noise_sigma(sig: np.ndarray, row_step: int = 8) -> float:
     if n == 0:
         return 1e-6
     k = n // 2
-    # (one kth each: numpy's partition at two is ~10x slower than at one and a max)
-    part = np.partition(d, k)  # part[:k]: the k smallest
+    # (one kth each: numpy's partition at two is ~10x slower than at one and a max.) The values are
+    # >= 0 (NaN last), so their bits as int32 order as they do: numpy selects integers faster
+    part = np.partition(d.view(np.int32), k).view(np.float32)  # part[:k]: the k smallest
     med = _middle(part[:k].max() if n % 2 == 0 else None, part[k], n % 2 == 1)
     # (a float32 array against a Python float: compared in float32)
     m = int(np.count_nonzero(d < 5 * (med + 1e-6)))
@@ -297,7 +298,7 @@ def noise_sigma(sig: np.ndarray, row_step: int = 8) -> float:
         return 1e-6
     k2 = m // 2  # <= k
     if k2 < k:
-        low = np.partition(part[:k], k2)
+        low = np.partition(part[:k].view(np.int32), k2).view(np.float32)
         hi = low[k2]
         lo = low[:k2].max() if m % 2 == 0 else None
     else:
@@ -573,7 +574,15 @@ def _local_quadratic_residuals(u, v, cuts, half):
     and shifted to the window's centre by the binomial expansion (within 1e-7 px of direct fits).
     """
     out = np.full(u.shape[0], np.nan)
-    sums = np.zeros((11, u.shape[0]))  # per peak: the 8 sums, its row and u, and 1 if it is fitted
+    longest = 0
+    for g in range(cuts.shape[0] - 1):
+        longest = max(longest, cuts[g + 1] - cuts[g])
+    # per peak of a group: the 8 sums, its row and u, and 1 if it is fitted (a group at a time, so
+    # that the fits read them from the cache)
+    sums = np.empty((11, longest))
+    S0s, S1s, S2s, S3s, S4s = sums[0], sums[1], sums[2], sums[3], sums[4]
+    T0s, T1s, T2s, cs, es, fit = sums[5], sums[6], sums[7], sums[8], sums[9], sums[10]
+    ih = 1.0 / half
     for g in range(cuts.shape[0] - 1):
         lo, hi = cuts[g], cuts[g + 1]
         if hi - lo < 5:
@@ -618,51 +627,50 @@ def _local_quadratic_residuals(u, v, cuts, half):
                 T1 += Y * X
                 T2 += Y * X2
                 b += 1
-            if b - a < 5:
-                continue
-            sums[0, i] = S0
-            sums[1, i] = S1
-            sums[2, i] = S2
-            sums[3, i] = S3
-            sums[4, i] = S4
-            sums[5, i] = T0
-            sums[6, i] = T1
-            sums[7, i] = T2
-            sums[8, i] = v0 - vr
-            sums[9, i] = u[i] - ur
-            sums[10, i] = 1.0
-    # the fits in a loop of their own: no branches, so that the divisions of successive peaks
-    # overlap (and vectorise) instead of waiting behind the sliding loop's
-    S0s, S1s, S2s, S3s, S4s = sums[0], sums[1], sums[2], sums[3], sums[4]
-    T0s, T1s, T2s, cs, es, fit = sums[5], sums[6], sums[7], sums[8], sums[9], sums[10]
-    ih = 1.0 / half
-    for i in range(u.shape[0]):
-        S0, S1, S2, S3, S4 = S0s[i], S1s[i], S2s[i], S3s[i], S4s[i]
-        T0, T1, T2 = T0s[i], T1s[i], T2s[i]
-        # power sums of d = X - c (c: this peak's row) and of y = Y - e (e: its u), then the
-        # normal equations in x = d / half (in [-1, 1]) for conditioning
-        c = cs[i]
-        e = es[i]
-        c2 = c * c
-        d1 = S1 - c * S0
-        d2 = S2 - 2 * c * S1 + c2 * S0
-        d3 = S3 - 3 * c * S2 + 3 * c2 * S1 - c2 * c * S0
-        d4 = S4 - 4 * c * S3 + 6 * c2 * S2 - 4 * c2 * c * S1 + c2 * c2 * S0
-        y0 = T0 - e * S0
-        y1 = (T1 - c * T0) - e * d1
-        y2 = (T2 - 2 * c * T1 + c2 * T0) - e * d2
-        s0 = S0
-        s1 = d1 * ih
-        s2 = d2 * ih * ih
-        s3 = d3 * ih * ih * ih
-        s4 = d4 * ih * ih * ih * ih
-        t0 = y0
-        t1 = y1 * ih
-        t2 = y2 * ih * ih
-        # the fit's value at x = 0 (Cramer's rule on the 3 x 3 system)
-        det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
-        c0 = (t0 * (s2 * s4 - s3 * s3) - s1 * (t1 * s4 - s3 * t2) + s2 * (t1 * s3 - s2 * t2)) / det
-        out[i] = -c0 if (fit[i] > 0) & (abs(det) >= 1e-12) else np.nan
+            k = i - lo
+            # (a peak with too few neighbours: zero sums, a zero determinant, not fitted)
+            ok = b - a >= 5
+            S0s[k] = S0 if ok else 0.0
+            S1s[k] = S1 if ok else 0.0
+            S2s[k] = S2 if ok else 0.0
+            S3s[k] = S3 if ok else 0.0
+            S4s[k] = S4 if ok else 0.0
+            T0s[k] = T0 if ok else 0.0
+            T1s[k] = T1 if ok else 0.0
+            T2s[k] = T2 if ok else 0.0
+            cs[k] = v0 - vr if ok else 0.0
+            es[k] = u[i] - ur if ok else 0.0
+            fit[k] = 1.0 if ok else 0.0
+        # the group's fits in a loop of their own: no branches, so that the divisions of
+        # successive peaks overlap (and vectorise) instead of waiting behind the sliding loop's
+        og = out[lo:hi]
+        for k in range(hi - lo):
+            S0, S1, S2, S3, S4 = S0s[k], S1s[k], S2s[k], S3s[k], S4s[k]
+            T0, T1, T2 = T0s[k], T1s[k], T2s[k]
+            # power sums of d = X - c (c: this peak's row) and of y = Y - e (e: its u), then the
+            # normal equations in x = d / half (in [-1, 1]) for conditioning
+            c = cs[k]
+            e = es[k]
+            c2 = c * c
+            d1 = S1 - c * S0
+            d2 = S2 - 2 * c * S1 + c2 * S0
+            d3 = S3 - 3 * c * S2 + 3 * c2 * S1 - c2 * c * S0
+            d4 = S4 - 4 * c * S3 + 6 * c2 * S2 - 4 * c2 * c * S1 + c2 * c2 * S0
+            y0 = T0 - e * S0
+            y1 = (T1 - c * T0) - e * d1
+            y2 = (T2 - 2 * c * T1 + c2 * T0) - e * d2
+            s0 = S0
+            s1 = d1 * ih
+            s2 = d2 * ih * ih
+            s3 = d3 * ih * ih * ih
+            s4 = d4 * ih * ih * ih * ih
+            t0 = y0
+            t1 = y1 * ih
+            t2 = y2 * ih * ih
+            # the fit's value at x = 0 (Cramer's rule on the 3 x 3 system)
+            det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
+            c0 = (t0 * (s2 * s4 - s3 * s3) - s1 * (t1 * s4 - s3 * t2) + s2 * (t1 * s3 - s2 * t2)) / det
+            og[k] = -c0 if (fit[k] > 0) & (abs(det) >= 1e-12) else np.nan
     return out
 
 
