@@ -158,28 +158,26 @@ def _open_row(row, out, pad, mid, b1, b2, ero, w):
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
-def _open9_row(pad1, pad2, b1, b2, out):
-    """out (W,) = the row minus its grey opening with a flat 9-px element, in six vectorised passes.
+def _open9_row(pad1, pad2, b4, out):
+    """out (W,) = the row minus its grey opening with a flat 9-px element, in four vectorised passes.
 
     ``pad1`` (W + 8) holds the row between 4 +inf on each side, ``pad2`` (W + 8) has +inf at its
-    ends. The erosion is the minimum of 9 = 4 + 4 + 1 (spans of 2, then 4, then two of 4 and the
-    last sample), its last pass writing minus the erosion into ``pad2``; the dilation is minus
-    the erosion of that, its last pass adding it to the row. The same minima as the general
-    :func:`_open_row`, with the copy, negation and sum folded into the passes."""
+    ends. The erosion is the minimum of 9 = 4 + 4 + 1 (spans of 4 straight from the row, then two
+    of them and the last sample), its last pass writing minus the erosion into ``pad2``; the
+    dilation is minus the erosion of that, its last pass adding it to the row. The same minima as
+    the general :func:`_open_row`, with the copy, negation and sum folded into the passes (and
+    one store pass fewer per erosion than spans of 2 then 4).
+    """
     W = out.shape[0]
     n = pad1.shape[0]
-    for u in range(n - 1):
-        b1[u] = min(pad1[u], pad1[u + 1])
     for u in range(n - 3):
-        b2[u] = min(b1[u], b1[u + 2])
+        b4[u] = min(min(pad1[u], pad1[u + 1]), min(pad1[u + 2], pad1[u + 3]))
     for u in range(W):
-        pad2[4 + u] = -min(min(b2[u], b2[u + 4]), pad1[u + 8])
-    for u in range(n - 1):
-        b1[u] = min(pad2[u], pad2[u + 1])
+        pad2[4 + u] = -min(min(b4[u], b4[u + 4]), pad1[u + 8])
     for u in range(n - 3):
-        b2[u] = min(b1[u], b1[u + 2])
+        b4[u] = min(min(pad2[u], pad2[u + 1]), min(pad2[u + 2], pad2[u + 3]))
     for u in range(W):
-        out[u] = pad1[4 + u] + min(min(b2[u], b2[u + 4]), pad2[u + 8])
+        out[u] = pad1[4 + u] + min(min(b4[u], b4[u + 4]), pad2[u + 8])
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True)
@@ -191,7 +189,7 @@ def _stripe_signal(flat, C, p, taps, bh):
     One pass over the frame with a ring of ``len(taps)`` signal rows, so each pixel is read once;
     every inner loop runs over a whole row between distinct buffers, so that it vectorises. The
     default element (9 px) has an opening of its own (:func:`_open9_row`: literal shifts, the
-    smoothed row written straight into its buffer, six passes instead of twelve).
+    smoothed row written straight into its buffer, four passes instead of twelve).
     """
     H = flat.shape[0]
     W = flat.shape[1] // C
@@ -247,7 +245,7 @@ def _stripe_signal(flat, C, p, taps, bh):
                 for u in range(W):
                     row[u] += t * src[u]
         if w == 9:
-            _open9_row(pad, pad2, b1, b2, sig[r])
+            _open9_row(pad, pad2, b2, sig[r])
         else:
             _open_row(row, sig[r], pad, mid, b1, b2, ero, w)
     return sig
