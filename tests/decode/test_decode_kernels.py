@@ -174,3 +174,22 @@ def test_nothing_to_decode(small_device, case):
     assert dec.track_label.shape == dec.track_reason.shape == (T,)
     assert (dec.stripe == -1).all() and (dec.track_label == -1).all()
     assert (dec.reason == (1 if T else 6)).all()
+
+
+@pytest.mark.parametrize("n, size", [(1, 1), (1, 5), (7, 1), (10, 5), (11, 5), (9, 5), (40, 41), (41, 41), (100, 41),
+                                     (123, 7), (64, 8)])
+def test_block_extrema_are_the_blocks_running_extrema(rng, n, size):
+    x = rng.normal(size=n)
+    hi, lo, thi, tlo = (np.full(n + 3, np.nan) for _ in range(4))
+    K.block_extrema(x, n, size, hi, lo, thi, tlo)
+    for i in range(n):
+        b = i - i % size  # i's block: [b, min(b + size, n))
+        e = min(b + size, n)
+        assert (hi[i], lo[i]) == (x[b:i + 1].max(), x[b:i + 1].min())
+        assert (thi[i], tlo[i]) == (x[i:e].max(), x[i:e].min())
+    assert np.isnan(hi[n:]).all()  # nothing beyond n written
+    # any window of `size` values: the max of the tail of its first block and the head of its last
+    for s in range(max(n - size + 1, 0)):
+        w = x[s:s + size]
+        assert max(thi[s], hi[s + size - 1]) == w.max()
+        assert min(tlo[s], lo[s + size - 1]) == w.min()

@@ -459,20 +459,29 @@ def block_extrema(x, n, size, hi, lo, tail_hi, tail_lo):
     (>= n) buffers: ``hi[i]``, ``lo[i]`` the max and min from the start of i's block to i;
     ``tail_hi[i]``, ``tail_lo[i]`` from i to the end of its block (or of ``x``). A window of
     ``size`` values starting at s spans at most two blocks, so its max is
-    ``max(tail_hi[s], hi[s + size - 1])`` (its min likewise): O(1) per window, whatever its size."""
+    ``max(tail_hi[s], hi[s + size - 1])`` (its min likewise): O(1) per window, whatever its size.
+    The block boundaries are counted, not found by a remainder per value (an integer division by
+    a size known only at run time is tens of cycles)."""
+    k = 0  # i's place in its block
     for i in range(n):
-        if i % size == 0:
+        if k == 0:
             hi[i] = x[i]
             lo[i] = x[i]
         else:
             hi[i] = max(hi[i - 1], x[i])
             lo[i] = min(lo[i - 1], x[i])
+        k += 1
+        if k == size:
+            k = 0
     t_hi = -np.inf
     t_lo = np.inf
+    end = (n - 1) // size * size - 1  # the last value of the block before i's (-1: none)
     for i in range(n - 1, -1, -1):
-        if i == n - 1 or (i + 1) % size == 0:
+        if i == n - 1 or i == end:
             t_hi = x[i]
             t_lo = x[i]
+            if i == end:
+                end -= size
         else:
             t_hi = max(t_hi, x[i])
             t_lo = min(t_lo, x[i])
@@ -618,13 +627,18 @@ def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
         for j in range(m):
             rows[lo + j] = first[t] + j * step
         _interp_increasing(rows[lo:lo + m], m, v, uu, n, u[lo:lo + m])
-        # a row is lit where a peak in it is strong
+        # a row is lit where a peak in it is strong (the peaks and the sampled rows are both by
+        # row: a merge walk, not a division per peak)
         _above_running_median(a, ca, n, strong, scratch)
-        r0 = int(v[0])
+        j = 0
+        row_j = first[t]
         for i in range(n):
-            k = int(v[i] - r0) + r0 - first[t]
-            if strong[i] and k >= 0 and k % step == 0 and k // step < m:
-                lit[lo + k // step] = True
+            row = int(v[i])
+            while j < m and row_j < row:
+                j += 1
+                row_j += step
+            if j < m and row_j == row and strong[i]:
+                lit[lo + j] = True
         for q in range(3):
             p = tidx[s + (q + 1) * n // 4]
             query_uv[3 * t + q, 0] = uv[p, 0]
