@@ -451,7 +451,9 @@ def point_checks(idx, track, n_tracks, pts, dX, sigma_px, conf_id, z_lo, z_hi, t
         status[i] = POINT_OK if good else POINT_OUT_OF_RANGE
         s = sigma_px[idx[i]]
         sig_z[i] = abs(e2) * s
-        conf[i] = conf_id[idx[i]] * math.erf(tol_mm / (math.sqrt(2.0) * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) * s))
+        x = tol_mm / (math.sqrt(2.0) * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) * s)
+        # erf is 1.0 to the bit from 5.9216 on: most points are that sure, and skip libm's erf
+        conf[i] = conf_id[idx[i]] * (1.0 if x >= 6.0 else math.erf(x))
         t = track[idx[i]]
         if good and t >= 0:
             counts[t + 1] += 1
