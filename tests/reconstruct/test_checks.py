@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from endo3d.detect.stripes import group_by_label
 from endo3d.reconstruct._kernels import (POINT_DEPTH_JUMP, POINT_OK, POINT_OUT_OF_RANGE, POINT_VAGUE,
                                          point_checks)
 
@@ -139,7 +140,7 @@ def test_faint_segments_match_the_running_median_definition(seed, P, n_tracks, w
     amplitude = rng.uniform(50.0, 200.0, P).astype(np.float32)
     faint_seg = rng.random(segment.max() + 1) < 0.3
     amplitude[faint_seg[segment]] *= np.float32(rng.choice([0.01, 0.05, 0.3, 1.0]))
-    got = faint_segments(amplitude, track, n_tracks, segment, int(segment.max()) + 1, window, share)
+    got = faint_segments(amplitude, *group_by_label(track, n_tracks), segment, int(segment.max()) + 1, window, share)
     np.testing.assert_array_equal(got, faint_reference(amplitude, track, segment, window, share))
 
 
@@ -151,7 +152,7 @@ def test_faint_tail_of_a_track_is_found():
     amplitude = np.r_[np.full(60, 120.0), np.full(6, 5.0), np.full(4, 1.0)].astype(np.float32)
     track = np.r_[np.zeros(66, np.int64), -np.ones(4, np.int64)]
     segment = np.r_[np.zeros(60, np.int64), np.ones(6, np.int64), np.full(4, 2)]
-    got = faint_segments(amplitude, track, 1, segment, 3, 41, 0.1)
+    got = faint_segments(amplitude, *group_by_label(track, 1), segment, 3, 41, 0.1)
     assert not got[:60].any() and got[60:66].all() and not got[66:].any()
 
 

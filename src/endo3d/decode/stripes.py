@@ -30,7 +30,7 @@ from functools import lru_cache
 import numpy as np
 
 from endo3d.decode import _kernels as K
-from endo3d.detect.stripes import StripeDetection, group_by_label
+from endo3d.detect.stripes import StripeDetection
 from endo3d.geometry.camera import Camera
 from endo3d.geometry.projector import Projector
 from endo3d.geometry.rays import ALPHA_PLANE_TOL, PARALLEL_TOL, intersect_ray_cone
@@ -196,7 +196,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     tab = _pattern_tables(model.pattern)
     apex, axis, front, R = _cone_frame(model.projector)
     # the tracks' peaks, each track by row: track t is tidx[toff[t]:toff[t + 1]]
-    tidx, toff = group_by_label(np.ascontiguousarray(det.track), T)
+    tidx, toff = det.track_groups()
     uv = np.ascontiguousarray(det.uv, dtype=np.float64)
 
     # rows of each track long enough to read; the epipolar constraint at three points along it (a

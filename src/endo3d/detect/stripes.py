@@ -79,12 +79,20 @@ class StripeDetection:
     scatter_px: np.ndarray | None = None
     diag: dict = field(default_factory=dict)
     _tracks: list | None = field(default=None, repr=False, compare=False)
+    _groups: tuple | None = field(default=None, repr=False, compare=False)
+
+    def track_groups(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(order, cuts)``: the peaks of track t are ``order[cuts[t]:cuts[t + 1]]`` (int64), by row
+        (:func:`group_by_label` of ``track``; computed once: detection, decoding and reconstruction
+        all walk the tracks)."""
+        if self._groups is None:
+            self._groups = group_by_label(np.ascontiguousarray(self.track), self.n_tracks)
+        return self._groups
 
     def track_indices(self) -> list[np.ndarray]:
-        """Peak indices (sorted by row) of each track (computed once; detection, decoding and
-        reconstruction all walk the tracks)."""
+        """Peak indices (sorted by row) of each track (computed once)."""
         if self._tracks is None:
-            order, cuts = group_by_label(self.track, self.n_tracks)
+            order, cuts = self.track_groups()
             self._tracks = [order[cuts[i]:cuts[i + 1]] for i in range(self.n_tracks)]
         return self._tracks
 
@@ -703,7 +711,7 @@ def _windowed_rms(r2, v, cuts, rows):
 
 
 def track_scatter_px(u: np.ndarray, v: np.ndarray, track: np.ndarray, n_tracks: int, half: int = 20,
-                     rows: int = 20) -> np.ndarray:
+                     rows: int = 20, groups: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Local RMS scatter (P,) px of the peak centres about a smooth trace of their track.
 
     The stripe version of :func:`endo3d.detect.line.realised_scatter_px`: the detector's sigma
@@ -711,10 +719,11 @@ def track_scatter_px(u: np.ndarray, v: np.ndarray, track: np.ndarray, n_tracks: 
     over many rows that it does not see. The residuals about a local quadratic through the track's
     peaks within +-``half`` rows measure them directly; clipped at 4 robust sigmas, averaged over
     +-``rows`` rows and corrected for the fit's three degrees of freedom, they are a floor for
-    sigma. Peaks on no track, or with too few neighbours, get 0.
+    sigma. Peaks on no track, or with too few neighbours, get 0. ``groups``: ``group_by_label(track,
+    n_tracks)`` when the caller has it.
     """
-    order, cuts, v_t, r, a = _track_residuals(np.ascontiguousarray(u, np.float64), v, track, int(n_tracks),
-                                              float(half))
+    order, cuts = group_by_label(np.ascontiguousarray(track), int(n_tracks)) if groups is None else groups
+    v_t, r, a = _track_residuals(np.ascontiguousarray(u, np.float64), v, order, cuts, float(half))
     if a.size == 0:
         return np.zeros(u.shape[0])
     # numpy's selection (numba's np.partition is ~9x slower)
@@ -723,11 +732,10 @@ def track_scatter_px(u: np.ndarray, v: np.ndarray, track: np.ndarray, n_tracks: 
 
 
 @numba.njit(cache=True, nogil=True)
-def _track_residuals(u, v, track, n_tracks, half):
-    """(order, cuts, v_t, r, a): the peaks grouped by track (each track by row, so that the windows
-    are contiguous runs), their rows, the residuals of :func:`_local_quadratic_residuals` and the
-    finite residuals' absolute values."""
-    order, cuts = group_by_label(track, n_tracks)
+def _track_residuals(u, v, order, cuts, half):
+    """(v_t, r, a) of the peaks grouped by track (``order``, ``cuts``: :func:`group_by_label`, each
+    track by row, so that the windows are contiguous runs): their rows, the residuals of
+    :func:`_local_quadratic_residuals` and the finite residuals' absolute values."""
     n = order.shape[0]
     u_t = np.empty(n)
     v_t = np.empty(n)
@@ -741,7 +749,7 @@ def _track_residuals(u, v, track, n_tracks, half):
         if r[k] == r[k]:
             a[m] = abs(r[k])
             m += 1
-    return order, cuts, v_t, r, a[:m]
+    return v_t, r, a[:m]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -994,14 +1002,17 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
         ends, field = _segment_field(u, v, seg, n_seg, sig.shape[0], sig.shape[1])
         track, n_tracks = _link_tracks(ends, _fill_field(field), seg, opt.min_segment_rows,
                                        float(opt.max_gap_rows), float(opt.gap_tol_px), 0.02)
-        scatter = track_scatter_px(u, v, track, int(n_tracks))
+        track = track.astype(np.int32)
+        groups = group_by_label(track, int(n_tracks))
+        scatter = track_scatter_px(u, v, track, int(n_tracks), groups=groups)
     else:
         track = np.zeros(0, np.int32)
         n_tracks = 0
         scatter = np.zeros(0)
+        groups = None
     return StripeDetection(uv=np.c_[u, v.astype(np.float64)], sigma_px=sgm, amplitude=amp, width_px=wid,
-                           segment=seg, track=track.astype(np.int32), noise=noise, n_tracks=int(n_tracks),
-                           scatter_px=scatter, diag={"signal": sig})
+                           segment=seg, track=track, noise=noise, n_tracks=int(n_tracks),
+                           scatter_px=scatter, diag={"signal": sig}, _groups=groups)
 
 
 @dataclass

@@ -27,7 +27,7 @@ import numba
 import numpy as np
 
 from endo3d.decode._kernels import block_extrema
-from endo3d.detect.stripes import group_by_label, running_median
+from endo3d.detect.stripes import running_median
 from endo3d.geometry._kernels import cone_hit, grid_ray_raw, grid_steps, ray_terms, unit_ray
 
 
@@ -482,12 +482,13 @@ def point_checks(idx, track, n_tracks, pts, dX, sigma_px, conf_id, z_lo, z_hi, t
 
 
 @numba.njit(cache=True, nogil=True)
-def faint_segments(amplitude, track, n_tracks, segment, n_seg, window, share):
+def faint_segments(amplitude, order, cuts, segment, n_seg, window, share):
     """(P,) True for the peaks of segments all of whose peaks are fainter than ``share`` times
     their track's running median amplitude (``window`` samples along the track, the window
     shifted inwards at the track ends, all of a shorter track, the lower middle of an even count:
     :func:`endo3d.detect.stripes.running_median` with ``shift_ends``). Peaks on no track are
-    never faint, nor are the segments that hold one.
+    never faint, nor are the segments that hold one. ``order``, ``cuts``: the peaks of each track, by
+    row (:meth:`endo3d.detect.stripes.StripeDetection.track_groups`).
 
     The median is not computed: ``a < share * median`` exactly when at most ``(w - 1) // 2`` of
     the ``w`` window values ``m`` have ``share * m <= a``, which is certain where ``a`` is below
@@ -497,7 +498,7 @@ def faint_segments(amplitude, track, n_tracks, segment, n_seg, window, share):
     ``share`` times maximum.
     """
     P = amplitude.shape[0]
-    order, cuts = group_by_label(track, n_tracks)
+    n_tracks = cuts.shape[0] - 1
     below = np.zeros(P, np.bool_)
     ca = np.empty(P)
     hi = np.empty(P)

@@ -148,7 +148,7 @@ class Reconstructor:
         dec = decode_stripes(det, self.model, opt.decode)
         P = det.uv.shape[0]
         if opt.min_relative_amplitude > 0 and P:
-            faint = faint_segments(det.amplitude, det.track, det.n_tracks, det.segment, int(det.segment.max()) + 1,
+            faint = faint_segments(det.amplitude, *det.track_groups(), det.segment, int(det.segment.max()) + 1,
                                    FAINT_WINDOW, float(opt.min_relative_amplitude))
         else:
             faint = np.zeros(P, bool)
