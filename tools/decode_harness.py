@@ -32,6 +32,9 @@ from pathlib import Path
 import numpy as np
 
 REFERENCE_COMMIT = "bb0e50d"
+# the reference's settings where the defaults have changed since: every 2nd row for the code
+# score, the rays between the per-pixel rays (what is compared is the implementation)
+SAME_AS_REFERENCE = {"row_step": 2, "ray_grid_px": 1}
 
 DECODED_FIELDS = ("stripe", "stripe_id", "confidence", "reason", "track_label", "track_score",
                   "track_posterior", "track_reason", "track_best")
@@ -152,8 +155,10 @@ def compare_outputs(ref: dict, new) -> list[str]:
 
 
 def compare(out: Path, timing: bool, repeat: int) -> int:
-    from endo3d.decode import CodedModel, decode_stripes
+    from endo3d.decode import CodedModel, DecodeOptions, decode_stripes
     from endo3d.patterns import builtin_pattern
+
+    opts = DecodeOptions(**SAME_AS_REFERENCE)
 
     ref_decode = reference_decoder() if timing else None
     devs = devices()
@@ -170,9 +175,9 @@ def compare(out: Path, timing: bool, repeat: int) -> int:
         model = CodedModel(cam, dev.projector_model(pat), pat, 1.0, tuple(meta["depth_range_mm"]))
         if t_first is None:
             t0 = time.perf_counter()
-            decode_stripes(det, model)
+            decode_stripes(det, model, opts)
             t_first = time.perf_counter() - t0
-        new = decode_stripes(det, model)
+        new = decode_stripes(det, model, opts)
         bad = compare_outputs(ref, new)
         if timing:  # the saved reference must still be what the reference code gives
             live = ref_decode.decode_stripes(det, model)
@@ -195,7 +200,7 @@ def compare(out: Path, timing: bool, repeat: int) -> int:
                 tr.append(time.perf_counter() - t0)
             for _ in range(repeat):
                 t0 = time.perf_counter()
-                decode_stripes(det, model)
+                decode_stripes(det, model, opts)
                 tn.append(time.perf_counter() - t0)
             rows.append((meta, cam.width, cam.height, np.median(tr) * 1e3, np.median(tn) * 1e3))
             line += f"  ref {rows[-1][3]:7.2f} ms  new {rows[-1][4]:6.2f} ms"

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from endo3d.decode import CodedModel, decode_stripes
+from endo3d.decode import CodedModel, DecodeOptions, decode_stripes
 from endo3d.detect.stripes import detect_stripes, find_zero_order
 from endo3d.patterns import builtin_pattern
 from endo3d.sim.device import default_device
@@ -63,6 +63,20 @@ def test_direct_pattern_on_a_polyp(half_hd):
     fr, model = _frame(half_hd, "direct", POLYP)
     _, _, wrong, coverage = _check(fr, model, half_hd)
     assert wrong == 0 and coverage > 0.8
+
+
+def test_the_sampling_settings_give_the_same_identities(half_hd):
+    # the defaults (every 4th row, rays from the 4-px grid) against every 2nd row between the
+    # per-pixel rays (the settings until 2026-12-18)
+    from endo3d.detect.line import laser_weights_from_wavelength
+
+    fr, model = _frame(half_hd, "direct", POLYP, seed=3)
+    det = detect_stripes(fr.pattern, laser_weights_from_wavelength(half_hd.laser.wavelength_nm))
+    fine = decode_stripes(det, model, DecodeOptions(row_step=2, ray_grid_px=1))
+    coarse = decode_stripes(det, model)
+    both = (fine.stripe >= 0) & (coarse.stripe >= 0)
+    assert both.sum() > 0.9 * max((fine.stripe >= 0).sum(), 1)
+    np.testing.assert_array_equal(fine.stripe[both], coarse.stripe[both])
 
 
 def test_another_device_with_the_projector_on_the_other_side(other_device):

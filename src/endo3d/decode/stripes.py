@@ -48,6 +48,13 @@ DECODE_REASONS = {
 }
 
 
+#: The camera rays of scattered stripe points (the identified points in :mod:`endo3d.reconstruct`;
+#: the tracks' sub-sampled rows here: ``DecodeOptions.ray_grid_px``): bilinear on the camera's ray
+#: grid this fine, which stays in the cache where the per-pixel table does not
+#: (:meth:`~endo3d.geometry.camera.Camera.ray_grid`).
+RAY_GRID_PX = 4
+
+
 @dataclass(frozen=True)
 class DecodeOptions:
     """Settings of :func:`decode_stripes`."""
@@ -62,6 +69,9 @@ class DecodeOptions:
     # neighbouring rows are correlated (rows_per_observation); every 2nd gives the same identities
     # on the bench sets at ~1.6x the cost of the code score
     row_step: int = 4
+    # the rays of the tracks' sub-sampled rows: bilinear on the camera's ray grid this fine (px;
+    # 1: between the per-pixel rays, as the decoder did until 2026-12-18)
+    ray_grid_px: int = RAY_GRID_PX
     rel_lit: float = 0.35  # a row is lit if its peak is at least this share of the track's running median
     edge_tol_beta: float = 0.0035  # width (direction cosines) of the soft step at a predicted dash end
     error_rate: float = 0.08  # share of rows expected to disagree on the right stripe (noise, texture)
@@ -128,10 +138,6 @@ class Decoded:
 #: Neighbouring pairs of tracks within this distance (px, in row and in u) give the typical gap
 #: between neighbours that a pair's gap is read against.
 _NEAR_PX = 250.0
-#: The camera rays of scattered stripe points (the tracks' sub-sampled rows here, the identified
-#: points in :mod:`endo3d.reconstruct`): bilinear on the camera's ray grid this fine, which stays in
-#: the cache where the per-pixel table does not (:meth:`~endo3d.geometry.camera.Camera.ray_grid`).
-RAY_GRID_PX = 4
 #: The parallel and planar tolerances of the cone intersection, as the kernels take them.
 _CONE_TOLS = np.array([PARALLEL_TOL, ALPHA_PLANE_TOL])
 
@@ -204,7 +210,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     # every 8th row (beta and depth vary smoothly along a track) for the code score
     sampled, roff, rows, u, lit, soff, sub_j, sub_f, query_uv = K.sample_tracks(
         uv, np.ascontiguousarray(det.amplitude), tidx, toff, opt.min_track_rows, opt.row_step, opt.rel_lit)
-    rays = np.ascontiguousarray(model.camera.rays_at(query_uv, RAY_GRID_PX))
+    rays = np.ascontiguousarray(model.camera.rays_at(query_uv, opt.ray_grid_px))
     alphas = tab.alpha * model.alpha_scale
     coff, cand = K.candidates(rays, sampled, alphas, apex, axis, front, _CONE_TOLS, zlo, zhi)
     c_sub, sub_beta, sub_z = K.sub_geometry(rays, coff, cand, soff, alphas, apex, axis, front, R, _CONE_TOLS)
