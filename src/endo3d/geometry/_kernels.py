@@ -139,15 +139,15 @@ def bilinear_rays(lut, uv, out):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def grid_steps(nodes, step):
-    """(1 / step, 1 / (nodes[k + 1] - nodes[k]) for each cell k): what :func:`grid_ray_raw` multiplies
-    by instead of dividing (the spacing is ``step`` but in the last cell; for a power-of-two step
-    the products are the quotients to the bit)."""
+def grid_steps(nodes):
+    """(n - 1,) ``1 / (nodes[k + 1] - nodes[k])`` for each cell k: what :func:`grid_ray_raw`
+    multiplies by instead of dividing (the spacing is the grid's step but in the last cell; for a
+    power-of-two step the products are the quotients to the bit)."""
     n = nodes.shape[0]
     inv = np.empty(max(n - 1, 0))
     for k in range(n - 1):
         inv[k] = 1.0 / (nodes[k + 1] - nodes[k])
-    return 1.0 / step, inv
+    return inv
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
@@ -156,7 +156,7 @@ def grid_ray_raw(grid, nu, nv, inv_step, inv_du, inv_dv, u, v):
     nodes ``nu`` (Gu,), ``nv`` (Gv,) (every ``step`` px, then the last pixel centre; see
     :meth:`endo3d.geometry.camera.Camera.ray_grid`), and its derivative along the row, dx/du
     (1/px), before normalisation (:func:`unit_ray`); ``ok`` False outside the nodes' hull.
-    ``inv_step``, ``inv_du``, ``inv_dv``: :func:`grid_steps` of ``nu`` and ``nv``. No divisions
+    ``inv_step``: 1 / step; ``inv_du``, ``inv_dv``: :func:`grid_steps` of ``nu`` and ``nv``. No divisions
     or square roots: a loop of these gathers is not held up by them, and the normalisation
     vectorises in a pass of its own."""
     Gu, Gv = nu.shape[0], nv.shape[0]
@@ -199,8 +199,7 @@ def grid_rays(grid, nu, nv, step, uv, out):
     where ``uv`` is outside the grid nodes' hull (or not finite) and ``out`` was left untouched."""
     N = uv.shape[0]
     rest = np.zeros(N, np.bool_)
-    inv_step, inv_du = grid_steps(nu, step)
-    inv_dv = grid_steps(nv, step)[1]
+    inv_step, inv_du, inv_dv = 1.0 / step, grid_steps(nu), grid_steps(nv)
     for i in range(N):
         x0, x1, x2, g0, g1, g2, ok = grid_ray_raw(grid, nu, nv, inv_step, inv_du, inv_dv, uv[i, 0], uv[i, 1])
         if ok:

@@ -314,8 +314,7 @@ def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, 
     """
     N = uv.shape[0]
     outside = np.zeros(N, np.bool_)
-    inv_step, inv_du = grid_steps(nu, step)
-    inv_dv = grid_steps(nv, step)[1]
+    inv_step, inv_du, inv_dv = 1.0 / step, grid_steps(nu), grid_steps(nv)
     w0, w1, w2 = -apex[0], -apex[1], -apex[2]
     a0, a1, a2 = axis[0], axis[1], axis[2]
     f0, f1, f2 = front[0], front[1], front[2]
@@ -354,11 +353,11 @@ def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, 
             al = al_b[k]
             ti = t[k]
             d0, d1, d2, e0, e1, e2 = D0[k], D1[k], D2[k], E0[k], E1[k], E2[k]
-            X0_, X1_, X2_ = ti * d0, ti * d1, ti * d2
-            pts[i, 0] = X0_
-            pts[i, 1] = X1_
-            pts[i, 2] = X2_
-            q0, q1, q2 = X0_ - apex[0], X1_ - apex[1], X2_ - apex[2]
+            p0, p1, p2 = ti * d0, ti * d1, ti * d2
+            pts[i, 0] = p0
+            pts[i, 1] = p1
+            pts[i, 2] = p2
+            q0, q1, q2 = p0 - apex[0], p1 - apex[1], p2 - apex[2]
             qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
             n0 = a0 - al * q0 / qn
             n1 = a1 - al * q1 / qn
