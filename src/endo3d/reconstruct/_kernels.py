@@ -46,13 +46,15 @@ def _fill_segment(dseg, iseg, w_first, dw):
     """dseg[k] = 1 / (w_first + k dw), iseg[k] = True.
 
     0-based views and float32 arithmetic (the map is float32) let LLVM vectorise the division;
-    the error of w is ~1e-7 relative.
+    the error of w is ~1e-7 relative. The index goes through int32 on its way to float32: x86
+    has a vector conversion from int32 only, and from the int64 loop index LLVM converted lane by
+    lane (twice as slow on the whole row pass).
     """
     a = np.float32(w_first)
     b = np.float32(dw)
     one = np.float32(1.0)
     for k in range(dseg.shape[0]):
-        dseg[k] = one / (a + np.float32(k) * b)
+        dseg[k] = one / (a + np.float32(np.int32(k)) * b)
     for k in range(iseg.shape[0]):
         iseg[k] = True
 
@@ -255,13 +257,14 @@ def _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, gok, max_gap, max
         m = k1 - k0
         # 0-based views, so that LLVM sees no negative index (its wraparound test stops vectorising)
         r0s, a_s, b_s = g0[k0:k1], ga[k0:k1], gb[k0:k1]
+        # (numba widens int32 - int32 to int64, which x86 converts to float32 lane by lane: back to int32)
         for rr in range(top + 1, r):
             dseg = depth[rr, c0:c0 + m]
             iseg = interp[rr, c0:c0 + m]
             rr32 = np.int32(rr)
             for k in range(m):
                 on = rr32 > r0s[k]
-                val = np.float32(1.0) / (a_s[k] + np.float32(rr32 - r0s[k]) * b_s[k])
+                val = np.float32(1.0) / (a_s[k] + np.float32(np.int32(rr32 - r0s[k])) * b_s[k])
                 dseg[k] = val if on else dseg[k]
                 iseg[k] = iseg[k] | on
         k0 = k1
