@@ -24,6 +24,7 @@ from functools import lru_cache
 import cv2
 import numba
 import numpy as np
+from numba.cpython.unsafe.numbers import trailing_zeros
 
 from endo3d.detect.line import laser_signal, signal_coefficients
 
@@ -406,8 +407,9 @@ def _all_peaks(sig, thr, half, max_w2, noise, cap):
 
     A peak is a pixel >= ``thr`` that is the highest within +-``half`` (noise and speckle split a
     stripe's top into two local maxima). A row's tops are flagged in one vectorised pass
-    (:func:`_top_flags`) and then looked for 8 flags at a time, since few pixels are stripe tops;
-    each top's centre and width come from :func:`_top_peak`.
+    (:func:`_top_flags`) and then looked for 8 flags (one 64-bit word) at a time, since few pixels
+    are stripe tops; a word's set flags are found by counting its trailing zeros (a loop over its
+    8 bytes mispredicts about once a top). Each top's centre and width come from :func:`_top_peak`.
     """
     H, W = sig.shape
     out_u = np.empty(cap)
@@ -425,11 +427,10 @@ def _all_peaks(sig, thr, half, max_w2, noise, cap):
         s = sig[r]
         _top_flags(s, thr, half, f)
         for j in range(n_words):
-            if words[j] == 0:
-                continue
-            for u in range(8 * j, 8 * j + 8):
-                if f[u] == 0:
-                    continue
+            w = words[j]
+            while w != 0:  # the set flags of 8 pixels, lowest first
+                u = 8 * j + (trailing_zeros(w) >> 3)
+                w &= w - np.uint64(1)
                 ok, c, wid, sg = _top_peak(s, u, half, max_w2, noise)
                 if not ok:
                     continue

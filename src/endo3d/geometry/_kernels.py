@@ -162,24 +162,28 @@ def grid_ray_raw(grid, nu, nv, inv_step, inv_du, inv_dv, u, v):
     Gu, Gv = nu.shape[0], nv.shape[0]
     if not (u >= 0 and u <= nu[Gu - 1] and v >= 0 and v <= nv[Gv - 1]):
         return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False
-    i = min(int(u * inv_step), Gu - 2)
-    j = min(int(v * inv_step), Gv - 2)
+    # unsigned cell indices (>= 0 here): numba then leaves out its negative-index wraparound of
+    # each of the 16 loads (~15 % of a look-up)
+    i = np.uint64(min(int(u * inv_step), Gu - 2))
+    j = np.uint64(min(int(v * inv_step), Gv - 2))
+    i1 = i + np.uint64(1)
+    j1 = j + np.uint64(1)
     iw = inv_du[i]
     fu = (u - nu[i]) * iw
     fv = (v - nv[j]) * inv_dv[j]
     # the two node rows' values at u, and their slopes along u, blended in v
-    a0 = grid[j, i, 0] + fu * (grid[j, i + 1, 0] - grid[j, i, 0])
-    a1 = grid[j, i, 1] + fu * (grid[j, i + 1, 1] - grid[j, i, 1])
-    a2 = grid[j, i, 2] + fu * (grid[j, i + 1, 2] - grid[j, i, 2])
-    b0 = grid[j + 1, i, 0] + fu * (grid[j + 1, i + 1, 0] - grid[j + 1, i, 0])
-    b1 = grid[j + 1, i, 1] + fu * (grid[j + 1, i + 1, 1] - grid[j + 1, i, 1])
-    b2 = grid[j + 1, i, 2] + fu * (grid[j + 1, i + 1, 2] - grid[j + 1, i, 2])
+    a0 = grid[j, i, 0] + fu * (grid[j, i1, 0] - grid[j, i, 0])
+    a1 = grid[j, i, 1] + fu * (grid[j, i1, 1] - grid[j, i, 1])
+    a2 = grid[j, i, 2] + fu * (grid[j, i1, 2] - grid[j, i, 2])
+    b0 = grid[j1, i, 0] + fu * (grid[j1, i1, 0] - grid[j1, i, 0])
+    b1 = grid[j1, i, 1] + fu * (grid[j1, i1, 1] - grid[j1, i, 1])
+    b2 = grid[j1, i, 2] + fu * (grid[j1, i1, 2] - grid[j1, i, 2])
     x0 = a0 + fv * (b0 - a0)
     x1 = a1 + fv * (b1 - a1)
     x2 = a2 + fv * (b2 - a2)
-    g0 = ((1 - fv) * (grid[j, i + 1, 0] - grid[j, i, 0]) + fv * (grid[j + 1, i + 1, 0] - grid[j + 1, i, 0])) * iw
-    g1 = ((1 - fv) * (grid[j, i + 1, 1] - grid[j, i, 1]) + fv * (grid[j + 1, i + 1, 1] - grid[j + 1, i, 1])) * iw
-    g2 = ((1 - fv) * (grid[j, i + 1, 2] - grid[j, i, 2]) + fv * (grid[j + 1, i + 1, 2] - grid[j + 1, i, 2])) * iw
+    g0 = ((1 - fv) * (grid[j, i1, 0] - grid[j, i, 0]) + fv * (grid[j1, i1, 0] - grid[j1, i, 0])) * iw
+    g1 = ((1 - fv) * (grid[j, i1, 1] - grid[j, i, 1]) + fv * (grid[j1, i1, 1] - grid[j1, i, 1])) * iw
+    g2 = ((1 - fv) * (grid[j, i1, 2] - grid[j, i, 2]) + fv * (grid[j1, i1, 2] - grid[j1, i, 2])) * iw
     return x0, x1, x2, g0, g1, g2, True
 
 
