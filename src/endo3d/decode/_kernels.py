@@ -23,6 +23,11 @@ and ``log`` of the per-row soft steps and likelihoods run in vectorised passes o
 (:func:`exp_inplace`, :func:`log_inplace`, within 2 ulp of numpy's, which rounds differently from
 one CPU to another anyway). That the order of the decisions does not depend on rounding noise
 keeps the identities the same; it is checked on simulated frames by ``tools/decode_harness.py``.
+
+Indices. Where a kernel indexes by indices it loaded (a track's peaks, a peak's segment), it
+makes them unsigned first (:func:`uidx`): for a signed index numba adds a negative-index
+wraparound to every access (a compare and a select), which in the gather-heavy loops here costs
+~20 % of the time. The values are indices of their arrays, >= 0 by construction.
 """
 
 from __future__ import annotations
@@ -49,6 +54,12 @@ _OUTSIDE = 0  # depth out of range or no intersection: the row says nothing
 _OFF_STRIPE = 1  # beyond the stripe's ends: predicted dark
 _CONTINUOUS = 2  # on a continuous stripe: predicted lit
 _DASHED = 3  # on a dashed stripe: the prediction is a soft step (see ``arg``)
+
+
+@numba.njit(cache=True, inline="always")
+def uidx(i):
+    """``i`` (>= 0) as an unsigned index: no negative-index wraparound where it indexes."""
+    return np.uint64(i)
 
 
 @intrinsic
@@ -1556,30 +1567,32 @@ def point_outputs(odds, tidx, toff, segment, on_dash, track_label, track_score, 
     s_lo, s_hi = segment.min(), segment.max()
     seg_sum = np.zeros(s_hi - s_lo + 1)
     seg_cnt = np.zeros(s_hi - s_lo + 1, np.int64)
+    # (the peak and segment indices unsigned: see the module docstring)
     for t in range(T):
         for i in range(toff[t], toff[t + 1]):
-            reason[tidx[i]] = track_reason[t]
+            reason[uidx(tidx[i])] = track_reason[t]
         if track_label[t] < 0:
             continue
         w = track_post[t] * track_score[t]
         if not on_dash[t]:
             for i in range(toff[t], toff[t + 1]):
-                stripe[tidx[i]] = track_label[t]
-                stripe_id[tidx[i]] = ids[track_label[t]]
-                conf[tidx[i]] = w * 1.0
+                p = uidx(tidx[i])
+                stripe[p] = track_label[t]
+                stripe_id[p] = ids[track_label[t]]
+                conf[p] = w * 1.0
             continue
         for i in range(toff[t], toff[t + 1]):
-            g = segment[tidx[i]] - s_lo
+            g = uidx(segment[uidx(tidx[i])] - s_lo)
             seg_sum[g] = 0.0
             seg_cnt[g] = 0
         for i in range(toff[t], toff[t + 1]):
-            p = tidx[i]
-            g = segment[p] - s_lo
+            p = uidx(tidx[i])
+            g = uidx(segment[p] - s_lo)
             seg_sum[g] += 1.0 / (1.0 + odds[p])
             seg_cnt[g] += 1
         for i in range(toff[t], toff[t + 1]):
-            p = tidx[i]
-            g = segment[p] - s_lo
+            p = uidx(tidx[i])
+            g = uidx(segment[p] - s_lo)
             agree = (seg_sum[g] / seg_cnt[g]) / 0.9  # a correct dash scores about 0.9 or more
             agree = 0.0 if agree < 0.0 else (1.0 if agree > 1.0 else agree)
             stripe[p] = track_label[t]

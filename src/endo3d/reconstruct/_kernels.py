@@ -26,7 +26,7 @@ import math
 import numba
 import numpy as np
 
-from endo3d.decode._kernels import block_extrema
+from endo3d.decode._kernels import block_extrema, uidx
 from endo3d.detect.stripes import running_median
 from endo3d.geometry._kernels import cone_hit, grid_ray_raw, grid_steps, ray_terms, unit_ray
 
@@ -451,12 +451,13 @@ def point_checks(idx, track, n_tracks, pts, dX, sigma_px, conf_id, z_lo, z_hi, t
         good = (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2) and math.isfinite(e0)
                 and math.isfinite(e1) and math.isfinite(e2) and x2 >= z_lo and x2 <= z_hi)
         status[i] = POINT_OK if good else POINT_OUT_OF_RANGE
-        s = sigma_px[idx[i]]
+        p = uidx(idx[i])  # (unsigned: no negative-index wraparound on the gathers)
+        s = sigma_px[p]
         sig_z[i] = abs(e2) * s
         x = tol_mm / (math.sqrt(2.0) * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) * s)
         # erf is 1.0 to the bit from 5.9216 on: most points are that sure, and skip libm's erf
-        conf[i] = conf_id[idx[i]] * (1.0 if x >= 6.0 else math.erf(x))
-        t = track[idx[i]]
+        conf[i] = conf_id[p] * (1.0 if x >= 6.0 else math.erf(x))
+        t = track[p]
         if good and t >= 0:
             counts[t + 1] += 1
     # the points in range, grouped by track (stable: along the track), long tracks only
@@ -467,7 +468,7 @@ def point_checks(idx, track, n_tracks, pts, dX, sigma_px, conf_id, z_lo, z_hi, t
     fill = cuts[:-1].copy()
     order = np.empty(cuts[-1], np.int64)
     for i in range(N):
-        t = track[idx[i]]
+        t = track[uidx(idx[i])]
         if status[i] == POINT_OK and t >= 0 and counts[t + 1] > 0:
             order[fill[t]] = i
             fill[t] += 1
@@ -515,31 +516,32 @@ def faint_segments(amplitude, order, cuts, segment, n_seg, window, share):
         w = min(window, n)
         h = w // 2
         for k in range(n):
-            ca[k] = share * amplitude[order[b0 + k]]
+            ca[k] = share * amplitude[uidx(order[b0 + k])]
         block_extrema(ca, n, w, hi, lo, thi, tlo)
         for k in range(n):
             s = min(max(k - h, 0), n - w)  # the window [s, s + w): two blocks at most
             e = s + w - 1
-            a = amplitude[order[b0 + k]]
+            p = uidx(order[b0 + k])
+            a = amplitude[p]
             upper = max(thi[s], hi[e])  # (one whole block when s starts one)
             lower = min(tlo[s], lo[e])
             if a >= upper:
                 continue
             if a < lower:
-                below[order[b0 + k]] = True
+                below[p] = True
                 continue
             win = ca[s:s + w]  # a 0-based view: no negative-index test, so the count vectorises
             cnt = 0
             for j in range(w):
                 cnt += win[j] <= a
-            below[order[b0 + k]] = cnt <= (w - 1) // 2
+            below[p] = cnt <= (w - 1) // 2
     seg_faint = np.ones(n_seg, np.bool_)
     for p in range(P):
         if not below[p]:
-            seg_faint[segment[p]] = False
+            seg_faint[uidx(segment[p])] = False
     out = np.empty(P, np.bool_)
     for p in range(P):
-        out[p] = seg_faint[segment[p]]
+        out[p] = seg_faint[uidx(segment[p])]
     return out
 
 
