@@ -294,7 +294,7 @@ def fill_columns(depth, interp, max_gap, max_jump100):
 # triangulation of the identified stripe points on the projector's cones
 # --------------------------------------------------------------------------------------------
 
-CONE_BLOCK = 512  # points per block of cone_points' passes (13 doubles each: 53 kB of scratch)
+CONE_BLOCK = 512  # points per block of cone_points' passes (19 doubles each: 78 kB of scratch)
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, plane_tol, pts, dX):
@@ -312,8 +312,9 @@ def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, 
 
     Passes over the points, each over contiguous per-point arrays: the rays (gathers from the grid,
     then their normalisation), the hits (the branch-free :func:`~endo3d.geometry._kernels.cone_hit`, which vectorises),
-    and the points with their derivative. One fused loop was latency-bound (a chain of square roots
-    and divisions per point) and 2-3x slower.
+    and the points with their derivative (into scratch, then copied out: the strided stores and
+    the skip of the rays outside would stop it vectorising). One fused loop was latency-bound (a
+    chain of square roots and divisions per point) and 2-3x slower.
     """
     N = uv.shape[0]
     outside = np.zeros(N, np.bool_)
@@ -329,6 +330,9 @@ def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, 
     t = np.empty(B)
     X0, X1, X2, G0, G1, G2 = raw[0], raw[1], raw[2], raw[3], raw[4], raw[5]
     D0, D1, D2, E0, E1, E2 = rays[0], rays[1], rays[2], rays[3], rays[4], rays[5]
+    out = np.empty((6, B))  # the last pass's points and derivatives
+    P0, P1, P2, Q0, Q1, Q2 = out[0], out[1], out[2], out[3], out[4], out[5]
+    c0, c1, c2 = apex[0], apex[1], apex[2]
     for b0 in range(0, N, B):
         n = min(B, N - b0)
         for k in range(n):
@@ -349,26 +353,33 @@ def cone_points(grid, nu, nv, step, uv, alpha, apex, axis, front, parallel_tol, 
             terms = ray_terms(w0, w1, w2, d0, d1, d2, a0, a1, a2)
             t[k] = cone_hit(terms, al_b[k], w0, w1, w2, d0, d1, d2, a0, a1, a2, f0, f1, f2, True, parallel_tol,
                             plane_tol)
-        for k in range(n):
-            i = b0 + k
-            if outside[i]:
-                continue
+        for k in range(n):  # vectorises (into the block's scratch: the rays outside give NaN there)
             al = al_b[k]
             ti = t[k]
             d0, d1, d2, e0, e1, e2 = D0[k], D1[k], D2[k], E0[k], E1[k], E2[k]
             p0, p1, p2 = ti * d0, ti * d1, ti * d2
-            pts[i, 0] = p0
-            pts[i, 1] = p1
-            pts[i, 2] = p2
-            q0, q1, q2 = p0 - apex[0], p1 - apex[1], p2 - apex[2]
+            P0[k] = p0
+            P1[k] = p1
+            P2[k] = p2
+            q0, q1, q2 = p0 - c0, p1 - c1, p2 - c2
             qn = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2)
             n0 = a0 - al * q0 / qn
             n1 = a1 - al * q1 / qn
             n2 = a2 - al * q2 / qn
             tu = -ti * (n0 * e0 + n1 * e1 + n2 * e2) / (n0 * d0 + n1 * d1 + n2 * d2)
-            dX[i, 0] = tu * d0 + ti * e0
-            dX[i, 1] = tu * d1 + ti * e1
-            dX[i, 2] = tu * d2 + ti * e2
+            Q0[k] = tu * d0 + ti * e0
+            Q1[k] = tu * d1 + ti * e1
+            Q2[k] = tu * d2 + ti * e2
+        for k in range(n):
+            i = b0 + k
+            if outside[i]:
+                continue
+            pts[i, 0] = P0[k]
+            pts[i, 1] = P1[k]
+            pts[i, 2] = P2[k]
+            dX[i, 0] = Q0[k]
+            dX[i, 1] = Q1[k]
+            dX[i, 2] = Q2[k]
     return outside
 
 
