@@ -1531,9 +1531,11 @@ def segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_bet
             v[i] = uv[tidx[s + i], 1]
         _interp_increasing(v, n, rows[lo:lo + m], row_beta, m, b)
         per, duty, phase = prm[k, 0], prm[k, 1], prm[k, 2]
-        for i in range(n):
+        for i in range(n):  # vectorises (the scatter in a loop of its own)
             d = 0.5 * duty * per - abs(py_mod(b[i] - phase + 0.5 * per, per) - 0.5 * per)
-            step_arg[tidx[s + i]] = -d / half_tol
+            b[i] = -d / half_tol
+        for i in range(n):
+            step_arg[tidx[s + i]] = b[i]
     return step_arg, on_dash
 
 

@@ -456,20 +456,31 @@ def point_checks(idx, track, n_tracks, pts, dX, sigma_px, conf_id, z_lo, z_hi, t
     """
     N = idx.shape[0]
     counts = np.zeros(n_tracks + 1, np.int64)
+    # three loops: the gathers by peak index, the arithmetic (which vectorises: its square roots
+    # and division then overlap), and libm's erf with the track counts
+    s_pt = np.empty(N)
+    trk = np.empty(N, np.int64)
+    for i in range(N):
+        p = uidx(idx[i])  # (unsigned: no negative-index wraparound on the gathers)
+        s_pt[i] = sigma_px[p]
+        conf[i] = conf_id[p]
+        trk[i] = track[p]
+    xs = np.empty(N)
     for i in range(N):
         x0, x1, x2 = pts[i, 0], pts[i, 1], pts[i, 2]
         e0, e1, e2 = dX[i, 0], dX[i, 1], dX[i, 2]
-        good = (math.isfinite(x0) and math.isfinite(x1) and math.isfinite(x2) and math.isfinite(e0)
-                and math.isfinite(e1) and math.isfinite(e2) and x2 >= z_lo and x2 <= z_hi)
+        good = (math.isfinite(x0) & math.isfinite(x1) & math.isfinite(x2) & math.isfinite(e0)
+                & math.isfinite(e1) & math.isfinite(e2) & (x2 >= z_lo) & (x2 <= z_hi))
         status[i] = POINT_OK if good else POINT_OUT_OF_RANGE
-        p = uidx(idx[i])  # (unsigned: no negative-index wraparound on the gathers)
-        s = sigma_px[p]
+        s = s_pt[i]
         sig_z[i] = abs(e2) * s
-        x = tol_mm / (math.sqrt(2.0) * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) * s)
+        xs[i] = tol_mm / (math.sqrt(2.0) * math.sqrt(e0 * e0 + e1 * e1 + e2 * e2) * s)
+    for i in range(N):
+        x = xs[i]
         # erf is 1.0 to the bit from 5.9216 on: most points are that sure, and skip libm's erf
-        conf[i] = conf_id[p] * (1.0 if x >= 6.0 else math.erf(x))
-        t = track[p]
-        if good and t >= 0:
+        conf[i] = conf[i] * (1.0 if x >= 6.0 else math.erf(x))
+        t = trk[i]
+        if status[i] == POINT_OK and t >= 0:
             counts[t + 1] += 1
     # the points in range, grouped by track (stable: along the track), long tracks only
     for t in range(n_tracks):
