@@ -404,7 +404,7 @@ def _reference_column_pass(depth, interp, max_gap, jump):
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), max_vgap=st.floats(0.0, 30.0), jump=st.floats(0.0, 3.0),
+@given(seed=st.integers(0, 2**31 - 1), max_vgap=st.floats(0.0, 30.0) | st.just(1e12), jump=st.floats(0.0, 3.0),
        known_share=st.floats(0.05, 0.9), W=st.integers(1, 70))
 def test_column_pass_is_the_column_by_column_fill(seed, max_vgap, jump, known_share, W):
     from endo3d.reconstruct._kernels import fill_columns, fill_rows
@@ -433,3 +433,24 @@ def test_column_pass_is_the_column_by_column_fill(seed, max_vgap, jump, known_sh
     np.testing.assert_array_equal(d2, ref_d3)
     np.testing.assert_array_equal(i2, ref_i3)
     np.testing.assert_array_equal(m2, m3)
+
+
+def _runs_of(cols, W):
+    """Sorted disjoint half-open runs [lo, hi) of a boolean (W,) mask."""
+    d = np.diff(np.r_[0, cols.astype(np.int8), 0])
+    return np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
+
+
+@settings(max_examples=100, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), W=st.integers(1, 60), pa=st.floats(0.0, 1.0), pb=st.floats(0.0, 1.0))
+def test_runs_minus_is_the_set_difference(seed, W, pa, pb):
+    from endo3d.reconstruct._kernels import _runs_minus
+
+    rng = np.random.default_rng(seed)
+    a, b = rng.uniform(size=W) < pa, rng.uniform(size=W) < pb
+    (a_lo, a_hi), (b_lo, b_hi) = _runs_of(a, W), _runs_of(b, W)
+    out_lo, out_hi = np.zeros(2 * W + 2, np.int64), np.zeros(2 * W + 2, np.int64)
+    n = _runs_minus(a_lo, a_hi, a_lo.size, b_lo, b_hi, b_lo.size, out_lo, out_hi)
+    want_lo, want_hi = _runs_of(a & ~b, W)
+    np.testing.assert_array_equal(out_lo[:n], want_lo)
+    np.testing.assert_array_equal(out_hi[:n], want_hi)

@@ -7,9 +7,11 @@ The dense depth map:
 The stripe points are bucketed by image row with a counting sort (O(N); the decoder's output is
 stripe by stripe, so each row's bucket is already nearly sorted by u and an insertion sort finishes
 it in ~linear time). Each output row is then written exactly once, left to right, so the three
-output arrays are touched in memory order. The column pass sweeps the rows top to bottom, keeping
-for every column the last row that holds a depth, so it also reads the map in memory order instead
-of walking down strided columns.
+output arrays are touched in memory order. The column pass sweeps the rows top to bottom with the
+row pass, from each row's runs of known pixels (which the row pass knows): only the columns whose
+state changes from one row to the next are visited (a column that stops being known keeps its
+last known row, one that becomes known again ends a gap), a few per stripe and dash end instead of
+every pixel, and the gaps are filled along the rows.
 
 All kernels use ``error_model="numpy"``: numba's default checks every divisor for zero, which keeps
 LLVM from vectorising the per-pixel divisions (3x slower); the divisors here are inverse depths,
@@ -67,10 +69,11 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp, columns=Fa
     the same pixel are merged (mean u, mean inverse depth). Consecutive points of a row (by u) are
     joined when ``_bridge`` allows it. Returns the number of points used.
 
-    With ``columns``, the column pass (:func:`fill_columns`, gaps up to ``max_vgap``) runs in the same sweep, one row
-    behind the rows: each row is scanned for column gaps while it is still in the cache, and the
-    result is the same as the two passes one after the other (a column fill only writes the rows
-    above the one it ends at, which the row pass has finished).
+    With ``columns``, the column pass (:func:`fill_columns`, gaps up to ``max_vgap``) runs in the
+    same sweep, each row right after its row pass: the row pass knows the runs of known pixels it
+    wrote, so the column step needs no scan of the row (:func:`_column_step`), and the result is
+    the same as the two passes one after the other (a column fill only writes the rows above the
+    one it ends at, which the row pass has finished).
     """
     H, W = depth.shape
     n = u.shape[0]
@@ -105,15 +108,8 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp, columns=Fa
     bc = np.empty(longest, np.int64)
     nan32 = np.float32(np.nan)
     col = columns
-    Wc = W if col else 0
-    last = np.full(Wc, NO_ROW, np.int32)
-    ends = np.empty(Wc, np.uint32)
-    gc, g0 = np.empty(Wc, np.int64), np.empty(Wc, np.int32)
-    ga, gb = np.empty(Wc, np.float32), np.empty(Wc, np.float32)
-    gok = np.empty(Wc, np.bool_)
+    cs = _column_state(W if col else 0, longest + 1)
     for r in range(H):
-        if col and r > 0:  # the column pass, one row behind: row r - 1 is final along its row
-            _column_step(depth, interp, r - 1, last, ends, gc, g0, ga, gb, gok, max_vgap, max_jump100)
         drow = depth[r]
         mrow = measured[r]
         irow = interp[r]
@@ -123,8 +119,6 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp, columns=Fa
             irow[c] = False
         s = start[r]
         k = start[r + 1] - s
-        if k == 0:
-            continue
         for j in range(k):
             idx = order[s + j]
             bu[j] = u[idx]
@@ -160,6 +154,11 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp, columns=Fa
         for j in range(m):
             drow[bc[j]] = np.float32(1.0 / bw[j])
             mrow[bc[j]] = True
+        # the row's runs of known pixels [lo, hi), for the column step: a run goes on across
+        # adjacent pixels and bridged gaps
+        cur_lo, cur_hi = cs[1][2], cs[1][3]
+        n_cur = 0
+        run_lo = bc[0] if m > 0 else 0
         for j in range(m - 1):
             c0 = bc[j]
             c1 = bc[j + 1]
@@ -170,60 +169,108 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp, columns=Fa
             w1 = bw[j + 1]
             span = bu[j + 1] - u0
             if not _bridge(w0, w1, span, max_gap, max_jump100):
+                cur_lo[n_cur] = run_lo
+                cur_hi[n_cur] = c0 + 1
+                n_cur += 1
+                run_lo = c1
                 continue
             dw = (w1 - w0) / span
             _fill_segment(drow[c0 + 1:c1], irow[c0 + 1:c1], w0 + (c0 + 1 - u0) * dw, dw)
-    if col and H > 0:
-        _column_step(depth, interp, H - 1, last, ends, gc, g0, ga, gb, gok, max_vgap, max_jump100)
+        if m > 0:
+            cur_lo[n_cur] = run_lo
+            cur_hi[n_cur] = bc[m - 1] + 1
+            n_cur += 1
+        if col:
+            _column_step(depth, interp, r, cs, n_cur, max_vgap, max_jump100)
     return used
 
 
 NO_ROW = -(1 << 30)  # the column pass's "no known pixel yet in this column"
 
 
-@numba.njit(cache=True, inline="always", error_model="numpy")
-def _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, gok, max_gap, max_jump100):
-    """Row ``r`` of the column pass: bridge the gaps along the columns that end at this row (from
-    each column's ``last`` known row, NO_ROW for none), then update ``last``. Returns the number of
-    pixels filled.
+@numba.njit(cache=True, inline="always")
+def _column_state(W, max_runs):
+    """The column pass's state between rows: each column's last known row (int32; ``NO_ROW``:
+    none yet); ``runs`` (4, max_runs) int64: the previous row's runs of known pixels
+    ``[runs[0], runs[1])`` (``n_prev[0]`` of them) and room for the current row's in ``runs[2:]``;
+    room ``diff`` (2, 2 max_runs) for the runs' differences; the scratch of the gaps that end
+    (column, last known row, 1 / z there and its step per row, bridged)."""
+    R = max_runs
+    last = np.full(W, NO_ROW, np.int32)
+    runs = np.empty((4, R), np.int64)
+    diff = np.empty((2, 2 * R), np.int64)
+    n_prev = np.zeros(1, np.int64)
+    return (last, runs, diff, n_prev, np.empty(W, np.int64), np.empty(W, np.int32), np.empty(W, np.float32),
+            np.empty(W, np.float32), np.empty(W, np.bool_))
 
-    One branch-free pass over the row flags the columns where a gap ends (``ends[c]``: the gap's
-    first row, plus one; 0: none) and updates ``last``; it is in uint32 so that it vectorises
-    (2 <= r - last <= max_gap as one unsigned compare). Only the flagged columns are then filled.
+
+@numba.njit(cache=True, inline="always")
+def _runs_minus(a_lo, a_hi, na, b_lo, b_hi, nb, out_lo, out_hi):
+    """The columns of the runs ``a`` that are in no run of ``b``, as runs (all sorted, disjoint,
+    half-open ``[lo, hi)``) into ``out``; returns their number (at most ``na + nb``)."""
+    n = 0
+    j = 0
+    for i in range(na):
+        lo, hi = a_lo[i], a_hi[i]
+        while j < nb and b_hi[j] <= lo:  # (runs of b before this one are before the next ones too)
+            j += 1
+        cur = lo
+        q = j
+        while q < nb and b_lo[q] < hi:
+            if b_lo[q] > cur:
+                out_lo[n] = cur
+                out_hi[n] = b_lo[q]
+                n += 1
+            cur = max(cur, b_hi[q])
+            q += 1
+        if cur < hi:
+            out_lo[n] = cur
+            out_hi[n] = hi
+            n += 1
+    return n
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _column_step(depth, interp, r, cs, n_cur, max_gap, max_jump100):
+    """Row ``r`` of the column pass, from its runs of known pixels (``cs``: :func:`_column_state`;
+    ``n_cur`` runs in its ``runs[2:]``) and the previous row's: bridge the gaps along the columns
+    that end at this row, update each column's last known row, and keep this row's runs as the
+    previous ones. Returns the number of pixels filled.
+
+    Only the columns whose state changes from the previous row are visited (a few per stripe and
+    dash end, not the whole row): a column that stops being known has its last known row
+    ``r - 1``; one that becomes known again ends a gap from that row, which is bridged when it is
+    at most ``max_gap`` rows long (and ``_bridge`` allows it).
     """
-    W = depth.shape[1]
-    drow = depth[r]
-    r32 = np.int32(r)
-    gap32 = np.int32(min(math.floor(max_gap), 2 ** 30))
-    allow = np.uint32(gap32 >= 2)
-    g = np.uint32(max(gap32 - 2, 0))
-    any_end = np.uint32(0)
-    for c in range(W):
-        x = drow[c]
-        known = x == x
-        lc = last[c]
-        e = np.uint32(known) & np.uint32(np.uint32(r32 - lc - np.int32(2)) <= g) & allow
-        ends[c] = e * np.uint32(lc + 1)
-        any_end |= e
-        last[c] = r32 if known else lc
-    filled = 0
-    if not any_end:
+    last, runs, diff, n_prev, gc, g0, ga, gb, gok = cs
+    prev_lo, prev_hi, cur_lo, cur_hi = runs[0], runs[1], runs[2], runs[3]
+    d_lo, d_hi = diff[0], diff[1]
+    # columns known in row r - 1 and not in row r: their gap starts
+    n_d = _runs_minus(prev_lo, prev_hi, n_prev[0], cur_lo, cur_hi, n_cur, d_lo, d_hi)
+    r1 = np.int32(r - 1)
+    for q in range(n_d):
+        for c in range(d_lo[q], d_hi[q]):
+            last[c] = r1
+    # columns known in row r and not in row r - 1: their gaps end here, listed in column order
+    n_d = _runs_minus(cur_lo, cur_hi, n_cur, prev_lo, prev_hi, n_prev[0], d_lo, d_hi)
+    gap = min(math.floor(max_gap), 2 ** 30)
+    n = 0
+    for q in range(n_d):
+        for c in range(d_lo[q], d_hi[q]):
+            lc = last[c]
+            gc[n] = c
+            g0[n] = lc
+            n += (lc != NO_ROW) & (r - lc >= 2) & (r - lc <= gap)
+    for q in range(n_cur):
+        prev_lo[q] = cur_lo[q]
+        prev_hi[q] = cur_hi[q]
+    n_prev[0] = n_cur
+    if n == 0:
         return 0
     # the bridged gaps, in column order: first row, 1 / z there and its step per row (float32)
-    # (three loops: the ends listed branch-free, their bridging computed, the bridged ones kept:
-    # the divisions of successive ends then overlap instead of queueing behind branches)
-    n = 0
-    for b in range(0, W, 16):  # blocks of 16 columns without an end are skipped after one OR
-        blk = ends[b:min(b + 16, W)]  # a 0-based view: no negative-index test, the OR vectorises
-        acc = np.uint32(0)
-        for k in range(blk.shape[0]):
-            acc |= blk[k]
-        if acc == 0:
-            continue
-        for k in range(blk.shape[0]):
-            gc[n] = b + k
-            g0[n] = np.int32(blk[k]) - 1
-            n += blk[k] != 0
+    # (the bridging computed in a loop of its own and the bridged ones then kept: the divisions
+    # of successive ends overlap instead of queueing behind branches)
+    drow = depth[r]
     for k in range(n):
         c = gc[k]
         r0 = g0[k]
@@ -241,6 +288,7 @@ def _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, gok, max_gap, max
         gb[m] = gb[k]
         m += gok[k]
     n = m
+    filled = 0
     for k in range(n):
         filled += r - g0[k] - 1
     # filled row by row over runs of adjacent columns (a dash gap ends in many columns at once),
@@ -275,18 +323,28 @@ def _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, gok, max_gap, max
 def fill_columns(depth, interp, max_gap, max_jump100):
     """Bridge short gaps along the columns of ``depth`` (in place), between any two known pixels.
 
-    Returns the number of pixels filled. The rows are swept top to bottom, each column keeping its
-    last known row (:func:`_column_step`); :func:`fill_rows` runs the same sweep as it goes.
+    Returns the number of pixels filled. The rows are swept top to bottom, each row's runs of
+    known pixels found by a scan and handed to :func:`_column_step` (which :func:`fill_rows` calls
+    with the runs it wrote).
     """
     H, W = depth.shape
-    last = np.full(W, NO_ROW, np.int32)
-    ends = np.empty(W, np.uint32)
-    gc, g0 = np.empty(W, np.int64), np.empty(W, np.int32)
-    ga, gb = np.empty(W, np.float32), np.empty(W, np.float32)
-    gok = np.empty(W, np.bool_)
+    cs = _column_state(W, W // 2 + 1)
+    cur_lo, cur_hi = cs[1][2], cs[1][3]
     filled = 0
     for r in range(H):
-        filled += _column_step(depth, interp, r, last, ends, gc, g0, ga, gb, gok, max_gap, max_jump100)
+        drow = depth[r]
+        n_cur = 0
+        c = 0
+        while c < W:
+            if drow[c] == drow[c]:
+                cur_lo[n_cur] = c
+                while c < W and drow[c] == drow[c]:
+                    c += 1
+                cur_hi[n_cur] = c
+                n_cur += 1
+            else:
+                c += 1
+        filled += _column_step(depth, interp, r, cs, n_cur, max_gap, max_jump100)
     return filled
 
 
