@@ -1011,7 +1011,10 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
         n_tracks = 0
         scatter = np.zeros(0)
         groups = None
-    return StripeDetection(uv=np.c_[u, v.astype(np.float64)], sigma_px=sgm, amplitude=amp, width_px=wid,
+    uv = np.empty((u.shape[0], 2))  # (np.c_ takes twice as long)
+    uv[:, 0] = u
+    uv[:, 1] = v
+    return StripeDetection(uv=uv, sigma_px=sgm, amplitude=amp, width_px=wid,
                            segment=seg, track=track, noise=noise, n_tracks=int(n_tracks),
                            scatter_px=scatter, diag={"signal": sig}, _groups=groups)
 
