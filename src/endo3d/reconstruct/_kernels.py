@@ -109,6 +109,8 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp, columns=Fa
     nan32 = np.float32(np.nan)
     col = columns
     cs = _column_state(W if col else 0, longest + 1)
+    runs = cs[1]  # the previous row's runs of known pixels, then room for this row's (_column_state)
+    cur_lo, cur_hi = runs[2], runs[3]
     for r in range(H):
         drow = depth[r]
         mrow = measured[r]
@@ -156,7 +158,6 @@ def fill_rows(u, v, z, max_gap, max_jump100, depth, measured, interp, columns=Fa
             mrow[bc[j]] = True
         # the row's runs of known pixels [lo, hi), for the column step: a run goes on across
         # adjacent pixels and bridged gaps
-        cur_lo, cur_hi = cs[1][2], cs[1][3]
         n_cur = 0
         run_lo = bc[0] if m > 0 else 0
         for j in range(m - 1):
@@ -329,7 +330,8 @@ def fill_columns(depth, interp, max_gap, max_jump100):
     """
     H, W = depth.shape
     cs = _column_state(W, W // 2 + 1)
-    cur_lo, cur_hi = cs[1][2], cs[1][3]
+    runs = cs[1]  # the previous row's runs of known pixels, then room for this row's (_column_state)
+    cur_lo, cur_hi = runs[2], runs[3]
     filled = 0
     for r in range(H):
         drow = depth[r]
