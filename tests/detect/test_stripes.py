@@ -23,12 +23,14 @@ def _opencv_signal(img, weights, opt):
 
 @pytest.mark.parametrize("dtype", [np.uint8, np.uint16, np.float32])
 @pytest.mark.parametrize("background_px", [3, 9, 17])
-def test_signal_matches_opencv(dtype, background_px):
+@pytest.mark.parametrize("rows", [1, 2, 5, 37])  # odd and even counts: the default pass makes two rows at a time
+@pytest.mark.parametrize("smooth_px", [1.0, 0.6])  # 7 taps (the two-row pass), 5 taps (the general one)
+def test_signal_matches_opencv(dtype, background_px, rows, smooth_px):
     rng = np.random.default_rng(3)
     top = 255 if dtype == np.uint8 else 4000
-    img = rng.integers(0, top, (37, 61, 3)).astype(dtype)
+    img = rng.integers(0, top, (rows, 61, 3)).astype(dtype)
     w = np.array([0.1, 0.3, 1.0])
-    opt = StripeDetectOptions(background_px=background_px)
+    opt = StripeDetectOptions(background_px=background_px, smooth_along_px=smooth_px)
     ref = _opencv_signal(img, w, opt)
     got = stripe_signal(img, w, opt)
     assert got.shape == ref.shape and got.dtype == np.float32

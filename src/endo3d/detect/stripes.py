@@ -167,96 +167,104 @@ def _open_row(row, out, pad, mid, b1, b2, ero, w):
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
-def _open9_row(pad1, pad2, b4, out):
+def _open9_row(pad1, pad2, b3, out):
     """out (W,) = the row minus its grey opening with a flat 9-px element, in four vectorised passes.
 
     ``pad1`` (W + 8) holds the row between 4 +inf on each side, ``pad2`` (W + 8) has +inf at its
-    ends. The erosion is the minimum of 9 = 4 + 4 + 1 (spans of 4 straight from the row, then two
-    of them and the last sample), its last pass writing minus the erosion into ``pad2``; the
-    dilation is minus the erosion of that, its last pass adding it to the row. The same minima as
-    the general :func:`_open_row`, with the copy, negation and sum folded into the passes (and
-    one store pass fewer per erosion than spans of 2 then 4).
+    ends. The erosion is the minimum of 9 = 3 x 3 (spans of 3 straight from the row, then three of
+    them), its last pass writing minus the erosion into ``pad2``; the dilation is minus the erosion
+    of that, its last pass adding it to the row. The same minima as the general :func:`_open_row`
+    (min is exact in any order), with the copy, negation and sum folded into the passes; 12 loads
+    a pixel where spans of 4 + 4 + 1 took 14 (the passes are load-bound).
     """
     W = out.shape[0]
     n = pad1.shape[0]
-    for u in range(n - 3):
-        b4[u] = min(min(pad1[u], pad1[u + 1]), min(pad1[u + 2], pad1[u + 3]))
+    for u in range(n - 2):
+        b3[u] = min(min(pad1[u], pad1[u + 1]), pad1[u + 2])
     for u in range(W):
-        pad2[4 + u] = -min(min(b4[u], b4[u + 4]), pad1[u + 8])
-    for u in range(n - 3):
-        b4[u] = min(min(pad2[u], pad2[u + 1]), min(pad2[u + 2], pad2[u + 3]))
+        pad2[4 + u] = -min(min(b3[u], b3[u + 3]), b3[u + 6])
+    for u in range(n - 2):
+        b3[u] = min(min(pad2[u], pad2[u + 1]), pad2[u + 2])
     for u in range(W):
-        out[u] = pad1[4 + u] + min(min(b4[u], b4[u + 4]), pad2[u + 8])
+        out[u] = pad1[4 + u] + min(min(b3[u], b3[u + 3]), b3[u + 6])
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True)
 def _stripe_signal(flat, C, p, taps, bh):
     """(H, W) float32: laser signal of ``flat`` (H, W * C), smoothed along the columns (``taps``,
-    rows replicated at the borders), minus its grey opening along the rows (flat element of
-    2 bh + 1, clipped at the edges).
+    symmetric, rows replicated at the borders), minus its grey opening along the rows (flat element
+    of 2 bh + 1, clipped at the edges).
 
-    One pass over the frame with a ring of ``len(taps)`` signal rows, so each pixel is read once;
-    every inner loop runs over a whole row between distinct buffers, so that it vectorises. The
-    default element (9 px) has an opening of its own (:func:`_open9_row`: literal shifts, the
-    smoothed row written straight into its buffer, four passes instead of twelve).
+    One pass over the frame with a ring of ``len(taps) + 1`` signal rows, so each pixel is read
+    once; every inner loop runs over a whole row between distinct buffers, so that it vectorises.
+    The default smoothing (7 taps) makes two output rows per pass from the eight ring rows they
+    span, the symmetric taps applied to sums of row pairs (8 loads and 8 multiplies for two rows,
+    where 7 taps a row took 14 of each). The default element (9 px) has an opening of its own
+    (:func:`_open9_row`), the smoothed rows written straight into its buffers.
     """
     H = flat.shape[0]
     W = flat.shape[1] // C
     K = taps.shape[0]
     R = K // 2
+    RS = K + 1  # ring slots: row i sits in slot i % RS
     w = 2 * bh + 1
     p0 = p[0]
     p1 = p[1] if C == 3 else np.float32(0.0)
     p2 = p[2] if C == 3 else np.float32(0.0)
-    ring = np.empty((K, W), np.float32)
+    ring = np.empty((RS, W), np.float32)
     sig = np.empty((H, W), np.float32)
-    row = np.empty(W, np.float32)
-    pad = np.empty(W + 2 * bh, np.float32)
+    pads = np.empty((3, W + 2 * bh), np.float32)  # the two smoothed rows and the dilation's input
     b1 = np.empty(W + 2 * bh, np.float32)
     b2 = np.empty(W + 2 * bh, np.float32)
     ero = np.empty(W, np.float32)
-    for u in range(bh):
-        pad[u] = np.inf
-        pad[W + bh + u] = np.inf
-    mid = pad[bh:bh + W]
-    if w == 9:  # the smoothed row goes straight between the +inf of the opening's first buffer
-        pad2 = np.empty(W + 2 * bh, np.float32)
+    for k in range(3):
         for u in range(bh):
-            pad2[u] = np.inf
-            pad2[W + bh + u] = np.inf
-        row = mid
-    filled = -1  # the last image row in the ring (row i sits in slot i % K)
-    for r in range(H):
-        top = min(r + R, H - 1)
+            pads[k, u] = np.inf
+            pads[k, W + bh + u] = np.inf
+    pad, pad_b, pad2 = pads[0], pads[1], pads[2]
+    row = pad[bh:bh + W]
+    row_b = pad_b[bh:bh + W]
+    t0, t1, t2, t3 = taps[0], taps[min(1, K - 1)], taps[min(2, K - 1)], taps[min(3, K - 1)]
+    step = 2 if K == 7 else 1
+    filled = -1  # the last image row in the ring
+    for r in range(0, H, step):
+        top = min(r + step - 1 + R, H - 1)
         while filled < top:
             filled += 1
-            _fill_row(flat, filled, C, p0, p1, p2, ring[filled % K])
-        if K == 7:  # the default smoothing (1 px): one pass over the seven rows
-            s0 = ring[min(max(r - 3, 0), H - 1) % K]
-            s1 = ring[min(max(r - 2, 0), H - 1) % K]
-            s2 = ring[min(max(r - 1, 0), H - 1) % K]
-            s3 = ring[r % K]
-            s4 = ring[min(r + 1, H - 1) % K]
-            s5 = ring[min(r + 2, H - 1) % K]
-            s6 = ring[min(r + 3, H - 1) % K]
-            t0, t1, t2, t3, t4, t5, t6 = taps[0], taps[1], taps[2], taps[3], taps[4], taps[5], taps[6]
+            _fill_row(flat, filled, C, p0, p1, p2, ring[filled % RS])
+        if K == 7:  # the default smoothing (1 px): rows r - 3 .. r + 4 make rows r and r + 1
+            s0 = ring[min(max(r - 3, 0), H - 1) % RS]
+            s1 = ring[min(max(r - 2, 0), H - 1) % RS]
+            s2 = ring[min(max(r - 1, 0), H - 1) % RS]
+            s3 = ring[r % RS]
+            s4 = ring[min(r + 1, H - 1) % RS]
+            s5 = ring[min(r + 2, H - 1) % RS]
+            s6 = ring[min(r + 3, H - 1) % RS]
+            s7 = ring[min(r + 4, H - 1) % RS]
             for u in range(W):
-                row[u] = (t0 * s0[u] + t1 * s1[u] + t2 * s2[u] + t3 * s3[u] + t4 * s4[u] + t5 * s5[u]
-                          + t6 * s6[u])
+                a1 = s1[u]
+                a2 = s2[u]
+                a3 = s3[u]
+                a4 = s4[u]
+                a5 = s5[u]
+                a6 = s6[u]
+                row[u] = t0 * (s0[u] + a6) + t1 * (a1 + a5) + t2 * (a2 + a4) + t3 * a3
+                row_b[u] = t0 * (a1 + s7[u]) + t1 * (a2 + a6) + t2 * (a3 + a5) + t3 * a4
         else:
-            src = ring[min(max(r - R, 0), H - 1) % K]
+            src = ring[min(max(r - R, 0), H - 1) % RS]
             t = taps[0]
             for u in range(W):
                 row[u] = t * src[u]
             for k in range(1, K):
                 t = taps[k]
-                src = ring[min(max(r + k - R, 0), H - 1) % K]
+                src = ring[min(max(r + k - R, 0), H - 1) % RS]
                 for u in range(W):
                     row[u] += t * src[u]
-        if w == 9:
-            _open9_row(pad, pad2, b2, sig[r])
-        else:
-            _open_row(row, sig[r], pad, mid, b1, b2, ero, w)
+        for j in range(min(step, H - r)):
+            if w == 9:
+                _open9_row(pads[j], pad2, b2, sig[r + j])
+            else:
+                _open_row(pads[j, bh:bh + W], sig[r + j], pad2, pad2[bh:bh + W], b1, b2, ero, w)
     return sig
 
 
