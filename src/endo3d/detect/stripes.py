@@ -78,7 +78,6 @@ class StripeDetection:
     noise: float
     n_tracks: int
     scatter_px: np.ndarray | None = None
-    diag: dict = field(default_factory=dict)
     _tracks: list | None = field(default=None, repr=False, compare=False)
     _groups: tuple | None = field(default=None, repr=False, compare=False)
 
@@ -1005,10 +1004,11 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
     cap = H * max(W // 6, 1)
     # the threshold in the signal's float32: a float64 one would widen every pixel compared with it
     u, v, amp, wid, sgm = _all_peaks(sig, np.float32(opt.min_snr * noise), half, float(max_w2), noise, cap)
+    del sig  # (8 MB at HD: nothing after the peaks reads it)
     sgm = np.sqrt(sgm ** 2 + 0.02 ** 2)  # a floor: the sub-pixel estimator's own bias
     seg, n_seg = _segments(u, v, float(opt.link_px))
     if n_seg:
-        ends, field = _segment_field(u, v, seg, n_seg, sig.shape[0], sig.shape[1])
+        ends, field = _segment_field(u, v, seg, n_seg, H, W)
         track, n_tracks = _link_tracks(ends, _fill_field(field), seg, opt.min_segment_rows,
                                        float(opt.max_gap_rows), float(opt.gap_tol_px), 0.02)
         track = track.astype(np.int32)
@@ -1024,7 +1024,7 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
     uv[:, 1] = v
     return StripeDetection(uv=uv, sigma_px=sgm, amplitude=amp, width_px=wid,
                            segment=seg, track=track, noise=noise, n_tracks=int(n_tracks),
-                           scatter_px=scatter, diag={"signal": sig}, _groups=groups)
+                           scatter_px=scatter, _groups=groups)
 
 
 @dataclass
