@@ -665,6 +665,11 @@ def test_rays_at_interpolates_the_per_pixel_rays():
     np.testing.assert_allclose(np.linalg.norm(rays[good], axis=1), 1.0, atol=1e-12)
     # bilinear between pixel centres: the rays' curvature across one pixel, ~1e-6 rad at this size
     assert np.degrees(np.arccos(np.clip((rays[good] * ref[good]).sum(axis=1), -1, 1))).max() < 1e-3
+    # the grid of step 1 is the per-pixel table itself (no second copy), nodes at every centre
+    grid, nu, nv = cam.ray_grid(1)
+    assert grid is cam.pixel_rays and not grid.flags.writeable
+    np.testing.assert_array_equal(nu, np.arange(160.0))
+    np.testing.assert_array_equal(nv, np.arange(90.0))
 
 
 @pytest.mark.parametrize("grid_px", [2, 4, 7])

@@ -108,36 +108,6 @@ def ray_cone_t(o, d, apex, axis, alpha, front, use_front, parallel_tol, plane_to
     return out
 
 
-@numba.njit(cache=True, nogil=True)
-def bilinear_rays(lut, uv, out):
-    """Unit rays (N, 3) into ``out`` by bilinear interpolation of the per-pixel rays ``lut`` (H, W, 3)
-    at ``uv`` (N, 2) between pixel centres; returns (N,) bool: True where ``uv`` is outside the
-    centres' hull (or not finite) and ``out`` was left untouched."""
-    H, W = lut.shape[0], lut.shape[1]
-    N = uv.shape[0]
-    rest = np.zeros(N, np.bool_)
-    for i in range(N):
-        u = uv[i, 0]
-        v = uv[i, 1]
-        if not (u >= 0 and u <= W - 1 and v >= 0 and v <= H - 1):
-            rest[i] = True
-            continue
-        u0 = min(int(u), W - 2)
-        v0 = min(int(v), H - 2)
-        fu = u - u0
-        fv = v - v0
-        n2 = 0.0
-        for k in range(3):
-            r = ((lut[v0, u0, k] * (1 - fu) + lut[v0, u0 + 1, k] * fu) * (1 - fv)
-                 + (lut[v0 + 1, u0, k] * (1 - fu) + lut[v0 + 1, u0 + 1, k] * fu) * fv)
-            out[i, k] = r
-            n2 += r * r
-        s = 1.0 / math.sqrt(n2)
-        for k in range(3):
-            out[i, k] *= s
-    return rest
-
-
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def grid_steps(nodes):
     """(n - 1,) ``1 / (nodes[k + 1] - nodes[k])`` for each cell k: what :func:`grid_ray_raw`

@@ -17,7 +17,7 @@ from typing import Literal
 
 import numpy as np
 
-from endo3d.geometry._kernels import bilinear_rays, grid_rays
+from endo3d.geometry._kernels import grid_rays
 
 CameraModelName = Literal["radtan", "fisheye"]
 
@@ -438,12 +438,20 @@ class Camera:
         nodes_v[j]) px (computed once per step, read-only). Bilinear interpolation on the 4-px grid
         is within 1.5e-6 rad of the lens model on the HD endoscope (0.002 px, a tenth of the
         detector's sigma floor) and small enough (3 MB) to stay in the cache where a per-pixel
-        table (50 MB at HD) does not.
+        table (50 MB at HD) does not. Step 1 is :attr:`pixel_rays` itself, with the nodes at every
+        pixel centre.
         """
         if step_px < 1:
             raise ValueError(f"step_px: must be >= 1, got {step_px}")
         step_px = int(step_px)
         if step_px not in self._ray_grids:
+            if step_px == 1:  # every pixel centre: the per-pixel table itself, not a second copy
+                nu = np.arange(self.width, dtype=np.float64)
+                nv = np.arange(self.height, dtype=np.float64)
+                for a in (nu, nv):
+                    a.setflags(write=False)
+                self._ray_grids[1] = (self.pixel_rays, nu, nv)
+                return self._ray_grids[1]
             nu = np.unique(np.r_[np.arange(0, self.width - 1, step_px), self.width - 1]).astype(np.float64)
             nv = np.unique(np.r_[np.arange(0, self.height - 1, step_px), self.height - 1]).astype(np.float64)
             uu, vv = np.meshgrid(nu, nv)
@@ -469,11 +477,8 @@ class Camera:
         """
         uv = np.ascontiguousarray(np.asarray(uv, dtype=np.float64).reshape(-1, 2))
         out = np.full((uv.shape[0], 3), np.nan)
-        if grid_px == 1:
-            outside = bilinear_rays(self.pixel_rays, uv, out)
-        else:
-            grid, nu, nv = self.ray_grid(grid_px)
-            outside = grid_rays(grid, nu, nv, float(grid_px), uv, out)
+        grid, nu, nv = self.ray_grid(grid_px)
+        outside = grid_rays(grid, nu, nv, float(grid_px), uv, out)
         rest = outside & np.isfinite(uv).all(axis=1)
         if rest.any():  # the outer half pixel: invert the lens
             out[rest] = self.unproject(uv[rest])
