@@ -32,6 +32,36 @@ def test_composite_equals_drawing_on_the_frame(rng):
     assert np.array_equal(got.reshape(-1, 3)[untouched], frame.reshape(-1, 3)[untouched])
 
 
+def test_the_cached_canvases_are_clean_after_each_drawing():
+    from endo3d.video.overlay import _blank_canvases
+
+    shape = (80, 160)
+    first = overlay_from_drawing(_draw, shape)
+    black0, white0 = _blank_canvases(*shape)
+    # undone over the box of the touched pixels only: nothing of the drawing is left on either canvas
+    assert not black0.any() and (white0 == 255).all()
+    again = overlay_from_drawing(_draw, shape)
+    for a in ("index", "keep", "colour"):
+        assert np.array_equal(getattr(first, a), getattr(again, a))
+
+
+def test_touched_pixels_as_numpy_computes_them():
+    canvas = np.zeros((40, 70, 3), np.uint8)
+    white = np.full((40, 70, 3), 255, np.uint8)
+    _draw(canvas)
+    _draw(white)
+    nz = cv2.findNonZero(canvas.reshape(40, 70 * 3)).reshape(-1, 2)
+    idx, b, keep, c_lo, c_hi = _k.touched_pixels(nz, canvas, white)
+    flat = nz[:, 1].astype(np.intp) * 70 + nz[:, 0] // 3
+    ref = flat[np.r_[True, flat[1:] != flat[:-1]]]
+    assert np.array_equal(idx, ref)
+    ref_b = canvas.reshape(-1, 3)[ref].astype(np.float32)
+    assert np.array_equal(b, ref_b)
+    assert np.array_equal(keep, (white.reshape(-1, 3)[ref].astype(np.float32) - ref_b).mean(axis=1, keepdims=True))
+    cols = ref % 70
+    assert (c_lo, c_hi) == (cols.min(), cols.max())
+
+
 def test_empty_overlay_and_wrong_frames():
     ov = SparseOverlay.empty((10, 20))
     img = np.full((10, 20, 3), 7, np.uint8)

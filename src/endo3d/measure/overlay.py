@@ -57,6 +57,71 @@ def tick_positions(profile: LineProfile, step_mm: float = 1.0, max_gap_px: float
     return ticks
 
 
+def scale_primitives(shape: tuple[int, int], profile: LineProfile, measurement: Measurement | None = None,
+                     polyp: PolypProposal | None = None, step_mm: float = 1.0,
+                     label_every: int = 5) -> list[tuple]:
+    """What :func:`draw_scale` draws on a frame of ``shape`` (rows, cols): the 3D-aware scale, the
+    measurement and the proposed polyp base, as OpenCV drawing calls (:func:`draw_primitives`).
+
+    The geometry (runs, ticks, texts) is computed here once; the live overlay draws the same
+    primitives on two canvases (:func:`endo3d.video.overlay.ruler_overlay`).
+    """
+    scale = max(1.0, shape[1] / 960.0)
+    th = max(1, int(round(scale)))
+    aa = cv2.LINE_AA
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    ops: list[tuple] = []
+    for run in _runs(profile.valid, profile.uv, 25.0):
+        pts = np.round(profile.uv[run] * 16).astype(np.int32).reshape(-1, 1, 2)
+        ops.append((cv2.polylines, ([pts], False, SCALE_RGB, th, aa), {"shift": 4}))
+    origin = None
+    if measurement is not None and measurement.from_px is not None:
+        d = np.linalg.norm(profile.uv - np.array(measurement.from_px), axis=1)
+        origin = int(np.nanargmin(np.where(profile.valid, d, np.inf)))
+    for s_mm, p, n in tick_positions(profile, step_mm, origin_index=origin):
+        k = int(round(s_mm / step_mm))
+        major = k % label_every == 0
+        L = (9 if major else 5) * scale
+        a = p - n * L
+        b = p + n * L
+        ops.append((cv2.line, (tuple(np.round(a * 16).astype(int)), tuple(np.round(b * 16).astype(int)), SCALE_RGB,
+                               th, aa), {"shift": 4}))
+        if major and k != 0:
+            q = p + n * (L + 4 * scale)
+            ops.append((cv2.putText, (f"{abs(s_mm):g}", (int(q[0]), int(q[1] + 4 * scale)), font, 0.4 * scale,
+                                      SCALE_RGB, th, aa), {}))
+    if measurement is not None and measurement.from_px is not None and measurement.to_px is not None:
+        a, b = np.array(measurement.from_px), np.array(measurement.to_px)
+        for q in (a, b):
+            ops.append((cv2.circle, ((int(round(q[0])), int(round(q[1]))), int(5 * scale), MEASURE_RGB, th, aa), {}))
+        if measurement.refused is None:
+            txt = f"{measurement.distance_mm:.1f} +/- {measurement.uncertainty_mm:.1f} mm"
+            if measurement.along_surface_mm is not None:
+                txt += f" (surface {measurement.along_surface_mm:.1f})"
+        else:
+            txt = f"refused: {measurement.refused}"[:70]
+        m = (a + b) / 2
+        ops.append((cv2.putText, (txt, (int(m[0] + 12 * scale), int(m[1])), font, 0.5 * scale, MEASURE_RGB, th, aa),
+                    {}))
+    if polyp is not None and polyp.found:
+        for q in (polyp.base_from_px, polyp.base_to_px):
+            c = (int(round(q[0])), int(round(q[1])))
+            ops.append((cv2.drawMarker, (c, POLYP_RGB, cv2.MARKER_TILTED_CROSS, int(12 * scale), th, aa), {}))
+        q = np.array(polyp.apex_px)
+        ops.append((cv2.putText, (f"polyp {polyp.size_mm:.1f} +/- {polyp.uncertainty_mm:.1f} mm",
+                                  (int(q[0] + 14 * scale), int(q[1] + 22 * scale)), font, 0.5 * scale, POLYP_RGB, th,
+                                  aa), {}))
+    return ops
+
+
+def draw_primitives(img: np.ndarray, ops: list[tuple]) -> np.ndarray:
+    """Draw :func:`scale_primitives` on ``img`` (a C-contiguous (H, W, 3) uint8 array), in place;
+    returns it."""
+    for fn, args, kw in ops:
+        fn(img, *args, **kw)
+    return img
+
+
 def draw_scale(white_rgb: np.ndarray, profile: LineProfile, measurement: Measurement | None = None,
                polyp: PolypProposal | None = None, step_mm: float = 1.0, label_every: int = 5,
                inplace: bool = False) -> np.ndarray:
@@ -75,49 +140,7 @@ def draw_scale(white_rgb: np.ndarray, profile: LineProfile, measurement: Measure
             img = np.repeat(img[..., None], 3, axis=2)
         if img.dtype != np.uint8:
             img = (img >> 8).astype(np.uint8)
-    scale = max(1.0, img.shape[1] / 960.0)
-    th = max(1, int(round(scale)))
-    for run in _runs(profile.valid, profile.uv, 25.0):
-        pts = np.round(profile.uv[run] * 16).astype(np.int32).reshape(-1, 1, 2)
-        cv2.polylines(img, [pts], False, SCALE_RGB, th, cv2.LINE_AA, shift=4)
-    origin = None
-    if measurement is not None and measurement.from_px is not None:
-        d = np.linalg.norm(profile.uv - np.array(measurement.from_px), axis=1)
-        origin = int(np.nanargmin(np.where(profile.valid, d, np.inf)))
-    for s_mm, p, n in tick_positions(profile, step_mm, origin_index=origin):
-        k = int(round(s_mm / step_mm))
-        major = k % label_every == 0
-        L = (9 if major else 5) * scale
-        a = p - n * L
-        b = p + n * L
-        cv2.line(img, tuple(np.round(a * 16).astype(int)), tuple(np.round(b * 16).astype(int)), SCALE_RGB, th,
-                 cv2.LINE_AA, shift=4)
-        if major and k != 0:
-            q = p + n * (L + 4 * scale)
-            cv2.putText(img, f"{abs(s_mm):g}", (int(q[0]), int(q[1] + 4 * scale)), cv2.FONT_HERSHEY_SIMPLEX,
-                        0.4 * scale, SCALE_RGB, th, cv2.LINE_AA)
-    if measurement is not None and measurement.from_px is not None and measurement.to_px is not None:
-        a, b = np.array(measurement.from_px), np.array(measurement.to_px)
-        for q in (a, b):
-            cv2.circle(img, (int(round(q[0])), int(round(q[1]))), int(5 * scale), MEASURE_RGB, th, cv2.LINE_AA)
-        if measurement.refused is None:
-            txt = f"{measurement.distance_mm:.1f} +/- {measurement.uncertainty_mm:.1f} mm"
-            if measurement.along_surface_mm is not None:
-                txt += f" (surface {measurement.along_surface_mm:.1f})"
-        else:
-            txt = f"refused: {measurement.refused}"[:70]
-        m = (a + b) / 2
-        cv2.putText(img, txt, (int(m[0] + 12 * scale), int(m[1])), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,
-                    MEASURE_RGB, th, cv2.LINE_AA)
-    if polyp is not None and polyp.found:
-        for q in (polyp.base_from_px, polyp.base_to_px):
-            c = (int(round(q[0])), int(round(q[1])))
-            cv2.drawMarker(img, c, POLYP_RGB, cv2.MARKER_TILTED_CROSS, int(12 * scale), th, cv2.LINE_AA)
-        q = np.array(polyp.apex_px)
-        cv2.putText(img, f"polyp {polyp.size_mm:.1f} +/- {polyp.uncertainty_mm:.1f} mm",
-                    (int(q[0] + 14 * scale), int(q[1] + 22 * scale)), cv2.FONT_HERSHEY_SIMPLEX, 0.5 * scale,
-                    POLYP_RGB, th, cv2.LINE_AA)
-    return img
+    return draw_primitives(img, scale_primitives(img.shape[:2], profile, measurement, polyp, step_mm, label_every))
 
 
 def flat_scale_distance_mm(camera: Camera, a_uv, b_uv, reference_depth_mm: float) -> float:

@@ -143,3 +143,44 @@ def merge_overlays(ia, ka, ca, ib, kb, cb):
             j += 1
         k += 1
     return index[:k].copy(), keep[:k].copy(), colour[:k].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def touched_pixels(nz, black, white):
+    """The pixels a drawing touched, from the nonzero channel values of its black canvas.
+
+    ``nz`` (M, 2) int32: (x, y) of the nonzero values of ``black`` (h, w, 3) uint8 seen as (h, 3 w),
+    in raster order (``cv2.findNonZero``), so the channels of one pixel are adjacent. Returns the
+    pixels' flat indices (K,) intp, their black values (K, 3) float32 (the premultiplied colour),
+    the mean over the channels of white minus black (K, 1) float32 (255 times what is kept of the
+    frame; the sum of three integers, exact in float32, then divided by 3 as NumPy's mean does), and
+    the first and last touched column.
+    """
+    M = nz.shape[0]
+    w = black.shape[1]
+    idx = np.empty(M, np.intp)
+    b = np.empty((M, 3), np.float32)
+    keep = np.empty((M, 1), np.float32)
+    n = 0
+    last = -1
+    c_lo = w
+    c_hi = -1
+    three = np.float32(3.0)
+    for k in range(M):
+        x = nz[k, 0] // 3
+        y = nz[k, 1]
+        flat = y * w + x
+        if flat == last:
+            continue
+        last = flat
+        idx[n] = flat
+        s = np.float32(0.0)
+        for c in range(3):
+            bv = np.float32(black[y, x, c])
+            b[n, c] = bv
+            s += np.float32(white[y, x, c]) - bv
+        keep[n, 0] = s / three
+        c_lo = min(c_lo, x)
+        c_hi = max(c_hi, x)
+        n += 1
+    return idx[:n], b[:n], keep[:n], c_lo, c_hi

@@ -136,16 +136,13 @@ def overlay_from_drawing(draw: Callable[[np.ndarray], np.ndarray], shape: tuple[
     if nz is None:
         return SparseOverlay.empty((H, W))
     nz = nz.reshape(-1, 2)
-    flat = nz[:, 1].astype(np.intp) * w + nz[:, 0] // 3
-    touched = flat[np.r_[True, flat[1:] != flat[:-1]]]
-    black, white = black.reshape(-1, 3), white.reshape(-1, 3)
-    b = black[touched].astype(np.float32)
-    keep = (white[touched].astype(np.float32) - b).mean(axis=1, keepdims=True)
-    # a drawing done in place on the cached canvases is undone, over the rows it touched (and a
-    # margin for anti-aliased fringes that round to 0 on black)
+    touched, b, keep, c_lo, c_hi = _k.touched_pixels(nz, black, white)
+    # a drawing done in place on the cached canvases is undone, over the box of the pixels it
+    # touched (and a margin for anti-aliased fringes that round to 0 on black)
     r0, r1 = max(0, int(nz[0, 1]) - 2), min(h, int(nz[-1, 1]) + 3)
-    black0[r0:r1] = 0
-    white0[r0:r1] = 255
+    q0, q1 = max(0, c_lo - 2), min(w, c_hi + 3)
+    black0[r0:r1, q0:q1] = 0
+    white0[r0:r1, q0:q1] = 255
     index = (touched // w + y0) * W + touched % w + x0
     return SparseOverlay((H, W), index, np.clip(keep / 255.0, 0.0, 1.0).astype(np.float32), b)
 
@@ -153,9 +150,11 @@ def overlay_from_drawing(draw: Callable[[np.ndarray], np.ndarray], shape: tuple[
 def ruler_overlay(shape: tuple[int, int], profile: LineProfile, measurement: Measurement | None = None,
                   polyp: PolypProposal | None = None) -> SparseOverlay:
     """The ruler's 3D-aware scale, measurement and polyp base (:func:`endo3d.measure.overlay.draw_scale`)."""
-    from endo3d.measure.overlay import draw_scale
+    from endo3d.measure.overlay import draw_primitives, scale_primitives
 
-    return overlay_from_drawing(lambda canvas: draw_scale(canvas, profile, measurement, polyp, inplace=True), shape)
+    # the geometry once, drawn on both canvases
+    ops = scale_primitives(shape, profile, measurement, polyp)
+    return overlay_from_drawing(lambda canvas: draw_primitives(canvas, ops), shape)
 
 
 def contour_mask(depth_mm: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
