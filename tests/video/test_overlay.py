@@ -98,6 +98,8 @@ def test_contour_kernel_matches_its_definition(rng, stride):
     h, w = 40 * stride - (stride - 1), 50 * stride - (stride - 1)
     depth = rng.uniform(20.0, 30.0, (40, 50)).astype(np.float32)
     depth[rng.random(depth.shape) < 0.2] = np.nan
+    depth[rng.random(depth.shape) < 0.03] = np.inf  # not finite: unknown too
+    depth[rng.random(depth.shape) < 0.03] = -np.inf
     index, level = _k.contour_pixels(depth, np.float32(1.5), stride, h, w)
     known = np.isfinite(depth)
     lv_map = np.floor(np.where(known, depth, 0.0) / np.float32(1.5))

@@ -22,29 +22,39 @@ def contour_pixels(depth_mm, step_mm, stride, h, w):
     order (the order compositing reads the frame in).
     """
     hs, ws = depth_mm.shape
-    unknown = np.iinfo(np.int64).min
-    up = np.full(ws, unknown, np.int64)
-    cur = np.empty(ws, np.int64)
+    # levels as integer-valued float32 (NaN: unknown): x86 has no vector conversion to int64 short
+    # of AVX-512, and the floor of the float32 quotient is the same integer either way
+    up = np.full(ws, np.nan, np.float32)
+    cur = np.empty(ws, np.float32)
+    best_row = np.empty(ws, np.float32)
     cols = np.empty(hs * ws, np.int64)  # the crossings, in raster order of the map
     levs = np.empty(hs * ws, np.float32)
     row_end = np.empty(hs, np.int64)
+    nan32 = np.float32(np.nan)
     n = 0
     for r in range(hs):
         for c in range(ws):
-            z = depth_mm[r, c]
-            cur[c] = math.floor(z / step_mm) if math.isfinite(z) else unknown
+            q = np.floor(depth_mm[r, c] / step_mm)
+            cur[c] = q if q - q == 0 else nan32  # not finite: unknown
+        # the far level crossed towards the left or the upper neighbour (NaN: none); branch-free,
+        # so that it vectorises (a comparison with NaN is false)
+        best_row[0] = nan32
+        for c in range(1, ws):
+            lv = cur[c]
+            lf = cur[c - 1]
+            best_row[c] = max(lv, lf) if (lv == lv) & (lf == lf) & (lf != lv) else nan32
         for c in range(ws):
             lv = cur[c]
-            if lv == unknown:
-                continue
-            best = unknown
-            if c > 0 and cur[c - 1] != unknown and cur[c - 1] != lv:
-                best = max(lv, cur[c - 1])
-            if up[c] != unknown and up[c] != lv:
-                best = max(best, max(lv, up[c]))
-            if best != unknown:
+            u = up[c]
+            b = best_row[c]
+            cross_up = (lv == lv) & (u == u) & (u != lv)
+            m_up = max(lv, u)
+            best_row[c] = (max(b, m_up) if b == b else m_up) if cross_up else b
+        for c in range(ws):
+            b = best_row[c]
+            if b == b:
                 cols[n] = c
-                levs[n] = np.float32(best * step_mm)
+                levs[n] = b * step_mm
                 n += 1
         row_end[r] = n
         up, cur = cur, up
