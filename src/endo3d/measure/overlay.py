@@ -123,23 +123,17 @@ def draw_primitives(img: np.ndarray, ops: list[tuple]) -> np.ndarray:
 
 
 def draw_scale(white_rgb: np.ndarray, profile: LineProfile, measurement: Measurement | None = None,
-               polyp: PolypProposal | None = None, step_mm: float = 1.0, label_every: int = 5,
-               inplace: bool = False) -> np.ndarray:
+               polyp: PolypProposal | None = None, step_mm: float = 1.0, label_every: int = 5) -> np.ndarray:
     """The white-light frame with the 3D-aware scale, the measurement and the proposed polyp base.
 
-    Returns a new (H, W, 3) uint8 RGB image and leaves the input as it is; with ``inplace``, draws on
-    the input itself (a C-contiguous (H, W, 3) uint8 array: the live pipeline's canvases) and returns it.
+    Returns a new (H, W, 3) uint8 RGB image and leaves the input as it is (the live overlay draws
+    :func:`scale_primitives` on its own canvases).
     """
-    if inplace:
-        if white_rgb.ndim != 3 or white_rgb.dtype != np.uint8 or not white_rgb.flags.c_contiguous:
-            raise ValueError("white_rgb: drawing in place needs a C-contiguous (H, W, 3) uint8 array")
-        img = white_rgb
-    else:
-        img = np.ascontiguousarray(white_rgb.copy())
-        if img.ndim == 2:
-            img = np.repeat(img[..., None], 3, axis=2)
-        if img.dtype != np.uint8:
-            img = (img >> 8).astype(np.uint8)
+    img = np.ascontiguousarray(white_rgb.copy())
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.dtype != np.uint8:
+        img = (img >> 8).astype(np.uint8)
     return draw_primitives(img, scale_primitives(img.shape[:2], profile, measurement, polyp, step_mm, label_every))
 
 
