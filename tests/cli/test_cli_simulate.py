@@ -74,7 +74,7 @@ def test_same_seed_same_set(small_set, tmp_path):
 def test_existing_set_is_refused_unless_overwrite(small_set, tmp_path):
     r = _run(["simulate", "--out", str(small_set), *SMALL, "--only", "plane_30mm"])
     assert r.exit_code != 0
-    assert "already holds a capture set" in r.output and "--overwrite" in r.output
+    assert "holds an earlier `endo3d simulate` output" in r.output and "--overwrite" in r.output
     out = tmp_path / "S2"
     assert _run(["simulate", "--out", str(out), *SMALL, "--only", "plane_30mm"]).exit_code == 0
     r = _run(["simulate", "--out", str(out), *SMALL, "--only", "plane_45mm", "--overwrite"])
@@ -148,7 +148,7 @@ def test_pattern_export_round_trip(tmp_path):
     r = _run(["simulate", "--out", str(tmp_path / "S"), "--pattern", str(tmp_path / "P"), "--only", "plane_30mm", *SMALL])
     assert r.exit_code == 0, r.output
     r = _run(["pattern", "export", "line", "--out", str(tmp_path / "P")])
-    assert r.exit_code == 2 and "not empty" in r.output
+    assert r.exit_code == 2 and "holds an earlier `endo3d pattern export` output" in r.output
 
 
 def test_corrupt_pattern_folder(tmp_path):

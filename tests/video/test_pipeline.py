@@ -146,7 +146,7 @@ def test_wrong_frame_size_is_an_error_before_anything_is_written(tmp_path, rng):
 
 def test_an_earlier_run_is_not_replaced_without_overwrite(tmp_path, rng):
     LivePipeline(FakeProcessor(), RunOptions(out=tmp_path, lossless=True)).run(ListSource(["white"] * 3, rng))
-    with pytest.raises(InputError, match="earlier run"):
+    with pytest.raises(InputError, match="earlier `endo3d run` output"):
         LivePipeline(FakeProcessor(), RunOptions(out=tmp_path)).run(ListSource(["white"] * 3, rng))
     res = LivePipeline(FakeProcessor(), RunOptions(out=tmp_path, overwrite=True, lossless=True)).run(
         ListSource(["white"] * 3, rng))

@@ -30,10 +30,13 @@ from pathlib import Path
 import numpy as np
 
 from endo3d.bench.sim import BenchResult, cores
+from endo3d.io.atomic import folder_mode, write_text_atomic
 from endo3d.io.json_values import json_ready
+from endo3d.io.outputs import check_output_file, claim_folder, json_kind_is
 from endo3d.sim.device import default_device
 
 STREAM_FPS = 25.0
+LIVE_BENCH_KIND = "endo3d-live-bench"
 
 
 def _ensure_system(work: Path, pattern: str, width: int, log) -> Path:
@@ -47,6 +50,7 @@ def _ensure_system(work: Path, pattern: str, width: int, log) -> Path:
     sysj = folder / "system.json"
     if sysj.is_file():
         return sysj
+    folder.mkdir(mode=folder_mode(), exist_ok=True)
     dev = default_device()
     if width != dev.camera.width:
         dev = dev.scaled(width, round(width * dev.camera.height / dev.camera.width))
@@ -125,8 +129,7 @@ def run_live_bench(work: Path, quick: bool = False, progress=None) -> BenchResul
     it in the same work folder; shorter runs.
     """
     log = progress or (lambda s: None)
-    work = Path(work)
-    work.mkdir(parents=True, exist_ok=True)
+    work = claim_folder(work, "bench")
     res = BenchResult()
     cache = work / "live_clips"
     configs = [("ruler", "line", 1920), ("ruler", "line", 1280), ("3d", "direct", 1920), ("3d", "direct", 1280)]
@@ -218,5 +221,7 @@ def run_live_bench(work: Path, quick: bool = False, progress=None) -> BenchResul
                     f"frames/s), growth after the first 20 % (resident {mb[-1]:.0f} MB)", growth, "MB", "flat (< 20)",
                     abs(growth) < 20)
         res.series["memory"] += [{"kind": kind, "frames": int(f), "rss_mb": float(m)} for f, m in zip(fr, mb)]
-    (work / "live_bench.json").write_text(json.dumps(json_ready({"version": 1, "series": res.series}), indent=1) + "\n")
+    f = check_output_file(work / "live_bench.json", "an endo3d bench file", json_kind_is(LIVE_BENCH_KIND))
+    write_text_atomic(f, json.dumps(json_ready({"kind": LIVE_BENCH_KIND, "version": 1, "series": res.series}),
+                                    indent=1) + "\n")
     return res

@@ -20,6 +20,7 @@ from endo3d.bench.sim import BenchResult
 from endo3d.io.json_values import json_ready
 
 REPORT_VERSION = 1
+BENCH_KIND = "endo3d-bench"  # the "kind" of bench.json and of `endo3d bench --json` files
 
 
 def _fig():
@@ -151,7 +152,7 @@ def _plot_memory(series: dict, path: Path) -> bool:
 
 def bench_json(result: BenchResult, **extra) -> dict:
     """The bench's rows and series as a JSON-ready document (``bench.json``, ``endo3d bench --json``)."""
-    return json_ready({"version": REPORT_VERSION, "generator": f"endo3d {__version__}", **extra,
+    return json_ready({"kind": BENCH_KIND, "version": REPORT_VERSION, "generator": f"endo3d {__version__}", **extra,
                        "rows": [asdict(r) for r in result.rows], "series": result.series})
 
 
@@ -160,20 +161,22 @@ PLOTS = (("depth_error.png", _plot_depth), ("distance_errors.png", _plot_pairs),
 
 
 def write_bench_report(result: BenchResult, out: str | Path, title: str = "endo3d bench") -> Path:
-    """Write the report folder ``out`` (replaced as a whole); returns its ``index.html``.
+    """Write the report folder ``out``; returns its ``index.html``.
 
     Parameters
     ----------
     result : BenchResult
         The rows and series of one or more benches.
-    out : path
-        The report's folder.
+    out : path or OutputFolder
+        The report's folder: new, empty, or an earlier bench report (replaced); see
+        :func:`endo3d.io.outputs.check_output_folder`.
     title : str
     """
-    from endo3d.io.atomic import staged_folder
+    from endo3d.io.outputs import as_output_folder, staged_output
 
-    out = Path(out)
-    with staged_folder(out) as tmp:
+    target = as_output_folder(out, "bench", option="--report")
+    out = target.path
+    with staged_output(target) as tmp:
         figs = [name for name, plot in PLOTS if plot(result.series, tmp / name)]
         rows = []
         for r in result.rows:

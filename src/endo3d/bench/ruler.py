@@ -20,6 +20,7 @@ import numpy as np
 from endo3d.bench.sim import QUICK_ADVERSE, QUICK_STANDARD, BenchResult, bench_device, cores, size_label
 from endo3d.geometry.error_model import depth_error_mm
 from endo3d.io.images import read_image
+from endo3d.io.outputs import claim_folder
 from endo3d.patterns import line_pattern
 from endo3d.sim.device import DeviceSpec, load_device
 from endo3d.sim.scene import load_scene
@@ -115,8 +116,7 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
 
     log = progress or (lambda s: None)
     res = BenchResult()
-    work = Path(work)
-    work.mkdir(parents=True, exist_ok=True)
+    work = claim_folder(work, "bench")
     dev = bench_device(quick, 960)
     std = _ensure_set(work, "standard", "standard", 0, dev, quick, log)
     adv = _ensure_set(work, "adverse", "adverse", 0, dev, quick, log)

@@ -31,6 +31,7 @@ import numpy as np
 from endo3d.bench.sim import QUICK_ADVERSE, QUICK_STANDARD, BenchResult, bench_device, cores, size_label
 from endo3d.geometry.error_model import depth_error_mm
 from endo3d.io.images import read_image
+from endo3d.io.outputs import claim_folder
 from endo3d.patterns import builtin_pattern
 from endo3d.sim.device import load_device
 
@@ -136,8 +137,7 @@ def run_3d_bench(work: Path, quick: bool = False, progress=None, patterns=None) 
     from endo3d.reconstruct.pipeline import Reconstructor
 
     log = progress or (lambda s: None)
-    work = Path(work)
-    work.mkdir(parents=True, exist_ok=True)
+    work = claim_folder(work, "bench")
     res = BenchResult()
     for pname in patterns or (("direct",) if quick else PATTERNS):
         pat = builtin_pattern(pname)

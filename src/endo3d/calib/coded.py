@@ -145,8 +145,8 @@ def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) 
     zero_pts = []
     found = []
     sopt = StripeDetectOptions()
-    for name, white, pat in loaded:
-        step(f"stripe pair {name}")
+    for k, (name, white, pat) in enumerate(loaded):
+        step(f"stripe pair {name} ({k + 1}/{len(loaded)})")
         pose = white_board_pose(white, board, cam, options)
         if isinstance(pose, str):
             results.append(CodedPairResult(name, False, pose))

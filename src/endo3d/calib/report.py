@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from endo3d.io.atomic import staged_folder
+from endo3d.io.outputs import OutputFolder, as_output_folder, staged_output
 
 
 def _plt():
@@ -43,11 +43,16 @@ def _view_residuals(cam_res):
     return out
 
 
-def write_report(result, out_dir: str | Path) -> Path:
-    """Write ``index.html`` and its PNG figures into ``out_dir`` (all or nothing); returns the HTML path."""
+def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
+    """Write ``index.html`` and its PNG figures into ``out_dir`` (all or nothing); returns the HTML path.
+
+    ``out_dir`` is new, empty, or an earlier report (replaced); see
+    :func:`endo3d.io.outputs.check_output_folder`.
+    """
     plt = _plt()
-    out_dir = Path(out_dir)
-    with staged_folder(out_dir) as tmp:
+    target = as_output_folder(out_dir, "calibrate", option="--report")
+    out_dir = target.path
+    with staged_output(target) as tmp:
         sysf = result.system
         cam_res = result.camera
         las = getattr(result, "laser", None)

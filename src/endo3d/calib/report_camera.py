@@ -5,12 +5,12 @@ Drawn with matplotlib's Agg canvas directly (no pyplot, no display, no global ba
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
 
 from endo3d.calib.camera import CameraCalibResult, coverage_cells
+from endo3d.io.atomic import atomic_file
 
 __all__ = ["camera_report_figures"]
 
@@ -25,9 +25,8 @@ def _figure(w_in: float, h_in: float):
 
 
 def _save(fig, path: Path) -> Path:
-    tmp = path.with_name(path.name + ".part.png")
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        fig.savefig(tmp, format="png")
     return path
 
 

@@ -166,8 +166,8 @@ def calibrate_system(calib_dir: str | Path, pattern: Pattern, options: Calibrate
     results: list[PairResult] = []
     sheets: list[PoseSheet] = []
     widths = []
-    for name, white, pat in loaded:
-        step(f"laser pair {name}")
+    for k, (name, white, pat) in enumerate(loaded):
+        step(f"laser pair {name} ({k + 1}/{len(loaded)})")
         pose = white_board_pose(white, board, cam, options)
         if isinstance(pose, str):
             results.append(PairResult(name, False, pose))

@@ -1,4 +1,9 @@
-"""The ``endo3d`` command line: a thin layer over the library (options objects, errors as one line)."""
+"""The ``endo3d`` command line: a thin layer over the library (options objects, errors as one line).
+
+Every command checks its outputs before the work starts (:mod:`endo3d.io.outputs`): a folder is
+new, empty, or an earlier output of the same command, and only endo3d's own files are ever
+replaced; a problem is one line on stderr and exit status 2, with nothing written.
+"""
 
 from __future__ import annotations
 
@@ -7,78 +12,90 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
-import typer
 import numpy as np
+import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from endo3d import __version__
+from endo3d.cli.progress import Reporter
+from endo3d.patterns.builtin import BUILTIN
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="endo3d: 3D and true millimetres for flexible endoscopy (laser DOE + one camera).")
 pattern_app = typer.Typer(add_completion=False, no_args_is_help=True, help="Built-in patterns and pattern folders.")
 app.add_typer(pattern_app, name="pattern")
 
-err_console = Console(stderr=True)
+# soft_wrap: a message is one line whatever the width, also in a log (rich wraps at 80 columns there)
+err_console = Console(stderr=True, soft_wrap=True)
+
+PATTERN_NAMES = ", ".join(BUILTIN)
+PATTERN_HELP = f"built-in pattern ({PATTERN_NAMES}) or a pattern folder"
 
 
 class CliError(Exception):
     """An error to report as one line on stderr with a non-zero exit."""
 
 
+def _say(text: str) -> None:
+    err_console.print(text, highlight=False, markup=False)
+
+
 @contextmanager
 def _errors():
-    """Turn the library's input errors into one clear line on stderr and exit status 2."""
+    """Turn the library's input and output errors into one clear line on stderr and exit status 2."""
     from pydantic import ValidationError
 
     from endo3d.io.errors import InputError
     try:
         yield
     except (InputError, CliError, ValidationError, FileExistsError) as err:
-        err_console.print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
+        _say(f"error: {err}")
+        raise typer.Exit(2) from None
+    except OSError as err:  # late output failures (a full disk): the partial output is already removed
+        where = f"{err.filename}: " if err.filename else ""
+        _say(f"error: {where}{err.strerror or err}; nothing was written")
         raise typer.Exit(2) from None
     except ValueError as err:  # validation errors of the geometry/pattern types name their field
-        err_console.print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
+        _say(f"error: {err}")
         raise typer.Exit(2) from None
 
 
-def _progress() -> Progress:
-    return Progress(TextColumn("{task.description:<34}"), BarColumn(), MofNCompleteColumn(),
-                    TimeElapsedColumn(), TimeRemainingColumn(), console=err_console, transient=False)
+def _version(value: bool) -> None:
+    if value:
+        print(f"endo3d {__version__}")
+        raise typer.Exit()
 
 
-def _simulate(out: Path, pattern: str, preset: str, seed: int, device: Optional[Path], scene: list[Path],
-              overwrite: bool, n_camera: int, n_projector: int, charuco: int, only: list[str], width: int = 0) -> Path:
-    from endo3d.io.pattern_files import resolve_pattern
-    from endo3d.sim.dataset import SimulateOptions, simulate_set
-    from endo3d.sim.device import default_device, load_device
-    from endo3d.sim.presets import SceneJob
-    from endo3d.sim.scene import load_scene
+@app.callback()
+def _main(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print the version and exit")) -> None:
+    """endo3d: 3D and true millimetres for flexible endoscopy (laser DOE + one camera)."""
 
-    dev = load_device(device) if device else default_device()
-    if width:
-        dev = dev.scaled(width, round(width * dev.camera.height / dev.camera.width))
-    pat = resolve_pattern(pattern)
-    extra = tuple(SceneJob(load_scene(p)) for p in scene)
-    opts = SimulateOptions(preset=preset, seed=seed, n_camera_views=n_camera, n_projector_views=n_projector,
-                           charuco_views=charuco, scenes=tuple(only), extra_scenes=extra, overwrite=overwrite)
-    with _progress() as prog:
-        task = None
 
-        def cb(label: str, total: int) -> None:
-            nonlocal task
-            if task is None:
-                task = prog.add_task("simulating", total=total)
-            else:
-                prog.update(task, advance=1, description=label)
+def _pattern_inputs(name: Optional[str]) -> list[Path]:
+    """The pattern folder among the inputs (a built-in name is not a path)."""
+    return [Path(name)] if name and name not in BUILTIN else []
 
-        return simulate_set(out, dev, pat, opts, progress=cb)
+
+def _simulate_cb(rep: Reporter, stage: str):
+    """A ``simulate_set`` progress callback that drives ``rep`` (first call: the total)."""
+    started = False
+
+    def cb(label: str, total: int) -> None:
+        nonlocal started
+        if not started:
+            rep.stage(stage, total=total)
+            started = True
+        else:
+            rep.advance(label=label)
+    return cb
 
 
 @app.command()
 def simulate(
-    out: Path = typer.Option(..., "--out", "-o", help="folder of the capture set to write"),
-    pattern: str = typer.Option("line", "--pattern", help="built-in pattern name (line, stripes) or a pattern folder"),
+    out: Path = typer.Option(..., "--out", "-o", help="folder of the capture set to write (new, empty, or an "
+                             "earlier set with --overwrite)"),
+    pattern: str = typer.Option("line", "--pattern", help=PATTERN_HELP),
     preset: str = typer.Option("standard", "--preset", help="scene preset: standard or adverse"),
     seed: int = typer.Option(0, "--seed", min=0, help="random seed (same seed, same images)"),
     device: Optional[Path] = typer.Option(None, "--device", help="device.json of the device to simulate (default: the built-in HD endoscope)"),
@@ -88,34 +105,55 @@ def simulate(
     projector_views: int = typer.Option(12, "--projector-views", min=0, max=200, help="number of board/pattern pairs"),
     charuco_views: int = typer.Option(0, "--charuco-views", min=0, max=200, help="extra ChArUco views (calib/camera_charuco)"),
     width: int = typer.Option(0, "--width", min=0, max=8192, help="resample the sensor to this width (0: the device's)"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing set"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an earlier set written by endo3d simulate "
+                                   "(its files only)"),
 ) -> None:
     """Render a capture set of the virtual endoscope (calibration views, scenes, ground truth)."""
+    from endo3d.io.outputs import check_output_folder
+    from endo3d.io.pattern_files import resolve_pattern
+    from endo3d.sim.dataset import SimulateOptions, simulate_set
+    from endo3d.sim.device import default_device, load_device
+    from endo3d.sim.presets import SceneJob
+    from endo3d.sim.scene import load_scene
+
     with _errors():
-        path = _simulate(out, pattern, preset, seed, device, scene, overwrite, camera_views, projector_views,
-                         charuco_views, only, width)
-    err_console.print(f"wrote {path}")
+        dev = load_device(device) if device else default_device()
+        if width:
+            dev = dev.scaled(width, round(width * dev.camera.height / dev.camera.width))
+        pat = resolve_pattern(pattern)
+        extra = tuple(SceneJob(load_scene(p)) for p in scene)
+        target = check_output_folder(out, "simulate", inputs=[*([device] if device else []), *scene,
+                                                               *_pattern_inputs(pattern)],
+                                     overwrite=overwrite, needs_overwrite=True, option="--out")
+        opts = SimulateOptions(preset=preset, seed=seed, n_camera_views=camera_views,
+                               n_projector_views=projector_views, charuco_views=charuco_views, scenes=tuple(only),
+                               extra_scenes=extra, overwrite=overwrite)
+        with Reporter(err_console) as rep:
+            path = simulate_set(target, dev, pat, opts, progress=_simulate_cb(rep, "simulating"))
+    _say(f"wrote {path}")
 
 
 @pattern_app.command("export")
 def pattern_export(
-    name: str = typer.Argument(..., help="built-in pattern (line, stripes) or a pattern folder to copy"),
+    name: str = typer.Argument(..., help=f"built-in pattern ({PATTERN_NAMES}) or a pattern folder to copy"),
     out: Path = typer.Option(..., "--out", "-o", help="folder to write pattern.json and pattern.png into"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace a non-empty folder"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an earlier export (its files only)"),
 ) -> None:
     """Write a pattern folder (pattern.json + 16-bit PNG on the direction-cosine grid)."""
+    from endo3d.io.outputs import check_output_folder
     from endo3d.io.pattern_files import export_pattern, resolve_pattern
 
     with _errors():
-        path = export_pattern(resolve_pattern(name), out, overwrite=overwrite)
-    err_console.print(f"wrote {path}")
+        pat = resolve_pattern(name)
+        target = check_output_folder(out, "pattern export", inputs=_pattern_inputs(name), overwrite=overwrite,
+                                     needs_overwrite=True)
+        path = export_pattern(pat, target)
+    _say(f"wrote {path}")
 
 
 @pattern_app.command("list")
 def pattern_list() -> None:
     """List the built-in patterns."""
-    from endo3d.patterns.builtin import BUILTIN
-
     for name, fn in BUILTIN.items():
         p = fn()
         print(f"{name}\t{len(p.stripes)} stripe(s)\t{p.wavelength_nm:.0f} nm\t{p.shape[1]}x{p.shape[0]} grid")
@@ -123,8 +161,9 @@ def pattern_list() -> None:
 
 @app.command()
 def demo(
-    out: Path = typer.Option(Path("endo3d-demo"), "--out", "-o", help="folder for the demo's outputs"),
-    seed: int = typer.Option(0, "--seed", min=0),
+    out: Path = typer.Option(Path("endo3d-demo"), "--out", "-o", help="folder for the demo's outputs (new, "
+                             "empty, or an earlier demo, replaced)"),
+    seed: int = typer.Option(0, "--seed", min=0, help="random seed of the simulated sets"),
     width: int = typer.Option(0, "--width", min=0, max=8192, help="resample the sensor to this width (0: full HD)"),
 ) -> None:
     """The main job on the virtual endoscope: simulate, calibrate from the images, measure a polyp."""
@@ -133,48 +172,54 @@ def demo(
     from endo3d.calib.report import write_report
     from endo3d.calib.system import calibrate_system
     from endo3d.io.images import read_image, write_png
+    from endo3d.io.outputs import check_output_folder, staged_output
     from endo3d.io.system import save_system
     from endo3d.measure.overlay import draw_scale
     from endo3d.measure.pipeline import Ruler
     from endo3d.patterns import line_pattern
-    from endo3d.sim.dataset import is_capture_set
+    from endo3d.sim.dataset import SimulateOptions, simulate_set
+    from endo3d.sim.device import default_device
     from endo3d.sim.sheet import contact_sheet, overview_figure
 
     with _errors():
-        data = out / "data"
-        if out.exists() and any(out.iterdir()) and not (out / "demo.json").exists():
-            raise CliError(f"{out}: folder exists and is not an endo3d demo folder; choose another --out")
-        out.mkdir(parents=True, exist_ok=True)
-        path = _simulate(data, "line", "standard", seed, None, [], is_capture_set(data), 16, 12, 0, [], width)
-        sheet = contact_sheet(path, out / "contact_sheet.png")
-        overview = overview_figure(path, out / "overview.png")
-        with err_console.status("calibrating from the calibration images") as status:
-            cal = calibrate_system(path / "calib", line_pattern(), progress=lambda label: status.update(label))
-        save_system(cal.system, out / "system.json")
-        report = write_report(cal, out / "calibration_report")
-        ruler = Ruler(cal.system)
-        # ground truth is read here only to print it next to the measurement
-        rows = []
-        ov_dir = out / "overlays"
-        ov_dir.mkdir(exist_ok=True)
-        for d in sorted((path / "scenes").iterdir()):
-            truth = _json.loads((d / "scene.json").read_text())
-            if not truth.get("polyps"):
-                continue
-            prof = ruler.profile(read_image(d / "pattern.png"), str(d))
-            prop = ruler.polyp(prof)
-            m = prop.as_measurement() if prop.found else None
-            write_png(ov_dir / f"{d.name}.png", draw_scale(read_image(d / "white.png"), prof, m, prop))
-            rows.append((d.name, truth["polyps"][0]["diameter_mm"], prop))
-        three_d = _demo_3d(out, seed, width)
-        (out / "demo.json").write_text(_json.dumps({"version": 1, "generator": f"endo3d {__version__} demo",
-                                                    "seed": seed}) + "\n")
+        target = check_output_folder(out, "demo", option="--out")
+        dev = default_device()
+        if width:
+            dev = dev.scaled(width, round(width * dev.camera.height / dev.camera.width))
+        with staged_output(target) as tmp, Reporter(err_console) as rep:
+            path = simulate_set(tmp / "data", dev, line_pattern(), SimulateOptions(seed=seed),
+                                progress=_simulate_cb(rep, "simulating the ruler's capture set"))
+            contact_sheet(path, tmp / "contact_sheet.png")
+            overview_figure(path, tmp / "overview.png")
+            rep.stage("calibrating the ruler from its images")
+            cal = calibrate_system(path / "calib", line_pattern(), progress=lambda label: rep.update(label))
+            save_system(cal.system, tmp / "system.json")
+            write_report(cal, tmp / "calibration_report")
+            ruler = Ruler(cal.system)
+            # ground truth is read here only to print it next to the measurement
+            rows = []
+            (tmp / "overlays").mkdir()
+            scenes = sorted((path / "scenes").iterdir())
+            rep.stage("sizing the polyps on the line", total=len(scenes))
+            for d in scenes:
+                truth = _json.loads((d / "scene.json").read_text())
+                rep.advance(label=d.name)
+                if not truth.get("polyps"):
+                    continue
+                prof = ruler.profile(read_image(d / "pattern.png"), str(d))
+                prop = ruler.polyp(prof)
+                m = prop.as_measurement() if prop.found else None
+                write_png(tmp / "overlays" / f"{d.name}.png", draw_scale(read_image(d / "white.png"), prof, m, prop))
+                rows.append((d.name, truth["polyps"][0]["diameter_mm"], prop))
+            three_d = _demo_3d(tmp, out, seed, width, rep)
+            (tmp / "demo.json").write_text(_json.dumps({"version": 1, "generator": f"endo3d {__version__} demo",
+                                                        "seed": seed}) + "\n")
     from rich.table import Table
 
     c = cal.camera
-    err_console.print(f"camera calibrated from its own images: {c.model}, reprojection RMS {c.rms_px:.3f} px; laser: "
-                      + ", ".join(f"{k} {v * 1e3:.0f} um" for k, v in cal.laser.heldout_rms_mm.items())
-                      + f" held-out RMS (default {cal.laser.default_method})")
+    _say(f"camera calibrated from its own images: {c.model}, reprojection RMS {c.rms_px:.3f} px; laser: "
+         + ", ".join(f"{k} {v * 1e3:.0f} um" for k, v in cal.laser.heldout_rms_mm.items())
+         + f" held-out RMS (default {cal.laser.default_method})")
     table = Table(title="polyp sizes: measured on the line vs true")
     for col in ("scene", "true (mm)", "measured (mm)", "1 sigma (mm)", "note"):
         table.add_column(col)
@@ -182,13 +227,17 @@ def demo(
         table.add_row(name, f"{true:g}", f"{p.size_mm:.2f}" if p.found else "-",
                       f"{p.uncertainty_mm:.2f}" if p.found else "-", "" if p.found else (p.reason or ""))
     Console(width=160).print(table)
-    err_console.print(f"capture set: {path}\ncontact sheet: {sheet}\noverview: {overview}\n"
-                      f"calibration: {out / 'system.json'} (report {report})\noverlays: {ov_dir}")
-    err_console.print(three_d, highlight=False)
+    _say(f"capture set: {out / 'data'}\ncontact sheet: {out / 'contact_sheet.png'}\noverview: {out / 'overview.png'}\n"
+         f"calibration: {out / 'system.json'} (report {out / 'calibration_report' / 'index.html'})\n"
+         f"overlays: {out / 'overlays'}")
+    _say(three_d)
 
 
-def _demo_3d(out: Path, seed: int, width: int) -> str:
-    """The 3D endoscope's part of the demo: a colon with a polyp, reconstructed from one pattern frame."""
+def _demo_3d(tmp: Path, out: Path, seed: int, width: int, rep: Reporter) -> str:
+    """The 3D endoscope's part of the demo: a colon with a polyp, reconstructed from one pattern frame.
+
+    Written into the demo's staging folder ``tmp``; the message names the files under ``out``.
+    """
     from endo3d.calib.report import write_report
     from endo3d.calib.system import calibrate_system
     from endo3d.io.images import read_image
@@ -198,23 +247,28 @@ def _demo_3d(out: Path, seed: int, width: int) -> str:
     from endo3d.patterns.coded import DEFAULT_3D_PATTERN
     from endo3d.reconstruct.dense import depth_figure, mesh_from_depth
     from endo3d.reconstruct.pipeline import Reconstructor
-    from endo3d.sim.dataset import is_capture_set
+    from endo3d.sim.dataset import SimulateOptions, simulate_set
+    from endo3d.sim.device import default_device
 
-    data = out / "data_3d"
     pat = builtin_pattern(DEFAULT_3D_PATTERN)
     # the dashes must span a few pixels: below 1280 px across they are too short to read
     w3 = 0 if width == 0 else max(width, 1280)
-    path = _simulate(data, DEFAULT_3D_PATTERN, "standard", seed, None, [], is_capture_set(data), 16, 20, 0,
-                     ["polyp_lumen_13mm"], w3)
-    with err_console.status("calibrating every stripe of the 3D pattern") as status:
-        cal = calibrate_system(path / "calib", pat, progress=lambda label: status.update(label))
-    save_system(cal.system, out / "system_3d.json")
-    write_report(cal, out / "calibration_report_3d")
+    dev = default_device()
+    if w3:
+        dev = dev.scaled(w3, round(w3 * dev.camera.height / dev.camera.width))
+    path = simulate_set(tmp / "data_3d", dev, pat, SimulateOptions(seed=seed, n_projector_views=20,
+                                                                    scenes=("polyp_lumen_13mm",)),
+                        progress=_simulate_cb(rep, "simulating the 3D endoscope's set"))
+    rep.stage("calibrating every stripe of the 3D pattern")
+    cal = calibrate_system(path / "calib", pat, progress=lambda label: rep.update(label))
+    save_system(cal.system, tmp / "system_3d.json")
+    write_report(cal, tmp / "calibration_report_3d")
+    rep.stage("reconstructing the colon from one pattern frame")
     rec = Reconstructor(cal.system, pat)
     d = path / "scenes" / "polyp_lumen_13mm"
     r = rec.reconstruct(read_image(d / "pattern.png"), str(d))
-    o = out / "reconstruction"
-    o.mkdir(exist_ok=True)
+    o = tmp / "reconstruction"
+    o.mkdir()
     if r.refused:
         return f"3D: the colon frame was refused: {r.refused}"
     write_point_cloud_ply(o / "points.ply", r.points, stripe_id=r.stripe_id, confidence=r.confidence)
@@ -228,25 +282,34 @@ def _demo_3d(out: Path, seed: int, width: int) -> str:
     e = st.heldout_errors_mm.get(st.default_method)
     med = f"median {np.median(e) * 1e3:.0f} um, " if e is not None and len(e) else ""
     held = f"{st.default_method} model: {med}RMS {st.heldout_rms_mm[st.default_method] * 1e3:.0f} um"
+    o = out / "reconstruction"
     return (f"3D ({pat.name} pattern): {len(st.stripes)} stripes calibrated (held-out error, {held}); "
             f"{r.points.shape[0]} points on {np.unique(r.stripe_id).size} stripes from one frame, "
             f"{100 * np.isfinite(dd.depth_mm).mean():.0f} % of the image in the dense depth map\n"
             f"point cloud: {o / 'points.ply'}\nmesh: {o / 'mesh.ply'}\ndepth picture: {o / 'depth.png'}")
 
 
-def _parse_uv(text: str, what: str) -> tuple[float, float]:
+def _parse_uv(text: str, what: str, image_size: tuple[int, int] | None = None) -> tuple[float, float]:
+    """(u, v) from ``U,V``; with ``image_size`` (width, height), a point outside the image is an error."""
     try:
         u, v = (float(x) for x in text.split(","))
     except ValueError:
         raise CliError(f"{what}: expected U,V in pixels (e.g. 640,360), got {text!r}") from None
+    if not (np.isfinite(u) and np.isfinite(v)):
+        raise CliError(f"{what}: expected finite U,V in pixels, got {text!r}")
+    if image_size is not None:
+        w, h = image_size
+        if not (-0.5 <= u <= w - 0.5 and -0.5 <= v <= h - 0.5):
+            raise CliError(f"{what}: {u:g},{v:g} is outside the image ({w}x{h} px: u in 0-{w - 1}, v in 0-{h - 1})")
     return (u, v)
 
 
 @app.command()
 def calibrate(
     calib_dir: Path = typer.Argument(..., help="the calib/ folder of a capture set (board.json, camera/, projector/)"),
-    pattern: str = typer.Option("line", "--pattern", help="built-in pattern name or pattern folder"),
-    out: Path = typer.Option(Path("system.json"), "-o", "--out", help="calibration file to write"),
+    pattern: str = typer.Option("line", "--pattern", help=PATTERN_HELP),
+    out: Path = typer.Option(Path("system.json"), "-o", "--out", help="calibration file to write (new, or an "
+                             "earlier endo3d calibration, replaced)"),
     report: Optional[Path] = typer.Option(None, "--report", help="folder for the HTML calibration report "
                                           "(default: next to the output, <name>_report/)"),
     fix_aspect_ratio: bool = typer.Option(False, "--fix-aspect-ratio", help="camera: fx = fy (OpenCV's flag)"),
@@ -255,44 +318,60 @@ def calibrate(
     from endo3d.calib.camera import CameraCalibOptions
     from endo3d.calib.report import write_report
     from endo3d.calib.system import CalibrateOptions, calibrate_system
+    from endo3d.io.atomic import atomic_file
+    from endo3d.io.outputs import check_output_folder
     from endo3d.io.pattern_files import resolve_pattern
-    from endo3d.io.system import save_system
+    from endo3d.io.system import check_system_output
 
     with _errors():
         pat = resolve_pattern(pattern)
-        opts = CalibrateOptions(camera=CameraCalibOptions(fix_aspect_ratio=fix_aspect_ratio))
-        with err_console.status("calibrating") as status:
-            res = calibrate_system(calib_dir, pat, opts, progress=lambda label: status.update(label))
+        inputs = [calib_dir, *_pattern_inputs(pattern)]
+        check_system_output(out, inputs=inputs, option="-o")
         rep_dir = report or out.with_name(out.stem + "_report")
-        rep = write_report(res, rep_dir)
-        save_system(res.system, out)
+        if rep_dir.resolve() in out.resolve().parents:
+            raise CliError(f"{rep_dir}: the report folder (--report) would hold the calibration file {out}; "
+                           "choose another folder")
+        rep_target = check_output_folder(rep_dir, "calibrate", inputs=inputs, option="--report")
+        opts = CalibrateOptions(camera=CameraCalibOptions(fix_aspect_ratio=fix_aspect_ratio))
+        with Reporter(err_console) as rep:
+            rep.stage("calibrating")
+            res = calibrate_system(calib_dir, pat, opts, progress=lambda label: rep.update(label))
+        # system.json is renamed into place only once the report is written: both or neither
+        with atomic_file(out) as tmp:
+            tmp.write_text(res.system.model_dump_json(indent=2) + "\n")
+            page = write_report(res, rep_target)
     q = res.system.quality
-    err_console.print(f"camera: {res.camera.model}, reprojection RMS {res.camera.rms_px:.3f} px over "
-                      f"{len(res.camera.accepted)} views" + (f" ({len(res.camera.rejected)} rejected)" if res.camera.rejected else ""))
+    _say(f"camera: {res.camera.model}, reprojection RMS {res.camera.rms_px:.3f} px over "
+         f"{len(res.camera.accepted)} views" + (f" ({len(res.camera.rejected)} rejected)" if res.camera.rejected else ""))
     for name, why in res.camera.rejected:
-        err_console.print(f"  rejected view {name}: {why}")
+        _say(f"  rejected view {name}: {why}")
     if hasattr(res, "laser"):
         held = ", ".join(f"{k} {v:.4f} mm" for k, v in res.laser.heldout_rms_mm.items())
-        err_console.print(f"laser: {q['laser_pairs_used']}/{q['laser_pairs']} pairs, held-out triangulation RMS: "
-                          f"{held}; default {res.laser.default_method} ({res.laser.surface_model} surface); depth "
-                          f"range {res.laser.depth_range_mm[0]:.1f}-{res.laser.depth_range_mm[1]:.1f} mm")
+        _say(f"laser: {q['laser_pairs_used']}/{q['laser_pairs']} pairs, held-out triangulation RMS: "
+             f"{held}; default {res.laser.default_method} ({res.laser.surface_model} surface); depth "
+             f"range {res.laser.depth_range_mm[0]:.1f}-{res.laser.depth_range_mm[1]:.1f} mm")
     else:
         st = res.stripes
         held = ", ".join(f"{k} {v:.4f} mm" for k, v in st.heldout_rms_mm.items())
-        err_console.print(f"stripes: {len(st.stripes)} calibrated from {q['stripe_pairs_used']}/{q['stripe_pairs']} "
-                          f"pairs, held-out triangulation RMS: {held}; default {st.default_method}; depth range "
-                          f"{st.depth_range_mm[0]:.1f}-{st.depth_range_mm[1]:.1f} mm")
+        _say(f"stripes: {len(st.stripes)} calibrated from {q['stripe_pairs_used']}/{q['stripe_pairs']} "
+             f"pairs, held-out triangulation RMS: {held}; default {st.default_method}; depth range "
+             f"{st.depth_range_mm[0]:.1f}-{st.depth_range_mm[1]:.1f} mm")
     for w in res.system.warnings:
-        err_console.print(f"[yellow]warning:[/] {w}", highlight=False)
-    err_console.print(f"wrote {out} and {rep}")
+        _say(f"warning: {w}")
+    _say(f"wrote {out} and {page}")
 
 
 def _frames(paths: list[Path]) -> list[Path]:
+    """The pattern frames given: files as they are; in a folder, its images and the ``pattern`` frames
+    below it. A capture set's calibration views are not frames to measure: in a set only its
+    ``scenes/`` are searched, elsewhere ``calib`` folders are skipped."""
     out: list[Path] = []
     for p in paths:
         if p.is_dir():
-            found = sorted(q for q in p.rglob("*") if q.suffix.lower() in (".png", ".jpg", ".jpeg")
-                           and ("pattern" in q.stem or q.parent == p))
+            root = p / "scenes" if (p / "scenes").is_dir() and (p / "calib").is_dir() else p
+            found = sorted(q for q in root.rglob("*") if q.suffix.lower() in (".png", ".jpg", ".jpeg")
+                           and ("pattern" in q.stem or q.parent == root)
+                           and "calib" not in q.relative_to(root).parts[:-1])
             if not found:
                 raise CliError(f"{p}: no frames in this folder")
             out += found
@@ -303,64 +382,92 @@ def _frames(paths: list[Path]) -> list[Path]:
 
 @app.command("measure")
 def measure_cmd(
-    frames: list[Path] = typer.Argument(..., help="pattern frame(s), or folders of them"),
+    frames: list[Path] = typer.Argument(..., help="pattern frame(s), or folders of them (a capture set: its scenes)"),
     system: Path = typer.Option(..., "--system", help="system.json from endo3d calibrate"),
     from_: Optional[str] = typer.Option(None, "--from", help="first point U,V (px), snapped to the line"),
     to: Optional[str] = typer.Option(None, "--to", help="second point U,V (px), snapped to the line"),
     polyp: bool = typer.Option(False, "--polyp", help="propose the polyp on the line and measure its base"),
     as_json: bool = typer.Option(False, "--json", help="one JSON object per frame on stdout"),
-    overlay: Optional[Path] = typer.Option(None, "--overlay", help="folder for the overlays on the white frames"),
-    max_snap_px: float = typer.Option(12.0, "--max-snap-px", min=0.5, max=200.0),
+    overlay: Optional[Path] = typer.Option(None, "--overlay", help="folder for the overlays on the white frames "
+                                           "(new, empty, or earlier overlays, replaced)"),
+    max_snap_px: float = typer.Option(12.0, "--max-snap-px", min=0.5, max=200.0,
+                                      help="farthest a point is snapped to the line (px)"),
 ) -> None:
     """Distances on the laser line (straight and along the surface) with their uncertainty, or refusals."""
     import json as _json
 
     from endo3d.io.images import read_image, write_png
+    from endo3d.io.outputs import check_output_folder, staged_output
     from endo3d.io.system import load_system
     from endo3d.measure.overlay import draw_scale
     from endo3d.measure.pipeline import Ruler, RulerOptions
     from endo3d.measure.ruler import MeasureOptions
 
     refused_any = False
+    lines: list[tuple[str, bool]] = []  # (text, to stdout) in frame order, printed once all is written
     with _errors():
         if not polyp and (from_ is None or to is None):
             raise CliError("measure: give --from U,V and --to U,V, or --polyp")
-        a = _parse_uv(from_, "--from") if from_ else None
-        b = _parse_uv(to, "--to") if to else None
         sysf = load_system(system)
+        size = tuple(sysf.image_size)
+        a = _parse_uv(from_, "--from", size) if from_ else None
+        b = _parse_uv(to, "--to", size) if to else None
+        target = check_output_folder(overlay, "measure", inputs=[*frames, system], option="--overlay") \
+            if overlay else None
         ruler = Ruler(sysf, RulerOptions(measure=MeasureOptions(max_snap_px=max_snap_px)), source=str(system))
         paths = _frames(frames)
         images = [(p, read_image(p)) for p in paths]  # read all first: a bad file stops before any output
         for p, img in images:
             ruler.check_frame(img, str(p))
-        if overlay:
-            overlay.mkdir(parents=True, exist_ok=True)
-        for p, img in images:
-            prof = ruler.profile(img, str(p))
-            prop = ruler.polyp(prof) if polyp else None
-            if polyp and (a is None or b is None):
-                m = prop.as_measurement()  # the size between the proposed base points
-            else:
-                m = ruler.measure(prof, a, b)
-            rec = {"frame": str(p), **m.to_json()}
-            if prop is not None:
-                rec["polyp"] = {"found": prop.found, "reason": prop.reason, "size_mm": prop.size_mm,
-                                "uncertainty_mm": prop.uncertainty_mm, "height_mm": prop.height_mm,
-                                "base_from_px": prop.base_from_px, "base_to_px": prop.base_to_px}
-            refused_any |= m.refused is not None
-            if as_json:
-                print(_json.dumps(rec))
-            elif m.refused is None:
-                along = f", along the surface {m.along_surface_mm:.2f} mm" if m.along_surface_mm is not None else ""
-                print(f"{p}: {m.distance_mm:.2f} +/- {m.uncertainty_mm:.2f} mm{along}")
-            else:
-                err_console.print(f"{p}: refused: {m.refused}", highlight=False)
-            if overlay:
-                white = p.with_name("white" + p.suffix) if p.stem == "pattern" else None
-                base = read_image(white) if white is not None and white.exists() else img
-                write_png(overlay / f"{p.parent.name}_{p.stem}_overlay.png", draw_scale(base, prof, m, prop))
+        names = [f"{p.parent.name}_{p.stem}" for p in paths]
+        if len(set(names)) != len(names):
+            names = [f"{i:03d}_{n}" for i, n in enumerate(names)]
+        with (staged_output(target) if target else _no_output()) as tmp, Reporter(err_console) as rep:
+            rep.stage("measuring", total=len(images))
+            for (p, img), name in zip(images, names):
+                prof = ruler.profile(img, str(p))
+                prop = ruler.polyp(prof) if polyp else None
+                if polyp and (a is None or b is None):
+                    m = prop.as_measurement()  # the size between the proposed base points
+                else:
+                    m = ruler.measure(prof, a, b)
+                rec = {"frame": str(p), **m.to_json()}
+                if prop is not None:
+                    rec["polyp"] = {"found": prop.found, "reason": prop.reason, "size_mm": prop.size_mm,
+                                    "uncertainty_mm": prop.uncertainty_mm, "height_mm": prop.height_mm,
+                                    "base_from_px": prop.base_from_px, "base_to_px": prop.base_to_px}
+                refused_any |= m.refused is not None
+                if as_json:
+                    lines.append((_json.dumps(rec), True))
+                elif m.refused is None:
+                    along = f", along the surface {m.along_surface_mm:.2f} mm" if m.along_surface_mm is not None else ""
+                    lines.append((f"{p}: {m.distance_mm:.2f} +/- {m.uncertainty_mm:.2f} mm{along}", True))
+                else:
+                    lines.append((f"{p}: refused: {m.refused}", False))
+                if tmp is not None:
+                    white = _white_next_to(p)
+                    base = read_image(white) if white is not None else img
+                    write_png(tmp / f"{name}_overlay.png", draw_scale(base, prof, m, prop))
+                rep.advance(label=str(p))
+    _print_lines(lines)
+    if overlay:
+        _say(f"wrote {overlay}")
     if refused_any:
         raise typer.Exit(1)
+
+
+@contextmanager
+def _no_output():
+    yield None
+
+
+def _print_lines(lines: list[tuple[str, bool]]) -> None:
+    """The per-frame results, once the outputs are in place: results on stdout, refusals on stderr."""
+    for text, to_stdout in lines:
+        if to_stdout:
+            print(text)
+        else:
+            _say(text)
 
 
 def _white_next_to(p: Path) -> Path | None:
@@ -376,11 +483,13 @@ def _white_next_to(p: Path) -> Path | None:
 
 @app.command()
 def reconstruct(
-    frames: list[Path] = typer.Argument(..., help="pattern frames (PNG/JPEG) or folders of them"),
+    frames: list[Path] = typer.Argument(..., help="pattern frames (PNG/JPEG) or folders of them (a capture set: "
+                                        "its scenes)"),
     system: Path = typer.Option(..., "--system", help="system.json of a coded pattern (endo3d calibrate)"),
-    pattern: Optional[str] = typer.Option(None, "--pattern", help="built-in pattern name or pattern folder "
-                                          "(default: the calibration's pattern, if built in)"),
-    out: Path = typer.Option(Path("reconstruction"), "-o", "--out", help="output folder (replaced as a whole)"),
+    pattern: Optional[str] = typer.Option(None, "--pattern", help=f"{PATTERN_HELP} (default: the calibration's "
+                                          "pattern, if built in)"),
+    out: Path = typer.Option(Path("reconstruction"), "-o", "--out", help="output folder (new, empty, or an earlier "
+                             "reconstruction, whose files are replaced)"),
     dense: bool = typer.Option(True, "--dense/--no-dense", help="dense depth map between the stripes"),
     mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="surface mesh textured with the white frame"),
     as_json: bool = typer.Option(False, "--json", help="one JSON summary line per frame on stdout"),
@@ -388,8 +497,8 @@ def reconstruct(
     """3D point clouds (PLY with stripe id and confidence), dense depth maps and meshes of pattern frames."""
     import json as _json
 
-    from endo3d.io.atomic import staged_folder
     from endo3d.io.images import read_image, write_png
+    from endo3d.io.outputs import check_output_folder, staged_output
     from endo3d.io.pattern_files import resolve_pattern
     from endo3d.io.ply import write_mesh_ply, write_point_cloud_ply
     from endo3d.io.system import load_system
@@ -397,9 +506,12 @@ def reconstruct(
     from endo3d.reconstruct.pipeline import Reconstructor
 
     refused_any = False
+    lines: list[tuple[str, bool]] = []
     with _errors():
         sysf = load_system(system)
         pat = resolve_pattern(pattern or sysf.pattern.name)
+        target = check_output_folder(out, "reconstruct", inputs=[*frames, system, *_pattern_inputs(pattern)],
+                                     option="-o")
         rec = Reconstructor(sysf, pat, source=str(system))
         paths = _frames(frames)
         images = [(p, read_image(p)) for p in paths]  # read all first: a bad file stops before any output
@@ -408,8 +520,8 @@ def reconstruct(
         names = [p.parent.name if p.stem == "pattern" else p.stem for p in paths]
         if len(set(names)) != len(names):
             names = [f"{i:03d}_{n}" for i, n in enumerate(names)]
-        with staged_folder(out) as tmp, Progress(console=err_console, transient=True) as prog:
-            task = prog.add_task("reconstructing", total=len(images))
+        with staged_output(target) as tmp, Reporter(err_console) as rep:
+            rep.stage("reconstructing", total=len(images))
             for (p, img), name in zip(images, names):
                 r = rec.reconstruct(img, str(p))
                 d = tmp / name
@@ -433,15 +545,16 @@ def reconstruct(
                     refused_any = True
                 (d / "result.json").write_text(_json.dumps(summary, indent=2) + "\n")
                 if as_json:
-                    print(_json.dumps(summary))
+                    lines.append((_json.dumps(summary), True))
                 elif r.refused is None:
-                    print(f"{p}: {summary['n_points']} points on {summary['n_stripes']} stripes "
-                          f"({100 * summary['identified_share']:.0f} % of the stripe points), depth "
-                          f"{summary['depth_mm'][0]:.1f}-{summary['depth_mm'][1]:.1f} mm")
+                    lines.append((f"{p}: {summary['n_points']} points on {summary['n_stripes']} stripes "
+                                  f"({100 * summary['identified_share']:.0f} % of the stripe points), depth "
+                                  f"{summary['depth_mm'][0]:.1f}-{summary['depth_mm'][1]:.1f} mm", True))
                 else:
-                    err_console.print(f"{p}: refused: {r.refused}", highlight=False)
-                prog.advance(task)
-        err_console.print(f"wrote {out}")
+                    lines.append((f"{p}: refused: {r.refused}", False))
+                rep.advance(label=name)
+    _print_lines(lines)
+    _say(f"wrote {out}")
     if refused_any:
         raise typer.Exit(1)
 
@@ -452,8 +565,10 @@ def run_cmd(
     source: str = typer.Option(..., "--source", help="video file (mp4/avi/mkv), capture device (0, /dev/video0), "
                                "folder of frames, or the simulator: sim or sim:fps=30,poses=8,drop=0.02,..."),
     out: Optional[Path] = typer.Option(Path("endo3d-run"), "-o", "--out", help="folder for results.jsonl, the "
-                                       "annotated video and clouds/"),
-    pattern: Optional[str] = typer.Option(None, "--pattern", help="coded pattern (default: the calibration's)"),
+                                       "annotated video and clouds/ (new, empty, or an earlier run with "
+                                       "--overwrite)"),
+    pattern: Optional[str] = typer.Option(None, "--pattern", help=f"coded pattern: {PATTERN_HELP} (default: the "
+                                          "calibration's)"),
     phase: str = typer.Option("auto", "--phase", help="pattern frames: auto (laser energy), even or odd slots"),
     fps: Optional[float] = typer.Option(None, "--fps", min=1.0, max=240.0,
                                         help="frame rate of a folder, the simulator or a file without one"),
@@ -469,17 +584,19 @@ def run_cmd(
     workers: int = typer.Option(1, "--workers", min=1, max=8, help="workers processing pattern frames"),
     processes: bool = typer.Option(False, "--processes", help="each worker in a process of its own (the way to "
                                    "use several cores: --workers 2 --processes on two)"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace an earlier run's results in --out"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace an earlier run's files in --out (its files "
+                                   "only)"),
     sim_cache: Optional[Path] = typer.Option(None, "--sim-cache", help="keep the simulator's rendered "
                                              "camera path here (reused)"),
 ) -> None:
     """Live pipeline: pattern frames processed, white-light frames passed through with the overlays."""
+    from endo3d.io.outputs import claim_folder
     from endo3d.io.pattern_files import resolve_pattern
     from endo3d.io.system import load_system
     from endo3d.video.alternation import AlternationOptions
     from endo3d.video.pipeline import LivePipeline, RunOptions
     from endo3d.video.process import make_processor
-    from endo3d.video.sources import SourceOptions, open_source
+    from endo3d.video.sources import SIM_CACHE, SourceOptions, open_source
 
     with _errors():
         sysf = load_system(system)
@@ -488,35 +605,42 @@ def run_cmd(
                           processes=processes,
                           alternation=AlternationOptions(phase=phase))
         pat = resolve_pattern(pattern) if pattern else None
+        source_path = [] if source == "sim" or source.startswith("sim:") or source.isdigit() else [Path(source)]
+        inputs = [system, *source_path, *_pattern_inputs(pattern)]
+        if sim_cache is not None:
+            claim_folder(sim_cache, SIM_CACHE, inputs=inputs, option="--sim-cache", create=False)
         processor = make_processor(sysf, pat, source=str(system))
+        pipe = LivePipeline(processor, opts, system_source=str(system))
+        pipe.check_out(inputs)
         sopt = SourceOptions(fps=fps, pace=pace, size=(sysf.camera.width, sysf.camera.height),
                              pattern=pattern or sysf.pattern.name, cache_dir=sim_cache)
-        with _progress() as prog:
-            task = prog.add_task("rendering the simulator's path", total=None)
+        with Reporter(err_console) as rep:
+            started = False
 
-            def rendered(done: int, total: int) -> None:
-                prog.update(task, completed=done, total=total)
+            def rendered(done: int, total: int) -> None:  # called by the simulator only
+                nonlocal started
+                if not started:
+                    rep.stage("rendering the simulator's camera path", total=total)
+                    started = True
+                rep.update(f"pose {done}", done=done)
             src = open_source(source, sopt, progress=rendered)
-            prog.remove_task(task)
-        pipe = LivePipeline(processor, opts, system_source=str(system))
-        from rich.live import Live
 
         def line(st) -> str:
             p = st.processing.percentile(50)
             return (f"{st.frames_in} frames in, {st.white_out} shown, {st.pattern_processed} pattern frames "
                     f"processed ({st.pattern_dropped} dropped, {st.held_back} held back)"
                     + (f", {p * 1e3:.1f} ms each" if p is not None else ""))
-        with Live("starting", console=err_console, transient=True, refresh_per_second=4) as live:
-            res = pipe.run(src, progress=lambda st: live.update(line(st)))
-        err_console.print(line(res.stats), highlight=False)
+        with Reporter(err_console, interval_s=10.0) as rep:
+            rep.stage("running")
+            res = pipe.run(src, progress=lambda st: rep.update(line(st), done=st.frames_in))
+        _say(line(res.stats))
     for note in pipe.notes:
-        err_console.print(f"note: {note}", highlight=False)
+        _say(f"note: {note}")
     s = res.stats.summary()
     pt = s["passthrough_ms"]["median"]
-    err_console.print(f"{res.reason}; passthrough {pt:.2f} ms median" if pt is not None else res.reason,
-                      highlight=False)
+    _say(f"{res.reason}; passthrough {pt:.2f} ms median" if pt is not None else res.reason)
     for k, v in res.outputs.items():
-        err_console.print(f"{k}: {v}", highlight=False)
+        _say(f"{k}: {v}")
     if not res.ok:
         raise typer.Exit(1)
 
@@ -525,27 +649,41 @@ def run_cmd(
 def bench(
     what: str = typer.Argument("all", help="which bench: all, sim (geometry and simulator), ruler, 3d or live"),
     quick: bool = typer.Option(False, "--quick", help="fewer runs, views, pairs and sizes (what CI runs)"),
-    work: Path = typer.Option(Path("endo3d-bench"), "--work", help="folder for the simulated sets (reused)"),
+    work: Path = typer.Option(Path("endo3d-bench"), "--work", help="work folder for the simulated sets (new, "
+                              "empty, or an earlier bench's: reused)"),
     report: Optional[Path] = typer.Option(None, "--report", help="folder of the HTML report "
                                           "(default: WORK/report)"),
-    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the results as JSON"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="also write the results as JSON (a new file, or "
+                                            "an earlier bench's)"),
 ) -> None:
     """Accuracy, robustness and speed figures against the targets: one table, one HTML report."""
-    import json as _json
-
     from rich.table import Table
 
-    from endo3d.bench.report import bench_json, write_bench_report
+    from endo3d.bench.report import BENCH_KIND, bench_json, write_bench_report
     from endo3d.bench.sim import BenchResult, run_sim_bench
+    import json as _json
+
+    from endo3d.io.atomic import write_text_atomic
+    from endo3d.io.outputs import check_output_file, check_output_folder, claim_folder, json_kind_is
 
     benches = ("ruler", "3d", "live", "sim")
     with _errors():
         if what not in ("all", *benches):
             raise CliError(f"bench: unknown bench {what!r}; choose all, {', '.join(benches)}")
+        needs_work = what != "sim"
+        if needs_work or report is None:
+            claim_folder(work, "bench", option="--work", create=False)
+        rep_target = None
+        if report is not None or work.is_dir():  # else the report is new inside the new work folder
+            rep_target = check_output_folder(report or work / "report", "bench", option="--report")
+        if json_out is not None:
+            check_output_file(json_out, "an endo3d bench file", json_kind_is(BENCH_KIND), option="--json")
+        if needs_work or report is None:
+            claim_folder(work, "bench", option="--work")
         res = BenchResult()
-        with err_console.status("benchmarking") as status:
+        with Reporter(err_console) as rep:
             def log(label: str) -> None:
-                status.update(f"bench: {label}")
+                rep.stage(f"bench: {label}")
             if what in ("all", "ruler"):
                 from endo3d.bench.ruler import run_ruler_bench
                 res.extend(run_ruler_bench(work, quick=quick, progress=log))
@@ -558,7 +696,10 @@ def bench(
             if what in ("all", "sim"):
                 res.extend(run_sim_bench(quick=quick, progress=log))
         title = f"endo3d bench {what} ({'quick' if quick else 'full'})"
-        page = write_bench_report(res, report or work / "report", title)
+        page = write_bench_report(res, rep_target or work / "report", title)
+        if json_out:
+            write_text_atomic(json_out, _json.dumps(bench_json(res, bench=what, quick=quick), indent=2,
+                                                    allow_nan=False) + "\n")
     table = Table(title=title)
     for col in ("section", "what", "value", "unit", "target", "ok"):
         table.add_column(col)
@@ -566,9 +707,7 @@ def bench(
         ok = "" if r.ok is None else ("yes" if r.ok else "NO")
         table.add_row(r.section, r.what, f"{r.value:.4g}", r.unit, r.target, ok)
     Console(width=200).print(table)
-    err_console.print(f"report: {page}", highlight=False)
-    if json_out:
-        json_out.write_text(_json.dumps(bench_json(res, bench=what, quick=quick), indent=2, allow_nan=False) + "\n")
+    _say(f"report: {page}")
 
 
 @app.command()

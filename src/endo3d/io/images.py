@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from endo3d.io.atomic import atomic_file
 from endo3d.io.errors import InputError
 
 
@@ -59,9 +59,8 @@ def write_png(path: str | Path, img: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(arr))
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
-    tmp = path.with_name(path.name + ".part")
-    buf.tofile(str(tmp))
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        buf.tofile(str(tmp))
 
 
 def as_rgb8(image: np.ndarray) -> np.ndarray:

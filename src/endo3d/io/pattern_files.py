@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from endo3d.io.atomic import staged_folder
 from endo3d.io.errors import InputError, format_validation_error
 from endo3d.io.images import read_image, write_png
+from endo3d.io.outputs import OutputFolder, as_output_folder, staged_output
 from endo3d.patterns.builtin import BUILTIN, builtin_pattern
 from endo3d.patterns.pattern import Pattern, Stripe
 
@@ -59,16 +59,18 @@ def pattern_to_file(pattern: Pattern, image_name: str = "pattern.png") -> Patter
                        stripes=[StripeFile(**s.__dict__) for s in pattern.stripes])
 
 
-def export_pattern(pattern: Pattern, out_dir: str | Path, overwrite: bool = False) -> Path:
-    """Write ``pattern.json`` and ``pattern.png`` into ``out_dir`` (all or nothing)."""
-    out = Path(out_dir)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise InputError(f"{out}: folder is not empty (use --overwrite to replace it)")
-    with staged_folder(out) as tmp:
+def export_pattern(pattern: Pattern, out_dir: str | Path | OutputFolder, overwrite: bool = False) -> Path:
+    """Write ``pattern.json`` and ``pattern.png`` into ``out_dir`` (all or nothing).
+
+    ``out_dir`` is new, empty, or an earlier export (replaced only with ``overwrite``); see
+    :func:`endo3d.io.outputs.check_output_folder`.
+    """
+    target = as_output_folder(out_dir, "pattern export", overwrite=overwrite, needs_overwrite=True)
+    with staged_output(target) as tmp:
         img16 = np.clip(np.rint(pattern.image * 65535.0), 0, 65535).astype(np.uint16)
         write_png(tmp / "pattern.png", img16)
         (tmp / "pattern.json").write_text(pattern_to_file(pattern).model_dump_json(indent=2) + "\n")
-    return out
+    return target.path
 
 
 def load_pattern(path: str | Path) -> Pattern:

@@ -12,13 +12,13 @@ place, so a reader never sees half a file.
 from __future__ import annotations
 
 import io
-import os
 import struct
 from pathlib import Path
 
 import numpy as np
 from plyfile import PlyData, PlyElement, PlyParseError
 
+from endo3d.io.atomic import atomic_file
 from endo3d.io.errors import InputError
 
 __all__ = ["read_ply", "write_mesh_ply", "write_point_cloud_ply"]
@@ -42,13 +42,8 @@ def _column(name: str, arr, n: int, width: int | None) -> np.ndarray:
 
 def _write_atomic(path: Path, ply: PlyData) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.part")
-    try:
-        with open(tmp, "wb") as f:
-            ply.write(f)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
+        ply.write(f)
 
 
 def _vertex_fields(points: np.ndarray, colors, normals, n: int) -> list[tuple[str, np.dtype, np.ndarray]]:

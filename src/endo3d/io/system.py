@@ -7,7 +7,6 @@ pattern, is an error, never a guess.
 from __future__ import annotations
 
 import hashlib
-import os
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Literal
@@ -19,6 +18,7 @@ from endo3d import __version__
 from endo3d.geometry.camera import Camera
 from endo3d.geometry.projector import Projector, rotation_from_rotvec
 from endo3d.geometry.rays import ConeSurface, PlaneSurface
+from endo3d.io.atomic import write_text_atomic
 from endo3d.io.errors import InputError, format_validation_error, read_json_object
 from endo3d.patterns.pattern import Pattern
 
@@ -175,14 +175,23 @@ def now_iso() -> str:
     return datetime.now(timezone.utc).replace(microsecond=0).isoformat()
 
 
+def check_system_output(path: str | Path, inputs=(), option: str = "-o") -> Path:
+    """Check where a calibration will be written: a new file, or a calibration endo3d wrote (replaced).
+
+    Raises
+    ------
+    OutputError
+        One line naming the path: a folder, a missing or read-only folder, a file of the user's,
+        or an input.
+    """
+    from endo3d.io.outputs import check_output_file, json_kind_is
+
+    return check_output_file(path, "an endo3d calibration", json_kind_is(SYSTEM_KIND), inputs=inputs, option=option)
+
+
 def save_system(system: SystemFile, path: str | Path) -> Path:
-    """Write ``system.json`` atomically (temp file, then rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(system.model_dump_json(indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    """Write ``system.json`` atomically (temp file, then rename), after :func:`check_system_output`."""
+    return write_text_atomic(check_system_output(path), system.model_dump_json(indent=2) + "\n")
 
 
 def load_system(path: str | Path, pattern: Pattern | None = None) -> SystemFile:

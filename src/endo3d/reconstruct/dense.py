@@ -14,13 +14,13 @@ from __future__ import annotations
 
 import functools
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from endo3d.geometry.camera import Camera
+from endo3d.io.atomic import atomic_file
 from endo3d.io.images import as_rgb8
 from endo3d.reconstruct import _kernels as _k
 
@@ -403,10 +403,6 @@ def depth_figure(path: str | Path, depth_mm: np.ndarray, range_mm: tuple[float, 
     bar.set_label("depth z (mm)")
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.part.png")
-    try:
+    with atomic_file(path) as tmp:
         fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
     return path

@@ -14,10 +14,10 @@ from typing import Callable
 import numpy as np
 
 from endo3d import __version__
-from endo3d.io.atomic import staged_folder
 from endo3d.io.board import Board, board_to_json
 from endo3d.io.errors import InputError
 from endo3d.io.images import write_png
+from endo3d.io.outputs import OutputFolder, as_output_folder, staged_output
 from endo3d.patterns.pattern import Pattern
 from endo3d.sim.boards import BoardPose, board_texture, camera_views, projector_views, render_board
 from endo3d.sim.device import DeviceSpec, device_to_json
@@ -52,14 +52,15 @@ def is_capture_set(path: Path) -> bool:
     return path.is_dir() and any((path / n).exists() for n in ("set.json", "calib", "scenes", "device.json"))
 
 
-def simulate_set(out: str | Path, device: DeviceSpec, pattern: Pattern, options: SimulateOptions = SimulateOptions(),
+def simulate_set(out: str | Path | OutputFolder, device: DeviceSpec, pattern: Pattern, options: SimulateOptions = SimulateOptions(),
                  progress: Callable[[str, int], None] | None = None) -> Path:
     """Render a whole capture set: calibration views, pattern pairs and scenes, with ground truth.
 
     Parameters
     ----------
-    out : path
-        The set's folder; refused if it already holds a set, unless ``options.overwrite``.
+    out : path or OutputFolder
+        The set's folder: new, empty, or an earlier set (replaced only with ``options.overwrite``);
+        see :func:`endo3d.io.outputs.check_output_folder`.
     device : DeviceSpec
         The true device (written to ``device.json``).
     pattern : Pattern
@@ -72,13 +73,7 @@ def simulate_set(out: str | Path, device: DeviceSpec, pattern: Pattern, options:
     -------
     Path of the written set.
     """
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{out}: exists and is not a folder")
-    if is_capture_set(out) and not options.overwrite:
-        raise InputError(f"{out}: already holds a capture set (use --overwrite to replace it)")
-    if out.is_dir() and any(out.iterdir()) and not is_capture_set(out) and not options.overwrite:
-        raise InputError(f"{out}: folder is not empty (use --overwrite to replace it)")
+    target = as_output_folder(out, "simulate", overwrite=options.overwrite, needs_overwrite=True)
     cam = device.camera_model()
     projector = device.projector_model(pattern)
     rng = np.random.default_rng(options.seed)
@@ -98,7 +93,7 @@ def simulate_set(out: str | Path, device: DeviceSpec, pattern: Pattern, options:
     if progress:
         progress("start", total)
 
-    with staged_folder(out) as tmp:
+    with staged_output(target) as tmp:
         (tmp / "calib" / "camera").mkdir(parents=True)
         (tmp / "calib" / "projector").mkdir(parents=True)
         (tmp / "scenes").mkdir()
@@ -157,4 +152,4 @@ def simulate_set(out: str | Path, device: DeviceSpec, pattern: Pattern, options:
             "scenes": [j.scene.name for j in jobs],
         }
         (tmp / "set.json").write_text(json.dumps(manifest, indent=2) + "\n")
-    return out
+    return target.path

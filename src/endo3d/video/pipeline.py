@@ -29,6 +29,7 @@ import numpy as np
 
 from endo3d import __version__
 from endo3d.io.errors import InputError
+from endo3d.io.outputs import OutputFolder, StreamedOutput, check_output_folder
 from endo3d.video.alternation import AlternationOptions, AlternationTracker
 from endo3d.video.sinks import BoundedQueue, ResultLog, VideoFileSink, WindowSink
 from endo3d.video.sources import Frame, FrameSource
@@ -73,7 +74,8 @@ class RunOptions:
     overlay_max_age_s : float
         An overlay older than this (stream time) is no longer drawn: the scene has moved on.
     overwrite : bool
-        Replace the results of an earlier run in ``out``.
+        Replace the files of an earlier run in ``out`` (only those; see
+        :func:`endo3d.io.outputs.check_output_folder`).
     alternation : AlternationOptions
     """
 
@@ -217,37 +219,49 @@ class LivePipeline:
         self._lock = threading.Lock()  # the workers' updates of the stats and the overlay
         self._started = 0  # pattern frames taken by the workers (numbers them for --clouds-every)
         self._worker_error: BaseException | None = None
+        self._output_error: OSError | None = None  # writing results or clouds failed (e.g. a full disk)
+        self._stream: StreamedOutput | None = None
         self.notes: list[str] = []  # what was skipped and why (e.g. the window), for the caller to show
 
     # ------------------------------------------------------------------ set-up
-    def _check_out(self) -> Path | None:
+    def check_out(self, inputs=()) -> OutputFolder | None:
+        """The output folder checked (new, empty, or an earlier run's with ``overwrite``); None: no files.
+
+        Raises
+        ------
+        OutputError
+            One line naming the folder and the problem.
+        """
         out = self.options.out
         if out is None:
             return None
-        out = Path(out)
-        if out.exists() and not out.is_dir():
-            raise InputError(f"{out}: exists and is not a folder")
-        if (out / RESULTS_NAME).exists() and not self.options.overwrite:
-            raise InputError(f"{out}: holds the results of an earlier run ({RESULTS_NAME}); "
-                             "use --overwrite or another --out")
-        return out
+        return check_output_folder(out, "run", inputs=inputs, overwrite=self.options.overwrite,
+                                   needs_overwrite=True)
 
-    def _open_outputs(self, out: Path | None, source: FrameSource, first: Frame):
+    def _open_outputs(self, target: OutputFolder | None, source: FrameSource, first: Frame):
         opt = self.options
         outputs: dict[str, Path] = {}
         sinks = []
         log = None
-        if out is not None:
-            out.mkdir(parents=True, exist_ok=True)
-            log = ResultLog(out / RESULTS_NAME)
-            outputs["results"] = log.path
-            if opt.video:
-                h, w = first.image.shape[:2]
-                fps = (source.fps or 25.0) / 2.0  # the white-light half of the alternating stream
-                sinks.append(VideoFileSink(out / opt.video_name, (w, h), fps, opt.output_queue, opt.lossless))
-                outputs["video"] = out / opt.video_name
+        if target is not None:
+            self._stream = stream = StreamedOutput(target)
+            stream.begin()
+            try:
+                log = ResultLog(stream.file(RESULTS_NAME))
+                outputs["results"] = log.path
+                if opt.video:
+                    h, w = first.image.shape[:2]
+                    fps = (source.fps or 25.0) / 2.0  # the white-light half of the alternating stream
+                    sinks.append(VideoFileSink(stream.file(opt.video_name), (w, h), fps, opt.output_queue,
+                                               opt.lossless))
+                    outputs["video"] = target.path / opt.video_name
+            except BaseException:
+                if log is not None:
+                    log.close()
+                stream.abort()
+                raise
             if opt.clouds_every:
-                outputs["clouds"] = out / CLOUDS_DIR
+                outputs["clouds"] = target.path / CLOUDS_DIR
         if opt.window:
             try:
                 sinks.append(WindowSink(f"endo3d - {source.name}"))
@@ -263,14 +277,18 @@ class LivePipeline:
         The first frame is checked against the calibration's image size before anything is
         written or processed.
 
+        A failure to write the outputs (a full disk) ends the run as broken, with this run's files
+        removed; the reason names the file.
+
         Raises
         ------
         InputError
-            The output folder holds an earlier run, the source gives no frame, or its frames are
-            not the calibration's size.
+            The output folder cannot be written (:meth:`check_out`), the source gives no frame, or
+            its frames are not the calibration's size.
         """
         opt = self.options
-        out = self._check_out()
+        target = self.check_out()
+        out = target.path if target is not None else None
         it = iter(source)
         try:
             first = next(it, None)
@@ -282,7 +300,7 @@ class LivePipeline:
             source.close()
             raise
         try:
-            log, sinks, outputs = self._open_outputs(out, source, first)
+            log, sinks, outputs = self._open_outputs(target, source, first)
         except BaseException:
             source.close()
             self._close_processors(procs)
@@ -347,9 +365,15 @@ class LivePipeline:
             if video is not None:
                 st.video_written, st.video_dropped = video.n_written, video.n_dropped
             if log is not None:
-                log.write({"record": "end", "reason": reason, "broken": broken, "interrupted": interrupted,
-                           "stats": st.summary()})
+                try:
+                    log.write({"record": "end", "reason": reason, "broken": broken, "interrupted": interrupted,
+                               "stats": st.summary()})
+                except OSError as err:
+                    self._output_error = self._output_error or err
                 log.close()
+            outputs = self._close_stream(outputs)
+            if self._output_error is not None:
+                reason, broken = self._output_failure(), True
         if isinstance(self._worker_error, Exception) and not isinstance(self._worker_error, InputError):
             raise self._worker_error  # a bug, not a stream problem: the outputs are closed, show it
         if progress is not None:
@@ -381,14 +405,38 @@ class LivePipeline:
                 p.close()
 
     def _failure(self, sinks) -> str | None:
-        """Why the run cannot go on (the worker or a sink failed), or None."""
+        """Why the run cannot go on (the worker, an output or a sink failed), or None."""
+        if self._output_error is not None:
+            return self._output_failure()
         if self._worker_error is not None:
             return f"processing failed: {self._worker_error}"
         for s in sinks:
             err = getattr(s, "error", None)
             if err is not None:
+                if isinstance(err, OSError) and getattr(s, "path", None) is not None:
+                    self._output_error = err
+                    return self._output_failure()
                 return f"{getattr(s, 'path', 'output')}: writing failed: {err}"
         return None
+
+    def _output_failure(self) -> str:
+        err = self._output_error
+        where = err.filename or (self.options.out if self.options.out is not None else "output")
+        return f"{where}: writing failed ({err.strerror or err}); this run's files were removed"
+
+    def _close_stream(self, outputs: dict[str, Path]) -> dict[str, Path]:
+        """Finish the output folder's manifest, or remove this run's files when writing failed."""
+        stream = self._stream
+        if stream is None:
+            return outputs
+        if self._output_error is None:
+            try:
+                stream.finish()
+                return outputs
+            except OSError as err:
+                self._output_error = err
+        stream.abort()
+        return {}
 
     def _dispatch(self, frame: Frame, tracker: AlternationTracker, queue: BoundedQueue, sinks, log) -> None:
         """The passthrough: classify, composite and hand over a white frame; queue a pattern frame."""
@@ -446,7 +494,7 @@ class LivePipeline:
                     st.pattern_processed += 1
                 if cloud and res.points is not None:
                     rel = f"{CLOUDS_DIR}/frame_{frame.index:06d}.ply"
-                    write_point_cloud_ply(out / rel, res.points, **res.point_fields)
+                    write_point_cloud_ply(self._stream.file(rel), res.points, **res.point_fields)
                     rec["cloud"] = rel
                     with self._lock:
                         st.clouds_written += 1
@@ -455,7 +503,10 @@ class LivePipeline:
                 if self.on_record is not None:
                     self.on_record(rec)
         except BaseException as err:  # stops the run cleanly; the passthrough reports it
-            self._worker_error = err
+            if isinstance(err, OSError):
+                self._output_error = err  # results or a cloud could not be written
+            else:
+                self._worker_error = err
             queue.close()
             while queue.get() is not None:  # free a passthrough waiting for room
                 pass

@@ -156,7 +156,6 @@ class VideoFileSink(_ThreadSink):
         if suffix not in FOURCC:
             raise InputError(f"{self.path}: video format {suffix or '(none)'} is not supported; "
                              f"use {', '.join(sorted(FOURCC))}")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter.fourcc(*FOURCC[suffix]), float(fps),
                                        tuple(int(x) for x in size))
         if not self._writer.isOpened():
@@ -219,7 +218,6 @@ class ResultLog:
 
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "w", encoding="utf-8", buffering=1)
         self._lock = threading.Lock()
         self.n_lines = 0

@@ -32,6 +32,7 @@ from endo3d.io.images import as_rgb8
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".mov", ".m4v")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+SIM_CACHE = "sim-cache"  # the command name in the manifests of the simulator's clip cache
 
 
 @dataclass(frozen=True)
@@ -379,14 +380,16 @@ def render_clip(spec: SimSpec, options: SourceOptions = SourceOptions(),
     """The white-light and pattern frames of every pose on the simulator's camera path.
 
     Rendered once (about a second a pose at 1920x1080) and kept in ``options.cache_dir`` when given,
-    keyed by the device, pattern, scene, path, seed and renderer version.
+    keyed by the device, pattern, scene, path, seed and renderer version. The cache folder must be
+    new, empty or such a cache (:func:`endo3d.io.outputs.claim_folder`); it is checked before the
+    rendering.
 
     Returns
     -------
     white, pattern : lists of (H, W, 3) uint8 RGB, one per pose
     """
-    from endo3d.io.atomic import staged_folder
     from endo3d.io.images import read_image, write_png
+    from endo3d.io.outputs import check_output_folder, claim_folder, staged_output
     from endo3d.io.pattern_files import resolve_pattern
     from endo3d.sim.device import default_device, load_device
     from endo3d.sim.motion import scene_from_pose, tip_path
@@ -403,13 +406,15 @@ def render_clip(spec: SimSpec, options: SourceOptions = SourceOptions(),
         raise InputError(f"sim: scene: unknown scene {spec.scene!r}; the standard preset has {', '.join(sorted(jobs))}")
     job = jobs[spec.scene]
     poses = tip_path(spec.poses)
-    folder = None
+    target = None
     if options.cache_dir is not None:
-        folder = Path(options.cache_dir) / f"sim-{_clip_key(dev, pattern, job.scene, poses, spec.seed, job.options)}"
+        cache = claim_folder(options.cache_dir, SIM_CACHE, option="--sim-cache")
+        folder = cache / f"sim-{_clip_key(dev, pattern, job.scene, poses, spec.seed, job.options)}"
         if (folder / "clip.json").is_file():
             n = len(poses)
             return ([read_image(folder / f"{k:02d}_white.png") for k in range(n)],
                     [read_image(folder / f"{k:02d}_pattern.png") for k in range(n)])
+        target = check_output_folder(folder, SIM_CACHE, option="--sim-cache")
     cam = dev.camera_model()
     rng = np.random.default_rng(spec.seed)
     white, pat = [], []
@@ -421,8 +426,8 @@ def render_clip(spec: SimSpec, options: SourceOptions = SourceOptions(),
         pat.append(fr.pattern)
     if progress:
         progress(len(poses), len(poses))
-    if folder is not None:
-        with staged_folder(folder) as tmp:
+    if target is not None:
+        with staged_output(target) as tmp:
             for k in range(len(poses)):
                 write_png(tmp / f"{k:02d}_white.png", white[k])
                 write_png(tmp / f"{k:02d}_pattern.png", pat[k])
