@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import stat
 import subprocess
 import sys
 from pathlib import Path
@@ -12,6 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from endo3d.cli.main import app
+from endo3d.io.atomic import umask as _umask
 from endo3d.io.images import read_image
 
 runner = CliRunner()
@@ -177,8 +179,14 @@ def test_demo_small(tmp_path):
     # the 3D part: a colon with a polyp from one pattern frame (at 1280 px: the dashes need the pixels)
     assert (out / "reconstruction" / "points.ply").exists() and (out / "reconstruction" / "mesh.ply").exists()
     assert (out / "reconstruction" / "depth.png").exists() and "3D (direct pattern)" in r.output
-    # running it again works (the demo owns its folder)
+    # running it again replaces the earlier demo's files, and only those: a file the user put there stays
+    (out / "my_notes.txt").write_text("mine")
+    (out / "overlays" / "marked_by_hand.png").write_bytes(b"mine too")
     assert _run(["demo", "--out", str(out), "--width", "480"]).exit_code == 0
+    assert (out / "my_notes.txt").read_text() == "mine"
+    assert (out / "overlays" / "marked_by_hand.png").read_bytes() == b"mine too"
+    assert (out / "overlays" / "polyp_cap_8mm.png").exists() and (out / "endo3d-output.json").exists()
+    assert stat.S_IMODE((out / "data").stat().st_mode) == 0o777 & ~_umask()  # others on the machine can read it
     # but it will not write into a foreign folder
     foreign = tmp_path / "foreign"
     foreign.mkdir()

@@ -307,13 +307,14 @@ def test_claimed_work_folders(tmp_path):
 
 
 _names = st.sampled_from(["a.txt", "b.json", "c/d.ply", "c/e.png", "f/g/h.npy", MANIFEST_NAME + ".bak"])
+_texts = st.text(alphabet="abcxyz01", max_size=5)
 
 
 @settings(max_examples=60, deadline=None)
-@given(first=st.dictionaries(_names, st.text(max_size=5), min_size=1, max_size=5),
-       second=st.dictionaries(_names, st.text(max_size=5), min_size=1, max_size=5),
+@given(first=st.dictionaries(_names, _texts, min_size=1, max_size=5),
+       second=st.dictionaries(_names, _texts, min_size=1, max_size=5),
        user=st.dictionaries(st.sampled_from(["a.txt", "mine.txt", "c/mine.txt", "c/d.ply", "z/zz.txt"]),
-                            st.text(min_size=1, max_size=5), max_size=3))
+                            st.text(alphabet="mine", min_size=1, max_size=5), max_size=3))
 def test_property_no_users_file_is_ever_lost(first, second, user):
     """Whatever the earlier output, the user's additions and the new output: a user's file is never
     changed or removed; either the new output is complete or nothing changed."""

@@ -412,8 +412,9 @@ def measure_cmd(
         size = tuple(sysf.image_size)
         a = _parse_uv(from_, "--from", size) if from_ else None
         b = _parse_uv(to, "--to", size) if to else None
-        target = check_output_folder(overlay, "measure", inputs=[*frames, system], option="--overlay") \
-            if overlay else None
+        target = None
+        if overlay is not None:
+            target = check_output_folder(overlay, "measure", inputs=[*frames, system], option="--overlay")
         ruler = Ruler(sysf, RulerOptions(measure=MeasureOptions(max_snap_px=max_snap_px)), source=str(system))
         paths = _frames(frames)
         images = [(p, read_image(p)) for p in paths]  # read all first: a bad file stops before any output

@@ -1,12 +1,14 @@
 """Progress of long work: a live bar on a terminal, a line at intervals in a log.
 
 Rich draws bars and spinners only on a terminal; in a CI log or ``2> run.log`` it would print
-nothing until the end. :class:`Reporter` prints there instead a line when a stage starts and then
-every ``interval_s`` seconds: elapsed time, stage, count and what it is doing.
+nothing until the end. :class:`Reporter` prints there instead a line when a stage starts and ends,
+and every ``interval_s`` seconds in between (from a heartbeat thread when the work itself reports
+nothing for that long): elapsed time, stage, count and what it is doing.
 """
 
 from __future__ import annotations
 
+import threading
 import time
 
 from rich.console import Console
@@ -38,7 +40,7 @@ class Reporter:
     ['reconstructing: 0/2', 'reconstructing: 1/2 frame a', 'reconstructing: 2/2 frame b', 'reconstructing: done (2/2)']
     """
 
-    def __init__(self, console: Console, interval_s: float = 5.0, live: bool | None = None):
+    def __init__(self, console: Console, interval_s: float = 10.0, live: bool | None = None):
         self.console = console
         self.interval_s = float(interval_s)
         self.live = console.is_terminal if live is None else live
@@ -50,6 +52,9 @@ class Reporter:
         self._label = ""
         self._done = 0
         self._total: int | None = None
+        self._lock = threading.Lock()  # the heartbeat prints from its own thread
+        self._stop = threading.Event()
+        self._heart: threading.Thread | None = None
 
     # ------------------------------------------------------------------ context
     def __enter__(self) -> Reporter:
@@ -58,17 +63,33 @@ class Reporter:
                                       MofNCompleteColumn(), TimeElapsedColumn(), console=self.console,
                                       transient=True)
             self._progress.__enter__()
+        elif self.interval_s > 0:
+            self._heart = threading.Thread(target=self._beat, name="endo3d-progress", daemon=True)
+            self._heart.start()
         return self
 
     def __exit__(self, *exc) -> None:
+        self._stop.set()
+        if self._heart is not None:
+            self._heart.join()
         self._end_stage(failed=exc[0] is not None)
         if self._progress is not None:
             self._progress.__exit__(*exc)
             self._progress = None
 
+    def _beat(self) -> None:
+        while not self._stop.wait(min(1.0, self.interval_s)):
+            with self._lock:
+                if self._stage and time.monotonic() - self._last_line >= self.interval_s:
+                    self._line()
+
     # ------------------------------------------------------------------ the stages
     def stage(self, name: str, total: int | None = None) -> None:
         """Start a stage (ending the one before); ``total``: how many steps it has, if known."""
+        with self._lock:
+            self._start(name, total)
+
+    def _start(self, name: str, total: int | None) -> None:
         self._end_stage()
         self._stage, self._label, self._done, self._total = name, "", 0, total
         if self._progress is not None:
@@ -78,11 +99,16 @@ class Reporter:
 
     def advance(self, n: int = 1, label: str | None = None) -> None:
         """``n`` more steps done; ``label`` says what the last one was."""
-        self._done += n
-        self.update(label)
+        with self._lock:
+            self._done += n
+            self._update(label, None, None)
 
     def update(self, label: str | None = None, done: int | None = None, total: int | None = None) -> None:
         """What the stage is doing now, and optionally its count and total."""
+        with self._lock:
+            self._update(label, done, total)
+
+    def _update(self, label: str | None, done: int | None, total: int | None) -> None:
         if label is not None:
             self._label = label
         if done is not None:
