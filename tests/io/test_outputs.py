@@ -341,3 +341,19 @@ def test_property_no_users_file_is_ever_lost(first, second, user):
                 assert not (out / rel).exists()
         for rel, text in placed.items():
             assert (out / rel).read_text() == text
+
+
+def test_a_killed_runs_folder_can_be_replaced(tmp_path):
+    """A run killed midway leaves an incomplete manifest and files that grew after it was written."""
+    s = StreamedOutput(check_output_folder(tmp_path / "run", "run", needs_overwrite=True))
+    s.begin()
+    s.file("results.jsonl").write_text("a\n")  # registered while empty-ish, then it grew: no finish()
+    with open(tmp_path / "run" / "results.jsonl", "a") as f:
+        f.write("b\n" * 100)
+    t = check_output_folder(tmp_path / "run", "run", needs_overwrite=True, overwrite=True)
+    s2 = StreamedOutput(t)
+    s2.begin()
+    assert not (tmp_path / "run" / "results.jsonl").exists()
+    s2.file("results.jsonl").write_text("new\n")
+    s2.finish()
+    assert read_manifest(tmp_path / "run").complete

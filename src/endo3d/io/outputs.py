@@ -68,7 +68,8 @@ class OutputError(InputError):
 class FileEntry(BaseModel):
     model_config = ConfigDict(extra="forbid")
     size: int = Field(ge=0)
-    sha256: str | None = None  # None while a streamed output is being written
+    # None while a streamed output is being written: its size then is only what it was at that time
+    sha256: str | None = None
 
 
 class Manifest(BaseModel):
@@ -197,12 +198,13 @@ def file_digest(path: str | Path) -> str:
 
 
 def _unchanged(path: Path, entry: FileEntry) -> bool:
-    """The file is still what endo3d wrote (a regular file of the recorded size and digest)."""
+    """The file is still what endo3d wrote: a regular file of the recorded size and digest (without a
+    digest, a file of a streamed output that did not finish: a regular file, of any size)."""
     if path.is_symlink() or not path.is_file():
         return False
-    if path.stat().st_size != entry.size:
-        return False
-    return entry.sha256 is None or file_digest(path) == entry.sha256
+    if entry.sha256 is None:
+        return True
+    return path.stat().st_size == entry.size and file_digest(path) == entry.sha256
 
 
 def _verify_earlier(folder: Path, m: Manifest) -> None:
@@ -370,7 +372,7 @@ def _remove_earlier(out: Path, earlier: Manifest, keep: set[str], keep_folders: 
     """Remove the earlier output's files that the new one does not replace, then its emptied folders."""
     for rel, entry in earlier.files.items():
         p = out / rel
-        if rel not in keep and _safe_rel(rel) and _unchanged(p, FileEntry(size=entry.size)):
+        if rel not in keep and _safe_rel(rel) and _unchanged(p, FileEntry(size=0)):
             p.unlink()
     for rel in sorted(earlier.folders, key=lambda r: -len(Path(r).parts)):
         p = out / rel
@@ -509,8 +511,10 @@ class StreamedOutput:
         entries = {}
         for rel in self._files:
             p = self.path / rel
-            if p.is_file():
-                entries[rel] = FileEntry(size=p.stat().st_size, sha256=file_digest(p) if complete else None)
+            if complete and p.is_file():
+                entries[rel] = FileEntry(size=p.stat().st_size, sha256=file_digest(p))
+            elif not complete:  # registered before it is written: listed already, without a digest
+                entries[rel] = FileEntry(size=p.stat().st_size if p.is_file() else 0)
         c = self.target.command
         _write_manifest(self.path, Manifest(command=c, generator=f"endo3d {__version__} {c}", complete=complete,
                                             files=entries, folders=self._folders()))
