@@ -98,7 +98,7 @@ def test_invalid_scene_names_the_field(tmp_path):
     sc.write_text(json.dumps({"name": "bad", "primitives": [{"type": "sphere", "centre": [0, 0, 20], "radius_mm": -1}]}))
     r = _run(["simulate", "--out", str(tmp_path / "x"), "--scene", str(sc), *SMALL])
     assert r.exit_code == 2
-    assert "primitives.0.sphere.radius_mm" in r.output
+    assert "field 'primitives[0].radius_mm'" in r.output
     assert not (tmp_path / "x").exists()
 
 

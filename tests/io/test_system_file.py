@@ -43,13 +43,16 @@ def test_other_pattern_is_an_error(tmp_path):
 
 
 @pytest.mark.parametrize("mutate,words", [
-    (lambda d: d.update(version=2), "version: calibration file version 2 is not supported"),
-    (lambda d: d.update(kind="something"), "kind: not an endo3d calibration file"),
-    (lambda d: d["camera"].update(fx=-1.0), "camera.fx"),
-    (lambda d: d["camera"].update(model="pinhole"), "camera.model"),
-    (lambda d: d["stripes"][0]["surface"].update(model="cone"), "cone surface needs"),
-    (lambda d: d.update(stripes=[]), "stripes"),
-    (lambda d: d.update(unexpected=1), "unexpected"),
+    (lambda d: d.update(version=2), "field 'version': calibration file version 2 is not supported"),
+    (lambda d: d.update(kind="something"), "field 'kind': not an endo3d calibration file"),
+    (lambda d: d["camera"].update(fx=-1.0), "field 'camera.fx': must be greater than 0"),
+    (lambda d: d["camera"].update(model="pinhole"), "field 'camera.model'"),
+    (lambda d: d["stripes"][0]["surface"].update(model="cone"), "field 'stripes[0].surface': a cone surface needs"),
+    (lambda d: d["stripes"][0]["surface"].update(normal=[0, 0, 0]), "field 'stripes[0].surface.normal': must be a finite"),
+    (lambda d: d.update(stripes=[]), "field 'stripes': must have at least 1 item, got 0"),
+    (lambda d: d.update(unexpected=1), "field 'unexpected': not a known field"),
+    (lambda d: d.update(image_size=[640]), "field 'image_size[1]': missing"),
+    (lambda d: d["camera"].update(cx="nan"), "field 'camera.cx': must be a finite number, got NaN"),
 ])
 def test_invalid_files_name_the_field(tmp_path, mutate, words):
     d = json.loads(_system().model_dump_json())
@@ -58,7 +61,7 @@ def test_invalid_files_name_the_field(tmp_path, mutate, words):
     p.write_text(json.dumps(d))
     with pytest.raises(InputError) as e:
         load_system(p)
-    assert words in str(e.value) and str(p) in str(e.value)
+    assert str(e.value).startswith(f"{p}: {words}"), str(e.value)
 
 
 def test_missing_and_corrupt(tmp_path):

@@ -29,17 +29,18 @@ def test_round_trip_through_json(tmp_path):
 
 @pytest.mark.parametrize("patch,field,words", [
     ({"projector": {"t_mm": [0.0, 0.0, 0.0]}}, "projector.t_mm", "baseline"),
+    ({"projector": {"t_mm": [5.0, 0.0]}}, "projector.t_mm[2]", "missing"),
     ({"camera": {"width": 0}}, "camera.width", "greater than 0"),
     ({"camera": {"fx": -5.0}}, "camera.fx", "greater than 0"),
     ({"camera": {"model": "radtan", "dist": [-0.45, 0.0, 0.0, 0.0, 0.0], "fx": 600.0, "fy": 600.0}},
-     "camera", "folds over"),
-    ({"camera": {"dist": [0.1, 0.2]}}, "camera", "4 coefficients"),
-    ({"camera": {"cx": 5000.0}}, "camera", "cx"),
+     "camera.dist", "folds over"),
+    ({"camera": {"dist": [0.1, 0.2]}}, "camera.dist", "4 coefficients"),
+    ({"camera": {"cx": 5000.0}}, "camera.cx", "inside the image"),
     ({"laser": {"wavelength_nm": 2000.0}}, "laser.wavelength_nm", "less than or equal"),
     ({"laser": {"speckle_contrast": 1.5}}, "laser.speckle_contrast", "1"),
     ({"optics": {"vignetting": -0.1}}, "optics.vignetting", "greater than or equal"),
     ({"version": 7}, "version", "unsupported"),
-    ({"colour": "red"}, "colour", "Extra inputs"),
+    ({"colour": "red"}, "colour", "not a known field"),
 ])
 def test_invalid_device_names_the_field(patch, field, words):
     base = json.loads(device_to_json(default_device()))
@@ -51,14 +52,14 @@ def test_invalid_device_names_the_field(patch, field, words):
     with pytest.raises(DeviceError) as e:
         device_from_dict(base, "device.json")
     msg = str(e.value)
-    assert msg.startswith("device.json: " + field), msg
+    assert msg.startswith(f"device.json: field '{field}': "), msg
     assert words in msg, msg
     assert "\n" not in msg
 
 
 def test_radtan_lens_over_180_degrees_is_refused():
     """A pinhole-based model cannot see 180 degrees: the error says so and points to the fisheye model."""
-    with pytest.raises(DeviceError, match="^d: camera.fov_deg: .*180 degrees.*fisheye"):
+    with pytest.raises(DeviceError, match="^d: field 'camera.fov_deg': .*180 degrees.*fisheye"):
         device_from_dict({"camera": {"model": "radtan", "fov_deg": 185.0, "dist": [0.0, 0.0, 0.0, 0.0, 0.0]}}, "d")
     # the same field of view is fine for a fisheye lens, and fx follows from it
     dev = device_from_dict({"camera": {"model": "fisheye", "fov_deg": 185.0}})

@@ -113,18 +113,34 @@ def test_nearest_surface_wins_and_misses_are_inf():
     ({"name": "x", "primitives": []}, "primitives"),
     ({"name": "x y", "primitives": [{"type": "plane", "point": [0, 0, 30], "normal": [0, 0, 1]}]}, "name"),
     ({"name": "x", "primitives": [{"type": "plane", "point": [0, 0, 30], "normal": [0, 0, 0]}]},
-     "primitives.0.plane.normal"),
+     "primitives[0].normal"),
     ({"name": "x", "primitives": [{"type": "lumen", "axis_point": [0, 0, 0], "axis_dir": [0, 0, 1],
-                                   "radius_mm": 0.5}]}, "primitives.0.lumen.radius_mm"),
-    ({"name": "x", "primitives": [{"type": "cone"}]}, "primitives.0"),
+                                   "radius_mm": 0.5}]}, "primitives[0].radius_mm"),
+    ({"name": "x", "primitives": [{"type": "cone"}]}, "primitives[0].type"),
+    ({"name": "x", "primitives": [{"point": [0, 0, 30]}]}, "primitives[0].type"),
     ({"name": "x", "primitives": [{"type": "plane", "point": [0, 0, -5], "normal": [0, 0, 1]}]}, "primitives"),
     ({"name": "x", "version": 3, "primitives": [{"type": "plane", "point": [0, 0, 5], "normal": [0, 0, 1]}]},
      "version"),
+    ({"name": "x", "primitives": [{"type": "bumpy", "host": {"type": "plane", "point": [0, 0, 30],
+                                                             "normal": [0, 0, 0]}, "bumps": []}]},
+     "primitives[0].host.normal"),
+    # model-wide checks of a primitive name their field: it goes into the path, not a bare "normal:"
+    ({"name": "x", "primitives": [{"type": "step", "point": [0, 0, 30], "normal": [0, 0, 0], "step_dir": [1, 0, 0],
+                                   "height_mm": 1.0}]}, "primitives[0].normal"),
+    ({"name": "x", "primitives": [{"type": "step", "point": [0, 0, 30], "normal": [0, 0, 1], "step_dir": [0, 0, 2],
+                                   "height_mm": 1.0}]}, "primitives[0].step_dir"),
+    ({"name": "x", "primitives": [{"type": "capsule", "p0": [0, 0, 20], "p1": [0, 0, 20], "radius_mm": 1.0}]},
+     "primitives[0].p1"),
+    ({"name": "x", "primitives": [{"type": "plane", "point": [0, 0, 30], "normal": [0, 0, 1]}],
+      "polyps": [{"kind": "cap", "diameter_mm": 3, "height_mm": 1, "base_centre": ["inf", 0, 30]}]},
+     "polyps[0].base_centre[0]"),
 ])
 def test_invalid_scene_names_the_field(data, field):
     with pytest.raises(SceneError) as e:
         scene_from_dict(data, "scene.json")
-    assert str(e.value).startswith(f"scene.json: {field}"), str(e.value)
+    msg = str(e.value)
+    assert msg.startswith(f"scene.json: field '{field}': "), msg
+    assert "\n" not in msg and ": Field required" not in msg and "Value error" not in msg
 
 
 def test_scene_file_round_trip_and_errors(tmp_path):

@@ -6,9 +6,9 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from endo3d.io.errors import InputError, format_validation_error, read_json_object
+from endo3d.io.errors import read_json_object, validate_file_model
 
 #: ArUco dictionaries endo3d knows by name (OpenCV's predefined ones).
 ARUCO_DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_5X5_100", "DICT_6X6_50", "DICT_6X6_250")
@@ -84,10 +84,7 @@ def load_board(path: str | Path) -> Board:
     """Read and validate ``board.json``; :class:`InputError` naming the file and field."""
     path = Path(path)
     data = read_json_object(path, missing_hint="the calibration folder must hold board.json")
-    try:
-        return Board.model_validate(data)
-    except ValidationError as err:
-        raise InputError(format_validation_error(err, str(path))) from None
+    return validate_file_model(Board, data, str(path))
 
 
 def board_to_json(board: Board) -> str:

@@ -13,14 +13,14 @@ the first and last pixel centres. Intensity is the PNG value / 65535 (or a float
 
 from __future__ import annotations
 
-import json
+import os
 from pathlib import Path
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
 from endo3d.io.atomic import staged_folder
-from endo3d.io.errors import InputError, format_validation_error
+from endo3d.io.errors import InputError, field_error, read_json_object, validate_file_model
 from endo3d.io.images import read_image, write_png
 from endo3d.patterns.builtin import BUILTIN, builtin_pattern
 from endo3d.patterns.pattern import Pattern, Stripe
@@ -75,35 +75,71 @@ def load_pattern(path: str | Path) -> Pattern:
     """Read a pattern folder (or its ``pattern.json``); :class:`InputError` naming the file and field."""
     path = Path(path)
     jpath = path / "pattern.json" if path.is_dir() else path
-    try:
-        data = json.loads(jpath.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{jpath}: no such file (a pattern folder holds pattern.json and its image)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise InputError(f"{jpath}: not valid JSON ({err})") from None
-    try:
-        pf = PatternFile.model_validate(data)
-    except ValidationError as err:
-        raise InputError(format_validation_error(err, str(jpath))) from None
+    data = read_json_object(jpath, missing_hint="a pattern folder holds pattern.json and its image")
+    pf = validate_file_model(PatternFile, data, str(jpath))
     if pf.version != PATTERN_FILE_VERSION:
-        raise InputError(f"{jpath}: version: unsupported pattern file version {pf.version}, "
-                         f"this endo3d reads version {PATTERN_FILE_VERSION}")
-    ipath = jpath.parent / pf.image
-    if ipath.suffix == ".npy":
-        try:
-            img = np.load(ipath, allow_pickle=False).astype(np.float32)
-        except (OSError, ValueError) as err:
-            raise InputError(f"{ipath}: not a readable .npy array ({err})") from None
-    else:
-        raw = read_image(ipath)
-        if raw.ndim != 2:
-            raise InputError(f"{ipath}: a pattern image must be single-channel (grey)")
-        img = raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)
+        raise InputError(field_error(str(jpath), "version", f"unsupported pattern file version {pf.version}, "
+                                     f"this endo3d reads version {PATTERN_FILE_VERSION}"))
+    img = _pattern_image(jpath, pf.image)
     try:
         return Pattern(pf.name, img, pf.alpha_range, pf.beta_range, pf.wavelength_nm,
                        tuple(Stripe(**s.model_dump()) for s in pf.stripes))
     except ValueError as err:
-        raise InputError(f"{jpath}: {err}") from None
+        raise InputError(field_error(str(jpath), "", str(err))) from None
+
+
+def _pattern_image(jpath: Path, name: str) -> np.ndarray:
+    """The intensity image ``name`` of ``jpath``'s folder as (rows, cols) float32 in [0, 1].
+
+    The name must stay inside the folder (a pattern folder is copied and moved whole).
+    """
+    rel = Path(name)
+    if "\0" in name or rel.is_absolute() or ".." in rel.parts:
+        raise InputError(field_error(str(jpath), "image", f"must name a file inside the pattern folder, got {name!r}"))
+    ipath = jpath.parent / rel
+    if ipath.suffix == ".npy":
+        img = _read_npy(ipath, jpath)
+        if img.ndim == 2 and not (np.all(np.isfinite(img)) and img.min() >= 0):
+            raise InputError(f"{ipath}: intensities must be finite and non-negative")
+    else:
+        if not ipath.exists():
+            raise InputError(f"{ipath}: no such file (named by {jpath})")
+        raw = read_image(ipath)
+        if raw.ndim != 2:
+            raise InputError(f"{ipath}: a pattern image must be single-channel (grey)")
+        img = raw.astype(np.float32) / (65535.0 if raw.dtype == np.uint16 else 255.0)
+    if img.ndim != 2 or min(img.shape) < 2:
+        raise InputError(f"{ipath}: a pattern image must be 2D and at least 2x2, got shape {img.shape}")
+    return img
+
+
+def _read_npy(ipath: Path, jpath: Path) -> np.ndarray:
+    """A ``.npy`` array of real numbers as float32, its header checked against the file's size first
+    (a damaged header may state any shape, and numpy would allocate it)."""
+    fmt = np.lib.format
+    try:
+        with open(ipath, "rb") as f:
+            version = fmt.read_magic(f)
+            if version not in ((1, 0), (2, 0)):
+                raise InputError(f"{ipath}: unsupported .npy format version {version}")
+            read_header = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+            shape, fortran, dtype = read_header(f)
+            if dtype.kind not in "biuf":
+                raise InputError(f"{ipath}: a pattern array must hold real numbers, got dtype {dtype}")
+            count = int(np.prod(shape, dtype=object))
+            left = os.fstat(f.fileno()).st_size - f.tell()
+            if count * dtype.itemsize != left:
+                raise InputError(f"{ipath}: not a readable .npy array (its header states shape {shape}, "
+                                 f"{count * dtype.itemsize} bytes; the file holds {left})")
+            arr = np.fromfile(f, dtype=dtype, count=count)
+    except FileNotFoundError:
+        raise InputError(f"{ipath}: no such file (named by {jpath})") from None
+    except InputError:
+        raise
+    except Exception as err:  # noqa: BLE001 - numpy parses the header with ast and tokenize: damage raises what they raise
+        why = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise InputError(f"{ipath}: not a readable .npy array ({why})") from None
+    return arr.reshape(shape, order="F" if fortran else "C").astype(np.float32)
 
 
 def resolve_pattern(spec: str) -> Pattern:

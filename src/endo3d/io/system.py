@@ -13,13 +13,13 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from endo3d import __version__
 from endo3d.geometry.camera import Camera
 from endo3d.geometry.projector import Projector, rotation_from_rotvec
 from endo3d.geometry.rays import ConeSurface, PlaneSurface
-from endo3d.io.errors import InputError, format_validation_error, read_json_object
+from endo3d.io.errors import InputError, field_error, read_json_object, validate_file_model
 from endo3d.patterns.pattern import Pattern
 
 SYSTEM_FILE_VERSION = 1
@@ -91,12 +91,29 @@ class SplineEntry(_M):
     bbox: tuple[float, float, float, float]
     rms_mm: float = Field(ge=0)
 
-    @field_validator("coeffs")
+    @field_validator("tx", "ty", "coeffs", "bbox")
     @classmethod
     def _finite(cls, v):
         if not np.all(np.isfinite(v)):
-            raise ValueError("coefficients must be finite")
+            raise ValueError("must be finite")
         return v
+
+    @model_validator(mode="after")
+    def _shape(self) -> SplineEntry:
+        # what the reconstruction's B-spline needs: knots in order, enough of them, one coefficient
+        # per pair of basis functions
+        for name, t, k in (("tx", self.tx, self.kx), ("ty", self.ty, self.ky)):
+            if len(t) < 2 * (k + 1):
+                raise ValueError(f"{name}: a degree-{k} spline needs at least {2 * (k + 1)} knots, got {len(t)}")
+            if np.any(np.diff(t) < 0):
+                raise ValueError(f"{name}: the knots must not decrease")
+        n = (len(self.tx) - self.kx - 1) * (len(self.ty) - self.ky - 1)
+        if len(self.coeffs) != n:
+            raise ValueError(f"coeffs: the knots and degrees give {n} coefficients, got {len(self.coeffs)}")
+        x0, x1, y0, y1 = self.bbox
+        if not (x0 <= x1 and y0 <= y1):
+            raise ValueError(f"bbox: must be (x0, x1, y0, y1) with x0 <= x1 and y0 <= y1, got {list(self.bbox)}")
+        return self
 
 
 class StripeEntry(_M):
@@ -197,26 +214,32 @@ def load_system(path: str | Path, pattern: Pattern | None = None) -> SystemFile:
     path = Path(path)
     data = read_json_object(path, missing_hint="make one with endo3d calibrate")
     if data.get("kind") != SYSTEM_KIND:
-        raise InputError(f"{path}: kind: not an endo3d calibration file")
+        raise InputError(field_error(str(path), "kind", "not an endo3d calibration file"))
     if data.get("version") != SYSTEM_FILE_VERSION:
-        raise InputError(f"{path}: version: calibration file version {data.get('version')!r} is not supported "
-                         f"(this endo3d {__version__} reads version {SYSTEM_FILE_VERSION}); recalibrate")
-    try:
-        sf = SystemFile.model_validate(data)
-    except ValidationError as err:
-        raise InputError(format_validation_error(err, str(path))) from None
-    try:
-        sf.camera.to_camera()
-        for s in sf.stripes:
-            s.surface.to_surface()
-        if sf.projector is not None:
-            sf.projector.to_projector()
-    except ValueError as err:
-        raise InputError(f"{path}: {err}") from None
+        raise InputError(field_error(str(path), "version", f"calibration file version {_short(data.get('version'))} "
+                                     f"is not supported (this endo3d {__version__} reads version "
+                                     f"{SYSTEM_FILE_VERSION}); recalibrate"))
+    sf = validate_file_model(SystemFile, data, str(path))
+    checks = [("camera", sf.camera.to_camera)]
+    checks += [(f"stripes[{i}].surface", s.surface.to_surface) for i, s in enumerate(sf.stripes)]
+    if sf.projector is not None:
+        checks.append(("projector", sf.projector.to_projector))
+    for where, check in checks:
+        try:
+            check()
+        except ValueError as err:  # the geometry's own checks name the field of the part they build
+            raise InputError(field_error(str(path), where, str(err))) from None
     if pattern is not None and (sf.pattern.fingerprint != pattern_fingerprint(pattern)):
-        raise InputError(f"{path}: pattern: this calibration was made for pattern {sf.pattern.name!r} "
-                         f"({sf.pattern.fingerprint}), not for {pattern.name!r} ({pattern_fingerprint(pattern)})")
+        raise InputError(field_error(str(path), "pattern", f"this calibration was made for pattern {sf.pattern.name!r} "
+                                     f"({sf.pattern.fingerprint}), not for {pattern.name!r} "
+                                     f"({pattern_fingerprint(pattern)})"))
     return sf
+
+
+def _short(value, limit: int = 40) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a corrupt file may hold anything there)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def check_frame_size(image: np.ndarray, system: SystemFile, source: str = "system.json", name: str = "frame") -> None:

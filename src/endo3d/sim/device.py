@@ -11,10 +11,10 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from endo3d.geometry.camera import N_DIST, Camera
-from endo3d.io.errors import InputError, format_validation_error, read_json_object
+from endo3d.io.errors import InputError, read_json_object, validate_file_model
 from endo3d.geometry.projector import Projector, rotation_from_rotvec
 
 DEVICE_FILE_VERSION = 1
@@ -42,41 +42,39 @@ class CameraSpec(_Strict):
     fov_deg: float | None = Field(None, gt=0.0, le=270.0,
                                   description="diagonal field of view; when given, fx = fy are derived from it")
 
-    @model_validator(mode="before")
-    @classmethod
-    def _focal_from_fov(cls, data):
-        if not isinstance(data, dict) or data.get("fov_deg") is None:
-            return data
-        model = data.get("model", "fisheye")
-        fov = float(data["fov_deg"])
-        if model == "radtan" and fov >= 180.0:
-            raise ValueError(f"fov_deg: a radial-tangential lens cannot see 180 degrees or more (allowed: below 180), "
-                             f"got {fov:g}; use the fisheye model")
-        w, h = int(data.get("width", 1920)), int(data.get("height", 1080))
-        default_dist = cls.model_fields["dist"].default if model == "fisheye" else (0.0,) * 5
-        dist = tuple(data.get("dist", default_dist))
-        if model not in N_DIST or len(dist) != N_DIST[model] or w <= 0 or h <= 0:
-            return data  # the field validators report these
-        half = np.radians(fov / 2)
-        r_und = np.tan(half) if model == "radtan" else half
-        r2 = r_und * r_und
-        if model == "radtan":
-            k1, k2, _, _, k3 = dist
-            r_d = r_und * (1 + r2 * (k1 + r2 * (k2 + r2 * k3)))
-        else:
-            k1, k2, k3, k4 = dist
-            r_d = r_und * (1 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4))))
-        if not r_d > 0:
-            raise ValueError(f"fov_deg: the distortion folds over before {fov:g} degrees")
-        f = float(np.hypot(w / 2, h / 2) / r_d)
-        return {**data, "fx": f, "fy": f}
-
     @model_validator(mode="after")
     def _check(self) -> CameraSpec:
         if len(self.dist) != N_DIST[self.model]:
             raise ValueError(f"dist: the {self.model} model takes {N_DIST[self.model]} coefficients, got {len(self.dist)}")
+        if self.fov_deg is not None:
+            # the fields are validated (types, ranges) by now: the focal length follows from them
+            f = self._focal_from_fov()
+            object.__setattr__(self, "fx", f)
+            object.__setattr__(self, "fy", f)
         self.to_camera()  # raises ValueError naming the field
         return self
+
+    def _focal_from_fov(self) -> float:
+        """fx = fy that give the diagonal field of view ``fov_deg`` through the lens's distortion."""
+        fov = self.fov_deg
+        if self.model == "radtan" and fov >= 180.0:
+            raise ValueError(f"fov_deg: a radial-tangential lens cannot see 180 degrees or more (allowed: below 180), "
+                             f"got {fov:g}; use the fisheye model")
+        half = np.radians(fov / 2)
+        r_und = np.tan(half) if self.model == "radtan" else half
+        r2 = r_und * r_und
+        if self.model == "radtan":
+            k1, k2, _, _, k3 = self.dist
+            r_d = r_und * (1 + r2 * (k1 + r2 * (k2 + r2 * k3)))
+        else:
+            k1, k2, k3, k4 = self.dist
+            r_d = r_und * (1 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4))))
+        if not (math.isfinite(r_d) and r_d > 0):
+            raise ValueError(f"fov_deg: the distortion folds over before {fov:g} degrees")
+        f = float(np.hypot(self.width / 2, self.height / 2) / r_d)
+        if not math.isfinite(f):
+            raise ValueError(f"fov_deg: gives no finite focal length with this distortion, got {fov:g} degrees")
+        return f
 
     def to_camera(self) -> Camera:
         return Camera(self.model, self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.dist))
@@ -166,10 +164,7 @@ class DeviceSpec(_Strict):
 
 def device_from_dict(data: dict, source: str = "device") -> DeviceSpec:
     """Validate a device description; :class:`DeviceError` naming the field on failure."""
-    try:
-        return DeviceSpec.model_validate(data)
-    except ValidationError as err:
-        raise DeviceError(format_validation_error(err, source)) from None
+    return validate_file_model(DeviceSpec, data, source, DeviceError)
 
 
 def load_device(path: str | Path) -> DeviceSpec:

@@ -15,9 +15,9 @@ from pathlib import Path
 from typing import Annotated, Literal, Union
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from endo3d.io.errors import InputError, read_json_object
+from endo3d.io.errors import InputError, read_json_object, validate_file_model
 from endo3d.sim import _kernels as _k
 
 SCENE_FILE_VERSION = 1
@@ -73,9 +73,10 @@ class _Prim(BaseModel):
     name: str = ""
 
     @staticmethod
-    def _nonzero(v: Vec3, what: str) -> Vec3:
-        if math.sqrt(sum(x * x for x in v)) < 1e-9:
-            raise ValueError(f"{what} must be a non-zero vector")
+    def _nonzero(v: Vec3, what: str = "") -> Vec3:
+        """``v``, or ValueError when it has no direction (``what``: the field, for a model-wide check)."""
+        if not math.hypot(*v) >= 1e-9:
+            raise ValueError(f"{what + ': ' if what else ''}must be a non-zero vector, got {list(v)}")
         return v
 
 
@@ -89,7 +90,7 @@ class Plane(_Prim):
     @field_validator("normal")
     @classmethod
     def _n(cls, v):
-        return cls._nonzero(v, "normal")
+        return cls._nonzero(v)
 
     def _kernel_table(self):
         return _k.KIND_PLANE, _rows(_unit(self.normal), self.point)[None, :]
@@ -153,7 +154,7 @@ class Lumen(_Prim):
     @field_validator("axis_dir")
     @classmethod
     def _a(cls, v):
-        return cls._nonzero(v, "axis_dir")
+        return cls._nonzero(v)
 
     def _radial(self, X: np.ndarray) -> np.ndarray:
         a = _unit(self.axis_dir)
@@ -232,6 +233,16 @@ class StepEdge(_Prim):
     step_dir: Vec3
     height_mm: float = Field(gt=0.0, le=30.0)
 
+    @model_validator(mode="after")
+    def _directions(self) -> StepEdge:
+        # the step runs across the wall: step_dir needs a part along the wall, off the normal
+        self._nonzero(self.normal, "normal")
+        n = _unit(self.normal)
+        s = np.asarray(self.step_dir, dtype=np.float64)
+        if not np.linalg.norm(s - (s @ n) * n) >= 1e-9 * max(1.0, float(np.linalg.norm(s))):
+            raise ValueError(f"step_dir: must have a part along the wall (not parallel to normal), got {list(self.step_dir)}")
+        return self
+
     def _kernel_table(self):
         n = _unit(self.normal)
         s = _unit(np.asarray(self.step_dir) - (np.asarray(self.step_dir) @ n) * n)
@@ -249,6 +260,12 @@ class Capsule(_Prim):
     p0: Vec3
     p1: Vec3
     radius_mm: float = Field(gt=0.1, le=20.0)
+
+    @model_validator(mode="after")
+    def _length(self) -> Capsule:
+        if not math.dist(self.p0, self.p1) >= 1e-6:
+            raise ValueError(f"p1: must differ from p0 (a capsule has a length), got {list(self.p1)}")
+        return self
 
     def _kernel_table(self):
         p0, p1 = np.asarray(self.p0, dtype=np.float64), np.asarray(self.p1, dtype=np.float64)
@@ -376,18 +393,7 @@ def cast_rays_into(scene: Scene, origin: np.ndarray, dirs: np.ndarray, t: np.nda
 
 def scene_from_dict(data: dict, source: str = "scene") -> Scene:
     """Validate a scene description; :class:`SceneError` naming the field on failure."""
-    try:
-        return Scene.model_validate(data)
-    except ValidationError as err:
-        first = err.errors()[0]
-        msg = first["msg"].removeprefix("Value error, ")
-        loc = ".".join(str(p) for p in first["loc"])
-        if not loc:
-            # a whole-scene check names its field at the start of its message ("primitives: ...")
-            head = msg.split(":", 1)[0]
-            if head not in Scene.model_fields:
-                loc = "(root)"
-        raise SceneError(f"{source}: {loc}: {msg}" if loc else f"{source}: {msg}") from None
+    return validate_file_model(Scene, data, source, SceneError)
 
 
 def load_scene(path: str | Path) -> Scene:
