@@ -112,7 +112,7 @@ def test_a_header_stating_a_huge_image_is_refused_before_decoding(tmp_path):
     ihdr[0:8] = struct.pack(">II", 60000, 60000)
     path = tmp_path / "huge.png"
     path.write_bytes(PNG[:8] + _chunk(b"IHDR", bytes(ihdr)) + b"".join(c[1:]))
-    with pytest.raises(InputError, match=f"huge.png: not a readable image: too large \\(60000x60000; .*{MAX_IMAGE_PIXELS}"):
+    with pytest.raises(InputError, match=rf"huge.png: not a readable image: too large \(60000x60000; .*{MAX_IMAGE_PIXELS}"):
         read_image(path)
     sof = JPEG.index(b"\xff\xc0")
     big = bytearray(JPEG)
@@ -141,9 +141,9 @@ def test_alpha_is_dropped_and_jpeg_and_palette_files_read(tmp_path):
     idx = (np.arange(32 * 48).reshape(32, 48) % 4).astype(np.uint8)
     raw = b"".join(b"\x00" + row.tobytes() for row in idx)
     palette = bytes([0, 0, 0, 255, 0, 0, 0, 255, 0, 0, 0, 255])
-    (tmp_path / "c.png").write_bytes(b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", struct.pack(">IIBBBBB", 48, 32, 8, 3, 0, 0, 0))
-                                     + _chunk(b"PLTE", palette) + _chunk(b"IDAT", zlib.compress(raw))
-                                     + _chunk(b"IEND", b""))
+    ihdr = _chunk(b"IHDR", struct.pack(">IIBBBBB", 48, 32, 8, 3, 0, 0, 0))
+    (tmp_path / "c.png").write_bytes(b"\x89PNG\r\n\x1a\n" + ihdr + _chunk(b"PLTE", palette)
+                                     + _chunk(b"IDAT", zlib.compress(raw)) + _chunk(b"IEND", b""))
     rgb = read_image(tmp_path / "c.png")
     assert rgb.shape == (32, 48, 3) and rgb[0, 1].tolist() == [255, 0, 0] and rgb[0, 2].tolist() == [0, 255, 0]
 

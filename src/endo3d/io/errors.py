@@ -96,8 +96,8 @@ _REPHRASE = ((re.compile(r"^Field required"), "missing"),
              (re.compile(r"^\w+ should have at (least|most) (\d+ items?) after validation, not (\d+)"),
               r"must have at \1 \2, got \3"),
              # a union told apart by a field ("type"): that field is the one to fix
-             (re.compile(r"^Input tag (.*) found using '(\w+)' does not match any of the expected tags: (.*)$", re.DOTALL),
-              r"\2: must be one of \3, got \1"),
+             (re.compile(r"^Input tag (.*) found using '(\w+)' does not match any of the expected tags: (.*)$",
+                         re.DOTALL), r"\2: must be one of \3, got \1"),
              (re.compile(r"^Unable to extract tag using discriminator '(\w+)'"), r"\1: missing"),
              (re.compile(r"^Input should be "), "must be "))
 

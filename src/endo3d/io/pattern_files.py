@@ -136,7 +136,7 @@ def _read_npy(ipath: Path, jpath: Path) -> np.ndarray:
         raise InputError(f"{ipath}: no such file (named by {jpath})") from None
     except InputError:
         raise
-    except Exception as err:  # noqa: BLE001 - numpy parses the header with ast and tokenize: damage raises what they raise
+    except Exception as err:  # noqa: BLE001 - numpy parses the header with ast and tokenize: it raises theirs
         why = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise InputError(f"{ipath}: not a readable .npy array ({why})") from None
     return arr.reshape(shape, order="F" if fortran else "C").astype(np.float32)

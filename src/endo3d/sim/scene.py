@@ -240,7 +240,8 @@ class StepEdge(_Prim):
         n = _unit(self.normal)
         s = np.asarray(self.step_dir, dtype=np.float64)
         if not np.linalg.norm(s - (s @ n) * n) >= 1e-9 * max(1.0, float(np.linalg.norm(s))):
-            raise ValueError(f"step_dir: must have a part along the wall (not parallel to normal), got {list(self.step_dir)}")
+            raise ValueError("step_dir: must have a part along the wall (not parallel to normal), "
+                             f"got {list(self.step_dir)}")
         return self
 
     def _kernel_table(self):
