@@ -40,6 +40,7 @@ from endo3d.patterns.pattern import Pattern, Stripe
 from endo3d.sim.device import DeviceError, DeviceSpec, default_device, device_to_json, load_device
 from endo3d.sim.scene import Scene, SceneError, cast_rays, load_scene
 from endo3d.video.sources import FolderSource, SourceOptions, VideoFileSource
+from png_chunks import png_chunk, png_chunks
 
 N_EXAMPLES = 1000
 FUZZ = settings(max_examples=N_EXAMPLES, deadline=None, derandomize=True, database=None,
@@ -301,22 +302,11 @@ def _corrupt_json(data, seed: dict) -> bytes:
 
 
 # ---------------------------------------------------------------------- PNG and JPEG corruption
-def _png_chunks(raw: bytes) -> list[bytes]:
-    pos, out = 8, []
-    while pos < len(raw):
-        n = struct.unpack(">I", raw[pos:pos + 4])[0]
-        out.append(raw[pos:pos + 12 + n])
-        pos += 12 + n
-    return out
-
-
-def _png_chunk(ctype: bytes, body: bytes) -> bytes:
-    return struct.pack(">I", len(body)) + ctype + body + struct.pack(">I", zlib.crc32(ctype + body))
 
 
 def _png_corruption(data, raw: bytes) -> bytes:
     """Chunk-level damage with valid CRCs: what byte-level damage cannot reach past the checksums."""
-    chunks = _png_chunks(raw)
+    chunks = png_chunks(raw)
     op = data.draw(st.sampled_from(["dup", "drop", "swap", "body", "ihdr", "extra"]), label="png_op")
     i = data.draw(st.integers(0, len(chunks) - 1), label="chunk")
     if op == "dup":
@@ -329,16 +319,16 @@ def _png_corruption(data, raw: bytes) -> bytes:
     elif op == "body":  # damage inside a chunk, checksum recomputed
         c = chunks[i]
         body = _byte_corruption(data, c[8:-4])
-        chunks[i] = _png_chunk(c[4:8], body)
+        chunks[i] = png_chunk(c[4:8], body)
     elif op == "ihdr":
         body = bytearray(chunks[0][8:-4])
         field = data.draw(st.sampled_from([(0, 4), (4, 4), (8, 1), (9, 1), (10, 1), (11, 1), (12, 1)]), label="field")
         value = data.draw(st.sampled_from([0, 1, 2, 3, 4, 6, 7, 8, 16, 255, 2**16, 2**31 - 1, 2**31, 2**32 - 1]))
         body[field[0]:field[0] + field[1]] = (value % 2 ** (8 * field[1])).to_bytes(field[1], "big")
-        chunks[0] = _png_chunk(b"IHDR", bytes(body))
+        chunks[0] = png_chunk(b"IHDR", bytes(body))
     else:  # an extra chunk: known ancillary, unknown critical or ancillary, or a palette
         ctype = data.draw(st.sampled_from([b"tEXt", b"gAMA", b"PLTE", b"tRNS", b"XYZW", b"abCd", b"IDAT", b"IEND"]))
-        chunks.insert(i, _png_chunk(ctype, data.draw(st.binary(max_size=40), label="body")))
+        chunks.insert(i, png_chunk(ctype, data.draw(st.binary(max_size=40), label="body")))
     return raw[:8] + b"".join(chunks)
 
 
@@ -429,8 +419,8 @@ def _palette_png() -> bytes:
     idx = (np.arange(H * W).reshape(H, W) % 16).astype(np.uint8)
     raw = b"".join(b"\x00" + row.tobytes() for row in idx)
     palette = bytes(np.repeat(np.arange(16, dtype=np.uint8) * 16, 3))
-    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", W, H, 8, 3, 0, 0, 0))
-            + _png_chunk(b"PLTE", palette) + _png_chunk(b"IDAT", zlib.compress(raw)) + _png_chunk(b"IEND", b""))
+    return (b"\x89PNG\r\n\x1a\n" + png_chunk(b"IHDR", struct.pack(">IIBBBBB", W, H, 8, 3, 0, 0, 0))
+            + png_chunk(b"PLTE", palette) + png_chunk(b"IDAT", zlib.compress(raw)) + png_chunk(b"IEND", b""))
 
 
 @pytest.fixture(scope="module")

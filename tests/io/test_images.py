@@ -13,6 +13,7 @@ import pytest
 
 from endo3d.io.errors import InputError
 from endo3d.io.images import MAX_IMAGE_PIXELS, _decoder_messages_dropped, read_image, write_png
+from png_chunks import png_chunk, png_chunks
 
 
 def _picture(shape, dtype=np.uint8) -> np.ndarray:
@@ -30,25 +31,14 @@ def _jpeg(img: np.ndarray) -> bytes:
     return cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
 
 
-def _chunk(ctype: bytes, body: bytes) -> bytes:
-    return struct.pack(">I", len(body)) + ctype + body + struct.pack(">I", zlib.crc32(ctype + body))
-
-
-def _chunks(png: bytes) -> list[bytes]:
-    pos, out = 8, []
-    while pos < len(png):
-        n = struct.unpack(">I", png[pos:pos + 4])[0]
-        out.append(png[pos:pos + 12 + n])
-        pos += 12 + n
-    return out
 
 
 def _bad_idat_valid_crc(png: bytes) -> bytes:
     """Damage inside the image data with the chunk's CRC recomputed: only the decoder can tell."""
-    c = _chunks(png)
+    c = png_chunks(png)
     body = bytearray(c[1][8:-4])
     body[len(body) // 2:len(body) // 2 + 8] = b"\xff" * 8
-    return png[:8] + c[0] + _chunk(b"IDAT", bytes(body)) + b"".join(c[2:])
+    return png[:8] + c[0] + png_chunk(b"IDAT", bytes(body)) + b"".join(c[2:])
 
 
 def _flip(data: bytes, at: int) -> bytes:
@@ -67,8 +57,8 @@ DAMAGED = [
     ("no_iend.png", PNG[:-12], "truncated PNG (ends after chunk IDAT, before IEND)"),
     ("signature.png", PNG[:6], "truncated PNG (ends inside the signature)"),
     ("crc.png", _flip(PNG, len(PNG) // 2), "corrupt PNG (CRC error in chunk IDAT)"),
-    ("ihdr_twice.png", PNG[:8] + _chunks(PNG)[0] + PNG[8:], "corrupt PNG (a second IHDR chunk)"),
-    ("idat_first.png", PNG[:8] + _chunks(PNG)[1] + _chunks(PNG)[0] + _chunks(PNG)[2],
+    ("ihdr_twice.png", PNG[:8] + png_chunks(PNG)[0] + PNG[8:], "corrupt PNG (a second IHDR chunk)"),
+    ("idat_first.png", PNG[:8] + png_chunks(PNG)[1] + png_chunks(PNG)[0] + png_chunks(PNG)[2],
      "corrupt PNG (the first chunk is IDAT, not IHDR)"),
     ("bad_data.png", _bad_idat_valid_crc(PNG), "corrupt PNG (its image data does not decode)"),
     ("text_mode.png", PNG.replace(b"\r\n", b"\n", 1), "corrupt PNG (damaged signature"),
@@ -107,11 +97,11 @@ def test_damage_inside_jpeg_scan_data_decodes_silently(tmp_path, capfd):
 
 
 def test_a_header_stating_a_huge_image_is_refused_before_decoding(tmp_path):
-    c = _chunks(PNG)
+    c = png_chunks(PNG)
     ihdr = bytearray(c[0][8:-4])
     ihdr[0:8] = struct.pack(">II", 60000, 60000)
     path = tmp_path / "huge.png"
-    path.write_bytes(PNG[:8] + _chunk(b"IHDR", bytes(ihdr)) + b"".join(c[1:]))
+    path.write_bytes(PNG[:8] + png_chunk(b"IHDR", bytes(ihdr)) + b"".join(c[1:]))
     with pytest.raises(InputError, match=rf"huge.png: not a readable image: too large \(60000x60000; .*{MAX_IMAGE_PIXELS}"):
         read_image(path)
     sof = JPEG.index(b"\xff\xc0")
@@ -141,9 +131,9 @@ def test_alpha_is_dropped_and_jpeg_and_palette_files_read(tmp_path):
     idx = (np.arange(32 * 48).reshape(32, 48) % 4).astype(np.uint8)
     raw = b"".join(b"\x00" + row.tobytes() for row in idx)
     palette = bytes([0, 0, 0, 255, 0, 0, 0, 255, 0, 0, 0, 255])
-    ihdr = _chunk(b"IHDR", struct.pack(">IIBBBBB", 48, 32, 8, 3, 0, 0, 0))
-    (tmp_path / "c.png").write_bytes(b"\x89PNG\r\n\x1a\n" + ihdr + _chunk(b"PLTE", palette)
-                                     + _chunk(b"IDAT", zlib.compress(raw)) + _chunk(b"IEND", b""))
+    ihdr = png_chunk(b"IHDR", struct.pack(">IIBBBBB", 48, 32, 8, 3, 0, 0, 0))
+    (tmp_path / "c.png").write_bytes(b"\x89PNG\r\n\x1a\n" + ihdr + png_chunk(b"PLTE", palette)
+                                     + png_chunk(b"IDAT", zlib.compress(raw)) + png_chunk(b"IEND", b""))
     rgb = read_image(tmp_path / "c.png")
     assert rgb.shape == (32, 48, 3) and rgb[0, 1].tolist() == [255, 0, 0] and rgb[0, 2].tolist() == [0, 255, 0]
 
