@@ -129,7 +129,8 @@ def _label_poses(found, pattern: Pattern, al: np.ndarray, R: np.ndarray, c: np.n
 
 def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) -> CodedCalibResult:
     """Calibrate camera and every stripe of a coded pattern from ``calib_dir`` (see the module docstring)."""
-    from endo3d.calib.system import _camera_and_pairs, light_sheet_points, white_board_pose
+    from endo3d.calib.pairs import light_sheet_points, pair_board_pose
+    from endo3d.calib.system import _camera_and_pairs
 
     if not any(s.dashed for s in pattern.stripes):
         raise InputError(f"pattern: {pattern.name!r} has {len(pattern.stripes)} stripes and no code: it cannot be "
@@ -145,16 +146,17 @@ def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) 
     zero_pts = []
     found = []
     sopt = StripeDetectOptions()
-    for k, (name, white, pat) in enumerate(loaded):
+    for k, pair in enumerate(loaded):
+        name, pat = pair.name, pair.pattern
         step(f"stripe pair {name} ({k + 1}/{len(loaded)})")
-        pose = white_board_pose(white, board, cam, options)
+        pose = pair_board_pose(pair, board, cam, w, options.camera, options.detect)
         if isinstance(pose, str):
             results.append(CodedPairResult(name, False, pose))
             continue
         R, t = pose
         zo = find_zero_order(pat, w, min_ratio=1.5)
         if not zo.found:
-            results.append(CodedPairResult(name, False, f"pattern frame: {zo.reason}"))
+            results.append(CodedPairResult(name, False, f"{pair.label}: {zo.reason}"))
             continue
         det = detect_stripes(pat, w, sopt)
         tri = det.track_indices()

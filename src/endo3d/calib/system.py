@@ -11,17 +11,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from endo3d import __version__
-from endo3d.calib.camera import CameraCalibOptions, CameraCalibResult, calibrate_camera, detect_board, load_camera_views
+from endo3d.calib.camera import CameraCalibOptions, CameraCalibResult, calibrate_camera, load_camera_views
 from endo3d.calib.laser import LaserCalibOptions, LaserCalibResult, PoseSheet, calibrate_light_sheet
-from endo3d.detect.line import LineDetectOptions, detect_line, laser_weights_from_frames
-from endo3d.geometry.camera import Camera
-from endo3d.io.board import Board, load_board
+from endo3d.calib.pairs import board_line_points, flat_field, laser_colour, load_pairs, pair_board_pose
+from endo3d.detect.line import LineDetectOptions, detect_line
+from endo3d.io.board import load_board
 from endo3d.io.errors import InputError
-from endo3d.io.images import read_image
 from endo3d.io.system import (SYSTEM_FILE_VERSION, CameraEntry, LaserEntry, PatternEntry, SplineEntry, StripeEntry,
                               SurfaceEntry, SystemFile, now_iso, pattern_fingerprint)
 from endo3d.patterns.pattern import Pattern
@@ -38,11 +36,15 @@ class CalibrateOptions:
 
 @dataclass
 class PairResult:
+    """What became of one board/pattern pair: used (with its points and depth) or refused (why)."""
+
     name: str
     ok: bool
     reason: str | None
     n_points: int = 0
     depth_mm: float | None = None
+    note: str = ""  # how the pair was taken (CalibPair.note)
+    file: str = ""  # its pattern frame's file name
 
 
 @dataclass
@@ -54,100 +56,18 @@ class SystemCalibResult:
     sheets: list[PoseSheet]
 
 
-def board_pose(camera: Camera, image_points: np.ndarray, object_points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Board pose (R_cam_from_board (3, 3), t_cam_from_board (3,) mm) from detected corners, any lens model."""
-    xy = camera.undistort_points(image_points)
-    ok = np.isfinite(xy).all(axis=1)
-    if ok.sum() < 6:
-        raise ValueError("too few board corners inside the lens' domain")
-    good, rvec, tvec = cv2.solvePnP(object_points[ok].astype(np.float64), xy[ok].astype(np.float64), np.eye(3),
-                                    None, flags=cv2.SOLVEPNP_ITERATIVE)
-    if not good:
-        raise ValueError("board pose estimation failed")
-    rvec, tvec = cv2.solvePnPRefineLM(object_points[ok].astype(np.float64), xy[ok].astype(np.float64), np.eye(3),
-                                      None, rvec, tvec)
-    R, _ = cv2.Rodrigues(rvec)
-    return R, tvec.ravel()
-
-
-def white_board_pose(white: np.ndarray, board: Board, camera: Camera, options: CalibrateOptions):
-    """(R_cam_from_board, t_cam_from_board) from the white frame of a pair, or the reason (str) it failed."""
-    det_b = detect_board(white, board, options.camera)
-    if not det_b.ok:
-        return f"white frame: {det_b.reason}"
-    try:
-        return board_pose(camera, det_b.image_points, det_b.object_points)
-    except ValueError as err:
-        return f"white frame: {err}"
-
-
-def light_sheet_points(camera: Camera, board: Board, R: np.ndarray, t: np.ndarray, uv: np.ndarray,
-                       margin_mm: float = 0.0, line_sigma_px: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
-    """Lift line pixels (N, 2) onto the board plane; keep those on the paper squares of the board.
-
-    Where the printed squares change from ink to paper under the line, the line's cross profile is
-    no longer symmetric and its centre is pulled toward the paper: points within 3 line widths of a
-    square edge are left out, and so are points on ink (a twentieth of the light, so noisy). Returns
-    (uv (M, 2), points (M, 3) mm, camera frame).
-    """
-    rays = camera.unproject(uv)
-    n = R[:, 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = (n @ t) / (rays @ n)
-    X = rays * s[:, None]
-    Xb = (X - t) @ R
-    w, h = board.size_mm
-    inside = (np.isfinite(Xb).all(axis=1) & (s > 0) & (Xb[:, 0] >= margin_mm) & (Xb[:, 0] <= w - margin_mm)
-              & (Xb[:, 1] >= margin_mm) & (Xb[:, 1] <= h - margin_mm))
-    sq = board.square_mm
-    with np.errstate(invalid="ignore"):
-        gx, gy = Xb[:, 0] / sq, Xb[:, 1] / sq
-        edge = np.minimum(np.abs(gx - np.round(gx)), np.abs(gy - np.round(gy))) * sq
-        # the line's 1-sigma width on the board, mm: pixel footprint at that distance
-        foot = np.linalg.norm(X, axis=1) / camera.fx / np.clip(np.abs(rays @ n), 0.2, 1.0)
-        keep = inside & (edge > 3.0 * line_sigma_px * foot)
-        if board.type == "chessboard":
-            paper = (np.floor(gx).astype(np.int64) + np.floor(gy).astype(np.int64)) % 2 == 1
-            keep &= paper
-    return uv[keep], X[keep]
-
-
-def _pairs(folder: Path) -> list[tuple[str, Path, Path]]:
-    out = []
-    for w in sorted(folder.glob("*_white.*")):
-        stem = w.name[: -len("_white" + w.suffix)]
-        cands = [p for p in folder.glob(f"{stem}_pattern.*")]
-        if not cands:
-            raise InputError(f"{w}: no matching {stem}_pattern image next to it")
-        out.append((stem, w, cands[0]))
-    return out
-
-
 def _camera_and_pairs(calib_dir: Path, options: CalibrateOptions, step):
-    """Camera calibration, and the pattern/white pairs of ``projector/`` with the laser's colour weights."""
+    """Camera calibration, and the board/pattern pairs of ``projector/`` with the laser's colour weights."""
     board = load_board(calib_dir / "board.json")
     step("camera calibration")
     views = load_camera_views(calib_dir / "camera")
     cam_res = calibrate_camera(views, board, options.camera)
     cam = cam_res.camera
     proj_dir = calib_dir / "projector"
-    if not proj_dir.is_dir():
-        raise InputError(f"{proj_dir}: no such folder (the laser calibration needs NN_white/NN_pattern pairs)")
-    pairs = _pairs(proj_dir)
-    if not pairs:
-        raise InputError(f"{proj_dir}: no NN_white / NN_pattern pairs found")
-    loaded = []
-    weights = []
-    for name, wp, pp in pairs:
-        white = read_image(wp, expect_size=cam.size)
-        pat = read_image(pp, expect_size=cam.size)
-        loaded.append((name, white, pat))
-        if white.ndim == 3 and pat.ndim == 3:
-            weights.append(laser_weights_from_frames(pat, white))
+    pairs = load_pairs(proj_dir, cam.size)
     # the laser's colour, as seen by this camera in the calibration pairs (grey frames: equal weights)
-    w = np.median(np.array(weights), axis=0) if weights else np.array([1 / 3, 1 / 3, 1 / 3])
-    w = w / max(np.sum(np.abs(w)), 1e-12)
-    return cam_res, cam, board, proj_dir, loaded, w
+    w = laser_colour(pairs, options.detect)
+    return cam_res, cam, board, proj_dir, pairs, w
 
 
 def calibrate_system(calib_dir: str | Path, pattern: Pattern, options: CalibrateOptions = CalibrateOptions(),
@@ -161,30 +81,34 @@ def calibrate_system(calib_dir: str | Path, pattern: Pattern, options: Calibrate
 
         return calibrate_coded_system(calib_dir, pattern, options, progress)
     step = progress or (lambda label: None)
-    cam_res, cam, board, proj_dir, loaded, w = _camera_and_pairs(calib_dir, options, step)
-    pairs = loaded
+    cam_res, cam, board, proj_dir, pairs, w = _camera_and_pairs(calib_dir, options, step)
     results: list[PairResult] = []
     sheets: list[PoseSheet] = []
     widths = []
-    for k, (name, white, pat) in enumerate(loaded):
-        step(f"laser pair {name} ({k + 1}/{len(loaded)})")
-        pose = white_board_pose(white, board, cam, options)
+    for k, pair in enumerate(pairs):
+        name = pair.name
+        step(f"laser pair {name} ({k + 1}/{len(pairs)})")
+        pose = pair_board_pose(pair, board, cam, w, options.camera, options.detect)
         if isinstance(pose, str):
-            results.append(PairResult(name, False, pose))
+            results.append(PairResult(name, False, pose, note=pair.note, file=pair.label))
             continue
         R, t = pose
-        det = detect_line(pat, w, options.detect)
+        # the line read in the flat-fielded frame: the same on paper, on ink and across square edges
+        det = detect_line(flat_field(pair, options.detect.line_sigma_px, options.detect.axis), w, options.detect)
         v = det.valid()
         if v.sum() == 0:
-            results.append(PairResult(name, False, "pattern frame: no laser line found"))
+            results.append(PairResult(name, False, f"{pair.label}: no laser line found", note=pair.note,
+                                      file=pair.label))
             continue
         widths.append(np.nanmedian(det.width_px[v]) / 2.355)  # FWHM -> sigma
-        uv, X = light_sheet_points(cam, board, R, t, det.uv[v], line_sigma_px=widths[-1])
+        uv, X, _ = board_line_points(cam, board, R, t, det.uv[v])
         if X.shape[0] < options.laser.min_points_per_pose:
-            results.append(PairResult(name, False, f"pattern frame: only {X.shape[0]} line points on the board"))
+            results.append(PairResult(name, False, f"{pair.label}: only {X.shape[0]} line points on the board",
+                                      note=pair.note, file=pair.label))
             continue
         sheets.append(PoseSheet(name, uv, X))
-        results.append(PairResult(name, True, None, int(X.shape[0]), float(np.median(X[:, 2]))))
+        results.append(PairResult(name, True, None, int(X.shape[0]), float(np.median(X[:, 2])), note=pair.note,
+                                  file=pair.label))
     try:
         las = calibrate_light_sheet(cam, sheets, options.laser)
     except ValueError as err:

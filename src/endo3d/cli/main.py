@@ -105,6 +105,10 @@ def simulate(
     projector_views: int = typer.Option(12, "--projector-views", min=0, max=200, help="number of board/pattern pairs"),
     charuco_views: int = typer.Option(0, "--charuco-views", min=0, max=200, help="extra ChArUco views (calib/camera_charuco)"),
     width: int = typer.Option(0, "--width", min=0, max=8192, help="resample the sensor to this width (0: the device's)"),
+    line_placement: str = typer.Option("centre", "--line-placement", help="where the line meets the calibration "
+                                       "boards: centre, or anywhere (on the paper margin, along square edges)"),
+    laser_on_only: bool = typer.Option(False, "--laser-on-only", help="board/pattern pairs as a rig without a "
+                                       "laser-off frame takes them: NN_pattern only, room light on"),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an earlier set written by endo3d simulate "
                                    "(its files only)"),
 ) -> None:
@@ -127,7 +131,8 @@ def simulate(
                                      overwrite=overwrite, needs_overwrite=True, option="--out")
         opts = SimulateOptions(preset=preset, seed=seed, n_camera_views=camera_views,
                                n_projector_views=projector_views, charuco_views=charuco_views, scenes=tuple(only),
-                               extra_scenes=extra, overwrite=overwrite)
+                               extra_scenes=extra, overwrite=overwrite, line_placement=line_placement,
+                               laser_on_only=laser_on_only)
         with Reporter(err_console) as rep:
             path = simulate_set(target, dev, pat, opts, progress=_simulate_cb(rep, "simulating"))
     _say(f"wrote {path}")

@@ -463,6 +463,71 @@ def laser_weights_from_frames(pattern_rgb: np.ndarray, white_rgb: np.ndarray) ->
     return col / col.max()
 
 
+def laser_weights_from_frame(pattern_rgb: np.ndarray, line_sigma_px: float = 1.5, axis: str = "rows") -> np.ndarray:
+    """(3,) laser colour (max 1) from a pattern frame alone: the line against its own neighbourhood.
+
+    For rigs that take no laser-off frame. Across the line (along each row for ``axis="rows"``, each
+    column for ``"cols"``), a grey opening wider than the line removes it and keeps everything
+    broader (paper, squares, the room's light); in the remainder (a white top-hat) the line is found
+    with equal weights (:func:`detect_line`: one track, checked for continuity, so that the corners
+    of a chessboard or a bright rim do not count) and the top-hat's median colour at its unsaturated
+    centres, less the top-hat's level beside the line (that of the noise), normalised, is the
+    laser's. Where no line is found, the brightest unsaturated top-hat pixels (the top 0.05 %, at
+    least 20) stand in. Grey frames give equal weights.
+
+    Examples
+    --------
+    >>> img = np.full((60, 80, 3), 90, np.uint8)
+    >>> img[:, :40] = 30  # a dark square: edges are broad, they do not count
+    >>> img[:, 52:55] = (200, 110, 95)  # a red line over the grey paper
+    >>> [round(float(x), 2) for x in laser_weights_from_frame(img)]
+    [1.0, 0.18, 0.05]
+    """
+    import cv2
+
+    P = _as_float_image(pattern_rgb, "pattern_rgb")
+    if P.shape[2] != 3:
+        return np.ones(3)
+    if axis not in AXES:
+        raise ValueError(f"axis: must be one of {', '.join(AXES)}, got {axis!r}")
+    k = 2 * int(np.ceil(4.0 * line_sigma_px)) + 1  # wider than the line's +-2.4 sigma core, with room
+    se = np.ones((1, k) if axis == "rows" else (k, 1), np.uint8)
+    D = np.empty_like(P)
+    for c in range(3):
+        D[..., c] = cv2.morphologyEx(np.ascontiguousarray(P[..., c]), cv2.MORPH_TOPHAT, se)
+    sat = _default_saturation(np.asarray(pattern_rgb).dtype)
+    unsat = P.max(axis=2) < sat
+    det = detect_line(D, np.full(3, 1 / 3), LineDetectOptions(axis=axis, line_sigma_px=line_sigma_px))
+    uv = det.uv[det.valid()]
+    iu = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, P.shape[1] - 1)
+    iv = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, P.shape[0] - 1)
+    on = unsat[iv, iu]
+    floor = np.zeros(3, np.float32)
+    if on.sum() >= 20:
+        idx = iv[on] * P.shape[1] + iu[on]
+        # an opening sits below the noise, so the top-hat of noise alone is positive: its level beside
+        # the line (two windows away, on the same scan lines) is taken off
+        side = []
+        for off in (-2 * k, 2 * k):
+            if axis == "rows":
+                side.append(D[iv[on], np.clip(iu[on] + off, 0, P.shape[1] - 1)])
+            else:
+                side.append(D[np.clip(iv[on] + off, 0, P.shape[0] - 1), iu[on]])
+        floor = np.median(np.concatenate(side), axis=0)
+    else:
+        score = np.where(unsat, D.sum(axis=2), -np.inf).ravel()
+        n = score.size
+        m = min(n, max(20, int(round(5e-4 * n))))
+        idx = np.argpartition(score, n - m)[n - m:]
+        idx = idx[np.isfinite(score[idx])]
+    if idx.size == 0:
+        raise ValueError("pattern_rgb: no unsaturated pixels to measure the laser colour from")
+    col = np.clip(np.median(D.reshape(-1, 3)[idx], axis=0) - floor, 0.0, None)
+    if not col.max() > 0:
+        raise ValueError("pattern_rgb: no thin bright line stands out of the frame")
+    return (col / col.max()).astype(np.float64)
+
+
 def signal_coefficients(weights: np.ndarray, purity: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Per-channel coefficients (p, cw) of the laser signal for a laser colour ``weights`` (3,).
 

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from endo3d.geometry.camera import Camera
-from endo3d.geometry.projector import Projector, rotation_from_rotvec
+from endo3d.geometry.projector import Projector, rotation_from_rotvec, rotvec_from_rotation
 from endo3d.io.board import Board
 from endo3d.sim import _kernels as _k
 from endo3d.sim.device import DeviceSpec
@@ -180,7 +180,6 @@ def _random_rotation_toward(rng, max_tilt_rad: float, max_roll_rad: float) -> np
     tilt_rv = tilt * np.array([np.cos(axis_angle), np.sin(axis_angle), 0.0])
     roll = rng.uniform(-max_roll_rad, max_roll_rad)
     R = rotation_from_rotvec(tilt_rv) @ rotation_from_rotvec(np.array([0.0, 0.0, roll]))
-    from endo3d.geometry.projector import rotvec_from_rotation
     return rotvec_from_rotation(R)
 
 
@@ -222,15 +221,44 @@ def camera_views(camera: Camera, board: Board, n: int, rng: np.random.Generator,
     return poses
 
 
+#: Where the calibration line meets the board in :func:`projector_views`.
+LINE_PLACEMENTS = ("centre", "anywhere")
+
+
+def _line_along_edge(R: np.ndarray, sheet_normal: np.ndarray, along_x: bool, rng: np.random.Generator) -> np.ndarray:
+    """``R`` rolled about the board's normal so that the light sheet meets the board along its x (or y) axis,
+    within a degree: the line then runs along a row (column) of square edges."""
+    nb = R[:, 2]
+    d = np.cross(sheet_normal, nb)
+    if np.linalg.norm(d) < 1e-9:
+        return R
+    d /= np.linalg.norm(d)
+    d = rotation_from_rotvec(nb * np.radians(rng.uniform(-1.0, 1.0))) @ d
+    x = d if along_x else np.cross(d, nb)  # y = z x x: for along y, x = d x z
+    y = np.cross(nb, x)
+    return np.stack([x, y, nb], axis=1)
+
+
 def projector_views(camera: Camera, projector: Projector, board: Board, n: int, rng: np.random.Generator,
-                    depth_range_mm: tuple[float, float] = (18.0, 52.0), max_tilt_deg: float = 35.0) -> list[BoardPose]:
-    """Board poses for projector calibration: the pattern's central stripe crosses the board, depths spread evenly."""
+                    depth_range_mm: tuple[float, float] = (18.0, 52.0), max_tilt_deg: float = 35.0,
+                    placement: str = "centre") -> list[BoardPose]:
+    """Board poses for projector calibration: the pattern's central stripe crosses the board, depths spread evenly.
+
+    ``placement``: ``"centre"``, the stripe crosses the board near its centre; ``"anywhere"``, as a
+    hand-held board falls: the stripe meets the board anywhere on its squares or its paper margin
+    (one square wide), and in a third of the views it runs along a row or column of square edges.
+    """
     if projector.pattern is None or not projector.pattern.stripes:
         raise ValueError("projector_views: the projector needs a pattern with stripes")
+    if placement not in LINE_PLACEMENTS:
+        raise ValueError(f"placement: must be one of {', '.join(LINE_PLACEMENTS)}, got {placement!r}")
     stripes = projector.pattern.stripes
     mid = stripes[len(stripes) // 2]
     bw, bh = board.size_mm
+    sq = board.square_mm
     centre_b = np.array([bw / 2, bh / 2, 0.0])
+    # the central stripe's light sheet: it holds the projector's centre and its y and z axes
+    sheet_normal = projector.R_cam_from_proj[:, 0]
     depths = np.linspace(*depth_range_mm, n)
     rng.shuffle(depths)
     poses: list[BoardPose] = []
@@ -244,7 +272,20 @@ def projector_views(camera: Camera, projector: Projector, board: Board, n: int, 
             c = c0 + s * d
             rv = _random_rotation_toward(rng, np.radians(max_tilt_deg), np.radians(20))
             R = rotation_from_rotvec(rv)
-            t = c - R @ centre_b
+            at_b = centre_b
+            if placement == "anywhere":
+                kind = rng.integers(3)
+                if kind == 0:  # along a row (x) or column (y) of square edges, or the squares' border
+                    along_x = bool(rng.integers(2))
+                    R = _line_along_edge(R, sheet_normal, along_x, rng)
+                    rv = rotvec_from_rotation(R)
+                    if along_x:
+                        at_b = np.array([rng.uniform(0, bw), sq * rng.integers(0, board.squares[1] + 1), 0.0])
+                    else:
+                        at_b = np.array([sq * rng.integers(0, board.squares[0] + 1), rng.uniform(0, bh), 0.0])
+                else:  # anywhere on the squares or on the paper margin around them
+                    at_b = np.array([rng.uniform(-0.9 * sq, bw + 0.9 * sq), rng.uniform(-0.9 * sq, bh + 0.9 * sq), 0.0])
+            t = c - R @ at_b
             if _corners_inside(camera, board, R, t, 8.0):
                 poses.append(BoardPose(tuple(rv), tuple(t)))
                 break

@@ -19,7 +19,8 @@ from endo3d.io.errors import InputError
 from endo3d.io.images import write_png
 from endo3d.io.outputs import OutputFolder, as_output_folder, staged_output
 from endo3d.patterns.pattern import Pattern
-from endo3d.sim.boards import BoardPose, board_texture, camera_views, projector_views, render_board
+from endo3d.sim.boards import (LINE_PLACEMENTS, BoardPose, board_texture, camera_views, projector_views,
+                               render_board)
 from endo3d.sim.device import DeviceSpec, device_to_json
 from endo3d.sim.presets import SceneJob, preset_jobs
 from endo3d.sim.render import render_pair
@@ -41,6 +42,19 @@ class SimulateOptions:
     scenes: tuple[str, ...] = ()  # restrict to these scene names (empty: all of the preset)
     extra_scenes: tuple[SceneJob, ...] = field(default=())  # custom scenes (e.g. from --scene)
     overwrite: bool = False
+    # where the line meets the calibration boards: "centre" or "anywhere" (margin, square edges),
+    # see endo3d.sim.boards.projector_views
+    line_placement: str = "centre"
+    # a rig without a laser-off frame: calib/projector/ holds NN_pattern only, taken with the room
+    # light at ``room_light`` times the white light's level
+    laser_on_only: bool = False
+    room_light: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.line_placement not in LINE_PLACEMENTS:
+            raise ValueError(f"line_placement: must be one of {', '.join(LINE_PLACEMENTS)}, got {self.line_placement!r}")
+        if not 0.0 <= self.room_light <= 4.0:
+            raise ValueError(f"room_light: must be within 0-4 (times the white light), got {self.room_light!r}")
 
 
 def _pose_json(poses: list[BoardPose]) -> list[dict]:
@@ -86,10 +100,11 @@ def simulate_set(out: str | Path | OutputFolder, device: DeviceSpec, pattern: Pa
         jobs = [j for j in jobs if j.scene.name in options.scenes]
     board = options.board
     cam_poses = camera_views(cam, board, options.n_camera_views, rng)
-    proj_poses = projector_views(cam, projector, board, options.n_projector_views, rng)
+    proj_poses = projector_views(cam, projector, board, options.n_projector_views, rng,
+                                 placement=options.line_placement)
     charuco = Board(type="charuco", inner_corners=(8, 5), square_mm=2.4, dictionary="DICT_4X4_50", marker_mm=1.8)
     ch_poses = camera_views(cam, charuco, options.charuco_views, rng) if options.charuco_views else []
-    total = len(cam_poses) + 2 * len(proj_poses) + len(ch_poses) + len(jobs)
+    total = len(cam_poses) + (1 if options.laser_on_only else 2) * len(proj_poses) + len(ch_poses) + len(jobs)
     if progress:
         progress("start", total)
 
@@ -116,13 +131,18 @@ def simulate_set(out: str | Path | OutputFolder, device: DeviceSpec, pattern: Pa
                 if progress:
                     progress(f"charuco view {i:02d}", 0)
         for i, pose in enumerate(proj_poses):
-            fw = render_board(device, cam, board, tex, pose, rng)
-            fp = render_board(device, cam, board, tex, pose, rng, projector=projector, white=device.sensor.ambient_leak)
-            write_png(tmp / "calib" / "projector" / f"{i:02d}_white.png", fw.image)
-            write_png(tmp / "calib" / "projector" / f"{i:02d}_pattern.png", fp.image)
+            if options.laser_on_only:
+                fp = render_board(device, cam, board, tex, pose, rng, projector=projector, white=options.room_light)
+                write_png(tmp / "calib" / "projector" / f"{i:02d}_pattern.png", fp.image)
+            else:
+                fw = render_board(device, cam, board, tex, pose, rng)
+                fp = render_board(device, cam, board, tex, pose, rng, projector=projector,
+                                  white=device.sensor.ambient_leak)
+                write_png(tmp / "calib" / "projector" / f"{i:02d}_white.png", fw.image)
+                write_png(tmp / "calib" / "projector" / f"{i:02d}_pattern.png", fp.image)
             if progress:
-                progress(f"projector view {i:02d}", 0)
-                progress(f"projector view {i:02d}", 0)
+                for _ in range(1 if options.laser_on_only else 2):
+                    progress(f"projector view {i:02d}", 0)
         for job in jobs:
             d = tmp / "scenes" / job.scene.name
             d.mkdir()
@@ -150,6 +170,8 @@ def simulate_set(out: str | Path | OutputFolder, device: DeviceSpec, pattern: Pa
             "wavelength_nm": pattern.wavelength_nm,
             "image_size": [cam.width, cam.height],
             "scenes": [j.scene.name for j in jobs],
+            "line_placement": options.line_placement,
+            "laser_on_only": options.laser_on_only,
         }
         (tmp / "set.json").write_text(json.dumps(manifest, indent=2) + "\n")
     return target.path

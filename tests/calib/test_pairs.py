@@ -1,0 +1,164 @@
+"""Board/pattern pairs as real rigs take them: laser-on only, the line on the margin and along edges."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from endo3d.calib.camera import CameraCalibOptions
+from endo3d.calib.pairs import (CalibPair, board_line_points, find_pairs, flat_field, laser_colour, load_pairs,
+                                pair_board_pose)
+from endo3d.calib.system import calibrate_system
+from endo3d.detect.line import LineDetectOptions, detect_line, laser_weights_from_frame, laser_weights_from_frames
+from endo3d.geometry.projector import rotation_from_rotvec
+from endo3d.io.board import load_board
+from endo3d.io.errors import InputError
+from endo3d.patterns import line_pattern
+from endo3d.sim.dataset import SimulateOptions, simulate_set
+from endo3d.sim.device import load_device
+
+
+def _set(root, device, laser_on_only: bool, seed: int):
+    out = root / ("on_only" if laser_on_only else "twins")
+    opts = SimulateOptions(seed=seed, n_camera_views=12, n_projector_views=8, scenes=("plane_30mm",),
+                           line_placement="anywhere", laser_on_only=laser_on_only)
+    return simulate_set(out, device, line_pattern(), opts)
+
+
+@pytest.fixture(scope="module")
+def sets(tmp_path_factory, hd_device):
+    """Two 640-px sets of the same poses: with laser-off twins, and laser-on only (room light on)."""
+    root = tmp_path_factory.mktemp("pairs")
+    dev = hd_device.scaled(640, 360)
+    return {k: _set(root, dev, k == "on_only", 4) for k in ("twins", "on_only")}
+
+
+def _truth_plane(set_dir):
+    P = load_device(set_dir / "device.json").projector_model(line_pattern())
+    n = P.R_cam_from_proj[:, 0]
+    off = float(n @ P.centre_cam)
+    return (n, off) if off >= 0 else (-n, -off)
+
+
+def _truth_pose(set_dir, name: str):
+    v = json.loads((set_dir / "truth_calib.json").read_text())["projector_views"][int(name)]
+    return rotation_from_rotvec(np.array(v["rotvec_rad"])), np.array(v["t_mm"])
+
+
+def test_pairs_of_every_kind_are_found(tmp_path):
+    d = tmp_path / "projector"
+    d.mkdir()
+    (d / "00_pattern.png").write_bytes(b"a")
+    (d / "00_white.png").write_bytes(b"b")
+    (d / "01_pattern.png").write_bytes(b"c")
+    (d / "02_pattern.jpg").write_bytes(b"same")
+    (d / "02_white.jpg").write_bytes(b"same")
+    pairs = find_pairs(d)
+    assert [(p.name, p.laser_on_only) for p in pairs] == [("00", False), ("01", True), ("02", True)]
+    assert pairs[2].note == "laser-on only (02_white.jpg is the same photo)"
+    (d / "03_white.png").write_bytes(b"x")
+    with pytest.raises(InputError, match="03_white.png: no matching 03_pattern image"):
+        find_pairs(d)
+    with pytest.raises(InputError, match="no such folder"):
+        find_pairs(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no NN_pattern images"):
+        find_pairs(tmp_path / "empty")
+
+
+def test_the_laser_colour_from_the_laser_on_photo_alone(sets):
+    twins = load_pairs(sets["twins"] / "calib" / "projector", (640, 360))
+    alone = load_pairs(sets["on_only"] / "calib" / "projector", (640, 360))
+    for a, b in zip(twins, alone):
+        ref = laser_weights_from_frames(a.pattern, a.white)
+        got = laser_weights_from_frame(b.pattern)
+        # a faint line (5-10 DN over the room light on an 8-bit sensor) reads its colour to ~0.2
+        assert np.abs(got - ref).max() < 0.25, (a.name, got, ref)
+    # over the pairs, as the calibration takes it
+    assert np.abs(laser_colour(alone) - laser_colour(twins)).max() < 0.03
+    assert np.argmax(laser_colour(alone)) == 0  # the 650 nm laser is red
+
+
+def test_the_board_pose_from_a_laser_on_photo(sets):
+    s = sets["on_only"]
+    board = load_board(s / "calib" / "board.json")
+    cam = load_device(s / "device.json").camera_model()  # the true camera: the pose alone is tested
+    pairs = load_pairs(s / "calib" / "projector", cam.size)
+    w = laser_colour(pairs)
+    for p in pairs:
+        pose = pair_board_pose(p, board, cam, w, CameraCalibOptions(), LineDetectOptions())
+        assert not isinstance(pose, str), pose
+        R, t = pose
+        Rt, tt = _truth_pose(s, p.name)
+        ang = np.degrees(np.arccos(np.clip((np.trace(R.T @ Rt) - 1) / 2, -1, 1)))
+        assert ang < 0.3 and np.linalg.norm(t - tt) < 0.1, (p.name, ang, t - tt)
+
+
+@pytest.mark.parametrize("kind", ["twins", "on_only"])
+def test_flat_fielding_reads_the_line_on_ink_and_across_edges(sets, kind):
+    """With the true poses: every centre on the board, ink and edges included, lies on the true light sheet."""
+    s = sets[kind]
+    board = load_board(s / "calib" / "board.json")
+    cam = load_device(s / "device.json").camera_model()
+    n, off = _truth_plane(s)
+    pairs = load_pairs(s / "calib" / "projector", cam.size)
+    w = laser_colour(pairs)
+    d_raw, d_ff = [], []
+    for p in pairs:
+        R, t = _truth_pose(s, p.name)
+        for img, out in ((p.pattern, d_raw), (flat_field(p), d_ff)):
+            det = detect_line(img, w)
+            _, X, _ = board_line_points(cam, board, R, t, det.uv[det.valid()])
+            out.append(X @ n - off)
+    raw, ff = np.concatenate(d_raw), np.concatenate(d_ff)
+    assert ff.size >= raw.size
+    rms = float(np.sqrt(np.mean(ff ** 2)))
+    assert rms < 0.02, rms  # mm, at 20-50 mm on a 640-px sensor
+    assert rms <= 1.05 * float(np.sqrt(np.mean(raw ** 2)))
+
+
+def test_off_board_points_are_left_out(sets):
+    """Centres off the trace of the line on the board's plane (a hand, the table) are not kept."""
+    s = sets["twins"]
+    board = load_board(s / "calib" / "board.json")
+    cam = load_device(s / "device.json").camera_model()
+    p = load_pairs(s / "calib" / "projector", cam.size)[0]
+    R, t = _truth_pose(s, p.name)
+    det = detect_line(flat_field(p), laser_colour([p]))
+    uv = det.uv[det.valid()]
+    _, X, idx = board_line_points(cam, board, R, t, uv)
+    bad = uv[idx[:: max(1, idx.size // 10)]] + [12.0, 0.0]  # ten points moved 12 px across the line
+    both = np.r_[uv[idx], bad]
+    _, _, keep = board_line_points(cam, board, R, t, both)
+    assert set(range(idx.size)) <= set(keep.tolist()) and not (set(keep.tolist()) & set(range(idx.size, both.shape[0])))
+
+
+@pytest.mark.parametrize("kind", ["twins", "on_only"])
+def test_calibration_uses_every_pair_where_the_line_crosses_the_board(sets, kind):
+    res = calibrate_system(sets[kind] / "calib", line_pattern())
+    used = [r for r in res.pairs if r.ok]
+    assert len(used) >= 0.8 * len(res.pairs), [(r.file, r.reason) for r in res.pairs if not r.ok]
+    n, off = _truth_plane(sets[kind])
+    pl = res.laser.plane
+    ang = np.degrees(np.arccos(min(1.0, abs(float(pl.normal @ n)))))
+    assert ang < 0.1 and abs(abs(pl.offset) - off) < 0.05, (ang, pl.offset, off)
+    assert all(r.note.startswith("laser-on only" if kind == "on_only" else "with its laser-off frame")
+               for r in res.pairs)
+
+
+def test_a_copy_of_the_pattern_frame_as_white_counts_as_laser_on_only(sets, tmp_path):
+    calib = tmp_path / "calib"
+    shutil.copytree(sets["on_only"] / "calib", calib)
+    for p in sorted((calib / "projector").glob("*_pattern.png")):
+        shutil.copy(p, p.with_name(p.name.replace("_pattern", "_white")))
+    res = calibrate_system(calib, line_pattern())
+    assert sum(r.ok for r in res.pairs) >= 0.8 * len(res.pairs)
+    assert all("is the same photo" in r.note for r in res.pairs)
+
+
+def test_calib_pair_labels():
+    p = CalibPair("03", __import__("pathlib").Path("/x/03_pattern.png"), None)
+    assert p.laser_on_only and p.label == "03_pattern.png"
