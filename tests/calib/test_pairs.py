@@ -162,3 +162,22 @@ def test_a_copy_of_the_pattern_frame_as_white_counts_as_laser_on_only(sets, tmp_
 def test_calib_pair_labels():
     p = CalibPair("03", __import__("pathlib").Path("/x/03_pattern.png"), None)
     assert p.laser_on_only and p.label == "03_pattern.png"
+
+
+def test_a_pose_off_the_shared_light_sheet_is_left_out(rng):
+    from endo3d.calib.laser import PoseSheet
+    from endo3d.calib.system import odd_sheets
+
+    n = np.array([0.995, 0.0, -0.0998])
+    n /= np.linalg.norm(n)
+    sheets = []
+    for k, z in enumerate(np.linspace(20, 50, 8)):
+        y = rng.uniform(-5, 5, 60)
+        x = (4.0 - n[1] * y - n[2] * z) / n[0]  # on the plane n . X = 4
+        P = np.c_[x, y, np.full(60, z)] + rng.normal(0, 0.004, (60, 3))
+        if k == 3:
+            P = P + 0.3 * n  # a board pose 0.3 mm off
+        sheets.append(PoseSheet(f"{k:02d}", np.zeros((60, 2)), P))
+    odd = odd_sheets(sheets)
+    assert list(odd) == ["03"] and "off the light sheet the other pairs share" in odd["03"]
+    assert odd_sheets(sheets[:3] + sheets[4:]) == {}

@@ -178,7 +178,7 @@ def test_demo_small(tmp_path):
     assert "polyp sizes" in r.output
     # the 3D part: a colon with a polyp from one pattern frame (at 1280 px: the dashes need the pixels)
     assert (out / "reconstruction" / "points.ply").exists() and (out / "reconstruction" / "mesh.ply").exists()
-    assert (out / "reconstruction" / "depth.png").exists() and "3D (direct pattern)" in r.output
+    assert (out / "reconstruction" / "depth.png").exists() and "the 3D endoscope (direct pattern)" in r.output
     # running it again replaces the earlier demo's files, and only those: a file the user put there stays
     (out / "my_notes.txt").write_text("mine")
     (out / "overlays" / "marked_by_hand.png").write_bytes(b"mine too")

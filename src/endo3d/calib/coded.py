@@ -41,6 +41,8 @@ class CodedPairResult:
     n_stripes: int = 0
     n_points: int = 0
     depth_mm: float | None = None
+    note: str = ""  # how the pair was taken (CalibPair.note)
+    file: str = ""  # its pattern frame's file name
 
 
 @dataclass
@@ -127,20 +129,36 @@ def _label_poses(found, pattern: Pattern, al: np.ndarray, R: np.ndarray, c: np.n
     return poses, ok_pairs
 
 
-def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) -> CodedCalibResult:
-    """Calibrate camera and every stripe of a coded pattern from ``calib_dir`` (see the module docstring)."""
-    from endo3d.calib.pairs import light_sheet_points, pair_board_pose
-    from endo3d.calib.system import _camera_and_pairs
-
+def check_coded_pattern(pattern: Pattern) -> None:
+    """InputError when a pattern of several stripes cannot be calibrated (no code, no stripe at alpha = 0)."""
     if not any(s.dashed for s in pattern.stripes):
         raise InputError(f"pattern: {pattern.name!r} has {len(pattern.stripes)} stripes and no code: it cannot be "
                          "decoded; calibrate a coded pattern (debruijn, direct) or the single-line ruler (line)")
-    step = progress or (lambda label: None)
-    cam_res, cam, board, proj_dir, loaded, w = _camera_and_pairs(calib_dir, options, step)
-    al = np.array([s.alpha for s in pattern.stripes])
-    centre = int(np.argmin(np.abs(al)))
-    if abs(al[centre]) > 1e-9:
+    if np.min(np.abs([s.alpha for s in pattern.stripes])) > 1e-9:
         raise InputError(f"pattern: {pattern.name!r} has no stripe at alpha = 0 to anchor the count on the boards")
+
+
+def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, pattern: Pattern, options,
+                          step) -> CodedCalibResult:
+    """Every stripe of a coded pattern from the board/pattern pairs, the camera calibrated (see the
+    module docstring; called by :func:`endo3d.calib.system.calibrate_system`).
+
+    Parameters
+    ----------
+    cam_res : CameraCalibResult
+    board : Board
+    loaded : list of CalibPair (frames read)
+    w : (3,) the laser's colour weights
+    proj_dir : Path, for the messages
+    pattern : Pattern, coded
+    options : CalibrateOptions
+    step : callable(label)
+    """
+    from endo3d.calib.pairs import light_sheet_points, pair_board_pose
+
+    check_coded_pattern(pattern)
+    cam = cam_res.camera
+    al = np.array([s.alpha for s in pattern.stripes])
     results: list[CodedPairResult] = []
     poses: list[dict[int, PoseSheet]] = []
     zero_pts = []
@@ -231,6 +249,9 @@ def calibrate_coded_system(calib_dir, pattern: Pattern, options, progress=None) 
         n = sum(sh.points.shape[0] for sh in sheets.values())
         zmed = float(np.median(np.concatenate([sh.points[:, 2] for sh in sheets.values()])))
         results.append(CodedPairResult(name, True, None, len(sheets), n, zmed))
+    by_name = {p.name: p for p in loaded}
+    for r in results:
+        r.note, r.file = by_name[r.name].note, by_name[r.name].label
     pe = projector_entry(res)
     warnings = list(cam_res.warnings) + list(res.warnings) + warnings + [f"pair {r.name} skipped: {r.reason}"
                                                                          for r in results if not r.ok]

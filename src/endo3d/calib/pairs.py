@@ -124,7 +124,10 @@ def laser_colour(pairs: list[CalibPair], detect: LineDetectOptions = LineDetectO
     """(3,) the laser's colour as this camera sees it (sum of absolute values 1), median over the pairs.
 
     From the difference with the laser-off frame where there is one, else from the line against its
-    own neighbourhood. Grey frames give equal weights.
+    own neighbourhood. Where some pairs show a coloured line and others a grey one (a narrow strip
+    of paper reads like a line in a frame without laser), the coloured ones tell: a laser is
+    coloured unless it is near-infrared, and then every pair reads grey. Grey frames give equal
+    weights.
 
     Raises
     ------
@@ -142,6 +145,11 @@ def laser_colour(pairs: list[CalibPair], detect: LineDetectOptions = LineDetectO
                 weights.append(laser_weights_from_frame(p.pattern, detect.line_sigma_px, detect.axis))
         except ValueError:
             failed.append(p.label)
+    if weights:
+        W = np.array(weights)
+        chroma = 1.0 - W.min(axis=1) / np.maximum(W.max(axis=1), 1e-12)
+        if (chroma > 0.5).any():
+            weights = list(W[chroma > 0.5])
     if not weights:
         if failed:
             raise InputError(f"{pairs[0].pattern_path.parent}: no laser line stands out in any pattern frame "
@@ -265,17 +273,18 @@ def light_sheet_points(camera: Camera, board: Board, R: np.ndarray, t: np.ndarra
     return uv[keep], X[keep]
 
 
-def _on_trace(xy: np.ndarray, floor_mm: float) -> np.ndarray:
-    """(N,) bool: the board-plane points (N, 2) mm that lie on one smooth trace.
+def _on_trace(xy: np.ndarray, floor_mm: float) -> tuple[np.ndarray, float]:
+    """(keep (N,) bool, scatter mm): the board-plane points (N, 2) mm that lie on one smooth trace.
 
     A light sheet meets the board's plane in a line (a plane) or a gentle conic (a DOE cone): a
     quadratic across the points' principal direction, fitted with the farthest points trimmed
     (residuals beyond 4 robust sigmas, at least ``floor_mm``), holds the trace; what lies off it is
-    not on the board's plane (the table beyond the paper, a hand) or not the line.
+    not on the board's plane (the table beyond the paper, a hand) or not the line. ``scatter`` is
+    the kept points' robust sigma about the trace.
     """
     keep = np.ones(xy.shape[0], bool)
     if xy.shape[0] < 8:
-        return keep
+        return keep, 0.0
     c = np.median(xy, axis=0)
     _, _, vt = np.linalg.svd(xy - c, full_matrices=False)
     x, y = (xy - c) @ vt[0], (xy - c) @ vt[1]
@@ -288,17 +297,20 @@ def _on_trace(xy: np.ndarray, floor_mm: float) -> np.ndarray:
         if new.sum() < 8 or np.array_equal(new, keep):
             break
         keep = new
-    return keep
+    return keep, s
 
 
 def board_line_points(camera: Camera, board: Board, R: np.ndarray, t: np.ndarray, uv: np.ndarray,
-                      margin_mm: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      margin_mm: float | None = None,
+                      max_scatter_px: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Lift line centres (N, 2) px onto the board's plane; keep every one on the board.
 
     For centres found in a flat-fielded frame (:func:`flat_field`), which reads the line the same on
     paper, on ink and across the squares' edges: all are kept, on the printed squares and on the
     paper around them out to ``margin_mm`` (default: one square), as long as they lie on the
-    line's one smooth trace across the board (:func:`_on_trace`).
+    line's one smooth trace across the board (:func:`_on_trace`). Centres that scatter about
+    their trace by more than ``max_scatter_px`` pixels' footprint are not a laser line (noise, the
+    squares' edges): none is kept.
 
     Returns
     -------
@@ -319,7 +331,8 @@ def board_line_points(camera: Camera, board: Board, R: np.ndarray, t: np.ndarray
     if idx.size:
         # a pixel's footprint on the board, mm: the trace's tolerance cannot be finer than a fraction of it
         foot = float(np.median(np.linalg.norm(X[idx], axis=1))) / camera.fx
-        idx = idx[_on_trace(Xb[idx, :2], 0.5 * foot)]
+        keep, scatter = _on_trace(Xb[idx, :2], 0.5 * foot)
+        idx = idx[keep] if scatter <= max_scatter_px * foot else idx[:0]
     return uv[idx], X[idx], idx
 
 

@@ -53,7 +53,8 @@ def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
     target = as_output_folder(out_dir, "calibrate", option="--report")
     out_dir = target.path
     with staged_output(target) as tmp:
-        sysf = result.system
+        # a whole calibration's system.json, or a camera-only calibration's camera.json
+        sysf = getattr(result, "system", None) or result.camera_file
         cam_res = result.camera
         las = getattr(result, "laser", None)
         W, H = sysf.image_size
@@ -104,21 +105,34 @@ def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
             ("held-out reprojection RMS", ", ".join(f"{k}: {v:.4f} px" for k, v in cam_res.heldout_rms_px.items())),
             ("views used / rejected", f"{len(cam_res.accepted)} / {len(cam_res.rejected)}"),
         ]
-        if las is None:
+        if las is not None:
+            rows = cam_rows + _laser_section(plt, result, tmp, figs)
+        elif hasattr(result, "stripes"):
             rows = cam_rows + _coded_section(plt, result, tmp, figs)
         else:
-            rows = cam_rows + _laser_section(plt, result, tmp, figs)
+            rows = cam_rows
         rej = "".join(f"<li>{html.escape(n)}: {html.escape(w)}</li>" for n, w in cam_res.rejected)
-        rej += "".join(f"<li>pair {html.escape(p.name)}: {html.escape(p.reason or '')}</li>" for p in result.pairs if not p.ok)
+        pairs = getattr(result, "pairs", [])
+        rej += "".join(f"<li>{html.escape(_pair_label(p))}: {html.escape(p.reason or '')}</li>" for p in pairs if not p.ok)
         warn = "".join(f"<li>{html.escape(w)}</li>" for w in sysf.warnings)
+        what = f"pattern {sysf.pattern.name}" if hasattr(sysf, "pattern") else "camera only"
         page = ["<!doctype html><html><head><meta charset='utf-8'><title>endo3d calibration report</title>",
                 "<style>body{font-family:sans-serif;max-width:980px;margin:2em auto}td{padding:2px 10px}"
                 "img{max-width:100%}</style></head><body>",
                 "<h1>endo3d calibration report</h1>",
                 f"<p>{html.escape(sysf.generator)}, {html.escape(sysf.created)}, image {W}x{H}, "
-                f"pattern {html.escape(sysf.pattern.name)}</p><table>"]
+                f"{html.escape(what)}</p><table>"]
         page += [f"<tr><td>{html.escape(k)}</td><td>{html.escape(str(v))}</td></tr>" for k, v in rows]
         page.append("</table>")
+        if pairs:
+            page.append("<h2>Board/pattern pairs</h2><table><tr><th>pair</th><th>taken</th><th>used</th>"
+                        "<th>points</th><th>depth (mm)</th><th>why not</th></tr>")
+            for p in pairs:
+                depth = "" if p.depth_mm is None else f"{p.depth_mm:.1f}"
+                page.append(f"<tr><td>{html.escape(_pair_label(p))}</td><td>{html.escape(getattr(p, 'note', ''))}"
+                            f"</td><td>{'yes' if p.ok else 'no'}</td><td>{p.n_points}</td><td>{depth}</td>"
+                            f"<td>{html.escape(p.reason or '')}</td></tr>")
+            page.append("</table>")
         if rej:
             page.append(f"<h2>Rejected</h2><ul>{rej}</ul>")
         if warn:
@@ -128,6 +142,11 @@ def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
         page.append("</body></html>")
         (tmp / "index.html").write_text("\n".join(page))
     return out_dir / "index.html"
+
+
+def _pair_label(p) -> str:
+    """A pair as the user knows it: its pattern frame's file name (or its number)."""
+    return getattr(p, "file", "") or f"pair {p.name}"
 
 
 def _laser_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
@@ -152,9 +171,13 @@ def _laser_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
     if held:
         fig, ax = plt.subplots(figsize=(8, 3.4))
         z = np.concatenate([s.points[:, 2] for s in held])
+        usable = method_usable(las.heldout_rms_mm)
         for k, e in las.heldout_errors_mm.items():
-            if e.size == z.size:
+            if e.size == z.size and usable[k]:  # an unusable method would set the scale and hide the others
                 ax.plot(z, e * 1e3, ".", ms=2, label=f"{k}: RMS {las.heldout_rms_mm[k] * 1e3:.1f} um")
+        off = [k for k, ok in usable.items() if not ok]
+        if off:
+            ax.plot([], [], " ", label=f"not shown, unusable: {heldout_text({k: las.heldout_rms_mm[k] for k in off})}")
         ax.set_xlabel("depth z (mm)")
         ax.set_ylabel("triangulation error (um)")
         ax.set_title("held-out poses: model-based surfaces vs the cubic-spline calibration")
@@ -166,7 +189,7 @@ def _laser_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
 
     return [
         ("light surface", las.surface_model),
-        ("laser held-out triangulation RMS", ", ".join(f"{k}: {v * 1e3:.1f} um" for k, v in las.heldout_rms_mm.items())),
+        ("laser held-out triangulation RMS", heldout_text(las.heldout_rms_mm)),
         ("default laser method", las.default_method),
         ("calibrated depth range", f"{las.depth_range_mm[0]:.1f} - {las.depth_range_mm[1]:.1f} mm"),
         ("laser pairs used", f"{len(result.sheets)} of {len(result.pairs)}"),
@@ -177,7 +200,10 @@ def _coded_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
     res = result.stripes
     ids = sorted(res.stripes)
     fig, ax = plt.subplots(figsize=(9, 3.4))
+    usable = method_usable(res.heldout_rms_mm)
     for m, mk in (("projector", "o"), ("surface", "s"), ("spline", "^")):
+        if not usable.get(m, True):
+            continue  # kept off the scale: named in the table
         y = [res.stripes[i].heldout_rms_mm.get(m, np.nan) * 1e3 for i in ids]
         ax.plot(ids, y, mk, ms=4, label=f"{m}: {res.heldout_rms_mm.get(m, np.nan) * 1e3:.1f} um overall")
     ax.set_xlabel("stripe id")
@@ -190,7 +216,7 @@ def _coded_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
     figs.append(("stripes_heldout.png", "The calibration methods per stripe, on held-out poses"))
     p = res.projector
     rows = [("stripes calibrated", f"{len(ids)} of the pattern's"),
-            ("held-out triangulation RMS", ", ".join(f"{k}: {v * 1e3:.1f} um" for k, v in res.heldout_rms_mm.items())),
+            ("held-out triangulation RMS", heldout_text(res.heldout_rms_mm)),
             ("default method", str(res.default_method)),
             ("calibrated depth range", f"{res.depth_range_mm[0]:.1f} - {res.depth_range_mm[1]:.1f} mm"),
             ("board/pattern pairs used", f"{len(result.poses)} of {len(result.pairs)}")]
@@ -198,3 +224,91 @@ def _coded_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
         rows.append(("projector (joint DOE fit)", f"centre {np.round(p.projector.centre_cam, 3).tolist()} mm, "
                      f"alpha scale {p.alpha_scale:.5f}, RMS {p.rms_mm * 1e3:.1f} um"))
     return rows
+
+
+def method_usable(rms_mm: dict[str, float]) -> dict[str, bool]:
+    """Which calibration methods' held-out errors are worth their name.
+
+    A method is unusable when its held-out RMS is not finite, above 5 mm, or above 20 times the
+    best method's (a spline extrapolating wildly between too few poses, say): it is not offered, it
+    is printed as unusable and kept off the plots' scale.
+
+    Examples
+    --------
+    >>> method_usable({"plane": 0.02, "cone": 0.021, "spline": 242.8})
+    {'plane': True, 'cone': True, 'spline': False}
+    """
+    finite = [v for v in rms_mm.values() if np.isfinite(v)]
+    best = min(finite) if finite else float("inf")
+    return {k: bool(np.isfinite(v) and v <= 5.0 and v <= 20.0 * best) for k, v in rms_mm.items()}
+
+
+def _mm(x: float) -> str:
+    """A length for people: um below a millimetre, mm above, m above a metre."""
+    if not np.isfinite(x):
+        return "n/a"
+    if x < 1.0:
+        return f"{x * 1e3:.0f} um" if x >= 0.01 else f"{x * 1e3:.1f} um"
+    return f"{x:.2f} mm" if x < 1000 else f"{x / 1e3:.1f} m"
+
+
+def heldout_text(rms_mm: dict[str, float]) -> str:
+    """``plane 18 um, cone 19 um, spline unusable (243 m)``."""
+    ok = method_usable(rms_mm)
+    return ", ".join(f"{k} {_mm(v)}" if ok[k] else f"{k} unusable ({_mm(v)})" for k, v in rms_mm.items())
+
+
+def _main_reasons(pairs, n: int = 2) -> str:
+    from collections import Counter
+
+    why = Counter((p.reason or "").split(": ", 1)[-1] for p in pairs if not p.ok)
+    return "; ".join(f"{r} ({c})" for r, c in why.most_common(n))
+
+
+def summary_lines(result) -> list[str]:
+    """What a calibration did, for people: the camera, the pairs and stripes used and how, the
+    held-out errors (unusable methods said so), then its warnings; one line each.
+
+    ``result``: :class:`~endo3d.calib.system.SystemCalibResult`,
+    :class:`~endo3d.calib.coded.CodedCalibResult` or :class:`~endo3d.calib.system.CameraOnlyResult`.
+    """
+    c = result.camera
+    lines = []
+    reused = next((w for w in c.warnings if w.startswith("camera reused from")), None)
+    if reused:
+        lines.append(f"camera: {reused.removeprefix('camera ').split(' (')[0]}, {c.model}, reprojection RMS "
+                     f"{c.rms_px:.3f} px")
+    else:
+        lines.append(f"camera: {c.model}, reprojection RMS {c.rms_px:.3f} px over {len(c.accepted)} views"
+                     + (f" ({len(c.rejected)} rejected)" if c.rejected else ""))
+        lines += [f"  rejected view {name}: {why}" for name, why in c.rejected]
+    pairs = getattr(result, "pairs", [])
+    if pairs:
+        used = [p for p in pairs if p.ok]
+        alone = sum(1 for p in used if getattr(p, "note", "").startswith("laser-on only"))
+        how = f" ({alone} laser-on only, {len(used) - alone} with a laser-off frame)" if alone else ""
+        if hasattr(result, "laser"):
+            las = result.laser
+            lines.append(f"laser: {len(used)} of {len(pairs)} pairs used{how}, {las.n_points} points; held-out "
+                         f"triangulation RMS: {heldout_text(las.heldout_rms_mm)}; default {las.default_method} "
+                         f"({las.surface_model} surface); depth range {las.depth_range_mm[0]:.1f}-"
+                         f"{las.depth_range_mm[1]:.1f} mm")
+        else:
+            st = result.stripes
+            n_pat = result.system.pattern.n_stripes
+            own = sum(1 for s in st.stripes.values() if s.plane is not None)
+            seen_few = sum(1 for s in st.stripes.values() if s.plane is None and s.n_poses > 0)
+            unseen = sum(1 for s in st.stripes.values() if s.n_poses == 0)
+            parts = [f"{own} with fits of their own", f"{seen_few} by the projector model only (seen in too few "
+                     "poses)" if seen_few else "", f"{unseen} by the projector model, not validated (never seen)"
+                     if unseen else "", f"{len(st.left_out)} left out" if st.left_out else ""]
+            lines.append(f"stripes: {len(st.stripes)} of {n_pat} calibrated ({', '.join(p for p in parts if p)}) from "
+                         f"{len(used)} of {len(pairs)} pairs{how}; held-out triangulation RMS: "
+                         f"{heldout_text(st.heldout_rms_mm)}; default {st.default_method}; depth range "
+                         f"{st.depth_range_mm[0]:.1f}-{st.depth_range_mm[1]:.1f} mm")
+        if len(used) < 0.5 * len(pairs):
+            lines.append(f"warning: only {len(used)} of {len(pairs)} board/pattern pairs were used; main reasons: "
+                         f"{_main_reasons(pairs)}")
+    sysf = getattr(result, "system", None) or result.camera_file
+    lines += [f"warning: {w}" for w in sysf.warnings if not w.startswith("camera reused from")]
+    return lines

@@ -221,10 +221,11 @@ def demo(
                                                         "seed": seed}) + "\n")
     from rich.table import Table
 
-    c = cal.camera
-    _say(f"camera calibrated from its own images: {c.model}, reprojection RMS {c.rms_px:.3f} px; laser: "
-         + ", ".join(f"{k} {v * 1e3:.0f} um" for k, v in cal.laser.heldout_rms_mm.items())
-         + f" held-out RMS (default {cal.laser.default_method})")
+    from endo3d.calib.report import summary_lines
+
+    _say("the ruler, calibrated from its own images:")
+    for line in summary_lines(cal):
+        _say(f"  {line}")
     table = Table(title="polyp sizes: measured on the line vs true")
     for col in ("scene", "true (mm)", "measured (mm)", "1 sigma (mm)", "note"):
         table.add_column(col)
@@ -283,13 +284,12 @@ def _demo_3d(tmp: Path, out: Path, seed: int, width: int, rep: Reporter) -> str:
     write_mesh_ply(o / "mesh.ply", m.vertices, m.faces, m.colors)
     depth_figure(o / "depth.png", dd.depth_mm, tuple(cal.system.depth_range_mm), dd.measured,
                  title="colon with a 13 mm polyp: depth from one pattern frame (mm)")
-    st = cal.stripes
-    e = st.heldout_errors_mm.get(st.default_method)
-    med = f"median {np.median(e) * 1e3:.0f} um, " if e is not None and len(e) else ""
-    held = f"{st.default_method} model: {med}RMS {st.heldout_rms_mm[st.default_method] * 1e3:.0f} um"
+    from endo3d.calib.report import summary_lines
+
     o = out / "reconstruction"
-    return (f"3D ({pat.name} pattern): {len(st.stripes)} stripes calibrated (held-out error, {held}); "
-            f"{r.points.shape[0]} points on {np.unique(r.stripe_id).size} stripes from one frame, "
+    calibrated = "\n".join(f"  {line}" for line in summary_lines(cal))
+    return (f"the 3D endoscope ({pat.name} pattern), calibrated from its own images:\n{calibrated}\n"
+            f"3D: {r.points.shape[0]} points on {np.unique(r.stripe_id).size} stripes from one frame, "
             f"{100 * np.isfinite(dd.depth_mm).mean():.0f} % of the image in the dense depth map\n"
             f"point cloud: {o / 'points.ply'}\nmesh: {o / 'mesh.ply'}\ndepth picture: {o / 'depth.png'}")
 
@@ -313,25 +313,46 @@ def _parse_uv(text: str, what: str, image_size: tuple[int, int] | None = None) -
 def calibrate(
     calib_dir: Path = typer.Argument(..., help="the calib/ folder of a capture set (board.json, camera/, projector/)"),
     pattern: str = typer.Option("line", "--pattern", help=PATTERN_HELP),
-    out: Path = typer.Option(Path("system.json"), "-o", "--out", help="calibration file to write (new, or an "
-                             "earlier endo3d calibration, replaced)"),
+    out: Optional[Path] = typer.Option(None, "-o", "--out", help="calibration file to write (new, or an earlier "
+                                       "endo3d calibration, replaced; default system.json, with --camera-only "
+                                       "camera.json)"),
     report: Optional[Path] = typer.Option(None, "--report", help="folder for the HTML calibration report "
                                           "(default: next to the output, <name>_report/)"),
+    camera_only: bool = typer.Option(False, "--camera-only", help="calibrate the camera alone (camera/): write "
+                                     "camera.json"),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="reuse a calibrated camera (camera.json, or a "
+                                          "system.json's camera) instead of calibrating it again"),
     fix_aspect_ratio: bool = typer.Option(False, "--fix-aspect-ratio", help="camera: fx = fy (OpenCV's flag)"),
 ) -> None:
-    """Calibrate the camera, then the laser, from the images alone; write system.json and a report."""
+    """Calibrate the camera, then the laser or every stripe, from the images alone; write system.json and a report.
+
+    When the laser or stripe stage fails, the camera's calibration is kept in <name>_camera.json
+    (reuse it with --camera).
+    """
     from endo3d.calib.camera import CameraCalibOptions
-    from endo3d.calib.report import write_report
-    from endo3d.calib.system import CalibrateOptions, calibrate_system
+    from endo3d.calib.report import summary_lines, write_report
+    from endo3d.calib.system import CalibrateOptions, ProjectorStageError, calibrate_camera_only, calibrate_system, \
+        camera_file
     from endo3d.io.atomic import atomic_file
     from endo3d.io.outputs import check_output_folder
     from endo3d.io.pattern_files import resolve_pattern
-    from endo3d.io.system import check_system_output
+    from endo3d.io.system import check_camera_output, check_system_output, load_camera, save_camera
 
     with _errors():
-        pat = resolve_pattern(pattern)
-        inputs = [calib_dir, *_pattern_inputs(pattern)]
-        check_system_output(out, inputs=inputs, option="-o")
+        if camera_only and camera is not None:
+            raise CliError("calibrate: --camera-only calibrates the camera; --camera reuses one: give one of them")
+        out = out or Path("camera.json" if camera_only else "system.json")
+        pat = None if camera_only else resolve_pattern(pattern)
+        cam_file = load_camera(camera) if camera is not None else None
+        inputs = [calib_dir, *_pattern_inputs(None if camera_only else pattern), *([camera] if camera else [])]
+        if camera_only:
+            check_camera_output(out, inputs=inputs, option="-o")
+        else:
+            check_system_output(out, inputs=inputs, option="-o")
+        # where the camera is kept when the laser or stripe stage fails (not when it was given)
+        keep = None if camera_only or camera is not None else out.with_name(out.stem + "_camera.json")
+        if keep is not None:
+            check_camera_output(keep, inputs=inputs, option="-o")
         rep_dir = report or out.with_name(out.stem + "_report")
         if rep_dir.resolve() in out.resolve().parents:
             raise CliError(f"{rep_dir}: the report folder (--report) would hold the calibration file {out}; "
@@ -339,30 +360,26 @@ def calibrate(
         rep_target = check_output_folder(rep_dir, "calibrate", inputs=inputs, option="--report")
         opts = CalibrateOptions(camera=CameraCalibOptions(fix_aspect_ratio=fix_aspect_ratio))
         with Reporter(err_console) as rep:
-            rep.stage("calibrating")
-            res = calibrate_system(calib_dir, pat, opts, progress=lambda label: rep.update(label))
-        # system.json is renamed into place only once the report is written: both or neither
+            rep.stage("calibrating the camera" if camera_only else "calibrating")
+            try:
+                if camera_only:
+                    res = calibrate_camera_only(calib_dir, opts, progress=lambda label: rep.update(label))
+                else:
+                    res = calibrate_system(calib_dir, pat, opts, progress=lambda label: rep.update(label),
+                                           camera=cam_file, camera_source=str(camera))
+            except ProjectorStageError as err:
+                if keep is None:
+                    raise
+                save_camera(camera_file(err.camera), keep)
+                raise CliError(f"{err}; the camera's calibration is kept in {keep} (reuse it: endo3d calibrate "
+                               f"{calib_dir} --camera {keep} ...)") from None
+        text = (res.camera_file if camera_only else res.system).model_dump_json(indent=2) + "\n"
+        # the calibration file is renamed into place only once the report is written: both or neither
         with atomic_file(out) as tmp:
-            tmp.write_text(res.system.model_dump_json(indent=2) + "\n")
+            tmp.write_text(text)
             page = write_report(res, rep_target)
-    q = res.system.quality
-    _say(f"camera: {res.camera.model}, reprojection RMS {res.camera.rms_px:.3f} px over "
-         f"{len(res.camera.accepted)} views" + (f" ({len(res.camera.rejected)} rejected)" if res.camera.rejected else ""))
-    for name, why in res.camera.rejected:
-        _say(f"  rejected view {name}: {why}")
-    if hasattr(res, "laser"):
-        held = ", ".join(f"{k} {v:.4f} mm" for k, v in res.laser.heldout_rms_mm.items())
-        _say(f"laser: {q['laser_pairs_used']}/{q['laser_pairs']} pairs, held-out triangulation RMS: "
-             f"{held}; default {res.laser.default_method} ({res.laser.surface_model} surface); depth "
-             f"range {res.laser.depth_range_mm[0]:.1f}-{res.laser.depth_range_mm[1]:.1f} mm")
-    else:
-        st = res.stripes
-        held = ", ".join(f"{k} {v:.4f} mm" for k, v in st.heldout_rms_mm.items())
-        _say(f"stripes: {len(st.stripes)} calibrated from {q['stripe_pairs_used']}/{q['stripe_pairs']} "
-             f"pairs, held-out triangulation RMS: {held}; default {st.default_method}; depth range "
-             f"{st.depth_range_mm[0]:.1f}-{st.depth_range_mm[1]:.1f} mm")
-    for w in res.system.warnings:
-        _say(f"warning: {w}")
+    for line in summary_lines(res):
+        _say(line)
     _say(f"wrote {out} and {page}")
 
 

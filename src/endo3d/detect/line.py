@@ -472,8 +472,8 @@ def laser_weights_from_frame(pattern_rgb: np.ndarray, line_sigma_px: float = 1.5
     with equal weights (:func:`detect_line`: one track, checked for continuity, so that the corners
     of a chessboard or a bright rim do not count) and the top-hat's median colour at its unsaturated
     centres, less the top-hat's level beside the line (that of the noise), normalised, is the
-    laser's. Where no line is found, the brightest unsaturated top-hat pixels (the top 0.05 %, at
-    least 20) stand in. Grey frames give equal weights.
+    laser's. A frame where no line is found (unsaturated centres on fewer than a tenth of the
+    scan lines, or 20) is a ValueError: it has no colour to tell. Grey frames give equal weights.
 
     Examples
     --------
@@ -503,7 +503,8 @@ def laser_weights_from_frame(pattern_rgb: np.ndarray, line_sigma_px: float = 1.5
     iv = np.clip(np.rint(uv[:, 1]).astype(np.int64), 0, P.shape[0] - 1)
     on = unsat[iv, iu]
     floor = np.zeros(3, np.float32)
-    if on.sum() >= 20:
+    # a laser line crosses much of the frame; a few rows of centres are the corners of a chessboard
+    if on.sum() >= max(20, 0.1 * det.uv.shape[0]):
         idx = iv[on] * P.shape[1] + iu[on]
         # an opening sits below the noise, so the top-hat of noise alone is positive: its level beside
         # the line (two windows away, on the same scan lines) is taken off
@@ -515,13 +516,8 @@ def laser_weights_from_frame(pattern_rgb: np.ndarray, line_sigma_px: float = 1.5
                 side.append(D[np.clip(iv[on] + off, 0, P.shape[0] - 1), iu[on]])
         floor = np.median(np.concatenate(side), axis=0)
     else:
-        score = np.where(unsat, D.sum(axis=2), -np.inf).ravel()
-        n = score.size
-        m = min(n, max(20, int(round(5e-4 * n))))
-        idx = np.argpartition(score, n - m)[n - m:]
-        idx = idx[np.isfinite(score[idx])]
-    if idx.size == 0:
-        raise ValueError("pattern_rgb: no unsaturated pixels to measure the laser colour from")
+        raise ValueError("pattern_rgb: no laser line stands out of the frame (its centres cover less than a tenth "
+                         "of the scan lines)")
     col = np.clip(np.median(D.reshape(-1, 3)[idx], axis=0) - floor, 0.0, None)
     if not col.max() > 0:
         raise ValueError("pattern_rgb: no thin bright line stands out of the frame")

@@ -257,3 +257,67 @@ def check_frame_size(image: np.ndarray, system: SystemFile, source: str = "syste
     W, H = system.image_size
     if (w, h) != (W, H):
         raise InputError(f"{name}: image is {w}x{h}, the calibration ({source}) is for {W}x{H}")
+
+
+# ------------------------------------------------------------------------ camera.json
+CAMERA_KIND = "endo3d-camera"
+CAMERA_FILE_VERSION = 1
+
+
+class CameraFile(_M):
+    """``camera.json`` (``endo3d calibrate --camera-only``): a calibrated camera on its own, to be
+    reused by a later laser or stripe calibration (``--camera camera.json``)."""
+
+    kind: Literal["endo3d-camera"] = CAMERA_KIND
+    version: int
+    generator: str = ""
+    created: str = ""
+    image_size: tuple[int, int]
+    camera: CameraEntry
+    quality: dict[str, float | int | str] = {}
+    warnings: list[str] = []
+
+
+def check_camera_output(path: str | Path, inputs=(), option: str = "-o") -> Path:
+    """Check where a camera calibration will be written: new, or a ``camera.json`` endo3d wrote."""
+    from endo3d.io.outputs import check_output_file, json_kind_is
+
+    return check_output_file(path, "an endo3d camera calibration", json_kind_is(CAMERA_KIND), inputs=inputs,
+                             option=option)
+
+
+def save_camera(camera: CameraFile, path: str | Path) -> Path:
+    """Write ``camera.json`` atomically, after :func:`check_camera_output`."""
+    return write_text_atomic(check_camera_output(path), camera.model_dump_json(indent=2) + "\n")
+
+
+def load_camera(path: str | Path) -> CameraFile:
+    """Read and validate ``camera.json`` (or take the camera of a ``system.json``).
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable, another kind or version, a field out of range; naming the file and field.
+    """
+    path = Path(path)
+    data = read_json_object(path, missing_hint="make one with endo3d calibrate --camera-only")
+    if data.get("kind") == SYSTEM_KIND:  # a full calibration holds a camera too
+        sf = load_system(path)
+        return CameraFile(version=CAMERA_FILE_VERSION, generator=sf.generator, created=sf.created,
+                          image_size=sf.image_size, camera=sf.camera, quality={}, warnings=[])
+    if data.get("kind") != CAMERA_KIND:
+        raise InputError(field_error(str(path), "kind", "not an endo3d camera calibration (camera.json) nor a "
+                                     "system.json"))
+    if data.get("version") != CAMERA_FILE_VERSION:
+        raise InputError(field_error(str(path), "version", f"camera file version {_short(data.get('version'))} is "
+                                     f"not supported (this endo3d {__version__} reads version "
+                                     f"{CAMERA_FILE_VERSION})"))
+    cf = validate_file_model(CameraFile, data, str(path))
+    try:
+        cf.camera.to_camera()
+    except ValueError as err:
+        raise InputError(field_error(str(path), "camera", str(err))) from None
+    if tuple(cf.image_size) != (cf.camera.width, cf.camera.height):
+        raise InputError(field_error(str(path), "image_size", f"{list(cf.image_size)} is not the camera's "
+                                     f"{cf.camera.width}x{cf.camera.height}"))
+    return cf
