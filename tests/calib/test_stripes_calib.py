@@ -272,8 +272,9 @@ def test_few_point_and_unseen_stripes_get_the_joint_model():
     few, unseen = res.stripes[13], res.stripes[6]
     assert few.n_poses == 2 and few.n_points == 24 and few.own_model is None and few.spline is None
     assert few.surface_model == "projector" and unseen.surface_model == "projector" and unseen.n_poses == 0
-    assert any("stripe 13: seen in 2 pose(s)" in w for w in res.warnings)
-    assert any("stripe 6: not seen in any calibration pose" in w for w in res.warnings)
+    # one warning per kind of note, naming its stripes
+    assert any(w.startswith("stripe 13: seen in 2 pose(s)") for w in res.warnings), res.warnings
+    assert any(w.startswith("stripe 6: not seen in any calibration pose") for w in res.warnings), res.warnings
     # their surfaces against the truth, on noise-free points of the whole working range
     clean = points_by_stripe(make_poses(true, CAM, seed=0, px_noise=0.0, mm_noise=0.0, depths=np.linspace(15, 60, 12)))
     for sid in (13, 6):

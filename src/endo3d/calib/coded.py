@@ -162,7 +162,9 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
     results: list[CodedPairResult] = []
     poses: list[dict[int, PoseSheet]] = []
     zero_pts = []
-    found = []
+    found = []  # (name, lifted tracks, central track) of the boards with the zero order: the bootstrap
+    found_all = []  # (name, lifted tracks, None) of every board with tracks: labelled by the projector
+    no_zero: dict[str, str] = {}  # why a board gave no zero order (it is labelled by the projector then)
     sopt = StripeDetectOptions()
     for k, pair in enumerate(loaded):
         name, pat = pair.name, pair.pattern
@@ -172,10 +174,6 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
             results.append(CodedPairResult(name, False, pose))
             continue
         R, t = pose
-        zo = find_zero_order(pat, w, min_ratio=1.5)
-        if not zo.found:
-            results.append(CodedPairResult(name, False, f"{pair.label}: {zo.reason}"))
-            continue
         det = detect_stripes(pat, w, sopt)
         tri = det.track_indices()
         # not the faint ends of dashes, nor uncertain centres
@@ -188,6 +186,14 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
             uv, X = light_sheet_points(cam, board, R, t, det.uv[idx], line_sigma_px=sopt.line_sigma_px)
             if X.shape[0] >= 10:
                 lifted[tr] = (uv, X)
+        if not lifted:
+            results.append(CodedPairResult(name, False, f"{pair.label}: no stripe on the board's paper"))
+            continue
+        found_all.append((name, lifted, None))
+        zo = find_zero_order(pat, w, min_ratio=1.5)
+        if not zo.found:
+            no_zero[name] = zo.reason
+            continue
         # the central track: through the zero order
         u0, v0 = zo.uv
         cen, bd = None, 4.0
@@ -200,8 +206,7 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
                         cen, bd = tr, d
         _, Xz = light_sheet_points(cam, board, R, t, np.array([zo.uv]), line_sigma_px=0.0)
         if cen is None or Xz.shape[0] == 0:
-            results.append(CodedPairResult(name, False, "pattern frame: the central stripe or the zero order is "
-                                                        "not on the board's paper"))
+            no_zero[name] = "the central stripe or the zero order is not on the board's paper"
             continue
         zero_pts.append(Xz[0])
         found.append((name, lifted, cen))
@@ -211,11 +216,16 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
         raise InputError(f"{proj_dir}: the zero order and the central stripe were found on fewer than 2 boards: "
                          "capture the board with the pattern's centre on it at 2 or more distances")
     R0, c0 = rp
-    poses, ok_pairs = _label_poses(found, pattern, al, R0, c0, 1.0)
+    # every board is labelled by the projector's pose: those without the zero order too (their stripes'
+    # identities follow from the geometry the zero-order boards fixed)
+    poses, ok_pairs = _label_poses(found_all, pattern, al, R0, c0, 1.0)
     labelled = {n for n, _ in ok_pairs}
-    for name, _, _ in found:
+    label_of = {p.name: p.label for p in loaded}
+    for name, _, _ in found_all:
         if name not in labelled:
-            results.append(CodedPairResult(name, False, "pattern frame: fewer than 3 stripes identified on the board"))
+            extra = f" (and no zero order: {no_zero[name]})" if name in no_zero else ""
+            results.append(CodedPairResult(name, False, f"{label_of[name]}: fewer than 3 stripes identified on the "
+                                                        f"board{extra}"))
     alphas = {s.id: s.alpha for s in pattern.stripes}
     warnings: list[str] = []
     try:
@@ -224,7 +234,7 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
         # direction cosines are exact to a small share of the spacing) and fit once more
         if res.projector is not None and res.projector.ok:
             Pf = res.projector.projector
-            poses2, ok2 = _label_poses(found, pattern, al, Pf.R_cam_from_proj, Pf.centre_cam,
+            poses2, ok2 = _label_poses(found_all, pattern, al, Pf.R_cam_from_proj, Pf.centre_cam,
                                        float(res.projector.alpha_scale))
             # a board whose pose is off (a poor white frame) puts all its stripes off the cones: drop
             # the views whose median distance to the fitted cones is far above the others'
@@ -232,16 +242,16 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
                 pattern.stripe(sid).alpha).residual(sh.points)) for sid, sh in pz.items()])) for pz in poses2])
             lim = max(4.0 * float(np.median(med)), 0.02)
             keep = med <= lim
-            for (nm, _), m_, k_ in zip(ok2, med, keep):
-                if not k_:
-                    warnings.append(f"pair {nm} left out: its stripes lie {m_ * 1e3:.0f} um from the fitted "
-                                    f"cones (the others' median {np.median(med) * 1e3:.0f} um): a poor board pose")
+            odd = [CodedPairResult(nm, False, f"its stripes lie {m_ * 1e3:.0f} um from the fitted cones (the "
+                                              f"others' median {np.median(med) * 1e3:.0f} um): a poor board pose")
+                   for (nm, _), m_, k_ in zip(ok2, med, keep) if not k_]
             poses2 = [p_ for p_, k_ in zip(poses2, keep) if k_]
             ok2 = [o_ for o_, k_ in zip(ok2, keep) if k_]
             if len(poses2) >= StripesCalibOptions().min_poses:
                 res2 = calibrate_stripes(cam, poses2, alphas, StripesCalibOptions())
                 if res2.projector is not None and res2.projector.ok:
                     res, poses, ok_pairs = res2, poses2, ok2
+                    results += odd
     except ValueError as err:
         bad = "; ".join(f"{r.name}: {r.reason}" for r in results if not r.ok)
         raise InputError(f"{proj_dir}: {err}" + (f" (rejected: {bad})" if bad else "")) from None
@@ -252,6 +262,9 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
     by_name = {p.name: p for p in loaded}
     for r in results:
         r.note, r.file = by_name[r.name].note, by_name[r.name].label
+        if r.reason and not r.reason.startswith(f"{r.name}_"):  # name the pair's file
+            r.reason = f"{r.file}: {r.reason}"
+    results.sort(key=lambda r: r.name)
     pe = projector_entry(res)
     warnings = list(cam_res.warnings) + list(res.warnings) + warnings + [f"pair {r.name} skipped: {r.reason}"
                                                                          for r in results if not r.ok]

@@ -463,6 +463,24 @@ class StripeCalib:
     notes: list[str] = field(default_factory=list)
 
 
+def id_list(ids: list[int]) -> str:
+    """``stripes 0-6, 9, 32-36`` (``stripe 4`` for one).
+
+    Examples
+    --------
+    >>> id_list([0, 1, 2, 9, 32, 33]), id_list([4])
+    ('stripes 0-2, 9, 32-33', 'stripe 4')
+    """
+    ids = sorted(ids)
+    runs, start = [], 0
+    for k in range(1, len(ids) + 1):
+        if k == len(ids) or ids[k] != ids[k - 1] + 1:
+            a, b = ids[start], ids[k - 1]
+            runs.append(str(a) if a == b else f"{a}-{b}")
+            start = k
+    return ("stripes " if len(ids) > 1 else "stripe ") + ", ".join(runs)
+
+
 @dataclass
 class StripesCalibResult:
     """All stripes of a pattern, calibrated by three methods compared on held-out poses."""
@@ -709,6 +727,7 @@ def calibrate_stripes(camera: Camera, poses: Sequence[Mapping[int, PoseSheet]], 
         surface_method = "surface"
 
     stripes: dict[int, StripeCalib] = {}
+    by_note: dict[str, list[int]] = {}
     for sid in sorted(set(alphas) | set(by_all)):
         if sid in left_out:
             continue
@@ -753,7 +772,10 @@ def calibrate_stripes(camera: Camera, poses: Sequence[Mapping[int, PoseSheet]], 
             spline_reason=o.spline_reason if o else "too few poses", surface_model=smodel, default_method=dm,
             surface=surf, surface_rms_mm=float(srms), heldout_rms_mm={k: v for k, v in h.items() if np.isfinite(v)},
             notes=notes)
-        warnings += [f"stripe {sid}: {n}" for n in notes]
+        for n in notes:
+            by_note.setdefault(n, []).append(sid)
+    # one line per kind of note, naming its stripes (a pattern has dozens)
+    warnings += [f"{id_list(ids)}: {n}" for n, ids in by_note.items()]
     for sid, why in sorted(left_out.items()):
         warnings.append(f"stripe {sid} left out: {why}")
     if not stripes:

@@ -262,8 +262,10 @@ def _demo_3d(tmp: Path, out: Path, seed: int, width: int, rep: Reporter) -> str:
     dev = default_device()
     if w3:
         dev = dev.scaled(w3, round(w3 * dev.camera.height / dev.camera.width))
+    # the boards held anywhere across the pattern, as by hand: every stripe is seen, the zero order not always
     path = simulate_set(tmp / "data_3d", dev, pat, SimulateOptions(seed=seed, n_projector_views=20,
-                                                                    scenes=("polyp_lumen_13mm",)),
+                                                                    scenes=("polyp_lumen_13mm",),
+                                                                    line_placement="anywhere"),
                         progress=_simulate_cb(rep, "simulating the 3D endoscope's set"))
     rep.stage("calibrating every stripe of the 3D pattern")
     cal = calibrate_system(path / "calib", pat, progress=lambda label: rep.update(label))

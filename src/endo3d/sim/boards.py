@@ -246,7 +246,10 @@ def projector_views(camera: Camera, projector: Projector, board: Board, n: int, 
 
     ``placement``: ``"centre"``, the stripe crosses the board near its centre; ``"anywhere"``, as a
     hand-held board falls: the stripe meets the board anywhere on its squares or its paper margin
-    (one square wide), and in a third of the views it runs along a row or column of square edges.
+    (one square wide), and in a third of the views it runs along a row or column of square edges;
+    for a pattern of several stripes, the board is held anywhere across the pattern (a stripe drawn
+    at random takes the central one's part), so that every stripe is seen and the zero order is often
+    off the board.
     """
     if projector.pattern is None or not projector.pattern.stripes:
         raise ValueError("projector_views: the projector needs a pattern with stripes")
@@ -264,8 +267,11 @@ def projector_views(camera: Camera, projector: Projector, board: Board, n: int, 
     poses: list[BoardPose] = []
     for z in depths:
         for _ in range(400):
-            beta = rng.uniform(0.4 * mid.beta_min, 0.4 * mid.beta_max)
-            alpha = mid.alpha + rng.uniform(-0.03, 0.03)
+            aim = mid
+            if placement == "anywhere" and len(stripes) > 1:
+                aim = stripes[int(rng.integers(len(stripes)))]
+            beta = rng.uniform(0.4 * aim.beta_min, 0.4 * aim.beta_max)
+            alpha = aim.alpha + rng.uniform(-0.03, 0.03)
             d = projector.rays_cam(np.array([alpha]), np.array([beta]))[0]
             c0 = projector.centre_cam
             s = (z - c0[2]) / d[2]
