@@ -181,3 +181,23 @@ def test_a_pose_off_the_shared_light_sheet_is_left_out(rng):
     odd = odd_sheets(sheets)
     assert list(odd) == ["03"] and "off the light sheet the other pairs share" in odd["03"]
     assert odd_sheets(sheets[:3] + sheets[4:]) == {}
+
+
+@pytest.mark.slow
+def test_a_coded_pattern_from_laser_on_photos_held_anywhere(tmp_path, hd_device):
+    """The 3D endoscope's stripes from laser-on photos (room light on) of boards held anywhere across the
+    pattern: the zero order is off many boards, every stripe covers the board's corners."""
+    from endo3d.patterns import builtin_pattern
+
+    pat = builtin_pattern("direct")
+    dev = hd_device.scaled(1280, 720)
+    s = simulate_set(tmp_path / "S", dev, pat, SimulateOptions(seed=0, n_camera_views=16, n_projector_views=20,
+                                                               scenes=("plane_30mm",), line_placement="anywhere",
+                                                               laser_on_only=True))
+    res = calibrate_system(s / "calib", pat)
+    used = [r for r in res.pairs if r.ok]
+    assert len(used) >= 0.8 * len(res.pairs), [(r.file, r.reason) for r in res.pairs if not r.ok]
+    P = res.system.projector.to_projector()
+    T = load_device(s / "device.json").projector_model(pat)
+    ang = np.degrees(np.arccos(np.clip(P.R_cam_from_proj[:, 0] @ T.R_cam_from_proj[:, 0], -1, 1)))
+    assert ang < 0.05 and np.linalg.norm(P.centre_cam - T.centre_cam) < 0.05, (ang, P.centre_cam - T.centre_cam)

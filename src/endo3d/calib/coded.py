@@ -169,12 +169,14 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
     for k, pair in enumerate(loaded):
         name, pat = pair.name, pair.pattern
         step(f"stripe pair {name} ({k + 1}/{len(loaded)})")
-        pose = pair_board_pose(pair, board, cam, w, options.camera, options.detect)
+        det = detect_stripes(pat, w, sopt)
+        # a laser-on photo: every stripe is painted out before the board's corners are looked for
+        pose = pair_board_pose(pair, board, cam, w, options.camera, options.detect,
+                               centres=det.uv if pair.laser_on_only else None)
         if isinstance(pose, str):
             results.append(CodedPairResult(name, False, pose))
             continue
         R, t = pose
-        det = detect_stripes(pat, w, sopt)
         tri = det.track_indices()
         # not the faint ends of dashes, nor uncertain centres
         strong = (relative_amplitude(det) >= 0.35) & (det.sigma_px <= 0.2)

@@ -160,13 +160,15 @@ def laser_colour(pairs: list[CalibPair], detect: LineDetectOptions = LineDetectO
     return w / max(float(np.sum(np.abs(w))), 1e-12)
 
 
-def _pose(camera: Camera, image_points: np.ndarray, object_points: np.ndarray):
+def _pose(camera: Camera, image_points: np.ndarray, object_points: np.ndarray, max_rms_px: float = np.inf):
     """(R_cam_from_board, t_cam_from_board) by :func:`endo3d.calib.camera.board_pose`, or why not (str)."""
     if image_points.shape[0] < 6:
         return "fewer than 6 board corners"
     rvec, tvec, rms = board_pose(camera, object_points, image_points)
     if not np.isfinite(rms):
         return "the board's pose could not be estimated (corners outside the lens' domain?)"
+    if rms > max_rms_px:
+        return f"the board's corners do not fit one pose (reprojection RMS {rms:.2f} px)"
     return rotation_from_rotvec(rvec), tvec
 
 
@@ -196,6 +198,33 @@ def line_mask(shape: tuple[int, int], uv: np.ndarray, width_px: np.ndarray, axis
     return cv2.morphologyEx(mask, cv2.MORPH_CLOSE, k)
 
 
+def laser_free_view(image: np.ndarray, weights: np.ndarray, min_norm: float = 0.3) -> np.ndarray | None:
+    """(H, W) float32: the frame as a grey view the laser does not light, or None.
+
+    A coloured laser adds ``A * c`` to a pixel (``c``, its colour as this camera sees it); the
+    pixel's projection on ``q``, the grey direction (1, 1, 1) made orthogonal to ``c``, does not see
+    it, and still sees the board (for a red laser, q is about green + blue). None for a grey frame,
+    or a laser too close to grey (``|q|`` below ``min_norm`` of the grey direction's): then the
+    line has to be painted out instead.
+
+    Examples
+    --------
+    >>> img = np.full((4, 6, 3), 100.0, np.float32); img[:, 2] += (150.0, 3.0, 0.0)  # a red line
+    >>> v = laser_free_view(img, np.array([1.0, 0.02, 0.0]))
+    >>> bool(np.allclose(v, v[0, 0], atol=1e-3))
+    True
+    """
+    if image.ndim != 3 or image.shape[2] != 3:
+        return None
+    c = np.asarray(weights, np.float64)
+    g = np.ones(3) / np.sqrt(3.0)
+    q = g - (g @ c) / (c @ c) * c
+    if np.linalg.norm(q) < min_norm:
+        return None
+    q = q / np.linalg.norm(q)
+    return (np.asarray(image, np.float32) @ q.astype(np.float32)).astype(np.float32)
+
+
 def _grey8(image: np.ndarray) -> np.ndarray:
     g = image if image.ndim == 2 else cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
     if g.dtype == np.uint16:
@@ -205,12 +234,16 @@ def _grey8(image: np.ndarray) -> np.ndarray:
 
 def pair_board_pose(pair: CalibPair, board: Board, camera: Camera, weights: np.ndarray,
                     camera_options: CameraCalibOptions = CameraCalibOptions(),
-                    detect: LineDetectOptions = LineDetectOptions()):
+                    detect: LineDetectOptions = LineDetectOptions(), centres: np.ndarray | None = None):
     """(R_cam_from_board, t_cam_from_board) of a pair's board, or the reason (str) it could not be had.
 
-    From the laser-off frame when there is one. From the laser-on photo otherwise: the line is
-    painted out (:func:`line_mask`, OpenCV's Telea inpainting) before the corners are found, and
-    the corners within the painted band or a corner window of it are left out of the pose.
+    From the laser-off frame when there is one. From the laser-on photo otherwise: in a colour
+    frame, its view that the laser does not light (:func:`laser_free_view`: every corner counts,
+    also under the line, and under every stripe of a coded pattern); in a grey frame, or for a laser
+    the camera sees as grey, the line is painted out (:func:`line_mask`, OpenCV's Telea
+    inpainting) before the corners are found, and the corners within the painted band or a corner
+    window of it are left out. ``centres`` (N, 2) px: the light to paint out when it is more than
+    one line (a coded pattern's stripe peaks); by default the line :func:`detect_line` finds.
     """
     if pair.white is not None:
         det_b = detect_board(pair.white, board, camera_options)
@@ -218,11 +251,27 @@ def pair_board_pose(pair: CalibPair, board: Board, camera: Camera, weights: np.n
             return f"{pair.white_path.name}: {det_b.reason}"
         pose = _pose(camera, det_b.image_points, det_b.object_points)
         return f"{pair.white_path.name}: {pose}" if isinstance(pose, str) else pose
-    det = detect_line(pair.pattern, weights, detect)
+    free = laser_free_view(pair.pattern, weights)
+    if free is not None:
+        lo, hi = np.percentile(free, [0.1, 99.9])
+        view8 = np.clip((free - lo) / max(float(hi - lo), 1e-6) * 255.0, 0, 255).astype(np.uint8)
+        det_b = detect_board(view8, board, camera_options)
+        if det_b.ok:
+            # a calibrated camera fits true corners to a fraction of a pixel: more is a poor detection,
+            # and the painted-out frame below may do better
+            pose = _pose(camera, det_b.image_points, det_b.object_points, max_rms_px=1.0)
+            if not isinstance(pose, str):
+                return pose
     view = pair.pattern
+    if centres is None:
+        det = detect_line(pair.pattern, weights, detect)
+        centres = det.uv[det.valid()]
+        widths = det.width_px[det.valid()]
+    else:
+        widths = np.full(len(centres), 2.355 * detect.line_sigma_px)
     mask = None
-    if det.found:
-        mask = line_mask(view.shape[:2], det.uv, det.width_px, detect.axis)
+    if len(centres):
+        mask = line_mask(view.shape[:2], centres, widths, detect.axis)
         view = cv2.inpaint(_grey8(view), mask, 3, cv2.INPAINT_TELEA)
     det_b = detect_board(view, board, camera_options)
     if not det_b.ok:
