@@ -201,3 +201,26 @@ def test_a_coded_pattern_from_laser_on_photos_held_anywhere(tmp_path, hd_device)
     T = load_device(s / "device.json").projector_model(pat)
     ang = np.degrees(np.arccos(np.clip(P.R_cam_from_proj[:, 0] @ T.R_cam_from_proj[:, 0], -1, 1)))
     assert ang < 0.05 and np.linalg.norm(P.centre_cam - T.centre_cam) < 0.05, (ang, P.centre_cam - T.centre_cam)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["saturated", "low light"])
+@pytest.mark.parametrize("laser_on_only", [False, True])
+def test_saturated_line_cores_and_low_light(tmp_path, hd_device, kind, laser_on_only):
+    """A laser six times too bright (its core clipped), or a dim board and a faint laser."""
+    laser = {"power": 6.0} if kind == "saturated" else {"power": 0.25}
+    sensor = {} if kind == "saturated" else {"white_level": 0.08}
+    dev = hd_device.model_copy(update={"laser": hd_device.laser.model_copy(update=laser),
+                                       "sensor": hd_device.sensor.model_copy(update=sensor)}).scaled(640, 360)
+    s = simulate_set(tmp_path / "S", dev, line_pattern(), SimulateOptions(
+        seed=5, n_camera_views=12, n_projector_views=8, scenes=("plane_30mm",), line_placement="anywhere",
+        laser_on_only=laser_on_only))
+    if kind == "saturated":
+        frames = [p.pattern for p in load_pairs(s / "calib" / "projector", (640, 360))]
+        clipped = [int((f.max(axis=2) >= 250).sum()) for f in frames]
+        assert sum(c >= 20 for c in clipped) >= len(frames) / 2, clipped  # most lines' cores are clipped
+    res = calibrate_system(s / "calib", line_pattern())
+    assert sum(r.ok for r in res.pairs) >= 0.8 * len(res.pairs), [(r.file, r.reason) for r in res.pairs]
+    n, off = _truth_plane(s)
+    ang = np.degrees(np.arccos(min(1.0, abs(float(res.laser.plane.normal @ n)))))
+    assert ang < 0.1 and abs(abs(res.laser.plane.offset) - off) < 0.05, (ang, res.laser.plane.offset, off)
