@@ -154,7 +154,7 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
     options : CalibrateOptions
     step : callable(label)
     """
-    from endo3d.calib.pairs import light_sheet_points, pair_board_pose
+    from endo3d.calib.pairs import board_line_points, flat_field, pair_board_pose
 
     check_coded_pattern(pattern)
     cam = cam_res.camera
@@ -177,6 +177,9 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
             results.append(CodedPairResult(name, False, pose))
             continue
         R, t = pose
+        # the stripes read in the flat-fielded frame (the board's print divided out: they read alike
+        # on paper, on ink and across edges), each track's points kept where they lie on its trace
+        det = detect_stripes(flat_field(pair, sopt.line_sigma_px), w, sopt)
         tri = det.track_indices()
         # not the faint ends of dashes, nor uncertain centres
         strong = (relative_amplitude(det) >= 0.35) & (det.sigma_px <= 0.2)
@@ -185,7 +188,7 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
             if idx.size < 20:
                 continue
             idx = idx[strong[idx]]
-            uv, X = light_sheet_points(cam, board, R, t, det.uv[idx], line_sigma_px=sopt.line_sigma_px)
+            uv, X, _ = board_line_points(cam, board, R, t, det.uv[idx])
             if X.shape[0] >= 10:
                 lifted[tr] = (uv, X)
         if not lifted:
@@ -206,7 +209,7 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
                     d = abs(float(np.interp(v0, v, det.uv[idx, 0])) - u0)
                     if d < bd:
                         cen, bd = tr, d
-        _, Xz = light_sheet_points(cam, board, R, t, np.array([zo.uv]), line_sigma_px=0.0)
+        _, Xz, _ = board_line_points(cam, board, R, t, np.array([zo.uv]))
         if cen is None or Xz.shape[0] == 0:
             no_zero[name] = "the central stripe or the zero order is not on the board's paper"
             continue
