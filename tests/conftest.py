@@ -66,3 +66,31 @@ def ruler_calibration(tmp_path_factory):
 def coded_calibration(tmp_path_factory):
     """(root, capture set, system.json, calibrate's output) of the direct-coded pattern at 1280x720."""
     return _simulate_and_calibrate(tmp_path_factory.mktemp("threed"), "direct", 1280, 16, 3)
+
+
+def _real_data_dir(*parts: str):
+    """``shared/data/real/<parts>``: from $ENDO3D_SHARED (the shared folder, or its data/ or real/), or
+    ../shared beside the clone; None when absent (CI has no shared folder)."""
+    import os
+    from pathlib import Path
+
+    cands = []
+    if os.environ.get("ENDO3D_SHARED"):
+        env = Path(os.environ["ENDO3D_SHARED"])
+        cands += [env / "data" / "real", env / "real", env]
+    cands.append(Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real")
+    for c in cands:
+        if c.joinpath(*parts).exists():
+            return c.joinpath(*parts)
+    return None
+
+
+@pytest.fixture
+def real_data():
+    """``real_data("opencv-left", "calib")``: a folder of the licensed real photographs, or the test skips."""
+    def find(*parts: str):
+        p = _real_data_dir(*parts)
+        if p is None:
+            pytest.skip(f"the real photographs (shared/data/real/{'/'.join(parts)}) are not here; set ENDO3D_SHARED")
+        return p
+    return find

@@ -224,3 +224,30 @@ def test_saturated_line_cores_and_low_light(tmp_path, hd_device, kind, laser_on_
     n, off = _truth_plane(s)
     ang = np.degrees(np.arccos(min(1.0, abs(float(res.laser.plane.normal @ n)))))
     assert ang < 0.1 and abs(abs(res.laser.plane.offset) - off) < 0.05, (ang, res.laser.plane.offset, off)
+
+
+def test_the_laser_colour_of_real_laser_on_photos(real_data):
+    """b33boy's red line laser on a flat plane, laser on only (webcam, 640x480): red, from each photo alone."""
+    from endo3d.io.images import read_image
+
+    photos = sorted(real_data("b33boy-red-laser", "res", "cal_theta_in").glob("*.png"))
+    assert len(photos) == 10
+    for p in photos:
+        w = laser_weights_from_frame(read_image(p))
+        assert np.argmax(w) == 0 and w[0] == 1.0 and max(w[1], w[2]) < 0.7, (p.name, w)
+
+
+def test_a_real_camera_alone_from_the_command_line(real_data, tmp_path):
+    """OpenCV's own chessboard photos: --camera-only gives OpenCV's reference camera."""
+    from typer.testing import CliRunner
+
+    from endo3d.cli.main import app
+    from endo3d.io.system import load_camera
+
+    calib = real_data("opencv-left", "calib")
+    r = CliRunner().invoke(app, ["calibrate", str(calib), "--camera-only", "--fix-aspect-ratio", "-o",
+                                 str(tmp_path / "camera.json")])
+    assert r.exit_code == 0, r.output
+    cam = load_camera(tmp_path / "camera.json").camera
+    assert cam.model == "radtan" and abs(cam.fx - 535.9157) < 3.0 and abs(cam.cx - 342.2832) < 3.0, cam
+    assert "over 13 views" in r.stderr

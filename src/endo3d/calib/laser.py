@@ -49,8 +49,11 @@ class PlaneFit:
         return PlaneSurface(self.normal, self.offset)
 
 
-def fit_plane(points: np.ndarray) -> PlaneFit:
+def fit_plane(points: np.ndarray, weights: np.ndarray | None = None) -> PlaneFit:
     """Least-squares plane (total least squares, SVD) through (N, 3) points in mm.
+
+    ``weights`` (N,): inverse variances of the points' distances to the plane (a weighted
+    centroid and scatter matrix; the RMS is then the weighted one). None: all equal.
 
     Examples
     --------
@@ -61,14 +64,22 @@ def fit_plane(points: np.ndarray) -> PlaneFit:
     ([0.0, 0.0, 1.0], 30.0)
     """
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    c = P.mean(axis=0)
-    _, _, vt = np.linalg.svd(P - c, full_matrices=False)
-    n = vt[-1]
+    if weights is None:
+        c = P.mean(axis=0)
+        _, _, vt = np.linalg.svd(P - c, full_matrices=False)
+        n = vt[-1]
+        wn = None
+    else:
+        wn = np.asarray(weights, np.float64).ravel() / np.sum(weights)
+        c = wn @ P
+        _, vecs = np.linalg.eigh((P - c).T @ ((P - c) * wn[:, None]))
+        n = vecs[:, 0]
     off = float(n @ c)
     if off < 0:
         n, off = -n, -off
     res = (P - c) @ n
-    return PlaneFit(n, off, float(np.sqrt(np.mean(res ** 2))))
+    rms = np.sqrt(np.mean(res ** 2)) if wn is None else np.sqrt(wn @ res ** 2)
+    return PlaneFit(n, off, float(rms))
 
 
 @dataclass(frozen=True)
@@ -88,15 +99,18 @@ def _axis_from_angles(a: float, b: float) -> np.ndarray:
     return np.array([np.cos(a) * np.cos(b), np.sin(b), np.sin(a) * np.cos(b)])
 
 
-def fit_cone(points: np.ndarray, plane: PlaneFit, apex_guess: np.ndarray | None = None) -> ConeFit:
+def fit_cone(points: np.ndarray, plane: PlaneFit, apex_guess: np.ndarray | None = None,
+             weights: np.ndarray | None = None) -> ConeFit:
     """Fit the DOE stripe cone ``(X - apex) . axis = alpha |X - apex|`` to (N, 3) points (mm).
 
     Started from the plane fit (a cone with alpha = 0 whose apex is the foot of ``apex_guess``, by
     default the camera centre, on the plane); Levenberg-Marquardt on the signed distance to the cone.
     The apex of a nearly flat cone is poorly determined; a soft prior keeps it within ~30 mm of the
-    guess. A failed fit returns ``ok=False`` and the reason.
+    guess. ``weights`` (N,): inverse variances of the points' distances (None: equal). A failed fit
+    returns ``ok=False`` and the reason.
     """
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    sw = None if weights is None else np.sqrt(np.asarray(weights, np.float64) / np.mean(weights))
     g = np.zeros(3) if apex_guess is None else np.asarray(apex_guess, float)
     apex0 = g - (g @ plane.normal - plane.offset) * plane.normal
     n = plane.normal
@@ -106,7 +120,7 @@ def fit_cone(points: np.ndarray, plane: PlaneFit, apex_guess: np.ndarray | None 
     def resid(p):
         apex, axis, alpha = p[:3], _axis_from_angles(p[3], p[4]), p[5]
         s = ConeSurface(apex, axis, float(np.clip(alpha, -0.99, 0.99)))
-        r = s.residual(P)
+        r = s.residual(P) if sw is None else s.residual(P) * sw
         return np.r_[r, (apex - apex0) / prior_mm * 1e-3]
 
     try:
@@ -117,7 +131,8 @@ def fit_cone(points: np.ndarray, plane: PlaneFit, apex_guess: np.ndarray | None 
     if not (np.all(np.isfinite(sol.x)) and abs(alpha) < 0.99):
         return ConeFit(apex0, n, 0.0, float("inf"), False, "cone fit diverged")
     surf = ConeSurface(apex, axis, alpha)
-    rms = float(np.sqrt(np.mean(surf.residual(P) ** 2)))
+    r = surf.residual(P)
+    rms = float(np.sqrt(np.mean(r ** 2) if sw is None else np.mean((r * sw) ** 2)))
     return ConeFit(apex, surf.axis, alpha, rms, True, None)
 
 
@@ -149,12 +164,17 @@ class DepthSpline:
         return out
 
 
-def fit_depth_spline(xy: np.ndarray, z: np.ndarray, options: LaserCalibOptions = LaserCalibOptions()) -> DepthSpline | str:
-    """Least-squares cubic spline of 1/z over (x, y); the reason (str) when the data cannot support it."""
+def fit_depth_spline(xy: np.ndarray, z: np.ndarray, options: LaserCalibOptions = LaserCalibOptions(),
+                     weights: np.ndarray | None = None) -> DepthSpline | str:
+    """Least-squares cubic spline of 1/z over (x, y); the reason (str) when the data cannot support it.
+
+    ``weights`` (N,): inverse variances of the points (None: equal).
+    """
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     w = 1.0 / np.asarray(z, dtype=np.float64).ravel()
     ok = np.isfinite(xy).all(axis=1) & np.isfinite(w)
     xy, w, z = xy[ok], w[ok], np.asarray(z, float).ravel()[ok]
+    sw = None if weights is None else np.sqrt(np.asarray(weights, np.float64).ravel()[ok] / np.mean(weights))
     k = options.spline_degree
     nx, ny = options.spline_knots
     if xy.shape[0] < (nx + k + 1) * (ny + k + 1) * 2:
@@ -164,7 +184,10 @@ def fit_depth_spline(xy: np.ndarray, z: np.ndarray, options: LaserCalibOptions =
     # 1/z of a plane light sheet is affine in (x, y): fit that first, then let the spline absorb only
     # the rest (cone, DOE imperfections), which keeps it stable between the poses
     A = np.c_[xy, np.ones(len(w))]
-    aff, *_ = np.linalg.lstsq(A, w, rcond=None)
+    if sw is None:
+        aff, *_ = np.linalg.lstsq(A, w, rcond=None)
+    else:
+        aff, *_ = np.linalg.lstsq(A * sw[:, None], w * sw, rcond=None)
     resid = w - A @ aff
     tx = np.quantile(xy[:, 0], np.linspace(0, 1, nx + 2)[1:-1])
     ty = np.quantile(xy[:, 1], np.linspace(0, 1, ny + 2)[1:-1])
@@ -172,7 +195,7 @@ def fit_depth_spline(xy: np.ndarray, z: np.ndarray, options: LaserCalibOptions =
         with warnings.catch_warnings():
             # a rank-deficient fit (the poses leave a direction unconstrained) is a failure, not a warning
             warnings.simplefilter("error")
-            corr = LSQBivariateSpline(xy[:, 0], xy[:, 1], resid, tx, ty, bbox=[x0, x1, y0, y1], kx=k, ky=k)
+            corr = LSQBivariateSpline(xy[:, 0], xy[:, 1], resid, tx, ty, w=sw, bbox=[x0, x1, y0, y1], kx=k, ky=k)
         # one spline for the sum: the B-spline basis reproduces affine functions exactly, so a fit
         # to the sum on a dense grid with the same knots represents it without loss
         gx, gy = np.meshgrid(np.linspace(x0, x1, 60), np.linspace(y0, y1, 60))
@@ -215,6 +238,7 @@ class PoseSheet:
     uv: np.ndarray  # (M, 2) px
     points: np.ndarray  # (M, 3) mm, camera frame
     sigma_px: np.ndarray | None = None
+    weights: np.ndarray | None = None  # (M,) inverse variances of the points' distances, 1/mm^2 (None: equal)
 
 
 @dataclass
@@ -277,14 +301,18 @@ def calibrate_light_sheet(camera: Camera, sheets: list[PoseSheet],
 
     def fit_all(sub: list[PoseSheet]):
         P = np.concatenate([s.points for s in sub])
-        plane = fit_plane(P)
+        W = None
+        if all(s.weights is not None for s in sub):
+            W = np.concatenate([s.weights for s in sub])
+        plane = fit_plane(P, W)
         keep = np.abs(P @ plane.normal - plane.offset) < max(options.outlier_mm, 4 * plane.rms_mm)
         P = P[keep]
-        plane = fit_plane(P)
-        cone = fit_cone(P, plane)
+        W = None if W is None else W[keep]
+        plane = fit_plane(P, W)
+        cone = fit_cone(P, plane, weights=W)
         uv = np.concatenate([s.uv for s in sub])[keep]
         xy = camera.undistort_points(uv)
-        spl = fit_depth_spline(xy, P[:, 2], options)
+        spl = fit_depth_spline(xy, P[:, 2], options, weights=W)
         return plane, cone, spl, P
 
     plane, cone, spl, _ = fit_all(train)

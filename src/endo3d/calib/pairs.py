@@ -420,3 +420,58 @@ def flat_field(pair: CalibPair, line_sigma_px: float = 1.5, axis: str = "rows", 
     lim = np.float32(floor) * np.percentile(den.max(axis=2), 99)
     out = np.where(den > lim, num / np.maximum(den, lim), 0.0).astype(np.float32)
     return out
+
+
+#: What the board's print is under a point: the noise of a line's centre differs between them.
+PRINT_CATEGORIES = ("paper", "ink", "edge", "margin")
+
+
+def print_category(board: Board, board_xy: np.ndarray, foot_mm: np.ndarray, edge_px: float = 4.5) -> np.ndarray:
+    """(N,) int: index in :data:`PRINT_CATEGORIES` of what lies under each board-plane point (N, 2) mm.
+
+    ``edge``: within ``edge_px`` pixels' footprint (``foot_mm`` (N,)) of a square's edge; ``margin``:
+    outside the printed squares.
+    """
+    sq = board.square_mm
+    w, h = board.size_mm
+    x, y = board_xy[:, 0], board_xy[:, 1]
+    gx, gy = x / sq, y / sq
+    edge = np.minimum(np.abs(gx - np.round(gx)), np.abs(gy - np.round(gy))) * sq < edge_px * foot_mm
+    on = (x >= 0) & (x <= w) & (y >= 0) & (y <= h)
+    paper = ((np.floor(gx).astype(np.int64) + np.floor(gy).astype(np.int64)) % 2 == 1) | (board.type != "chessboard")
+    cat = np.where(paper, 0, 1)
+    cat = np.where(edge, 2, cat)
+    return np.where(on, cat, 3).astype(np.int64)
+
+
+def print_weights(board: Board, camera: Camera, poses: list[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                  min_points: int = 30) -> list[np.ndarray]:
+    """Inverse variances (1/mm^2) of light-sheet points by the board's print under them.
+
+    A line's centre on ink is about twice as noisy as on paper (its light is a twentieth), and
+    across a square's edge somewhat more: the points' scatter about one plane through all poses'
+    points, per :data:`PRINT_CATEGORIES` and in units of each point's pixel footprint (robust:
+    1.4826 x the median absolute residual), gives each kind its noise; a kind with fewer than
+    ``min_points`` points takes the overall scatter.
+
+    Parameters
+    ----------
+    poses : list of (points (M, 3) mm camera frame, R_cam_from_board (3, 3), t_cam_from_board (3,))
+
+    Returns
+    -------
+    list of (M,) float64, one per pose
+    """
+    from endo3d.calib.laser import fit_plane
+
+    P = np.concatenate([X for X, _, _ in poses])
+    foot = [np.linalg.norm(X, axis=1) / camera.fx for X, _, _ in poses]
+    cats = [print_category(board, ((X - t) @ R)[:, :2], f) for (X, R, t), f in zip(poses, foot)]
+    pl = fit_plane(P)
+    r = np.abs(P @ pl.normal - pl.offset) / np.concatenate(foot)
+    c_all = np.concatenate(cats)
+    overall = 1.4826 * float(np.median(r))
+    sigma = np.array([1.4826 * float(np.median(r[c_all == k])) if (c_all == k).sum() >= min_points else overall
+                      for k in range(len(PRINT_CATEGORIES))])
+    sigma = np.maximum(sigma, 1e-3 * max(overall, 1e-9))
+    return [1.0 / (sigma[c] * f) ** 2 for c, f in zip(cats, foot)]

@@ -16,7 +16,7 @@ import numpy as np
 from endo3d import __version__
 from endo3d.calib.camera import CameraCalibOptions, CameraCalibResult, calibrate_camera, load_camera_views
 from endo3d.calib.laser import LaserCalibOptions, LaserCalibResult, PoseSheet, calibrate_light_sheet
-from endo3d.calib.pairs import board_line_points, flat_field, laser_colour, load_pairs, pair_board_pose
+from endo3d.calib.pairs import board_line_points, flat_field, laser_colour, load_pairs, pair_board_pose, print_weights
 from endo3d.detect.line import LineDetectOptions, detect_line
 from endo3d.io.board import Board, load_board
 from endo3d.io.errors import InputError
@@ -200,6 +200,7 @@ def _calibrate_laser(cam_res: CameraCalibResult, board: Board, pairs, w: np.ndar
                      pattern: Pattern, options: CalibrateOptions, step) -> SystemCalibResult:
     """The ruler's light sheet from the board/pattern pairs, with the camera calibrated."""
     cam = cam_res.camera
+    board_poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     results: list[PairResult] = []
     sheets: list[PoseSheet] = []
     widths = []
@@ -225,8 +226,12 @@ def _calibrate_laser(cam_res: CameraCalibResult, board: Board, pairs, w: np.ndar
                                       note=pair.note, file=pair.label))
             continue
         sheets.append(PoseSheet(name, uv, X))
+        board_poses[name] = (R, t)
         results.append(PairResult(name, True, None, int(X.shape[0]), float(np.median(X[:, 2])), note=pair.note,
                                   file=pair.label))
+    if sheets:  # each point weighted by the noise of the print under it (ink is noisier than paper)
+        for s, wt in zip(sheets, print_weights(board, cam, [(s.points, *board_poses[s.name]) for s in sheets])):
+            s.weights = wt
     for name, why in odd_sheets(sheets).items():
         r = next(r for r in results if r.name == name)
         r.ok, r.reason, r.n_points, r.depth_mm = False, f"{r.file}: {why}", 0, None
