@@ -692,3 +692,77 @@ def test_rays_at_on_a_coarser_grid(grid_px):
     # the grid is computed once, read-only
     assert cam.ray_grid(grid_px)[0] is cam.ray_grid(grid_px)[0]
     assert not cam.ray_grid(grid_px)[0].flags.writeable
+
+
+# --------------------------------------------------------------------------------------------
+# 8. image circles (circular fisheyes): the lens images a disc inside the frame
+# --------------------------------------------------------------------------------------------
+
+#: 220 degrees across a circle of 370 px in a 1032x778 frame; the frame's corners need 3.35 rad.
+CIRCLE = (515.5, 388.5, 370.0)
+
+
+def test_circular_fisheye_is_checked_inside_its_circle_only():
+    with pytest.raises(ValueError, match=r"^dist:.*the corners need"):
+        Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (0.0,) * 4)
+    cam = Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (0.0,) * 4, CIRCLE)
+    assert cam.circle == CIRCLE
+    # the rim round-trips; the frame's corners lie beyond the model's fold: no ray
+    phi = np.linspace(0, 2 * np.pi, 50, endpoint=False)
+    rim = np.column_stack([515.5 + 369.9 * np.cos(phi), 388.5 + 369.9 * np.sin(phi)])
+    rim = rim[cam.in_image(rim)]
+    uv, ok = cam.project(cam.unproject(rim))
+    assert ok.all() and np.max(np.abs(uv - rim)) < TIGHT_PX
+    assert np.isnan(cam.unproject(np.array([[-0.5, -0.5]]))).all()
+    # a lens that folds inside the circle is still refused, naming the rim
+    with pytest.raises(ValueError, match=r"^dist:.*rim of the image circle"):
+        Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (-0.1, 0.0, 0.0, 0.0), CIRCLE)
+
+
+def test_circle_cut_by_the_frame_checks_the_part_inside_the_frame():
+    # the circle reaches beyond the top and bottom edges: the frame's edge inside the circle counts
+    cam = Camera("fisheye", 1600, 1200, 300.0, 300.0, 799.5, 599.5, (0.0,) * 4, (799.5, 599.5, 650.0))
+    border = cam._image_border()
+    assert np.all(np.hypot(border[:, 0] - 799.5, border[:, 1] - 599.5) <= 650.0 + 1e-9)
+    assert np.any(np.isclose(border[:, 1], -0.5)) and np.any(np.isclose(border[:, 1], 1199.5))
+    assert cam._max_corner_distorted_radius() == pytest.approx(650.0 / 300.0, rel=1e-6)
+
+
+def test_radtan_tangential_check_uses_the_circle():
+    # with these tangential terms the frame's corners fold over; the circle around the centre does not
+    kw = dict(width=1920, height=1080, fx=607.152, fy=631.538, cx=1019.96, cy=549.727,
+              dist=(0.44291, -0.045034, 0.0085854, 0.00012525, -0.045289))
+    with pytest.raises(ValueError, match=r"^dist:"):
+        Camera("radtan", **kw)
+    cam = Camera("radtan", **kw, circle=(1019.96, 549.727, 400.0))
+    assert np.all(np.isfinite(cam.unproject(cam._image_border())))
+
+
+def test_in_image_and_field_of_view_with_a_circle():
+    cam = Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (0.0,) * 4, CIRCLE)
+    uv = np.array([[515.5, 388.5], [515.5 + 369.0, 388.5], [515.5 + 371.0, 388.5], [5.0, 5.0]])
+    assert cam.in_image(uv).tolist() == [True, True, False, False]
+    assert cam.in_image(uv, margin_px=2.0).tolist() == [True, False, False, False]
+    # across the circle: twice the rim's field angle, 370 / 192.7 rad
+    assert cam.diagonal_fov_rad() == pytest.approx(2 * 370.0 / 192.7, rel=1e-9)
+
+
+def test_with_size_scales_the_circle():
+    cam = Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (0.0,) * 4, CIRCLE)
+    small = cam.with_size(516, 389)
+    assert small.circle == pytest.approx(((515.5 + 0.5) / 2 - 0.5, (388.5 + 0.5) / 2 - 0.5, 185.0))
+    assert small.diagonal_fov_rad() == pytest.approx(cam.diagonal_fov_rad(), rel=1e-9)
+    K, D = cam.K, cam.D
+    assert Camera.from_opencv("fisheye", K, D, cam.size, CIRCLE) == cam
+
+
+@pytest.mark.parametrize("circle,words", [
+    ((515.5, 388.5, -1.0), "positive radius"),
+    ((515.5, float("nan"), 300.0), "positive radius"),
+    ((515.5, 388.5), "positive radius"),
+    ("circle", "positive radius"),
+    ((100.0, 100.0, 50.0), "principal point"),
+])
+def test_invalid_circles_are_refused(circle, words):
+    with pytest.raises(ValueError, match=rf"^circle:.*{words}"):
+        Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (0.0,) * 4, circle)

@@ -47,6 +47,11 @@ class Camera:
         Principal point in pixels, (u, v) convention.
     dist : tuple of float
         Distortion coefficients in OpenCV's order.
+    circle : (u, v, radius) float, px, optional
+        The image circle of a lens that images a disc smaller than the frame (a circular fisheye):
+        nothing is imaged outside it. The lens model must then be one-to-one only over the part of
+        the frame inside the circle (the frame's corners may lie beyond the model's fold), and
+        :meth:`in_image` is False outside it. None (the default): the image fills the frame.
 
     Examples
     --------
@@ -54,6 +59,20 @@ class Camera:
     >>> uv, ok = cam.project(np.array([[0.0, 0.0, 10.0]]))
     >>> uv.round(6).tolist(), ok.tolist()
     ([[319.5, 239.5]], [True])
+
+    A circular fisheye, 220 degrees across a circle of 370 px: its frame corners would lie beyond
+    the field angle of 180 degrees, where the model folds over, but they image nothing; only the
+    circle must be one-to-one:
+
+    >>> circ = Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (0.0,) * 4, (515.5, 388.5, 370.0))
+    >>> round(float(np.degrees(circ.diagonal_fov_rad())))
+    220
+    >>> circ.in_image(np.array([[515.5, 388.5], [5.0, 5.0]])).tolist()
+    [True, False]
+    >>> Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (0.0,) * 4)
+    Traceback (most recent call last):
+    ...
+    ValueError: dist: the lens model folds over inside the image (the corners need a distorted field angle 3.353, the model is monotonic only up to 3.142); reduce the field of view or the distortion
     """
 
     model: CameraModelName
@@ -64,6 +83,7 @@ class Camera:
     cx: float
     cy: float
     dist: tuple[float, ...] = field(default=())
+    circle: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.model not in N_DIST:
@@ -89,13 +109,26 @@ class Camera:
             raise ValueError(f"cy: principal point must lie inside the image (-0.5, {self.height - 0.5}), got {self.cy}")
         object.__setattr__(self, "cx", float(self.cx))
         object.__setattr__(self, "cy", float(self.cy))
-        # The lens must map the whole image one-to-one: every corner must lie inside the range where
-        # the distortion polynomial is monotonic (otherwise unprojection is ambiguous).
+        if self.circle is not None:
+            try:
+                c = tuple(float(x) for x in self.circle)
+            except (TypeError, ValueError):
+                c = ()
+            if len(c) != 3 or not all(math.isfinite(x) for x in c) or not c[2] > 0:
+                raise ValueError(f"circle: must be (u, v, radius) px with a positive radius, got {self.circle}")
+            if not math.hypot(self.cx - c[0], self.cy - c[1]) < c[2]:
+                raise ValueError(f"circle: the principal point ({self.cx:.1f}, {self.cy:.1f}) must lie inside the "
+                                 f"image circle (centre ({c[0]:.1f}, {c[1]:.1f}), radius {c[2]:.1f} px)")
+            object.__setattr__(self, "circle", c)
+        # The lens must map the whole image one-to-one: every corner (or, with an image circle, every
+        # point of the frame inside it) must lie inside the range where the distortion polynomial is
+        # monotonic (otherwise unprojection is ambiguous).
         r_corner = self._max_corner_distorted_radius()
         if not r_corner < self._distorted_radius_limit:
             what = "field angle" if self.model == "fisheye" else "radius"
+            where = "the corners need" if self.circle is None else "the rim of the image circle needs"
             raise ValueError(
-                f"dist: the lens model folds over inside the image (the corners need a distorted {what} "
+                f"dist: the lens model folds over inside the image ({where} a distorted {what} "
                 f"{r_corner:.4g}, the model is monotonic only up to {self._distorted_radius_limit:.4g}); "
                 + ("a radial-tangential lens cannot see 180 degrees or more, use the fisheye model"
                    if self.model == "radtan" else "reduce the field of view or the distortion")
@@ -105,7 +138,7 @@ class Camera:
         # require that the whole border can be unprojected and that the distortion's Jacobian stays
         # positive over the disc of ideal coordinates the image covers.
         if self.model == "radtan" and (self.dist[2] != 0.0 or self.dist[3] != 0.0):
-            border = self._border_pixels()
+            border = self._image_border()
             rays = self.unproject(border)
             folded = not np.all(np.isfinite(rays))
             if not folded:
@@ -144,8 +177,10 @@ class Camera:
         return np.asarray(self.dist, dtype=np.float64)
 
     @classmethod
-    def from_opencv(cls, model: CameraModelName, K: np.ndarray, D: np.ndarray, size: tuple[int, int]) -> Camera:
-        """Build a camera from OpenCV's ``K`` (3, 3), ``D`` and ``size = (width, height)``."""
+    def from_opencv(cls, model: CameraModelName, K: np.ndarray, D: np.ndarray, size: tuple[int, int],
+                    circle: tuple[float, float, float] | None = None) -> Camera:
+        """Build a camera from OpenCV's ``K`` (3, 3), ``D`` and ``size = (width, height)`` (and the image
+        circle (u, v, radius) px, if the lens has one)."""
         if model not in N_DIST:
             raise ValueError(f"model: must be 'radtan' or 'fisheye', got {model!r}")
         K = np.asarray(K, dtype=np.float64)
@@ -157,7 +192,7 @@ class Camera:
             # e.g. CALIB_RATIONAL_MODEL's k4..k6 or the thin-prism terms: not representable here.
             raise ValueError(f"D: the {model} model takes {n} coefficients, the extra ones must be zero, "
                              f"got {D[n:].tolist()}")
-        return cls(model, int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2], tuple(D[:n]))
+        return cls(model, int(size[0]), int(size[1]), K[0, 0], K[1, 1], K[0, 2], K[1, 2], tuple(D[:n]), circle)
 
     # ------------------------------------------------------------------ radial profile
     def _radial_profile(self, r: np.ndarray) -> np.ndarray:
@@ -205,11 +240,33 @@ class Camera:
             np.column_stack([np.full_like(v, -0.5), v]), np.column_stack([np.full_like(v, w - 0.5), v]),
         ])
 
+    def _image_border(self) -> np.ndarray:
+        """(M, 2) points along the edge of what the camera images, px.
+
+        The frame's edge (:meth:`_border_pixels`) without an image circle; with one, the edge of the
+        frame inside the circle and the rim of the circle inside the frame (about a point a pixel).
+        """
+        frame = self._border_pixels()
+        if self.circle is None:
+            return frame
+        u0, v0, r = self.circle
+        inside = np.hypot(frame[:, 0] - u0, frame[:, 1] - v0) <= r
+        phi = np.linspace(0.0, 2 * np.pi, max(64, int(math.ceil(2 * np.pi * r))), endpoint=False)
+        rim = np.column_stack([u0 + r * np.cos(phi), v0 + r * np.sin(phi)])
+        rim = rim[(rim[:, 0] >= -0.5) & (rim[:, 0] <= self.width - 0.5)
+                  & (rim[:, 1] >= -0.5) & (rim[:, 1] <= self.height - 0.5)]
+        return np.concatenate([frame[inside], rim])
+
     def _max_corner_distorted_radius(self) -> float:
-        corners = np.array([[-0.5, -0.5], [self.width - 0.5, -0.5], [-0.5, self.height - 0.5],
+        """Largest distorted normalised radius of the image: at its corners, or on the edge of the part
+        of the frame inside the image circle (the radius is convex in (u, v): its maximum is on the edge)."""
+        if self.circle is None:
+            pts = np.array([[-0.5, -0.5], [self.width - 0.5, -0.5], [-0.5, self.height - 0.5],
                             [self.width - 0.5, self.height - 0.5]])
-        xd = (corners[:, 0] - self.cx) / self.fx
-        yd = (corners[:, 1] - self.cy) / self.fy
+        else:
+            pts = self._image_border()
+        xd = (pts[:, 0] - self.cx) / self.fx
+        yd = (pts[:, 1] - self.cy) / self.fy
         return float(np.max(np.hypot(xd, yd)))
 
     # ------------------------------------------------------------------ projection
@@ -419,11 +476,16 @@ class Camera:
         return xy
 
     def in_image(self, uv: np.ndarray, margin_px: float = 0.0) -> np.ndarray:
-        """(N,) bool: pixel positions inside the image, ``margin_px`` away from its border."""
+        """(N,) bool: pixel positions inside the image, ``margin_px`` away from its border (and from the
+        rim of the image circle, when the camera has one)."""
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         lo = -0.5 + margin_px
-        return ((uv[:, 0] >= lo) & (uv[:, 0] <= self.width - 0.5 - margin_px)
-                & (uv[:, 1] >= lo) & (uv[:, 1] <= self.height - 0.5 - margin_px))
+        ok = ((uv[:, 0] >= lo) & (uv[:, 0] <= self.width - 0.5 - margin_px)
+              & (uv[:, 1] >= lo) & (uv[:, 1] <= self.height - 0.5 - margin_px))
+        if self.circle is not None:
+            u0, v0, r = self.circle
+            ok &= np.hypot(uv[:, 0] - u0, uv[:, 1] - v0) <= r - margin_px
+        return ok
 
     # ------------------------------------------------------------------ whole-image helpers
     def pixel_grid(self) -> np.ndarray:
@@ -492,9 +554,18 @@ class Camera:
         return rays
 
     def diagonal_fov_rad(self) -> float:
-        """Field of view across the image diagonal (through the principal point), radians."""
+        """Field of view across the image diagonal (through the principal point), radians.
+
+        With an image circle, a corner of the frame outside it is replaced by the point of the rim on
+        the way from the circle's centre to that corner (the diagonal as far as the image reaches).
+        """
         c = np.array([[-0.5, -0.5], [self.width - 0.5, self.height - 0.5],
                       [self.width - 0.5, -0.5], [-0.5, self.height - 0.5]])
+        if self.circle is not None:
+            u0, v0, rad = self.circle
+            d = c - [u0, v0]
+            n = np.linalg.norm(d, axis=1, keepdims=True)
+            c = np.where(n > rad, np.array([u0, v0]) + d * (rad / n), c)
         r = self.unproject(c)
         # field angles from the optical axis add up (also beyond 180 degrees, where the angle
         # between the two corner rays would fold back)
@@ -514,7 +585,15 @@ class Camera:
                 uv[:, 1].reshape(target.shape).astype(np.float32))
 
     def with_size(self, width: int, height: int) -> Camera:
-        """The same lens on a sensor scaled to ``width`` x ``height`` (e.g. a 720p stream of a 1080p camera)."""
+        """The same lens on a sensor scaled to ``width`` x ``height`` (e.g. a 720p stream of a 1080p camera).
+
+        An image circle scales with it (its radius by the geometric mean of the two scales: a
+        non-uniform scale makes it an ellipse, which this camera does not describe).
+        """
         sx, sy = width / self.width, height / self.height
+        circle = None
+        if self.circle is not None:
+            u0, v0, r = self.circle
+            circle = ((u0 + 0.5) * sx - 0.5, (v0 + 0.5) * sy - 0.5, r * math.sqrt(sx * sy))
         return Camera(self.model, width, height, self.fx * sx, self.fy * sy,
-                      (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.dist)
+                      (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.dist, circle)
