@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from endo3d.sim.device import DeviceError, default_device, device_from_dict, device_to_json, load_device
+from endo3d.sim.device import (DeviceError, circular_fisheye_device, default_device, device_from_dict, device_to_json,
+                               load_device)
 
 
 def test_default_device_looks_like_a_real_endoscope():
@@ -91,3 +92,41 @@ def test_scaled_device_keeps_the_lens():
     ub, _ = b.project(ray)
     np.testing.assert_allclose((ua + 0.5) / 4 - 0.5, ub, atol=1e-9)
     assert small.projector == dev.projector
+
+
+def test_circular_fisheye_device():
+    dev = circular_fisheye_device()
+    cam = dev.camera_model()
+    assert (cam.width, cam.height) == (1032, 778) and cam.circle == (515.8, 389.1, 370.0)
+    # fov_deg is the field across the image circle; the frame's corners image nothing
+    assert abs(np.degrees(cam.diagonal_fov_rad()) - 190.0) < 1e-6
+    assert not cam.in_image(np.array([[5.0, 5.0]]))[0]
+    text = device_to_json(dev)
+    assert json.loads(text)["camera"]["image_circle_px"] == 370.0
+    assert device_from_dict(json.loads(text)) == dev
+    # devices without a circle write device.json as before: no circle fields at all
+    assert "image_circle" not in device_to_json(default_device())
+    # scaled: the circle follows the sensor
+    half = dev.scaled(516, 389).camera_model()
+    assert half.circle == pytest.approx(cam.with_size(516, 389).circle)
+    # the circle's own centre, when it is not the principal point
+    off = device_from_dict({"camera": {**json.loads(text)["camera"], "image_circle_centre_px": [520.0, 392.0]}})
+    assert off.camera_model().circle == (520.0, 392.0, 370.0)
+    assert off.scaled(516, 389).camera_model().circle == pytest.approx((259.75, 195.75, 185.0))
+
+
+@pytest.mark.parametrize("patch,field,words", [
+    ({"image_circle_px": -5.0}, "camera.image_circle_px", "greater than 0"),
+    ({"image_circle_centre_px": [100.0, 100.0]}, "camera.image_circle_centre_px", "principal point"),
+    ({"image_circle_px": None, "image_circle_centre_px": [500.0, 380.0]}, "camera.image_circle_centre_px",
+     "give image_circle_px"),
+    ({"image_circle_px": 5000.0, "fov_deg": None, "fx": 100.0, "fy": 100.0}, "camera.dist", "folds over"),
+])
+def test_invalid_image_circle_names_the_field(patch, field, words):
+    base = json.loads(device_to_json(circular_fisheye_device()))
+    base["camera"].update(patch)
+    with pytest.raises(DeviceError) as e:
+        device_from_dict(base, "device.json")
+    msg = str(e.value)
+    assert msg.startswith(f"device.json: field '{field}': "), msg
+    assert words in msg, msg

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from endo3d.patterns import line_pattern, stripes_pattern
+from endo3d.sim.device import circular_fisheye_device
 from endo3d.sim.presets import standard_scenes
 from endo3d.sim.render import RenderOptions, channel_response, render_pair, speckle_field
 from endo3d.sim.scene import Plane, Scene
@@ -173,3 +174,20 @@ def test_stripes_pattern_renders_every_stripe(small_device):
     row = fr.pattern[cam.height // 2, :, 0]
     peaks = [u for u in range(1, row.size - 1) if row[u] > row[u - 1] and row[u] >= row[u + 1] and row[u] > 0.2 * row.max()]
     assert len(peaks) == 7
+
+
+def test_circular_fisheye_frames_are_black_outside_the_circle():
+    """Outside the image circle the sensor reads its black level and noise only, in both frames."""
+    dev = circular_fisheye_device().scaled(516, 389)
+    cam = dev.camera_model()
+    proj = dev.projector_model(line_pattern())
+    scene = Scene(name="wall", primitives=(Plane(point=(0.0, 0.0, 12.0), normal=(0.0, 0.0, 1.0)),))
+    fr = render_pair(dev, proj, scene, np.random.default_rng(3), RenderOptions(), camera=cam)
+    u0, v0, r = cam.circle
+    v, u = np.mgrid[0:cam.height, 0:cam.width]
+    d = np.hypot(u - u0, v - v0)
+    for frame in (fr.white, fr.pattern):
+        out = frame[d > r + 1].astype(np.float64)
+        # read noise 4 e- of a 9000 e- well is 0.11 DN: quantised, the black level itself
+        assert abs(out.mean() - dev.sensor.black_level_dn) < 0.05 and out.std() < 0.5
+    assert fr.white[d < 0.5 * r].mean() > 30  # the wall at 12 mm is lit

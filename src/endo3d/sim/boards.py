@@ -6,6 +6,7 @@ footprint on the board, so corners are rendered without aliasing (sub-pixel cali
 
 from __future__ import annotations
 
+import math
 import weakref
 from dataclasses import dataclass
 
@@ -13,17 +14,19 @@ import cv2
 import numpy as np
 
 from endo3d.geometry.camera import Camera
-from endo3d.geometry.projector import Projector, rotation_from_rotvec
+from endo3d.geometry.projector import Projector, rotation_from_rotvec, rotvec_from_rotation
 from endo3d.io.board import Board
 from endo3d.sim import _kernels as _k
 from endo3d.sim.device import DeviceSpec
-from endo3d.sim.render import (REF_DISTANCE_MM, RenderOptions, _blur_plan, _crop_box, _defocus_sigma, _frame_readout,
-                               _optics, _optics_pad, _pattern_args, channel_response, laser_gain, speckle_field,
-                               vignetting_map)
+from endo3d.sim.render import (REF_DISTANCE_MM, RenderOptions, _blank_outside, _blur_plan, _crop_box, _defocus_circle,
+                               _defocus_sigma, _frame_readout, _optics, _optics_pad, _pattern_args, channel_response,
+                               illumination_map, laser_gain, speckle_field)
 
 PAPER_ALBEDO = 0.85
 INK_ALBEDO = 0.05
 BACKGROUND_ALBEDO = 0.18
+#: Albedo of the room beyond the board's plane, seen by a wide lens in room light (walls).
+ROOM_ALBEDO = 0.5
 TEXELS_PER_MM = 64.0
 
 
@@ -115,11 +118,14 @@ class BoardFrame:
 
 def render_board(device: DeviceSpec, camera: Camera, board: Board, tex: BoardTexture, pose: BoardPose,
                  rng: np.random.Generator, projector: Projector | None = None, white: float = 1.0,
-                 options: RenderOptions = RenderOptions()) -> BoardFrame:
+                 options: RenderOptions = RenderOptions(), room_light: float = 0.0) -> BoardFrame:
     """One view of the board: white light of relative level ``white``, plus the pattern if ``projector`` is given.
 
     Pattern frames of a calibration pair use ``white = device.sensor.ambient_leak`` (white light off,
-    leaking) or a small value (dimmed).
+    leaking) or a small value (dimmed). ``room_light`` (share of the tip's light on a frontal board
+    at 30 mm) lights the board uniformly and shows the room's walls (``ROOM_ALBEDO``) where the
+    rays miss the board's plane (a wide lens sees the room around the board); 0 keeps the board
+    alone in the dark, as for every view of a frame-filling lens.
     """
     H, W = camera.shape
     rays = np.ascontiguousarray(camera.pixel_rays, dtype=np.float64)
@@ -135,6 +141,9 @@ def render_board(device: DeviceSpec, camera: Camera, board: Board, tex: BoardTex
     E = np.empty((H, W) if pat_on else (1, 1), np.float32)
     _k.board_pass(rays, np.ascontiguousarray(R), np.ascontiguousarray(t), pat_on, *pat_args, REF_DISTANCE_MM,
                   xb, yb, depth, wl, E)
+    if room_light > 0:
+        on_plane = np.isfinite(xb)
+        wl[on_plane] += np.float32(room_light)
     # footprint: board-coordinate change across one pixel
     foot = np.empty((H, W))
     fmax = _k.board_footprint(xb, yb, foot)
@@ -148,12 +157,20 @@ def render_board(device: DeviceSpec, camera: Camera, board: Board, tex: BoardTex
     _k.board_shade(*_packed_levels(tex), xb, yb, foot, float(tex.margin_mm), float(tex.texels_per_mm), lim,
                    float(bw), float(bh), float(BACKGROUND_ALBEDO), wl, E, pat_on, np.float32(laser_gain(device)),
                    white_lin, laser, mask, bbox)
+    if room_light > 0:  # the room beyond the board's plane
+        white_lin[0][~on_plane & np.isfinite(rays[..., 2])] += np.float32(room_light * ROOM_ALBEDO)
     # paper is greyish-white under the tip's white light
     tint = np.array([1.0, 0.93, 0.86], np.float32)
     wcoef = tint * np.float32(white * device.sensor.white_level)
     plan = None
+    if camera.circle is not None:
+        _blank_outside(camera, white_lin, laser if pat_on else None)
     if options.blur:
-        sigma, smin, smax = _defocus_sigma(device, depth)
+        if camera.circle is None:
+            sigma, smin, smax = _defocus_sigma(device, depth)
+        else:  # the distance along each ray (z is 0 or negative at and beyond 90 degrees)
+            dist = np.linalg.norm(np.stack([xb, yb, np.zeros_like(xb)], axis=-1) @ R.T + t, axis=-1)
+            sigma, smin, smax = _defocus_circle(device, camera, dist)
         plan = _blur_plan(sigma, smin, smax)
     box = _crop_box(bbox, _optics_pad(plan, None), H, W) if pat_on else None
     laser_crop = None
@@ -166,7 +183,7 @@ def render_board(device: DeviceSpec, camera: Camera, board: Board, tex: BoardTex
             if options.speckle and c > 0:
                 _k.multiply_speckle(laser_crop, S, box[0], box[2])
     white_lin, laser_crop = _optics(white_lin, laser_crop, box, plan, None)
-    vig = vignetting_map(camera, device.optics.vignetting) if options.vignetting else None
+    vig = illumination_map(camera, device, options)
     lcoef = channel_response(device.laser.wavelength_nm).astype(np.float32) if pat_on else np.zeros(3, np.float32)
     frame = _frame_readout(white_lin, wcoef, laser_crop, box, lcoef, vig, device, rng, options.noise,
                            options.quantize)
@@ -180,7 +197,6 @@ def _random_rotation_toward(rng, max_tilt_rad: float, max_roll_rad: float) -> np
     tilt_rv = tilt * np.array([np.cos(axis_angle), np.sin(axis_angle), 0.0])
     roll = rng.uniform(-max_roll_rad, max_roll_rad)
     R = rotation_from_rotvec(tilt_rv) @ rotation_from_rotvec(np.array([0.0, 0.0, roll]))
-    from endo3d.geometry.projector import rotvec_from_rotation
     return rotvec_from_rotation(R)
 
 
@@ -195,24 +211,49 @@ def _corners_inside(camera: Camera, board: Board, R: np.ndarray, t: np.ndarray, 
     return bool(np.all(ok) and np.all(camera.in_image(uv, margin_px)))
 
 
+def _facing(ray: np.ndarray) -> np.ndarray:
+    """Rotation that turns the camera's axis (0, 0, 1) onto the unit vector ``ray`` (the shortest way)."""
+    axis = np.cross([0.0, 0.0, 1.0], ray)
+    s = float(np.linalg.norm(axis))
+    ang = math.atan2(s, float(ray[2]))
+    return rotation_from_rotvec(axis / s * ang) if s > 1e-12 else np.eye(3)
+
+
 def camera_views(camera: Camera, board: Board, n: int, rng: np.random.Generator,
                  depth_range_mm: tuple[float, float] = (12.0, 35.0), max_tilt_deg: float = 45.0) -> list[BoardPose]:
-    """Board poses for camera calibration: spread over the image (corners included) and the depth range."""
+    """Board poses for camera calibration: spread over the image (corners included) and the depth range.
+
+    With an image circle, the targets spread over the circle, each board lies at its distance along
+    the target's ray and faces the camera from there (then tilts): a board of a wide lens's margin
+    seen edge-on would never be found.
+    """
     poses: list[BoardPose] = []
     bw, bh = board.size_mm
     centre_b = np.array([bw / 2, bh / 2, 0.0])
-    # targets on a jittered grid over the image, so the views cover it
+    if camera.circle is None:
+        box = (0.0, 0.0, float(camera.width), float(camera.height))
+    else:
+        u0, v0, r = camera.circle
+        box = (max(u0 - r, 0.0), max(v0 - r, 0.0), min(u0 + r, camera.width), min(v0 + r, camera.height))
+    # targets on a jittered grid over the image (or the circle), so the views cover it
     k = 0
     tries = 0
     while len(poses) < n and tries < 200 * n:
         tries += 1
         gx, gy = (k % 4 + rng.uniform(0.1, 0.9)) / 4, ((k // 4) % 3 + rng.uniform(0.1, 0.9)) / 3
-        uv = np.array([[gx * camera.width, gy * camera.height]])
+        uv = np.array([[box[0] + gx * (box[2] - box[0]), box[1] + gy * (box[3] - box[1])]])
         z = rng.uniform(*depth_range_mm)
         ray = camera.unproject(uv)[0]
-        c = ray / ray[2] * z
         rv = _random_rotation_toward(rng, np.radians(max_tilt_deg), np.radians(15))
-        R = rotation_from_rotvec(rv)
+        if camera.circle is None:
+            c = ray / ray[2] * z
+            R = rotation_from_rotvec(rv)
+        else:
+            if not (camera.in_image(uv)[0] and np.all(np.isfinite(ray))):
+                continue
+            c = ray * z
+            R = _facing(ray) @ rotation_from_rotvec(rv)
+            rv = tuple(rotvec_from_rotation(R))
         t = c - R @ centre_b
         if _corners_inside(camera, board, R, t, 8.0):
             poses.append(BoardPose(tuple(rv), tuple(t)))

@@ -26,6 +26,8 @@ from endo3d.sim.render import render_pair
 
 SET_FILE_VERSION = 1
 DEFAULT_BOARD = Board(type="chessboard", inner_corners=(9, 6), square_mm=2.0)
+#: Room light of the camera views of a lens with an image circle (see SimulateOptions.room_light).
+ROOM_LIGHT = 0.6
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,14 @@ class SimulateOptions:
     scenes: tuple[str, ...] = ()  # restrict to these scene names (empty: all of the preset)
     extra_scenes: tuple[SceneJob, ...] = field(default=())  # custom scenes (e.g. from --scene)
     overwrite: bool = False
+    # uniform room light in the camera calibration views (share of the tip's light on a frontal board
+    # at 30 mm); None: ROOM_LIGHT for a lens with an image circle (it sees the room around the board up
+    # to its rim), 0 otherwise (the board alone, as always)
+    room_light: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.room_light is not None and not 0.0 <= self.room_light <= 10.0:
+            raise ValueError(f"room_light: must lie within 0-10, got {self.room_light}")
 
 
 def _pose_json(poses: list[BoardPose]) -> list[dict]:
@@ -100,8 +110,9 @@ def simulate_set(out: str | Path | OutputFolder, device: DeviceSpec, pattern: Pa
         (tmp / "device.json").write_text(device_to_json(device))
         (tmp / "calib" / "board.json").write_text(board_to_json(board))
         tex = board_texture(board)
+        room = options.room_light if options.room_light is not None else (ROOM_LIGHT if cam.circle else 0.0)
         for i, pose in enumerate(cam_poses):
-            f = render_board(device, cam, board, tex, pose, rng)
+            f = render_board(device, cam, board, tex, pose, rng, room_light=room)
             write_png(tmp / "calib" / "camera" / f"{i:02d}.png", f.image)
             if progress:
                 progress(f"camera view {i:02d}", 0)
@@ -111,7 +122,7 @@ def simulate_set(out: str | Path | OutputFolder, device: DeviceSpec, pattern: Pa
             (d / "board.json").write_text(board_to_json(charuco))
             ctex = board_texture(charuco)
             for i, pose in enumerate(ch_poses):
-                f = render_board(device, cam, charuco, ctex, pose, rng)
+                f = render_board(device, cam, charuco, ctex, pose, rng, room_light=room)
                 write_png(d / f"{i:02d}.png", f.image)
                 if progress:
                     progress(f"charuco view {i:02d}", 0)

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer, model_validator
 
 from endo3d.geometry.camera import N_DIST, Camera
 from endo3d.io.errors import InputError, read_json_object, validate_file_model
@@ -40,18 +40,35 @@ class CameraSpec(_Strict):
     cy: float = Field(538.2, description="principal point v, px")
     dist: tuple[float, ...] = (-0.045, 0.012, -0.004, 0.0006)
     fov_deg: float | None = Field(None, gt=0.0, le=270.0,
-                                  description="diagonal field of view; when given, fx = fy are derived from it")
+                                  description="diagonal field of view (across the image circle, when there is one); "
+                                              "when given, fx = fy are derived from it")
+    image_circle_px: float | None = Field(None, gt=0.0, le=8192.0,
+                                          description="radius of the image circle of a circular fisheye, px: nothing "
+                                                      "is imaged outside it (None: the image fills the frame)")
+    image_circle_centre_px: tuple[float, float] | None = Field(
+        None, description="centre (u, v) of the image circle, px (None: the principal point)")
 
     @model_validator(mode="after")
     def _check(self) -> CameraSpec:
         if len(self.dist) != N_DIST[self.model]:
             raise ValueError(f"dist: the {self.model} model takes {N_DIST[self.model]} coefficients, got {len(self.dist)}")
+        if self.image_circle_centre_px is not None and self.image_circle_px is None:
+            raise ValueError("image_circle_centre_px: give image_circle_px (the radius) too")
+        if self.image_circle_centre_px is not None and not all(math.isfinite(x) for x in self.image_circle_centre_px):
+            raise ValueError(f"image_circle_centre_px: must be finite, got {list(self.image_circle_centre_px)}")
         if self.fov_deg is not None:
             # the fields are validated (types, ranges) by now: the focal length follows from them
             f = self._focal_from_fov()
             object.__setattr__(self, "fx", f)
             object.__setattr__(self, "fy", f)
-        self.to_camera()  # raises ValueError naming the field
+        try:
+            self.to_camera()  # raises ValueError naming the field
+        except ValueError as err:  # the camera calls it circle; device.json, image_circle_px / _centre_px
+            text = str(err)
+            if text.startswith("circle:"):
+                name = "image_circle_centre_px" if self.image_circle_centre_px is not None else "image_circle_px"
+                raise ValueError(name + ":" + text[len("circle:"):]) from None
+            raise
         return self
 
     def _focal_from_fov(self) -> float:
@@ -71,13 +88,31 @@ class CameraSpec(_Strict):
             r_d = r_und * (1 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4))))
         if not (math.isfinite(r_d) and r_d > 0):
             raise ValueError(f"fov_deg: the distortion folds over before {fov:g} degrees")
-        f = float(np.hypot(self.width / 2, self.height / 2) / r_d)
+        reach = self.image_circle_px if self.image_circle_px is not None else np.hypot(self.width / 2, self.height / 2)
+        f = float(reach / r_d)
         if not math.isfinite(f):
             raise ValueError(f"fov_deg: gives no finite focal length with this distortion, got {fov:g} degrees")
         return f
 
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        data = handler(self)
+        for k in ("image_circle_px", "image_circle_centre_px"):  # devices without a circle: device.json as before
+            if data.get(k) is None:
+                data.pop(k, None)
+        return data
+
+    @property
+    def image_circle(self) -> tuple[float, float, float] | None:
+        """(u, v, radius) px of the image circle, or None when the image fills the frame."""
+        if self.image_circle_px is None:
+            return None
+        u, v = self.image_circle_centre_px if self.image_circle_centre_px is not None else (self.cx, self.cy)
+        return (float(u), float(v), float(self.image_circle_px))
+
     def to_camera(self) -> Camera:
-        return Camera(self.model, self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.dist))
+        return Camera(self.model, self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.dist),
+                      self.image_circle)
 
 
 class ProjectorSpec(_Strict):
@@ -154,8 +189,12 @@ class DeviceSpec(_Strict):
         """The same device with the sensor resampled to ``width`` x ``height`` (for fast tests)."""
         cam = self.camera_model().with_size(width, height)
         s = width / self.camera.width
+        circle = {}
+        if cam.circle is not None:
+            circle = dict(image_circle_px=cam.circle[2],
+                          image_circle_centre_px=None if self.camera.image_circle_centre_px is None else cam.circle[:2])
         cs = self.camera.model_copy(update=dict(width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy,
-                                                 cx=cam.cx, cy=cam.cy))
+                                                 cx=cam.cx, cy=cam.cy, **circle))
         lz = self.laser.model_copy(update=dict(speckle_grain_px=max(0.5, self.laser.speckle_grain_px * s)))
         op = self.optics.model_copy(update=dict(blur_sigma_px=self.optics.blur_sigma_px * s,
                                                 defocus_px_mm=self.optics.defocus_px_mm * s))
@@ -183,6 +222,21 @@ def load_device(path: str | Path) -> DeviceSpec:
 def device_to_json(device: DeviceSpec) -> str:
     """The device as pretty JSON text (what ``device.json`` holds)."""
     return device.model_dump_json(indent=2) + "\n"
+
+
+def circular_fisheye_device() -> DeviceSpec:
+    """A circular fisheye: 1032x778, a 190-degree lens whose image circle (radius 370 px) lies inside
+    the frame, black outside it. The rest (projector, laser, optics, sensor) is the default device's.
+
+    Examples
+    --------
+    >>> cam = circular_fisheye_device().camera_model()
+    >>> cam.circle, round(float(np.degrees(cam.diagonal_fov_rad())))
+    ((515.8, 389.1, 370.0), 190)
+    """
+    return DeviceSpec(name="endo3d-virtual-circular-fisheye", camera=CameraSpec(
+        model="fisheye", width=1032, height=778, cx=515.8, cy=389.1, dist=(0.012, -0.003, 0.0004, 0.0),
+        fov_deg=190.0, image_circle_px=370.0))
 
 
 def default_device() -> DeviceSpec:

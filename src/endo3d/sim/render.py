@@ -230,6 +230,52 @@ def vignetting_map(camera: Camera, strength: float) -> np.ndarray:
     return _vignetting_cached(camera, float(strength))
 
 
+@lru_cache(maxsize=16)
+def _circle_cached(camera: Camera) -> np.ndarray:
+    g = camera.pixel_grid()
+    u0, v0, r = camera.circle
+    d = np.hypot(g[:, 0] - u0, g[:, 1] - v0)
+    mask = np.clip(r - d + 0.5, 0.0, 1.0).reshape(camera.shape).astype(np.float32)
+    mask.setflags(write=False)
+    return mask
+
+
+def image_circle_map(camera: Camera) -> np.ndarray | None:
+    """(H, W) float32 share of each pixel inside the camera's image circle (1 inside, 0 outside, a
+    linear ramp over the pixel on the rim), or None when the image fills the frame. Cached, read-only."""
+    return None if camera.circle is None else _circle_cached(camera)
+
+
+def illumination_map(camera: Camera, device: DeviceSpec, options: RenderOptions) -> np.ndarray | None:
+    """What multiplies a frame's light: vignetting (if ``options.vignetting``) times the image circle
+    (always: outside it the lens images nothing, the sensor reads its black level and noise).
+    None when neither applies."""
+    vig = vignetting_map(camera, device.optics.vignetting) if options.vignetting else None
+    circ = image_circle_map(camera)
+    if circ is None:
+        return vig
+    return circ if vig is None else vig * circ
+
+
+def _defocus_circle(device: DeviceSpec, camera: Camera, distance_mm: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """:func:`_defocus_sigma` of a lens with an image circle, (H, W): from the distance along each ray
+    (a fisheye focuses on a shell around it, and sees points at and beyond 90 degrees, where z is 0 or
+    negative); pixels outside the circle at the in-focus sigma (they hold no light to blur)."""
+    sigma, _, _ = _defocus_sigma(device, np.ascontiguousarray(distance_mm, dtype=np.float32))
+    sigma = sigma.reshape(camera.shape)
+    sigma[image_circle_map(camera) <= 0] = np.float32(device.optics.blur_sigma_px)
+    return sigma, float(sigma.min()), float(sigma.max())
+
+
+def _blank_outside(camera: Camera, *planes: np.ndarray) -> None:
+    """Multiply (in place) float32 planes (..., H, W) by the image circle: no light reaches the sensor
+    outside it, so none is blurred into the rim."""
+    circ = image_circle_map(camera)
+    for a in planes:
+        if a is not None:
+            a *= circ
+
+
 def defocus_sigma_px(device: DeviceSpec, depth_mm: np.ndarray) -> np.ndarray:
     """PSF sigma per pixel (px) from the in-focus blur and a thin-lens defocus term."""
     sigma, _, _ = _defocus_sigma(device, depth_mm)
@@ -605,6 +651,11 @@ def render_pair(device: DeviceSpec, projector: Projector, scene: Scene, rng: np.
                     np.float32(options.snr_scale), np.float32(laser_gain(device)), white, laser, bbox)
     depth = depth.reshape(H, W)
 
+    if cam.circle is not None:
+        _blank_outside(cam, white, laser)
+        if options.blur:
+            sigma, srange[0], srange[1] = _defocus_circle(device, cam, t.reshape(H, W))
+
     # optics: defocus and motion blur (linear: the white light and the laser crop are blurred apart)
     plan = motion = None
     if options.blur:
@@ -621,7 +672,7 @@ def render_pair(device: DeviceSpec, projector: Projector, scene: Scene, rng: np.
             _k.multiply_speckle(laser_crop, S, box[0], box[2])
     white, laser_crop = _optics(white, laser_crop, box, plan, motion)
 
-    vig = vignetting_map(cam, device.optics.vignetting) if options.vignetting else None
+    vig = illumination_map(cam, device, options)
     amb = np.float32(device.sensor.ambient_leak) if options.ambient else np.float32(0.0)
     pattern_frame = _frame_readout(white, (amb, amb, amb), laser_crop, box, resp.astype(np.float32), vig, device, rng,
                                    options.noise, options.quantize)
