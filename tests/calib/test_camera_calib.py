@@ -7,6 +7,7 @@ Ground truth (``device.json``, ``truth_calib.json``) is read here only, to compa
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 
@@ -23,7 +24,7 @@ from endo3d.io.errors import InputError
 from endo3d.io.images import read_image, write_png
 from endo3d.patterns import line_pattern
 from endo3d.sim.dataset import SimulateOptions, simulate_set
-from endo3d.sim.device import default_device, device_from_dict, load_device
+from endo3d.sim.device import circular_fisheye_device, default_device, device_from_dict, load_device
 
 REF_RMS_PX = 0.39259098975581364  # avg_reprojection_error of reference_opencv_left_intrinsics.yml
 
@@ -38,6 +39,19 @@ def _real_root() -> Path | None:
     cands.append(Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "opencv-left")
     for c in cands:
         if (c / "calib" / "camera").is_dir() and (c / "reference_opencv_left_intrinsics.yml").is_file():
+            return c
+    return None
+
+
+def _deltille_root() -> Path | None:
+    """``shared/data/real/deltille-fisheye`` (real circular-fisheye photographs): as :func:`_real_root`."""
+    cands = []
+    if os.environ.get("ENDO3D_SHARED"):
+        env = Path(os.environ["ENDO3D_SHARED"])
+        cands += [env / "data" / "real" / "deltille-fisheye", env / "real" / "deltille-fisheye"]
+    cands.append(Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "deltille-fisheye")
+    for c in cands:
+        if (c / "fisheye").is_dir() and (c / "README.txt").is_file():
             return c
     return None
 
@@ -373,3 +387,242 @@ def test_blur_is_judged_against_the_set():
     assert reasons["lost_blurred"].endswith("the board could not be found")
     assert reasons["lost_scene"] == "board not found"
     assert len(res.accepted) == 8
+
+
+# ------------------------------------------------------------------------------------------ lenses with an image circle
+@pytest.fixture(scope="module")
+def circ_set(tmp_path_factory) -> Path:
+    """The circular fisheye (1032x778, 190 degrees across a 370 px image circle, black outside)."""
+    out = tmp_path_factory.mktemp("circ") / "set"
+    opts = SimulateOptions(n_camera_views=14, n_projector_views=1, scenes=("plane_30mm",), seed=5)
+    return simulate_set(out, circular_fisheye_device(), line_pattern(), opts)
+
+
+@pytest.fixture(scope="module")
+def circ_result(circ_set):
+    return calibrate_camera_folder(circ_set / "calib" / "camera")
+
+
+def _opencv_fisheye_rms(res, guess: np.ndarray | None) -> float:
+    """cv2.fisheye.calibrate on the corners endo3d used (endo3d's flags); NaN when OpenCV raises."""
+    o = [res.object_points[n].reshape(1, -1, 3) for n in res.accepted]
+    p = [res.image_points[n].reshape(1, -1, 2) for n in res.accepted]
+    flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+    if guess is not None:
+        flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
+    K = np.zeros((3, 3)) if guess is None else guess.copy()
+    try:
+        rms, *_ = cv2.fisheye.calibrate(o, p, res.image_size, K, np.zeros((4, 1)), flags=flags,
+                                        criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-10))
+    except cv2.error:
+        return float("nan")
+    return float(rms)
+
+
+#: Fragments of OpenCV's own error text that must never reach the user.
+RAW_OPENCV = ("cv::", "error: (", "Assertion", "minimumHomographyPoints", "CALIB_", "input array", ">     ")
+
+
+def _user_texts(res) -> list[str]:
+    return list(res.warnings) + [r for _, r in res.rejected] + list(res.model_failures.values())
+
+
+def test_circular_fisheye_device_is_recovered(circ_set, circ_result):
+    res = circ_result
+    true = _true_camera(circ_set)
+    assert res.model == "fisheye" and res.rejected == [] and len(res.accepted) == 14
+    # the circle from the views alone: measured (515.84, 389.14, 369.69) against (515.8, 389.1, 370.0)
+    assert res.image_circle is not None
+    assert np.allclose(res.image_circle, true.circle, atol=1.0), (res.image_circle, true.circle)
+    assert res.camera.circle == res.image_circle  # the lens model holds over the whole circle
+    # clean renders: measured RMS 0.052 px, held-out 0.053 px; radtan cannot hold 190 degrees
+    assert res.rms_px < 0.1 and res.heldout_rms_px["fisheye"] < 0.1
+    # intrinsics: measured fx 218.87 against 219.07 (0.09 %), principal point within 0.02 px
+    assert abs(res.camera.fx / true.fx - 1) < 0.005 and abs(res.camera.fy / true.fy - 1) < 0.005
+    assert abs(res.camera.cx - true.cx) < 0.5 and abs(res.camera.cy - true.cy) < 0.5
+    # where the board was seen: measured max 0.16 px, mean 0.10 px
+    mx, mean, _ = reprojection_difference(res.camera, true, within=_all_corners(res))
+    assert mx < 0.3 and mean < 0.2, (mx, mean)
+    # the warnings look inside the circle: its rim, never the frame's corners (which image nothing)
+    assert not any("image corners" in w for w in res.warnings), res.warnings
+    cov = [w for w in res.warnings if w.startswith("no board corners")]
+    assert all("of the image circle" in w for w in cov)
+    assert not any(c in w for w in cov for c in ("top-left", "top-right", "bottom-left", "bottom-right"))
+    assert not any(f in t for t in _user_texts(res) for f in RAW_OPENCV)
+    s = res.summary()
+    assert s["image_circle"]["radius_px"] == pytest.approx(res.image_circle[2]) and json.dumps(s)
+
+
+def test_circular_fisheye_matches_opencv_on_the_same_corners(circ_result):
+    res = circ_result
+    # OpenCV's own start (180 degrees across the frame's long side) does not get going on these corners
+    own = _opencv_fisheye_rms(res, None)
+    # from a first guess it reaches its optimum: endo3d's fit is there (measured 0.0522 and 0.0522 px)
+    guessed = _opencv_fisheye_rms(res, res.camera.K)
+    best = np.nanmin([own, guessed])
+    assert res.rms_px <= 1.1 * best, (res.rms_px, own, guessed)
+
+
+def test_circular_fisheye_report_figures(tmp_path, circ_result):
+    from endo3d.calib.report_camera import camera_report_figures
+
+    paths = camera_report_figures(circ_result, None, tmp_path / "report")
+    assert [p.name for p in paths] == ["camera_per_view_rms.png", "camera_residuals.png", "camera_coverage.png"]
+    assert all(cv2.imread(str(p)) is not None for p in paths)
+
+
+def test_coverage_and_reach_warnings_use_the_circle():
+    cam = Camera("fisheye", 1032, 778, 219.0, 219.0, 515.8, 389.1, (0.012, -0.003, 0.0004, 0.0), (515.8, 389.1, 370.0))
+    board = Board(type="chessboard", inner_corners=(9, 6), square_mm=2.0)
+    dets = synthetic_detections(cam, board, n_views=9, seed=3, region=(0.38, 0.36, 0.62, 0.64), span=(0.3, 0.5))
+    opts = CameraCalibOptions(models=("fisheye",))
+    res = calibrate_detections(dets, board, cam.size, opts, image_circle=cam.circle)
+    assert res.image_circle == cam.circle
+    reach = [w for w in res.warnings if "far from" in w]
+    assert len(reach) == 1 and "rim of the image circle" in reach[0] and "image corners" not in reach[0]
+    cov = [w for w in res.warnings if w.startswith("no board corners")]
+    # the frame's corner cells image (almost) nothing: only the cells inside the circle are named
+    assert len(cov) == 1 and "of the image circle" in cov[0]
+    assert not any(c in cov[0] for c in ("top-left", "top-right", "bottom-left", "bottom-right"))
+    # the same corners without the circle: the frame's corners are asked for
+    plain = Camera("fisheye", 1032, 778, 219.0, 219.0, 515.8, 389.1, (0.012, -0.003, 0.0004, 0.0))
+    res2 = calibrate_detections(dets, board, plain.size, opts)
+    assert any("image corners" in w for w in res2.warnings)
+    assert any("top-left" in w for w in res2.warnings if w.startswith("no board corners"))
+
+
+def test_fisheye_projection_and_its_jacobian():
+    from endo3d.calib.camera import _fisheye_project
+
+    x = np.array([219.0, 221.0, 515.8, 389.1, 0.012, -0.003, 0.0004, -0.0001])
+    cam = Camera("fisheye", 1032, 778, *x[:4], tuple(x[4:]), (515.8, 389.1, 370.0))
+    obj = Board(type="chessboard", inner_corners=(9, 6), square_mm=2.0).corner_points_mm()
+    rv, tv = np.array([0.0, 1.0, 0.1]), np.array([8.0, -8.0, 4.0])  # corners from 76 to 122 degrees
+    X = obj @ cv2.Rodrigues(rv)[0].T + tv
+    assert np.any(X[:, 2] < 0) and np.any(X[:, 2] > 0)
+    uv, Ji, Jp = _fisheye_project(x, obj, rv, tv, jac=True)
+    np.testing.assert_allclose(uv, cam.project(X)[0], atol=1e-9)
+    for J, base, k in ((Ji, x, 8), (Jp, np.concatenate([rv, tv]), 6)):
+        for j in range(k):
+            h = 1e-6 * max(1.0, abs(base[j]))
+            d = np.zeros(k)
+            d[j] = h
+            if k == 8:
+                num = (_fisheye_project(x + d, obj, rv, tv) - _fisheye_project(x - d, obj, rv, tv)) / (2 * h)
+            else:
+                num = (_fisheye_project(x, obj, rv + d[:3], tv + d[3:])
+                       - _fisheye_project(x, obj, rv - d[:3], tv - d[3:])) / (2 * h)
+            np.testing.assert_allclose(J[:, :, j], num, rtol=1e-5, atol=1e-5)
+
+
+def _fisheye_case():
+    cam = Camera("fisheye", 960, 540, 420.0, 420.0, 481.0, 268.0, (-0.04, 0.01, -0.002, 0.0))
+    board = Board(type="chessboard", inner_corners=(9, 6), square_mm=2.0)
+    return cam, board, synthetic_detections(cam, board, n_views=9, seed=5, noise_px=0.05)
+
+
+def test_opencv_stopping_on_a_view_is_said_in_plain_words(monkeypatch):
+    cam, board, dets = _fisheye_case()
+    real = cv2.fisheye.calibrate
+    n_all = len(dets)
+
+    def calibrate(o, p, *args, **kwargs):  # OpenCV's CALIB_CHECK_COND on the third view of the whole set
+        if len(o) == n_all:
+            raise cv2.error("OpenCV(5.1.0) /io/opencv/modules/calib/src/fisheye.cpp:1025: error: (-5:Bad argument) "
+                            "CALIB_CHECK_COND - Ill-conditioned matrix for input array 2 in function "
+                            "'CalibrateExtrinsics'")
+        return real(o, p, *args, **kwargs)
+
+    monkeypatch.setattr(cv2.fisheye, "calibrate", calibrate)
+    res = calibrate_detections(dets, board, cam.size, CameraCalibOptions(models=("fisheye",)))
+    # the view is left out of OpenCV's fit only: endo3d's own least squares takes it back
+    assert res.model == "fisheye" and res.rejected == [] and "02" in res.accepted
+    assert res.rms_px < 0.1
+    note = [w for w in res.warnings if w.startswith("02: ")]
+    assert len(note) == 1, res.warnings
+    assert "ill-conditioned" in note[0] and "retake it with the board tilted less" in note[0]
+    assert not any(f in t for t in _user_texts(res) for f in RAW_OPENCV)
+
+
+def test_opencv_stopping_everywhere_falls_back_to_endo3d(monkeypatch):
+    cam, board, dets = _fisheye_case()
+
+    def calibrate(*args, **kwargs):  # what OpenCV 5.1 says when its first guess cannot place a view
+        raise cv2.error("OpenCV(5.1.0) fisheye.cpp:840: error: (-215:Assertion failed) Too few image points can be "
+                        "undistorted to estimate the initial pose (expected: 'validImagePoints.rows >= "
+                        "minimumHomographyPoints'), where\n>     'validImagePoints.rows' is 2\n> must be greater than "
+                        "or equal to\n>     'minimumHomographyPoints' is 4")
+
+    monkeypatch.setattr(cv2.fisheye, "calibrate", calibrate)
+    res = calibrate_detections(dets, board, cam.size, CameraCalibOptions(models=("fisheye",)))
+    assert res.model == "fisheye" and len(res.accepted) == 9
+    # the same optimum as OpenCV's (unpatched) fit: measured RMS 0.0684 px both
+    monkeypatch.undo()
+    ref = calibrate_detections(dets, board, cam.size, CameraCalibOptions(models=("fisheye",)))
+    assert abs(res.rms_px - ref.rms_px) < 1e-3 * ref.rms_px, (res.rms_px, ref.rms_px)
+    assert reprojection_difference(res.camera, ref.camera)[0] < 0.01
+    note = [w for w in res.warnings if "could not start from any first guess" in w]
+    assert len(note) == 1 and "cannot place the corners" in note[0]
+    assert not any(f in t for t in _user_texts(res) for f in RAW_OPENCV)
+
+
+# ------------------------------------------------------------------------------------------ real circular fisheye
+#: The photographs in which OpenCV's SB detector finds the 8x11 board (the data set's README.txt).
+DELTILLE_BOARDS = ("0000.png", "0001.png", "0002.png", "0004.png", "0143.png", "0217.png")
+
+
+@pytest.fixture(scope="module")
+def deltille(tmp_path_factory):
+    """The Deltille photographs (1600x1200, circular fisheye) as a capture: calib/board.json and calib/camera/."""
+    root = _deltille_root()
+    if root is None:
+        pytest.skip("the real circular-fisheye photographs (shared/data/real/deltille-fisheye) are not here; "
+                    "set ENDO3D_SHARED")
+    calib = tmp_path_factory.mktemp("deltille") / "calib"
+    (calib / "camera").mkdir(parents=True)
+    # patterns/checkerboard_8x11_20mm.pdf: 9x12 squares of 20 mm
+    (calib / "board.json").write_text(json.dumps({"type": "chessboard", "inner_corners": [8, 11], "square_mm": 20.0}))
+    for f in sorted((root / "fisheye").glob("*.png")):
+        (calib / "camera" / f.name).write_bytes(f.read_bytes())
+    # six photographs show the board and one of them is refused (see below): five views, one fewer
+    # than the default minimum, which asks for a set larger than this sample of the data set
+    return calibrate_camera_folder(calib / "camera", CameraCalibOptions(min_views=5)), calib / "camera"
+
+
+def test_real_circular_fisheye_photographs(deltille):
+    res, folder = deltille
+    assert len(res.detections) == 9 and res.model == "fisheye"
+    # the image circle, against the lit extent of the brightest image along the row through its centre:
+    # measured (793.6, 610.5), radius 597.7 px; the lit row spans columns 200-1390 (595 px, centre 795)
+    assert res.image_circle is not None
+    u0, v0, r = res.image_circle
+    from endo3d.calib.circle import max_image
+
+    M = max_image(read_image(p) for p in sorted(folder.glob("*.png")))
+    row = M[int(v0) - 10:int(v0) + 11].mean(axis=0)
+    lit = np.nonzero(row > 0.5 * np.median(row[row > 0.1]))[0]
+    r_lit, u_lit = (lit[-1] - lit[0]) / 2, (lit[-1] + lit[0]) / 2
+    assert abs(r - r_lit) < 0.02 * r and abs(u0 - u_lit) < 5.0, (res.image_circle, lit[0], lit[-1])
+    # every view that shows the board is used or refused with its reason; the others: no board
+    reasons = dict(res.rejected)
+    for n in DELTILLE_BOARDS:
+        assert n in res.accepted or reasons.get(n, "").startswith("outlier residuals ("), (n, reasons.get(n))
+    assert {n for n in res.detections if n not in DELTILLE_BOARDS} == {n for n, r in res.rejected
+                                                                         if r.startswith("board not found")}
+    # measured: 0217.png refused (its outer column of squares, squeezed at 110 degrees, is detected
+    # several px off: RMS 1.74 px against 0.13 px); OpenCV could not take it either, and a warning says so
+    assert len(res.accepted) >= 5
+    for n in reasons:
+        if n in DELTILLE_BOARDS:
+            assert any(w.startswith(f"{n}: OpenCV's fisheye calibration") for w in res.warnings), res.warnings
+    # RMS within 10 % of OpenCV's on the same corners: OpenCV's own start does not get going (5.1 stops
+    # or diverges); from a first guess it reaches 0.1550 px, endo3d 0.1550 px
+    own = _opencv_fisheye_rms(res, None)
+    guessed = _opencv_fisheye_rms(res, res.camera.K)
+    assert math.isfinite(guessed)
+    assert res.rms_px <= 1.1 * np.nanmin([own, guessed]), (res.rms_px, own, guessed)
+    # beyond the outermost corners the polynomial folds over: the camera holds out to a smaller circle, said so
+    assert res.camera.circle is not None and res.camera.circle[2] <= r
+    if res.camera.circle[2] < r - 0.5:
+        assert any(w.startswith("the fitted lens model is one-to-one only out to") for w in res.warnings)
+    assert not any(f in t for t in _user_texts(res) for f in RAW_OPENCV)

@@ -21,7 +21,8 @@ def _views(w: int, h: int, u0: float, v0: float, r: float, n: int = 6, seed: int
     for _ in range(n):
         scene = 0.35 + 0.5 * rng.random() * (1 + np.sin(u / rng.uniform(20, 80)) * np.cos(v / rng.uniform(20, 80))) / 2
         cu, cv = rng.uniform(u0 - 0.6 * r, u0 + 0.6 * r), rng.uniform(v0 - 0.6 * r, v0 + 0.6 * r)
-        sq = (np.abs(u - cu) < 0.3 * r) & (np.abs(v - cv) < 0.2 * r) & ((np.floor((u - cu) / 12) + np.floor((v - cv) / 12)) % 2 == 0)
+        checker = (np.floor((u - cu) / 12) + np.floor((v - cv) / 12)) % 2 == 0
+        sq = (np.abs(u - cu) < 0.3 * r) & (np.abs(v - cv) < 0.2 * r) & checker
         scene = np.where(sq, 0.03, scene) * (1 - vignetting * (d / r) ** 2)
         img = dark / 255 + scene * inside + rng.normal(0, noise / 255, (h, w))
         out.append(np.clip(np.round(img * top), 0, top).astype(np.uint8 if bits == 8 else np.uint16))

@@ -77,3 +77,43 @@ def test_fingerprint_depends_on_geometry_only():
     assert pattern_fingerprint(a) == pattern_fingerprint(b)
     assert pattern_fingerprint(a) != pattern_fingerprint(stripes_pattern())
     assert len(pattern_fingerprint(a)) == 16 and np.all([c in "0123456789abcdef" for c in pattern_fingerprint(a)])
+
+
+def _circle_system() -> SystemFile:
+    """A circular fisheye whose lens model folds over beyond 180 degrees, at the frame's corners: valid
+    only with its image circle."""
+    cam = Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (0.0,) * 4, (515.5, 388.5, 370.0))
+    return _system().model_copy(update=dict(image_size=(1032, 778),
+                                            camera=CameraEntry.from_camera(cam, 0.05, {"fisheye": 0.06}, 12)))
+
+
+def test_image_circle_round_trip_and_old_files(tmp_path):
+    p = save_system(_circle_system(), tmp_path / "circle.json")
+    data = json.loads(p.read_text())
+    assert data["camera"]["image_circle"] == [515.5, 388.5, 370.0]
+    cam = load_system(p).camera.to_camera()
+    assert cam.circle == (515.5, 388.5, 370.0)
+    # a frame-filling lens writes no image_circle, and files written before the field load as before
+    q = save_system(_system(), tmp_path / "system.json")
+    assert "image_circle" not in json.loads(q.read_text())["camera"]
+    assert load_system(q).camera.image_circle is None
+    # without its circle the same lens is refused, naming the field
+    del data["camera"]["image_circle"]
+    p.write_text(json.dumps(data))
+    with pytest.raises(InputError, match=r"field 'camera.dist': the lens model folds over"):
+        load_system(p)
+
+
+@pytest.mark.parametrize("circle,words", [
+    ([515.5, 388.5, -3.0], "field 'camera.image_circle': must be [u, v, radius] px"),
+    ([515.5, 388.5], "field 'camera.image_circle"),
+    ([100.0, 100.0, 50.0], "field 'camera.image_circle': the principal point"),
+])
+def test_invalid_image_circles_name_the_field(tmp_path, circle, words):
+    d = json.loads(_circle_system().model_dump_json())
+    d["camera"]["image_circle"] = circle
+    p = tmp_path / "system.json"
+    p.write_text(json.dumps(d))
+    with pytest.raises(InputError) as e:
+        load_system(p)
+    assert str(e.value).startswith(f"{p}: {words}"), str(e.value)

@@ -7,6 +7,14 @@ outlier residuals) with a reason each, fits every candidate lens model with Open
 model by its **held-out** reprojection error (k-fold over the views: a model that only fits the views
 it was fitted on loses) and refits the chosen one on all the accepted views.
 
+A lens with an image circle (a circular fisheye, black outside a disc inside the frame) is
+recognised from the views (:func:`endo3d.calib.circle.find_image_circle`): the lens model is then
+checked for fold-over inside the circle, the coverage and reach warnings look inside it, and the
+fisheye fit starts from a lens matched to it. Views OpenCV's fisheye calibration cannot take
+(boards beyond 90 degrees from the axis, or a view it stops on) are left out of OpenCV's fit and
+brought back by endo3d's own least squares on the same model; OpenCV's failures are said in plain
+words, naming the view's file, never in OpenCV's own text.
+
 Conventions (``docs/conventions.md``): pixels (u, v) = (column, row), (0, 0) the centre of the top-left
 pixel; millimetres; board poses ``X_cam = R_cam_from_board @ X_board + t_cam_from_board`` given as
 OpenCV rotation vectors. Board frame (``docs/formats.md``): origin at the top-left outer corner of the
@@ -32,6 +40,7 @@ True
 from __future__ import annotations
 
 import math
+import re
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +50,7 @@ import cv2
 import numpy as np
 from scipy.optimize import least_squares
 
+from endo3d.calib.circle import find_image_circle
 from endo3d.geometry.camera import Camera
 from endo3d.io.board import Board, load_board
 from endo3d.io.errors import InputError
@@ -58,6 +68,7 @@ __all__ = [
     "detect_board",
     "coverage_cells",
     "image_sharpness",
+    "imaged_cells",
     "load_camera_views",
     "reprojection_difference",
     "synthetic_detections",
@@ -120,10 +131,18 @@ class CameraCalibOptions:
         and shrunk 2x (large, soft ones).
     coverage_grid : int
         The image is split into ``coverage_grid`` x ``coverage_grid`` cells; a cell with no corner of
-        any accepted view is named in a warning.
+        any accepted view is named in a warning (with an image circle, only the cells that hold image).
+    coverage_inside_share : float
+        With an image circle, a cell holds image when at least this share of it lies inside the circle.
     corner_reach : float
         A warning is given when no board corner comes within this share of the half-diagonal of an
         image corner (the lens model is extrapolated there; it matters most for wide-angle lenses).
+        With an image circle: within this share of the radius of the rim, in eight directions (the
+        frame's corners image nothing).
+    find_circle : bool
+        Look for an image circle in the views (:func:`endo3d.calib.circle.find_image_circle`): a lens
+        that images a disc smaller than the frame. The coverage and reach warnings and the lens
+        model's fold-over check then use the circle instead of the frame.
     min_depth_ratio : float
         A warning is given when the farthest board is less than this factor farther than the nearest.
     min_tilt_deg : float
@@ -147,7 +166,9 @@ class CameraCalibOptions:
     subpix_adaptive: bool = True
     try_upscaled: bool = True
     coverage_grid: int = 3
+    coverage_inside_share: float = 0.25
     corner_reach: float = 0.15
+    find_circle: bool = True
     min_depth_ratio: float = 1.5
     min_tilt_deg: float = 15.0
 
@@ -169,6 +190,10 @@ class CameraCalibOptions:
             raise ValueError(f"min_corners: a pose needs at least 6 corners, got {self.min_corners}")
         if self.coverage_grid < 1:
             raise ValueError(f"coverage_grid: must be at least 1, got {self.coverage_grid}")
+        if not 0.0 < self.coverage_inside_share <= 1.0:
+            raise ValueError(f"coverage_inside_share: must lie within (0, 1], got {self.coverage_inside_share}")
+        if not self.corner_reach > 0:
+            raise ValueError(f"corner_reach: must be positive, got {self.corner_reach}")
 
 
 @dataclass
@@ -256,6 +281,9 @@ class CameraCalibResult:
         (width, height).
     board : Board
     options : CameraCalibOptions
+    image_circle : (u, v, radius) float, px, or None
+        The lens's image circle found in the views (also ``camera.circle``); None when the image
+        fills the frame.
     """
 
     camera: Camera
@@ -276,6 +304,7 @@ class CameraCalibResult:
     image_size: tuple[int, int]
     board: Board
     options: CameraCalibOptions = field(default_factory=CameraCalibOptions)
+    image_circle: tuple[float, float, float] | None = None
 
     def summary(self) -> dict:
         """JSON-ready quality figures (for ``system.json`` and reports)."""
@@ -290,6 +319,9 @@ class CameraCalibResult:
             "per_view_rms_px": {k: float(v) for k, v in self.per_view_rms_px.items()},
             "rejected": [{"view": n, "reason": r} for n, r in self.rejected],
             "warnings": list(self.warnings),
+            "image_circle": (None if self.image_circle is None else
+                             {"centre_px": [float(self.image_circle[0]), float(self.image_circle[1])],
+                              "radius_px": float(self.image_circle[2])}),
         }
 
 
@@ -591,6 +623,7 @@ class _Fit:
     rvecs: list[np.ndarray]
     tvecs: list[np.ndarray]
     reason: str | None = None
+    notes: list[str] = field(default_factory=list)  # plain sentences on views OpenCV could not use
 
 
 def _radtan_flags(options: CameraCalibOptions) -> int:
@@ -604,18 +637,56 @@ def _radtan_flags(options: CameraCalibOptions) -> int:
     return flags
 
 
-def _camera_or_reason(model: str, K: np.ndarray, D: np.ndarray,
-                      size: tuple[int, int]) -> tuple[Camera | None, str | None]:
+def _camera_or_reason(model: str, K: np.ndarray, D: np.ndarray, size: tuple[int, int],
+                      circle: tuple[float, float, float] | None = None,
+                      corners: np.ndarray | None = None) -> tuple[Camera | None, str | None]:
+    """The fitted camera, or why it is not valid over the image.
+
+    With an image circle and the board corners (M, 2) px it was fitted to, a lens model that folds
+    over between the outermost corners and the rim (where nothing was measured: the polynomial is
+    extrapolated) is kept with its circle shrunk to where it is one-to-one
+    (:func:`_shrunk_circle`); a fold among the corners is a failure.
+    """
     if not (np.all(np.isfinite(K)) and np.all(np.isfinite(D))):
         return None, f"{model}: the fit diverged (non-finite parameters)"
     try:
-        return Camera.from_opencv(model, K, D, size), None
+        return Camera.from_opencv(model, K, D, size, circle), None
     except ValueError as err:
+        if circle is not None and corners is not None:
+            cam = _shrunk_circle(model, K, D, size, circle, corners)
+            if cam is not None:
+                return cam, None
         return None, f"{model}: the fitted camera is not valid over the image ({err})"
 
 
+def _shrunk_circle(model: str, K: np.ndarray, D: np.ndarray, size: tuple[int, int],
+                   circle: tuple[float, float, float], corners: np.ndarray) -> Camera | None:
+    """The camera with the largest image circle (same centre, radius at most ``circle``'s) over which
+    its lens model is one-to-one, if that circle holds every board corner with a margin; else None."""
+    u0, v0, r_max = circle
+    c = np.asarray(corners, np.float64).reshape(-1, 2)
+    r_need = float(np.max(np.hypot(c[:, 0] - u0, c[:, 1] - v0))) + 2.0  # the corners, and a margin
+
+    def build(r: float) -> Camera | None:
+        try:
+            return Camera.from_opencv(model, K, D, size, (u0, v0, r))
+        except ValueError:
+            return None
+
+    if r_need >= r_max or build(r_need) is None:
+        return None
+    lo, hi = r_need, r_max  # build(lo) works, build(hi) does not
+    while hi - lo > 0.5:
+        mid = 0.5 * (lo + hi)
+        if build(mid) is not None:
+            lo = mid
+        else:
+            hi = mid
+    return build(math.floor(lo))
+
+
 def _fit_radtan(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int],
-                options: CameraCalibOptions) -> _Fit:
+                options: CameraCalibOptions, circle: tuple[float, float, float] | None = None) -> _Fit:
     K0 = np.eye(3)
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, np.finfo(float).eps)
     try:
@@ -623,62 +694,361 @@ def _fit_radtan(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, i
                                                       [p.astype(np.float32) for p in img], size, K0, None,
                                                       flags=_radtan_flags(options), criteria=crit)
     except cv2.error as err:
-        return _Fit("radtan", None, float("nan"), [], [], f"radtan: OpenCV's calibration failed ({_cv_msg(err)})")
-    cam, reason = _camera_or_reason("radtan", K, D, size)
+        return _Fit("radtan", None, float("nan"), [], [], "radtan: " + _cv_explained(err, "radial-tangential"))
+    cam, reason = _camera_or_reason("radtan", K, D, size, circle, np.concatenate(img))
     return _Fit("radtan", cam, float(rms), [np.asarray(r, float).ravel() for r in rvecs],
                 [np.asarray(t, float).ravel() for t in tvecs], reason)
 
 
-def _cv_msg(err: cv2.error) -> str:
-    text = str(err).strip().splitlines()
-    return text[-1].strip() if text else "cv2.error"
+#: What OpenCV's fisheye calibration says, in plain words: (fragment of its message, explanation).
+_CV_FISHEYE_WHY = (
+    ("ill-conditioned", "the board's pose in it is ill-conditioned (the board is seen too obliquely or covers too "
+                        "little of the image)"),
+    ("degenerate", "no first pose of the board could be computed in it (the board is seen nearly edge-on, or "
+                   "reaches too near the rim of the image)"),
+    ("too few image points can be undistorted", "its first guess of the lens cannot place the corners of a view "
+                                                "(corners at or beyond 90 degrees from the lens axis, where its "
+                                                "model stops)"),
+)
+
+
+def _cv_explained(err: cv2.error, what: str) -> str:
+    """OpenCV's failure as a plain sentence (never its raw text, which names C++ internals)."""
+    text = str(err).lower()
+    for key, why in _CV_FISHEYE_WHY:
+        if key in text:
+            return f"OpenCV's {what} calibration stopped: {why}"
+    why = ("usually a view whose corners its first guess of the lens cannot undistort" if what == "fisheye"
+           else "the views do not fit this lens model")
+    return f"OpenCV's {what} calibration stopped on one of its internal checks ({why})"
+
+
+def _cv_view_index(err: cv2.error) -> int | None:
+    """The view OpenCV names in its message ("... for input array 5 ..."), as an index into its input."""
+    m = re.search(r"input array (\d+)", str(err))
+    return int(m.group(1)) if m else None
+
+
+def _field_angles_deg(obj: list[np.ndarray], rvecs: list[np.ndarray], tvecs: list[np.ndarray]) -> np.ndarray:
+    """Largest field angle (degrees) of the board corners of each view at its pose."""
+    out = []
+    for o, r, t in zip(obj, rvecs, tvecs):
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(t))):
+            out.append(np.nan)
+            continue
+        X = o @ _rodrigues(r).T + t
+        out.append(float(np.degrees(np.max(np.arctan2(np.hypot(X[:, 0], X[:, 1]), X[:, 2])))))
+    return np.array(out)
+
+
+def _fisheye_project(x: np.ndarray, obj: np.ndarray, rvec: np.ndarray, tvec: np.ndarray,
+                     jac: bool = False):
+    """OpenCV's fisheye projection of board points (N, 3) at a pose, with its Jacobian.
+
+    ``x = (fx, fy, cx, cy, k1, k2, k3, k4)``. The field angle is ``atan2(rho, z)`` as in
+    :meth:`Camera.project`, so corners at or beyond 90 degrees project too (OpenCV's own
+    ``atan(rho / z)`` folds them back). Returns uv (N, 2) and, with ``jac``, d uv / d x (N, 2, 8)
+    and d uv / d (rvec, tvec) (N, 2, 6).
+    """
+    R, dR = cv2.Rodrigues(np.asarray(rvec, np.float64).reshape(3, 1))
+    X = obj @ R.T + np.asarray(tvec, np.float64).ravel()
+    fx, fy, cx, cy, k1, k2, k3, k4 = x
+    a, b, z = X[:, 0], X[:, 1], X[:, 2]
+    rho2 = a * a + b * b
+    rho = np.sqrt(rho2)
+    tiny = rho < 1e-12
+    rho_s = np.where(tiny, 1.0, rho)
+    th = np.arctan2(rho, z)
+    t2 = th * th
+    poly = 1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))
+    thd = th * poly
+    # scale from (a, b) to the distorted normalised position; 1/z on the axis (the limit of thd/rho)
+    sc = np.where(tiny, 1.0 / np.where(z != 0, z, 1.0), thd / rho_s)
+    uv = np.column_stack([fx * a * sc + cx, fy * b * sc + cy])
+    if not jac:
+        return uv
+    n = len(obj)
+    Ji = np.zeros((n, 2, 8))
+    Ji[:, 0, 0] = a * sc
+    Ji[:, 1, 1] = b * sc
+    Ji[:, 0, 2] = 1.0
+    Ji[:, 1, 3] = 1.0
+    powers = th[:, None] ** np.array([3, 5, 7, 9])[None, :]  # d thd / d k
+    Ji[:, 0, 4:] = (fx * a / rho_s)[:, None] * powers
+    Ji[:, 1, 4:] = (fy * b / rho_s)[:, None] * powers
+    # d sc / d X, with d theta / d (a, b, z) = (z a / rho, z b / rho, -rho) / (rho^2 + z^2)
+    dthd = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + 9 * k4 * t2)))
+    r2 = rho2 + z * z
+    dth = np.column_stack([z * a / (rho_s * r2), z * b / (rho_s * r2), -rho / r2])
+    dsc = dthd[:, None] * dth / rho_s[:, None]
+    dsc[:, 0] -= thd * a / rho_s ** 3
+    dsc[:, 1] -= thd * b / rho_s ** 3
+    dsc[tiny] = 0.0
+    dX = np.empty((n, 2, 3))
+    dX[:, 0, :] = fx * a[:, None] * dsc
+    dX[:, 1, :] = fy * b[:, None] * dsc
+    dX[:, 0, 0] += fx * sc
+    dX[:, 1, 1] += fy * sc
+    # d X / d rvec: dR (3, 9) holds d R[i, j] / d r_k at [k, 3 i + j]
+    dXr = np.einsum("kij,nj->nik", dR.reshape(3, 3, 3), obj)
+    Jp = np.empty((n, 2, 6))
+    Jp[:, :, :3] = dX @ dXr
+    Jp[:, :, 3:] = dX
+    return uv, Ji, Jp
+
+
+def _refine_fisheye(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int], K: np.ndarray,
+                    D: np.ndarray, rvecs: list[np.ndarray], tvecs: list[np.ndarray],
+                    circle: tuple[float, float, float] | None) -> _Fit | None:
+    """endo3d's own fisheye bundle adjustment: OpenCV's model and objective (fx, fy, cx, cy, k1..k4, no
+    skew, a pose a view), Levenberg-Marquardt from the given start, corners beyond 90 degrees included.
+
+    Returns None when it does not give a valid camera (e.g. the lens folds over inside the image).
+    """
+    n = len(obj)
+    x0 = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], np.asarray(D, float).ravel()[:4]]
+                        + [np.concatenate([np.asarray(r, float).ravel(), np.asarray(t, float).ravel()])
+                           for r, t in zip(rvecs, tvecs)])
+    if not np.all(np.isfinite(x0)):
+        return None
+    sizes = [len(o) for o in obj]
+    rows = np.concatenate([[0], np.cumsum(sizes)]) * 2
+
+    def resid(x: np.ndarray) -> np.ndarray:
+        out = [(_fisheye_project(x[:8], obj[i], x[8 + 6 * i:11 + 6 * i], x[11 + 6 * i:14 + 6 * i]) - img[i]).ravel()
+               for i in range(n)]
+        return np.nan_to_num(np.concatenate(out), nan=1e6, posinf=1e6, neginf=-1e6)
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        J = np.zeros((rows[-1], 8 + 6 * n))
+        for i in range(n):
+            _, Ji, Jp = _fisheye_project(x[:8], obj[i], x[8 + 6 * i:11 + 6 * i], x[11 + 6 * i:14 + 6 * i], jac=True)
+            J[rows[i]:rows[i + 1], :8] = Ji.reshape(-1, 8)
+            J[rows[i]:rows[i + 1], 8 + 6 * i:14 + 6 * i] = Jp.reshape(-1, 6)
+        return np.nan_to_num(J)
+
+    try:
+        sol = least_squares(resid, x0, jac=jac, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                            max_nfev=200 * (8 + 6 * n))
+    except (ValueError, np.linalg.LinAlgError):
+        return None
+    x = sol.x
+    Kf = np.array([[x[0], 0.0, x[2]], [0.0, x[1], x[3]], [0.0, 0.0, 1.0]])
+    cam, _ = _camera_or_reason("fisheye", Kf, x[4:8], size, circle, np.concatenate(img))
+    if cam is None:
+        return None
+    r = resid(x)
+    return _Fit("fisheye", cam, float(math.sqrt(2.0 * np.mean(r * r))),
+                [x[8 + 6 * i:11 + 6 * i].copy() for i in range(n)], [x[11 + 6 * i:14 + 6 * i].copy() for i in range(n)])
+
+
+@dataclass
+class _Start:
+    """A first guess of a fisheye lens: equidistant (k = 0) from the image circle or the frame."""
+
+    K: np.ndarray
+    rvecs: list[np.ndarray]
+    tvecs: list[np.ndarray]
+    angles_deg: np.ndarray  # largest field angle of each view's corners
+
+
+def _fisheye_start(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int],
+                   circle: tuple[float, float, float] | None) -> _Start | None:
+    """The equidistant lens (principal point at the circle's centre or the frame's) whose focal length
+    lets every view's board pose explain its corners best, over half-fields of 30-130 degrees across
+    the circle's radius (or the half-diagonal). Independent of OpenCV's own first guess, which
+    assumes a 180-degree lens across the frame's longer side.
+    """
+    w, h = size
+    if circle is not None:
+        cu, cv_, reach = circle
+    else:
+        cu, cv_, reach = (w - 1) / 2, (h - 1) / 2, 0.5 * math.hypot(w, h)
+
+    def pnp(f: float, o: np.ndarray, uv: np.ndarray) -> float:
+        """Squared reprojection error of a view's corners, posed by PnP through the equidistant lens."""
+        xd = (uv - [cu, cv_]) / f
+        th = np.hypot(xd[:, 0], xd[:, 1])
+        ok = th < math.radians(80.0)  # the pinhole coordinates of PnP end at 90 degrees
+        if np.count_nonzero(ok) < 6:
+            return 1e6 * len(o)
+        xy = xd[ok] * (np.tan(th[ok]) / np.where(th[ok] > 1e-12, th[ok], 1.0))[:, None]
+        try:
+            good, r, t = cv2.solvePnP(o[ok], xy, np.eye(3), None, flags=cv2.SOLVEPNP_IPPE)
+        except cv2.error:
+            good = False
+        if not good:
+            return 1e6 * len(o)
+        res = _fisheye_project(np.array([f, f, cu, cv_, 0.0, 0.0, 0.0, 0.0]), o, r.ravel(), t.ravel()) - uv
+        return float(np.sum(np.nan_to_num(res * res, nan=1e6)))
+
+    def score(f: float) -> float:
+        return sum(pnp(f, o, uv) for o, uv in zip(obj, img))
+
+    fs = [reach / math.radians(a) for a in range(30, 131, 10)]
+    sse, f = min((score(f), f) for f in fs)
+    coarse = f
+    for k in (0.92, 0.96, 1.04, 1.08):  # the coarse steps are up to 30 % apart
+        cand = score(coarse * k)
+        if cand < sse:
+            sse, f = cand, coarse * k
+    try:
+        cam = Camera("fisheye", w, h, f, f, cu, cv_, (0.0, 0.0, 0.0, 0.0), circle)
+    except ValueError:
+        return None
+    poses = [board_pose(cam, o, uv)[:2] for o, uv in zip(obj, img)]
+    rvecs = [r for r, _ in poses]
+    tvecs = [t for _, t in poses]
+    K = np.array([[f, 0.0, cu], [0.0, f, cv_], [0.0, 0.0, 1.0]])
+    return _Start(K, rvecs, tvecs, _field_angles_deg(obj, rvecs, tvecs))
 
 
 def _fit_fisheye(obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int],
-                 K_guesses: Sequence[np.ndarray | None], good_rms: float = float("inf")) -> _Fit:
-    """cv2.fisheye.calibrate from the initial K's in turn (None: OpenCV's own start).
+                 K_guesses: Sequence[np.ndarray | str | None], good_rms: float = float("inf"),
+                 names: Sequence[str] | None = None, circle: tuple[float, float, float] | None = None) -> _Fit:
+    """cv2.fisheye.calibrate from the initial K's in turn (None: OpenCV's own start; "start": the
+    equidistant guess of :func:`_fisheye_start`).
 
-    The first valid fit with an RMS at most ``good_rms`` is taken; otherwise the best valid one.
+    The first valid fit with an RMS at most ``good_rms`` is taken; otherwise the best valid one. When
+    OpenCV stops on a view (it names it, or its first guess cannot place a view's corners), the fit
+    is retried without that view (at most a third of the views), whose pose is then found with the
+    fitted camera, and all views are refined together by :func:`_refine_fisheye`; the fit's
+    ``notes`` say so, naming the view. When OpenCV stops from every start, the equidistant guess is
+    refined by :func:`_refine_fisheye` alone.
     """
     base = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+    names = list(names) if names is not None else [f"view {i + 1}" for i in range(len(obj))]
+    n = len(obj)
     o = [x.reshape(1, -1, 3).astype(np.float64) for x in obj]
     p = [x.reshape(1, -1, 2).astype(np.float64) for x in img]
-    best: _Fit | None = None
-    reasons = []
-    for K0 in K_guesses:
+    reasons: list[str] = []
+    answered = [False]  # OpenCV returned a camera from some start (valid or not)
+    start: list[_Start | None] = []  # computed once, when needed
+
+    def get_start() -> _Start | None:
+        if not start:
+            start.append(_fisheye_start(obj, img, size, circle))
+        return start[0]
+
+    def widest(active: list[int], limit_deg: float, compute: bool = True) -> tuple[int, float] | None:
+        """The active view whose board reaches farthest from the lens axis (by the equidistant start,
+        computed now only with ``compute``), if that is at least ``limit_deg``."""
+        st = get_start() if compute or start else None
+        if st is None:
+            return None
+        ang = np.full(n, -1.0)
+        ang[active] = np.nan_to_num(st.angles_deg[active], nan=-1.0)
+        i = int(np.argmax(ang))
+        return (i, float(ang[i])) if ang[i] >= limit_deg else None
+
+    def beyond(angle: float) -> str:
+        return (f"OpenCV's fisheye calibration cannot use it: its board reaches {angle:.0f} degrees from the lens "
+                "axis, and OpenCV's fisheye model stops at 90 degrees")
+
+    def opencv_from(K0: np.ndarray | None) -> _Fit | None:
         flags = base | (cv2.fisheye.CALIB_USE_INTRINSIC_GUESS if K0 is not None else 0)
-        K = np.array(K0, np.float64) if K0 is not None else np.zeros((3, 3))
-        try:
-            rms, K, D, rvecs, tvecs = cv2.fisheye.calibrate(o, p, size, K, np.zeros((4, 1)), flags=flags,
-                                                            criteria=crit)
-        except cv2.error as err:
-            reasons.append(f"OpenCV's fisheye calibration failed ({_cv_msg(err)})")
-            continue
-        cam, reason = _camera_or_reason("fisheye", K, D, size)
-        if cam is None:
-            reasons.append(reason.removeprefix("fisheye: "))
-            continue
-        if best is None or rms < best.rms:
-            best = _Fit("fisheye", cam, float(rms), [np.asarray(r, float).ravel() for r in rvecs],
-                        [np.asarray(t, float).ravel() for t in tvecs])
-        if best.rms <= good_rms:
+        active = list(range(n))
+        dropped: dict[int, str] = {}
+        if start and start[0] is not None:
+            # corners clearly beyond 90 degrees (by the equidistant start, a few degrees off): OpenCV's
+            # model, on x/z and y/z, folds them back in front of the lens and cannot fit them
+            for i in np.nonzero(np.nan_to_num(start[0].angles_deg) >= 95.0)[0][: max(1, n // 3)]:
+                if len(active) > 3:
+                    dropped[int(i)] = beyond(float(start[0].angles_deg[i]))
+                    active.remove(int(i))
+        while True:
+            K = np.array(K0, np.float64) if K0 is not None else np.zeros((3, 3))
+            bad, why, result = None, "", None
+            try:
+                result = cv2.fisheye.calibrate([o[i] for i in active], [p[i] for i in active], size, K,
+                                               np.zeros((4, 1)), flags=flags, criteria=crit)
+            except cv2.error as err:
+                why = _cv_explained(err, "fisheye")
+                idx = _cv_view_index(err)
+                bad = active[idx] if idx is not None and 0 <= idx < len(active) else None
+            if result is not None:
+                cam, reason = _camera_or_reason("fisheye", result[1], result[2], size, circle,
+                                                np.concatenate([img[i] for i in active]))
+                answered[0] = True
+                if cam is not None:
+                    break
+                why = reason.removeprefix("fisheye: ")
+            if bad is None:  # OpenCV names no view (or diverged): the one reaching farthest from the axis
+                # (a diverged fit of an ordinary lens does not pay for the start, unless it has a circle)
+                wide = widest(active, 80.0, compute=result is None or circle is not None)
+                if wide is not None:
+                    bad, why = wide[0], beyond(wide[1])
+            if bad is None or len(dropped) + 1 > max(1, n // 3) or len(active) - 1 < 3:
+                reasons.append(why)
+                return None
+            dropped[bad] = why
+            active.remove(bad)
+        rms, K, D, rvecs, tvecs = result
+        rv = dict(zip(active, (np.asarray(r, float).ravel() for r in rvecs)))
+        tv = dict(zip(active, (np.asarray(t, float).ravel() for t in tvecs)))
+        if not dropped:
+            return _Fit("fisheye", cam, float(rms), [rv[i] for i in range(n)], [tv[i] for i in range(n)])
+        for i in dropped:  # the left-out view's pose with the fitted camera, then all views together
+            rv[i], tv[i], _ = board_pose(cam, obj[i], img[i])
+        rl, tl = [rv[i] for i in range(n)], [tv[i] for i in range(n)]
+        fit = _refine_fisheye(obj, img, size, K, D, rl, tl, circle)
+        then = "then with it by endo3d's own least squares"
+        if fit is None:
+            sse = sum(_view_rms(cam, obj[i], img[i], rl[i], tl[i])[0] ** 2 * len(obj[i]) for i in range(n))
+            fit = _Fit("fisheye", cam, float(math.sqrt(sse / sum(len(x) for x in obj))), rl, tl)
+            then = "and its board pose found afterwards"
+        fit.notes = [f"{names[i]}: {why}; the camera was fitted without it first, {then} (if it is refused, "
+                     "retake it with the board tilted less and nearer the middle of the image)"
+                     for i, why in dropped.items()]
+        return fit
+
+    best: _Fit | None = None
+    tried_start = False
+    for K0 in K_guesses:
+        if isinstance(K0, str):
+            tried_start = True
+            st = get_start()
+            if st is None:
+                continue
+            K0 = st.K
+        fit = opencv_from(K0)
+        if fit is not None and (best is None or fit.rms < best.rms):
+            best = fit
+        if best is not None and best.rms <= good_rms:
             break
+    if best is None and not answered[0]:
+        # OpenCV stopped from every start: from the equidistant guess, then by endo3d's own fit alone
+        st = get_start()
+        if st is not None and not tried_start:
+            best = opencv_from(st.K)
+        if best is None and st is not None:
+            best = _refine_fisheye(obj, img, size, st.K, np.zeros(4), st.rvecs, st.tvecs, circle)
+            if best is not None:
+                whys = dict.fromkeys(r.removeprefix("OpenCV's fisheye calibration stopped: ") for r in reasons)
+                best.notes = ["OpenCV's fisheye calibration could not start from any first guess of the lens ("
+                              + "; ".join(whys) + "): endo3d fitted the same model by its own least squares, "
+                              "from an equidistant lens matched to the image" + (" circle" if circle else "")]
     if best is None:
         return _Fit("fisheye", None, float("nan"), [], [], "fisheye: " + "; ".join(dict.fromkeys(reasons)))
     return best
 
 
 def _fit(model: str, obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int],
-         options: CameraCalibOptions, radtan: _Fit | None = None) -> _Fit:
+         options: CameraCalibOptions, radtan: _Fit | None = None, names: Sequence[str] | None = None,
+         circle: tuple[float, float, float] | None = None) -> _Fit:
     if model == "radtan":
-        return _fit_radtan(obj, img, size, options)
+        return _fit_radtan(obj, img, size, options, circle)
     w, h = size
-    guesses: list[np.ndarray | None] = []
+    guesses: list[np.ndarray | str | None] = []
+    if circle is not None:
+        # the lens images a disc: a first guess matched to it (OpenCV's own assumes 180 degrees
+        # across the frame's longer side, and a pinhole guess does not place wide views at all)
+        guesses.append("start")
     if radtan is not None and radtan.camera is not None:
         guesses.append(radtan.camera.K)
     elif radtan is None:
-        rt = _fit_radtan(obj, img, size, CameraCalibOptions(models=("radtan",), fix_k3=True))
+        rt = _fit_radtan(obj, img, size, CameraCalibOptions(models=("radtan",), fix_k3=True), circle)
         if rt.camera is not None:
             guesses.append(rt.camera.K)
     try:
@@ -689,7 +1059,7 @@ def _fit(model: str, obj: list[np.ndarray], img: list[np.ndarray], size: tuple[i
         pass
     guesses.append(None)
     good = 1.2 * radtan.rms if radtan is not None and radtan.camera is not None else float("inf")
-    return _fit_fisheye(obj, img, size, guesses, good)
+    return _fit_fisheye(obj, img, size, guesses, good, names, circle)
 
 
 def _rodrigues(rvec: np.ndarray) -> np.ndarray:
@@ -773,7 +1143,8 @@ def _folds(n: int, k: int) -> list[np.ndarray]:
 
 
 def _heldout(models: Sequence[str], obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int],
-             options: CameraCalibOptions) -> tuple[dict[str, float], dict[str, str]]:
+             options: CameraCalibOptions, names: Sequence[str] | None = None,
+             circle: tuple[float, float, float] | None = None) -> tuple[dict[str, float], dict[str, str]]:
     """Held-out reprojection RMS of each model, k-fold over the views.
 
     For each fold the intrinsics are fitted on the other views; each held-out view gets its own pose
@@ -788,10 +1159,11 @@ def _heldout(models: Sequence[str], obj: list[np.ndarray], img: list[np.ndarray]
         train = np.setdiff1d(np.arange(len(obj)), test)
         o_tr = [obj[i] for i in train]
         p_tr = [img[i] for i in train]
-        radtan = _fit("radtan", o_tr, p_tr, size, options)
+        n_tr = [names[i] for i in train] if names is not None else None
+        radtan = _fit("radtan", o_tr, p_tr, size, options, circle=circle)
         fits = {"radtan": radtan}
         if "fisheye" in models:
-            fits["fisheye"] = _fit("fisheye", o_tr, p_tr, size, options, radtan=radtan)
+            fits["fisheye"] = _fit("fisheye", o_tr, p_tr, size, options, radtan=radtan, names=n_tr, circle=circle)
         for m in models:
             fit = fits[m]
             if fit.camera is None:
@@ -857,32 +1229,93 @@ def coverage_cells(points: Sequence[np.ndarray], image_size: tuple[int, int], gr
     return counts
 
 
+def imaged_cells(image_size: tuple[int, int], grid: int = 3, circle: tuple[float, float, float] | None = None,
+                 min_share: float = 0.25) -> np.ndarray:
+    """Which cells of a ``grid`` x ``grid`` split of the image hold image, (grid, grid) bool.
+
+    Every cell without an image circle; with one (u, v, radius px), the cells of which at least
+    ``min_share`` of the area lies inside it (the rest images nothing: no board corner can be seen
+    there, so no warning asks for one).
+
+    Examples
+    --------
+    >>> imaged_cells((900, 900), 3, (449.5, 449.5, 300.0)).astype(int).tolist()
+    [[0, 1, 0], [1, 1, 1], [0, 1, 0]]
+    """
+    w, h = image_size
+    if circle is None:
+        return np.ones((grid, grid), bool)
+    u0, v0, rad = circle
+    k = 32  # samples a side of a cell
+    out = np.zeros((grid, grid), bool)
+    for r in range(grid):
+        for c in range(grid):
+            us = (c + (np.arange(k) + 0.5) / k) * w / grid - 0.5
+            vs = (r + (np.arange(k) + 0.5) / k) * h / grid - 0.5
+            U, V = np.meshgrid(us, vs)
+            out[r, c] = np.mean(np.hypot(U - u0, V - v0) <= rad) >= min_share
+    return out
+
+
+_RIM_DIRECTIONS = (("right", 0), ("bottom-right", 45), ("bottom", 90), ("bottom-left", 135), ("left", 180),
+                   ("top-left", 225), ("top", 270), ("top-right", 315))
+
+
+def _rim_points(image_size: tuple[int, int], circle: tuple[float, float, float]) -> list[tuple[str, np.ndarray]]:
+    """The farthest imaged point from the circle's centre in eight directions (v down): on the rim, or
+    where the frame cuts the circle off before it."""
+    w, h = image_size
+    u0, v0, rad = circle
+    out = []
+    for label, deg in _RIM_DIRECTIONS:
+        d = np.array([math.cos(math.radians(deg)), math.sin(math.radians(deg))])
+        reach = rad
+        for k in range(2):  # distance along d to the frame's edges
+            if d[k] > 1e-12:
+                reach = min(reach, ((w, h)[k] - 0.5 - (u0, v0)[k]) / d[k])
+            elif d[k] < -1e-12:
+                reach = min(reach, (-0.5 - (u0, v0)[k]) / d[k])
+        if reach > 0:
+            out.append((label, np.array([u0, v0]) + reach * d))
+    return out
+
+
 def _join(items: list[str]) -> str:
     return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
 
 
 def _capture_warnings(image_points: dict[str, np.ndarray], object_points: dict[str, np.ndarray],
                       poses: dict[str, tuple[np.ndarray, np.ndarray]], image_size: tuple[int, int],
-                      options: CameraCalibOptions) -> list[str]:
+                      options: CameraCalibOptions, circle: tuple[float, float, float] | None = None) -> list[str]:
     out = []
-    counts = coverage_cells(list(image_points.values()), image_size, options.coverage_grid)
-    empty = [_cell_name(r, c, options.coverage_grid) for r in range(counts.shape[0]) for c in range(counts.shape[1])
-             if counts[r, c] == 0]
+    g = options.coverage_grid
+    counts = coverage_cells(list(image_points.values()), image_size, g)
+    imaged = imaged_cells(image_size, g, circle, options.coverage_inside_share)
+    empty = [_cell_name(r, c, g) for r in range(g) for c in range(g) if counts[r, c] == 0 and imaged[r, c]]
     if empty:
-        out.append(f"no board corners in the {_join(empty)} of the image: add views there "
+        where = "of the image" if circle is None else "of the image circle"
+        out.append(f"no board corners in the {_join(empty)} {where}: add views there "
                    "(the lens model is extrapolated where no corner was seen)")
     pts = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in image_points.values()])
     w, h = image_size
-    half_diag = 0.5 * math.hypot(w, h)
     far = []
-    for label, c in (("top-left", (-0.5, -0.5)), ("top-right", (w - 0.5, -0.5)), ("bottom-left", (-0.5, h - 0.5)),
-                     ("bottom-right", (w - 0.5, h - 0.5))):
+    if circle is None:
+        reach = options.corner_reach * 0.5 * math.hypot(w, h)
+        ends = [("top-left", np.array([-0.5, -0.5])), ("top-right", np.array([w - 0.5, -0.5])),
+                ("bottom-left", np.array([-0.5, h - 0.5])), ("bottom-right", np.array([w - 0.5, h - 0.5]))]
+    else:  # the image ends at the circle's rim: the frame's corners image nothing
+        reach = options.corner_reach * circle[2]
+        ends = _rim_points(image_size, circle)
+    for label, c in ends:
         dmin = float(np.min(np.hypot(pts[:, 0] - c[0], pts[:, 1] - c[1])))
-        if dmin > options.corner_reach * half_diag:
+        if dmin > reach:
             far.append(f"{label} ({dmin:.0f} px)")
-    if far:
+    if far and circle is None:
         out.append(f"the nearest board corners are far from the image corners {_join(far)}: the lens model is "
                    "extrapolated there; add views with the board reaching into the corners of the image")
+    elif far:
+        out.append(f"the nearest board corners are far from the rim of the image circle at the {_join(far)}: the "
+                   "lens model is extrapolated there; add views with the board reaching toward the rim")
     dists, tilts = [], []
     for name, (rvec, tvec) in poses.items():
         R = _rodrigues(rvec)
@@ -902,7 +1335,8 @@ def _capture_warnings(image_points: dict[str, np.ndarray], object_points: dict[s
 
 
 def calibrate_detections(detections: Sequence[tuple[str, BoardDetection]], board: Board, image_size: tuple[int, int],
-                         options: CameraCalibOptions = CameraCalibOptions()) -> CameraCalibResult:
+                         options: CameraCalibOptions = CameraCalibOptions(),
+                         image_circle: tuple[float, float, float] | None = None) -> CameraCalibResult:
     """Calibrate the camera from board detections (the second half of :func:`calibrate_camera`).
 
     Parameters
@@ -912,6 +1346,10 @@ def calibrate_detections(detections: Sequence[tuple[str, BoardDetection]], board
     board : Board
     image_size : (width, height)
     options : CameraCalibOptions
+    image_circle : (u, v, radius) px, optional
+        The lens's image circle (:func:`endo3d.calib.circle.find_image_circle`): the camera is then
+        checked for fold-over inside it only, the fisheye fit starts from a lens matched to it, and
+        the coverage and reach warnings look inside it.
 
     Returns
     -------
@@ -966,18 +1404,21 @@ def calibrate_detections(detections: Sequence[tuple[str, BoardDetection]], board
     def arrays(sel: list[str]) -> tuple[list[np.ndarray], list[np.ndarray]]:
         return [det_map[n].object_points for n in sel], [det_map[n].image_points for n in sel]
 
+    circle = None if image_circle is None else tuple(float(x) for x in image_circle)
     failures: dict[str, str] = {}
     fits: dict[str, _Fit] = {}
     fitted_on: list[str] = []
+    notes: dict[str, None] = {}  # what OpenCV could not use, in plain words (kept in order, once each)
     for _round in range(options.max_outlier_rounds + 1):
         obj, img = arrays(current)
-        fits = _fit_all(options.models, obj, img, size, options)
+        fits = _fit_all(options.models, obj, img, size, options, current, circle)
         fitted_on = list(current)
         valid = [f for f in fits.values() if f.camera is not None]
         if not valid:
             raise CameraCalibError("the camera could not be calibrated: "
                                    + "; ".join(f.reason or f"{f.model}: fit failed" for f in fits.values()))
         best = min(valid, key=lambda f: f.rms)
+        notes.update(dict.fromkeys(best.notes))
         rms = np.array([_view_rms(best.camera, obj[i], img[i], best.rvecs[i], best.tvecs[i])[0]
                         for i in range(len(current))])
         med = float(np.median(rms))
@@ -986,8 +1427,12 @@ def calibrate_detections(detections: Sequence[tuple[str, BoardDetection]], board
         if not bad or _round == options.max_outlier_rounds:
             break
         for i in bad:
-            rejected.append((current[i], f"outlier residuals (RMS {rms[i]:.2f} px > {options.outlier_factor:g} x the "
-                                         f"median {med:.2f} px of the views)"))
+            if math.isfinite(rms[i]):
+                rejected.append((current[i], f"outlier residuals (RMS {rms[i]:.2f} px > {options.outlier_factor:g} x "
+                                             f"the median {med:.2f} px of the views)"))
+            else:
+                rejected.append((current[i], "outlier residuals (the fitted lens does not reach some of its corners): "
+                                             "retake it with the board nearer the middle of the image"))
         current = [n for i, n in enumerate(current) if i not in set(bad)]
         if len(current) < options.min_views:
             raise _too_few(len(current), len(items), rejected, board, options)
@@ -995,14 +1440,14 @@ def calibrate_detections(detections: Sequence[tuple[str, BoardDetection]], board
     obj, img = arrays(current)
     heldout: dict[str, float] = {}
     if len(options.models) > 1:
-        heldout, why = _heldout(options.models, obj, img, size, options)
+        heldout, why = _heldout(options.models, obj, img, size, options, current, circle)
         failures.update(why)
         order = sorted(heldout, key=lambda m: heldout[m])
     else:
         order = list(options.models)
     final: _Fit | None = None
     if fitted_on != current:
-        fits = _fit_all(options.models, obj, img, size, options)
+        fits = _fit_all(options.models, obj, img, size, options, current, circle)
     for m in order:
         f = fits[m]
         if f.camera is None:
@@ -1028,7 +1473,18 @@ def calibrate_detections(detections: Sequence[tuple[str, BoardDetection]], board
         idss[n] = det_map[n].ids
         sse += float(np.sum(res * res))
         npts += len(res)
-    warnings = _capture_warnings(ips, ops, poses, size, options)
+    warnings = _capture_warnings(ips, ops, poses, size, options, circle)
+    if circle is not None and cam.circle is not None and cam.circle[2] < circle[2] - 0.5:
+        lim = float(np.degrees(np.max(np.arccos(np.clip(cam.unproject(
+            np.array([[cam.circle[0] + cam.circle[2] * math.cos(a), cam.circle[1] + cam.circle[2] * math.sin(a)]
+                      for a in np.linspace(0, 2 * np.pi, 16, endpoint=False)]))[:, 2], -1, 1)))))
+        warnings.append(f"the fitted lens model is one-to-one only out to {cam.circle[2]:.0f} px from the centre of "
+                        f"the {circle[2]:.0f} px image circle (about {lim:.0f} degrees from the lens axis): beyond, "
+                        "where no board corner was seen, its polynomial folds over and the image is not used; add "
+                        "views with the board reaching toward the rim")
+    if final.model == "fisheye":
+        notes.update(dict.fromkeys(final.notes))
+        warnings += list(notes)
     if final.model == "fisheye" and options.fix_aspect_ratio:
         warnings.append("fix_aspect_ratio: OpenCV's fisheye calibration cannot fix the aspect ratio; fx and fy were "
                         "fitted separately")
@@ -1041,15 +1497,17 @@ def calibrate_detections(detections: Sequence[tuple[str, BoardDetection]], board
         camera=cam, model=final.model, rms_px=float(math.sqrt(sse / max(npts, 1))), per_view_rms_px=per_view,
         heldout_rms_px=heldout, model_failures=failures, rejected=rejected, accepted=current, poses=poses,
         image_points=ips, object_points=ops, ids=idss, residuals=residuals, detections=det_map,
-        warnings=warnings, image_size=size, board=board, options=options)
+        warnings=warnings, image_size=size, board=board, options=options, image_circle=circle)
 
 
 def _fit_all(models: Sequence[str], obj: list[np.ndarray], img: list[np.ndarray], size: tuple[int, int],
-             options: CameraCalibOptions) -> dict[str, _Fit]:
-    radtan = _fit("radtan", obj, img, size, options)
+             options: CameraCalibOptions, names: Sequence[str] | None = None,
+             circle: tuple[float, float, float] | None = None) -> dict[str, _Fit]:
+    radtan = _fit("radtan", obj, img, size, options, circle=circle)
     out = {}
     for m in models:
-        out[m] = radtan if m == "radtan" else _fit(m, obj, img, size, options, radtan=radtan)
+        out[m] = radtan if m == "radtan" else _fit(m, obj, img, size, options, radtan=radtan, names=names,
+                                                   circle=circle)
     return out
 
 
@@ -1070,7 +1528,8 @@ def calibrate_camera(views: Sequence[tuple[str, np.ndarray]], board: Board,
     -------
     CameraCalibResult
         The camera of the model with the lowest held-out reprojection error, refitted on all the
-        accepted views; every rejected view with its reason; warnings on the capture.
+        accepted views; every rejected view with its reason; warnings on the capture; the image
+        circle when the lens images a disc smaller than the frame (found in the views themselves).
 
     Raises
     ------
@@ -1092,7 +1551,8 @@ def calibrate_camera(views: Sequence[tuple[str, np.ndarray]], board: Board,
             raise InputError(f"{name}: image is {s[0]}x{s[1]}, the other views are {size[0]}x{size[1]} "
                              "(all views must come from the same camera mode)")
         dets.append((name, detect_board(arr, board, options)))
-    return calibrate_detections(dets, board, size, options)
+    circle = find_image_circle([np.asarray(im) for _, im in views]) if options.find_circle else None
+    return calibrate_detections(dets, board, size, options, circle)
 
 
 def calibrate_camera_folder(folder: str | Path, options: CameraCalibOptions = CameraCalibOptions(),

@@ -15,8 +15,8 @@ top-left pixel.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Iterable
 
 import cv2
 import numpy as np
@@ -225,7 +225,7 @@ def find_image_circle(images: Iterable[np.ndarray] | np.ndarray,
     else:
         M = max_image(images)
     h, w = M.shape
-    s = max(1, int(math.ceil(max(h, w) / options.work_px)))
+    s = max(1, math.ceil(max(h, w) / options.work_px))
     small = cv2.resize(M, (w // s, h // s), interpolation=cv2.INTER_AREA) if s > 1 else M
     small = cv2.medianBlur(small, 5)
     lo, hi = (float(x) for x in np.percentile(small, [1.0, 90.0]))

@@ -55,6 +55,7 @@ def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
     with staged_output(target) as tmp:
         sysf = result.system
         cam_res = result.camera
+        circle = getattr(cam_res, "image_circle", None)
         las = getattr(result, "laser", None)
         W, H = sysf.image_size
         figs: list[tuple[str, str]] = []
@@ -92,7 +93,10 @@ def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
             fig, ax = plt.subplots(figsize=(8, 8 * H / W + 0.6))
             for name, p, _ in vr:
                 ax.plot(p[:, 0], p[:, 1], ".", ms=2, label=name)
-            _image_axes(ax, W, H, "coverage: board corners of the accepted views")
+            if circle is not None:
+                ax.add_patch(plt.Circle(circle[:2], circle[2], fill=False, color="tab:orange", lw=1.0))
+            _image_axes(ax, W, H, "coverage: board corners of the accepted views"
+                        + (" (orange: the image circle)" if circle is not None else ""))
             fig.tight_layout()
             fig.savefig(tmp / "camera_coverage.png", dpi=110)
             plt.close(fig)
@@ -104,6 +108,9 @@ def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
             ("held-out reprojection RMS", ", ".join(f"{k}: {v:.4f} px" for k, v in cam_res.heldout_rms_px.items())),
             ("views used / rejected", f"{len(cam_res.accepted)} / {len(cam_res.rejected)}"),
         ]
+        if circle is not None:
+            cam_rows.append(("image circle",
+                             f"centre ({circle[0]:.1f}, {circle[1]:.1f}) px, radius {circle[2]:.1f} px"))
         if las is None:
             rows = cam_rows + _coded_section(plt, result, tmp, figs)
         else:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from endo3d.calib.camera import CameraCalibResult, coverage_cells
+from endo3d.calib.camera import CameraCalibResult, coverage_cells, imaged_cells
 from endo3d.io.atomic import atomic_file
 
 __all__ = ["camera_report_figures"]
@@ -57,7 +57,7 @@ def camera_report_figures(result: CameraCalibResult, image_size: tuple[int, int]
         ``camera_per_view_rms.png`` (bar chart of each view's reprojection RMS, rejected views
         listed), ``camera_residuals.png`` (residual vectors over the image, magnified) and
         ``camera_coverage.png`` (every detected corner over the image, with the coverage grid and
-        the cells without corners shaded).
+        the cells without corners shaded; with an image circle, the circle and only the cells inside it).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -101,6 +101,8 @@ def camera_report_figures(result: CameraCalibResult, image_size: tuple[int, int]
         ax.quiver(P[:, 0], P[:, 1], R[:, 0] * gain, R[:, 1] * gain, mag, angles="xy", scale_units="xy", scale=1.0,
                   cmap="viridis", width=0.002)
         ax.set_title(f"residuals (observed - model), magnified {gain:.0f}x; 90% below {typical:.3f} px", fontsize=10)
+    if result.image_circle is not None:
+        _circles(ax, result)
     _image_axes(ax, (w, h))
     paths.append(_save(fig, out / "camera_residuals.png"))
 
@@ -109,10 +111,14 @@ def camera_report_figures(result: CameraCalibResult, image_size: tuple[int, int]
     ax = fig.add_subplot()
     g = result.options.coverage_grid
     counts = coverage_cells([result.image_points[n] for n in names], (w, h), g)
+    circle = result.image_circle
+    imaged = imaged_cells((w, h), g, circle, result.options.coverage_inside_share)
     for r in range(g):
         for c in range(g):
-            if counts[r, c] == 0:
+            if counts[r, c] == 0 and imaged[r, c]:
                 ax.add_patch(_rect(c * w / g - 0.5, r * h / g - 0.5, w / g, h / g))
+    if circle is not None:
+        _circles(ax, result)
     for k in range(1, g):
         ax.axvline(k * w / g - 0.5, color="0.6", lw=0.6)
         ax.axhline(k * h / g - 0.5, color="0.6", lw=0.6)
@@ -123,10 +129,26 @@ def camera_report_figures(result: CameraCalibResult, image_size: tuple[int, int]
         det = result.detections.get(n)
         if det is not None and det.n_corners:
             ax.plot(det.image_points[:, 0], det.image_points[:, 1], "x", ms=3, color="0.5")
-    ax.set_title(f"coverage: corners of {len(names)} accepted views (shaded: no corner)", fontsize=10)
+    title = f"coverage: corners of {len(names)} accepted views (shaded: no corner)"
+    if circle is not None:
+        title += f"\nimage circle: centre ({circle[0]:.1f}, {circle[1]:.1f}) px, radius {circle[2]:.1f} px"
+    ax.set_title(title, fontsize=10)
     _image_axes(ax, (w, h))
     paths.append(_save(fig, out / "camera_coverage.png"))
     return paths
+
+
+def _circles(ax, result: CameraCalibResult) -> None:
+    """The image circle found in the views and, when smaller, the part the lens model holds over."""
+    from matplotlib.patches import Circle
+
+    u0, v0, r = result.image_circle
+    ax.add_patch(Circle((u0, v0), r, fill=False, color="tab:orange", lw=1.0, label="image circle"))
+    cam = result.camera.circle
+    if cam is not None and cam[2] < r - 0.5:
+        ax.add_patch(Circle(cam[:2], cam[2], fill=False, color="tab:orange", lw=0.8, ls="--",
+                            label="lens model one-to-one"))
+    ax.legend(fontsize=7, loc="lower right")
 
 
 def _rect(x: float, y: float, w: float, h: float):

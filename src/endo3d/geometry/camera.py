@@ -69,10 +69,10 @@ class Camera:
     220
     >>> circ.in_image(np.array([[515.5, 388.5], [5.0, 5.0]])).tolist()
     [True, False]
-    >>> Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (0.0,) * 4)
+    >>> Camera("fisheye", 1032, 778, 192.7, 192.7, 515.5, 388.5, (0.0,) * 4)  # doctest: +ELLIPSIS
     Traceback (most recent call last):
     ...
-    ValueError: dist: the lens model folds over inside the image (the corners need a distorted field angle 3.353, the model is monotonic only up to 3.142); reduce the field of view or the distortion
+    ValueError: dist: the lens model folds over inside the image (the corners need a distorted field angle 3.353, ...
     """
 
     model: CameraModelName

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer, model_validator
 
 from endo3d import __version__
 from endo3d.geometry.camera import Camera
@@ -31,6 +31,9 @@ class _M(BaseModel):
 
 
 class CameraEntry(_M):
+    """The calibrated camera. ``image_circle`` (optional, ``[u, v, radius]`` px): the part of the frame
+    the lens images and its model holds over; absent for a lens whose image fills the frame."""
+
     model: Literal["radtan", "fisheye"]
     width: int = Field(gt=0)
     height: int = Field(gt=0)
@@ -42,14 +45,35 @@ class CameraEntry(_M):
     rms_px: float = Field(ge=0)
     heldout_rms_px: dict[str, float] = {}
     n_views: int = Field(ge=0)
+    image_circle: tuple[float, float, float] | None = None
+
+    @field_validator("image_circle")
+    @classmethod
+    def _circle(cls, v):
+        if v is not None and not (np.all(np.isfinite(v)) and v[2] > 0):
+            raise ValueError("must be [u, v, radius] px, finite, with a positive radius")
+        return v
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler):
+        data = handler(self)
+        if data.get("image_circle") is None:  # files of frame-filling lenses stay as they were
+            data.pop("image_circle", None)
+        return data
 
     def to_camera(self) -> Camera:
-        return Camera(self.model, self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.dist))
+        try:
+            return Camera(self.model, self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.dist),
+                          self.image_circle)
+        except ValueError as err:  # the camera calls it circle; this file, image_circle
+            text = str(err)
+            raise ValueError("image_circle:" + text[len("circle:"):] if text.startswith("circle:") else text) from None
 
     @classmethod
     def from_camera(cls, cam: Camera, rms_px: float, heldout: dict[str, float], n_views: int) -> CameraEntry:
         return cls(model=cam.model, width=cam.width, height=cam.height, fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy,
-                   dist=list(cam.dist), rms_px=rms_px, heldout_rms_px=heldout, n_views=n_views)
+                   dist=list(cam.dist), rms_px=rms_px, heldout_rms_px=heldout, n_views=n_views,
+                   image_circle=cam.circle)
 
 
 class LaserEntry(_M):
