@@ -1059,6 +1059,10 @@ def _fit(model: str, obj: list[np.ndarray], img: list[np.ndarray], size: tuple[i
         pass
     guesses.append(None)
     good = 1.2 * radtan.rms if radtan is not None and radtan.camera is not None else float("inf")
+    if circle is not None:
+        # every start, the best kept: wide circular views have poor local minima, and the radtan fit
+        # is no yardstick there
+        good = -float("inf")
     return _fit_fisheye(obj, img, size, guesses, good, names, circle)
 
 
