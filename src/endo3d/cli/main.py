@@ -343,6 +343,9 @@ def calibrate(
     q = res.system.quality
     _say(f"camera: {res.camera.model}, reprojection RMS {res.camera.rms_px:.3f} px over "
          f"{len(res.camera.accepted)} views" + (f" ({len(res.camera.rejected)} rejected)" if res.camera.rejected else ""))
+    circle = res.camera.image_circle
+    if circle is not None:
+        _say(f"  image circle: centre ({circle[0]:.1f}, {circle[1]:.1f}) px, radius {circle[2]:.1f} px")
     for name, why in res.camera.rejected:
         _say(f"  rejected view {name}: {why}")
     if hasattr(res, "laser"):
