@@ -92,7 +92,7 @@ def _reused_camera(cf: CameraFile, board: Board, source: str) -> CameraCalibResu
                              heldout_rms_px=dict(cf.camera.heldout_rms_px), model_failures={}, rejected=[],
                              accepted=[], poses={}, image_points={}, object_points={}, ids={}, residuals={},
                              detections={}, warnings=[f"camera reused from {source} (not calibrated again)"],
-                             image_size=cam.size, board=board)
+                             image_size=cam.size, board=board, image_circle=cam.circle)
 
 
 def _camera_stage(calib_dir: Path, options: CalibrateOptions, step, camera: CameraFile | None = None,

@@ -27,6 +27,8 @@ from endo3d.sim.render import render_pair
 
 SET_FILE_VERSION = 1
 DEFAULT_BOARD = Board(type="chessboard", inner_corners=(9, 6), square_mm=2.0)
+#: Room light of the camera views of a lens with an image circle (see SimulateOptions.room_light).
+ROOM_LIGHT = 0.6
 
 
 @dataclass(frozen=True)
@@ -45,16 +47,19 @@ class SimulateOptions:
     # where the line meets the calibration boards: "centre" or "anywhere" (margin, square edges),
     # see endo3d.sim.boards.projector_views
     line_placement: str = "centre"
-    # a rig without a laser-off frame: calib/projector/ holds NN_pattern only, taken with the room
-    # light at ``room_light`` times the white light's level
+    # a rig without a laser-off frame: calib/projector/ holds NN_pattern only, taken in room light
     laser_on_only: bool = False
-    room_light: float = 1.0
+    # uniform room light (share of the tip's light on a frontal board at 30 mm) in the camera views
+    # and, with laser_on_only, in the pattern frames; None: ROOM_LIGHT for a lens with an image circle
+    # (it sees the room around the board up to its rim) and for laser-on-only photos, 0 otherwise
+    # (the board alone, as always)
+    room_light: float | None = None
 
     def __post_init__(self) -> None:
         if self.line_placement not in LINE_PLACEMENTS:
             raise ValueError(f"line_placement: must be one of {', '.join(LINE_PLACEMENTS)}, got {self.line_placement!r}")
-        if not 0.0 <= self.room_light <= 4.0:
-            raise ValueError(f"room_light: must be within 0-4 (times the white light), got {self.room_light!r}")
+        if self.room_light is not None and not 0.0 <= self.room_light <= 10.0:
+            raise ValueError(f"room_light: must lie within 0-10, got {self.room_light}")
 
 
 def _pose_json(poses: list[BoardPose]) -> list[dict]:
@@ -115,8 +120,9 @@ def simulate_set(out: str | Path | OutputFolder, device: DeviceSpec, pattern: Pa
         (tmp / "device.json").write_text(device_to_json(device))
         (tmp / "calib" / "board.json").write_text(board_to_json(board))
         tex = board_texture(board)
+        room = options.room_light if options.room_light is not None else (ROOM_LIGHT if cam.circle else 0.0)
         for i, pose in enumerate(cam_poses):
-            f = render_board(device, cam, board, tex, pose, rng)
+            f = render_board(device, cam, board, tex, pose, rng, room_light=room)
             write_png(tmp / "calib" / "camera" / f"{i:02d}.png", f.image)
             if progress:
                 progress(f"camera view {i:02d}", 0)
@@ -126,13 +132,15 @@ def simulate_set(out: str | Path | OutputFolder, device: DeviceSpec, pattern: Pa
             (d / "board.json").write_text(board_to_json(charuco))
             ctex = board_texture(charuco)
             for i, pose in enumerate(ch_poses):
-                f = render_board(device, cam, charuco, ctex, pose, rng)
+                f = render_board(device, cam, charuco, ctex, pose, rng, room_light=room)
                 write_png(d / f"{i:02d}.png", f.image)
                 if progress:
                     progress(f"charuco view {i:02d}", 0)
         for i, pose in enumerate(proj_poses):
             if options.laser_on_only:
-                fp = render_board(device, cam, board, tex, pose, rng, projector=projector, white=options.room_light)
+                lit = options.room_light if options.room_light is not None else ROOM_LIGHT
+                fp = render_board(device, cam, board, tex, pose, rng, projector=projector,
+                                  white=device.sensor.ambient_leak, room_light=lit)
                 write_png(tmp / "calib" / "projector" / f"{i:02d}_pattern.png", fp.image)
             else:
                 fw = render_board(device, cam, board, tex, pose, rng)
