@@ -111,13 +111,14 @@ def _ridge_max(buf, nb, dbin, scb):
 
 
 @numba.njit(cache=True, nogil=True)
-def coarse_pass(img, white, has_white, p, pw, c0, c1, step, dbin, out_v, out_u, out_score):
+def coarse_pass(img, white, has_white, p, pw, c0, c1, step, dbin, excl, out_v, out_u, out_score, out_second):
     """Scan rows ``step // 2 + i * step`` (2 x 2 bins) for the strongest ridge of the signal.
 
     The ridge score of a bin is its value minus the larger of the bins ``dbin`` away on either side,
     so a line scores its amplitude while the inside and the edges of a wide plateau score ~0.
-    Fills, per coarse row i: ``out_v[i]`` (row), ``out_u[i]`` (column of the best ridge, px) and
-    ``out_score[i]`` (its score).
+    Fills, per coarse row i: ``out_v[i]`` (row), ``out_u[i]`` (column of the best ridge, px),
+    ``out_score[i]`` (its score) and ``out_second[i]`` (the best score farther than ``excl`` bins
+    from it: what the row holds besides the line, the frame's clutter).
     Returns the robust per-pixel noise of the signal: the median over every 4th coarse row of the
     trimmed mean |difference| of adjacent pixels (the line's flanks and edges are trimmed off).
     """
@@ -151,14 +152,71 @@ def coarse_pass(img, white, has_white, p, pw, c0, c1, step, dbin, out_v, out_u, 
         # noise of every 4th coarse row: trimmed mean of |d|
         if i % 4 == 0:
             rown[i // 4] = _trimmed_mean(dbuf, nb)
-        # ridge score, then its maximum
+        # ridge score, then its maximum, and the best one away from it
         bi, best = _ridge_max(buf, nb, dbin, scb)
         out_u[i] = c0 + 2 * bi + 0.5 if bi >= 0 else np.nan
         out_score[i] = best
+        out_second[i] = _max_outside(scb, nb - 2 * dbin, bi - dbin - excl, bi - dbin + excl) if bi >= 0 else best
     if n == 0:
         return 0.0
     # |d| of N(0, 2 sigma^2) has mean 1.128 sigma; the trim keeps ~98 % of it
     return 0.92 * np.median(rown)
+
+
+@numba.njit(cache=True, nogil=True)
+def _max_outside(x, n, a, b):
+    """Largest of x[:n] outside the index range [a, b] (-inf when there is none)."""
+    m = np.float32(-np.inf)
+    lo = x[0:max(min(a, n), 0)]
+    for j in range(lo.shape[0]):
+        m = max(m, lo[j])
+    hi = x[max(b + 1, 0):max(n, 0)]
+    for j in range(hi.shape[0]):
+        m = max(m, hi[j])
+    return m
+
+
+@numba.njit(cache=True, nogil=True)
+def coarse_track(v, u, ok, seed, max_span, min_extent, max_skip):
+    """:func:`endo3d.detect.line.coarse_track` compiled: (n,) bool, the ``ok`` coarse peaks on a track
+    whose ``seed`` peaks span at least ``min_extent`` rows."""
+    n = v.shape[0]
+    idx = np.empty(n, np.int64)
+    m = 0
+    for i in range(n):
+        if ok[i]:
+            idx[m] = i
+            m += 1
+    out = np.zeros(n, np.bool_)
+    if m < 2:
+        return out
+    # links to the nearest agreeing accepted peak within reach, then tracks from the last one back
+    nxt = np.full(m, -1, np.int64)
+    for a in range(m):
+        for b in range(a + 1, min(a + max_skip + 2, m)):
+            if idx[b] - idx[a] > 1 + max_skip:
+                break
+            if abs(u[idx[b]] - u[idx[a]]) <= max_span:
+                nxt[a] = b
+                break
+    track = np.arange(m)
+    for k in range(m - 1, -1, -1):
+        if nxt[k] >= 0:
+            track[k] = track[nxt[k]]
+    big = np.iinfo(np.int64).max
+    first = np.full(m, big, np.int64)
+    last = np.full(m, -big, np.int64)
+    for k in range(m):
+        i = idx[k]
+        if seed[i]:
+            t = track[k]
+            first[t] = min(first[t], v[i])
+            last[t] = max(last[t], v[i])
+    for k in range(m):
+        t = track[k]
+        if first[t] != big and last[t] - first[t] >= min_extent:
+            out[idx[k]] = True
+    return out
 
 
 @numba.njit(cache=True, nogil=True)

@@ -12,8 +12,12 @@ transposed case is ``axis="cols"``). The detector works in three steps, all in c
    colour is itself near grey gets no grey suppression, see :func:`signal_coefficients`).
 2. **Coarse pass.** Every ``coarse_step``-th pair of rows, binned 2 x 2, is scanned for its
    strongest *ridge* (value minus the larger of the values 2 bins to each side), which a line
-   scores and a wide blob does not. Each image row then searches a window of +-``window_px``
-   around the coarse peaks of the coarse rows above and below it.
+   scores and a wide blob does not. The threshold follows the frame: the pixel noise, and the
+   clutter (the strongest ridges each row holds away from its best one: texture, edges, a JPEG's
+   blocks), which the line's track must clear (``min_clutter_ratio``) over ``min_track_px``
+   scan lines; so a frame without the laser (white light, a board photo, noise) gives "no laser
+   line found". Each image row then searches a window of +-``window_px`` around the coarse
+   peaks of the track in the coarse rows above and below it.
 3. **Fine pass.** In that band only, row by row: smoothing along the line (a Gaussian of
    ``smooth_along_px`` along the scan axis, against speckle), a local linear baseline (against
    ambient light and shading), the peak and its SNR, then the tests that make a row's point
@@ -95,6 +99,88 @@ _SPECKLE_ROWS = 40
 _SCATTER_HALF_ROWS = 40  # half-window of the smooth trace the realised scatter is measured against
 
 
+def clutter_level(second: np.ndarray, quantile: float = 0.9) -> float:
+    """The frame's clutter (signal units): a high quantile of each coarse row's strongest ridge
+    away from its best one (``second``, (n,), -inf or NaN where a row has none).
+
+    In a row the line crosses, the best ridge is the line and the others are what the frame holds
+    besides it; in a row it does not cross, the best is clutter too and the second best is close to
+    it. Either way the second-best ridges sample how strong the strongest ridge of a row without
+    the laser is, so a row's best ridge is the line only when it stands well above them. On white
+    noise of sigma s per pixel (2 x 2 bins, a 960 px row) the 0.9 quantile is about 1.7 s: below
+    the detector's SNR threshold, which then decides; on a textured photograph or a JPEG's blocks
+    it is what decides.
+
+    Examples
+    --------
+    >>> clutter_level(np.array([1.0, 2.0, np.nan, 3.0, -np.inf, 4.0, 5.0]), 0.5)
+    3.0
+    >>> clutter_level(np.full(3, -np.inf))
+    0.0
+    """
+    x = np.asarray(second, dtype=np.float64)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return 0.0
+    k = int(round(quantile * (x.size - 1)))  # the nearest rank (a partition, not a sort: per frame)
+    return float(max(np.partition(x, k)[k], 0.0))
+
+
+def coarse_track(v: np.ndarray, u: np.ndarray, ok: np.ndarray, max_span: float, min_extent: float,
+                 seed: np.ndarray | None = None, max_skip: int = 2) -> np.ndarray:
+    """The coarse peaks (n,) that belong to a track of the line: ``ok`` without the stray ones.
+
+    Consecutive accepted coarse rows (at most ``max_skip`` rejected rows between them) are linked
+    when their peaks ``u`` are at most ``max_span`` px apart; a chain of links is a track. A track
+    is kept when its ``seed`` peaks (default: all of them) span at least ``min_extent`` scan lines
+    (rows ``v``). A laser line is a curve across many scan lines; a bump of texture, a speck or a
+    JPEG block that passes the thresholds is not. With seeds (the peaks that stand clear of the
+    frame's clutter) this is a hysteresis: the faint stretches of a line stay, linked to its clear
+    ones, while a frame whose peaks are all faint keeps none. (The detector runs the same rule
+    compiled, :func:`endo3d.detect._kernels.coarse_track`.)
+
+    Examples
+    --------
+    >>> v = np.arange(8) * 8
+    >>> u = np.array([100.0, 101, 103, 300, 104, 106, 500, 108])
+    >>> coarse_track(v, u, np.ones(8, bool), 24.0, 16.0).astype(int).tolist()
+    [1, 1, 1, 0, 1, 1, 0, 1]
+    >>> coarse_track(v, u, np.array([1, 1, 0, 0, 0, 0, 1, 0], bool), 24.0, 16.0).any()
+    np.False_
+    >>> seed = np.array([0, 0, 0, 0, 1, 1, 0, 1], bool)  # a faint start, linked to clear peaks
+    >>> coarse_track(v, u, np.ones(8, bool), 24.0, 16.0, seed).astype(int).tolist()
+    [1, 1, 1, 0, 1, 1, 0, 1]
+    """
+    idx = np.nonzero(ok)[0]
+    out = np.zeros(ok.shape, bool)
+    if idx.size < 2:
+        return out
+    seed = ok if seed is None else (seed & ok)
+    # each accepted peak links to the next accepted one that agrees with it, within reach: the
+    # reach is 1 + max_skip rows, so a stray peak between two of the line's does not cut the track
+    n = idx.size
+    nxt = np.full(n, -1)
+    for k in range(1, max_skip + 2):
+        a, b = np.arange(n - k), np.arange(k, n)
+        link = (idx[b] - idx[a] <= 1 + max_skip) & (np.abs(u[idx[b]] - u[idx[a]]) <= max_span) & (nxt[a] < 0)
+        nxt[a[link]] = b[link]
+    # tracks: follow the links (each peak has at most one successor; a peak with several
+    # predecessors joins their tracks)
+    track = np.arange(n)
+    for k in range(n - 1, -1, -1):
+        if nxt[k] >= 0:
+            track[k] = track[nxt[k]]
+    s = seed[idx]
+    first = np.full(n, np.iinfo(np.int64).max)
+    last = np.full(n, np.iinfo(np.int64).min)
+    np.minimum.at(first, track[s], v[idx][s])
+    np.maximum.at(last, track[s], v[idx][s])
+    has_seed = first[track] <= last[track]
+    keep = has_seed & (np.where(has_seed, last[track] - first[track], -1) >= min_extent)
+    out[idx[keep]] = True
+    return out
+
+
 @lru_cache(maxsize=8)
 def _savgol_taps(window: int) -> np.ndarray:
     """Savitzky-Golay smoothing taps (local quadratic) of an odd window, computed once."""
@@ -167,6 +253,20 @@ class LineDetectOptions:
     min_rel_peak : float
         A peak weaker than this share of the mean peak of the line within +-40 rows is not the line
         (reason 4): a texture bump found where the line itself is hidden (0: no such test).
+    min_clutter_ratio : float
+        The line's coarse track must stand this many times above the frame's clutter (see
+        :attr:`LineDetection.clutter`) over ``min_track_px`` at least; its fainter stretches are
+        kept where they continue such a track (a hysteresis, see :func:`coarse_track`). So the
+        threshold follows what the frame holds besides the line (texture, edges, JPEG blocks), not
+        only its pixel noise, and a frame without the laser yields no line (0: no such test).
+    clutter_quantile : float
+        The clutter is this quantile, over the coarse rows, of each row's strongest ridge away from
+        its best one.
+    min_track_px : float
+        Coarse peaks count only as part of a track: accepted coarse rows (up to two missing
+        between) whose peaks agree, holding a run of consecutive clear peaks that spans at least
+        this many scan lines (0: one clear peak is enough). An isolated bump, or a chessboard's
+        corners one above the other, is not a line.
     max_width_factor : float
         A peak wider (FWHM) than this many times the line's FWHM is a blob (reason 2).
     saturation_level : float or None
@@ -206,6 +306,9 @@ class LineDetectOptions:
     smooth_along_px: float = 3.0
     min_peak_snr: float = 6.0
     min_rel_peak: float = 0.15
+    min_clutter_ratio: float = 2.0
+    clutter_quantile: float = 0.9
+    min_track_px: float = 16.0
     max_width_factor: float = 2.5
     saturation_level: float | None = None
     purity: float = 1.0
@@ -230,6 +333,9 @@ class LineDetectOptions:
             ("smooth_along_px", self.smooth_along_px, 0.0, 30.0),
             ("min_peak_snr", self.min_peak_snr, 0.0, 1e6),
             ("min_rel_peak", self.min_rel_peak, 0.0, 1.0),
+            ("min_clutter_ratio", self.min_clutter_ratio, 0.0, 100.0),
+            ("clutter_quantile", self.clutter_quantile, 0.5, 1.0),
+            ("min_track_px", self.min_track_px, 0.0, 1e4),
             ("max_width_factor", self.max_width_factor, 1.0, 100.0),
             ("purity", self.purity, 0.0, 1.0),
             ("min_purity", self.min_purity, 0.0, 1.0),
@@ -281,6 +387,9 @@ class LineDetection:
         0 ok; see :data:`REASONS`.
     noise : float
         Estimated per-pixel noise sigma of the laser signal.
+    clutter : float
+        The frame's clutter in the signal (:func:`clutter_level`): how strong the strongest ridge of
+        a scan line is where the laser is not; the coarse pass needs ``min_clutter_ratio`` times it.
     axis, method : str
     clipped : (M,) bool
         The peak was clipped (saturated): its centre is that of a Gaussian fitted to the flanks,
@@ -298,6 +407,7 @@ class LineDetection:
     snr: np.ndarray
     reason: np.ndarray
     noise: float
+    clutter: float = 0.0
     axis: str = "rows"
     method: str = "cog"
     clipped: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
@@ -666,9 +776,13 @@ def detect_line(image: np.ndarray, weights: np.ndarray | None, options: LineDete
     cv = np.empty(n_c, np.int64)
     cu = np.empty(n_c)
     cs = np.empty(n_c)
+    second = np.empty(n_c)
     dbin = max(1, int(round(1.3 * sig)))
-    noise = _k.coarse_pass(arr, wa, has_white, p, pw, c0, c1, step, dbin, cv, cu, cs)
+    # the clutter is read beyond the line's ridge and its search window on either side
+    excl = 2 * dbin + (int(opt.window_px) + 1) // 2
+    noise = _k.coarse_pass(arr, wa, has_white, p, pw, c0, c1, step, dbin, excl, cv, cu, cs, second)
     noise = max(float(noise), 0.3 * lsb * float(np.linalg.norm(p)))
+    clutter = clutter_level(second, opt.clutter_quantile)
     # a 2 x 2 bin has noise / 2, its ridge score (a difference of bins) about noise / sqrt(2): the
     # coarse rows need half the SNR the fine pass does (they only place the search windows)
     coarse_thr = 0.5 * max(opt.min_peak_snr, 3.0) * noise / math.sqrt(2.0)
@@ -679,9 +793,18 @@ def detect_line(image: np.ndarray, weights: np.ndarray | None, options: LineDete
         loc = np.empty(n_c)
         _k.local_median(cs, ok_c, max(1, int(round(40 / step))), loc)
         ok_c &= cs > 0.5 * opt.min_rel_peak * loc
+    max_span = 4.0 * opt.window_px + 2.0 * step  # farthest two coarse peaks of one line are apart
+    # the line's track must stand clear of the frame's clutter in consecutive coarse rows over
+    # min_track_px at least (a chessboard's corners or a speck stand clear in one coarse row, not in
+    # a run of them); its fainter stretches stay where they continue it, across up to two missing
+    # coarse rows (a hysteresis)
+    clear = ok_c & (cs > opt.min_clutter_ratio * clutter)
+    # from one coarse row to the next the line moves less than a window and a step (a slope of 2)
+    clear = _k.coarse_track(cv, cu, clear, clear, float(opt.window_px + step), float(opt.min_track_px), 0)
+    ok_c = _k.coarse_track(cv, cu, ok_c, clear, max_span, 0.0, 2)
     lo = np.empty(M, np.int64)
     hi = np.empty(M, np.int64)
-    _k.row_windows(M, L, cv, cu, ok_c, cs, int(opt.window_px), 4.0 * opt.window_px + 2.0 * step, lo, hi)
+    _k.row_windows(M, L, cv, cu, ok_c, cs, int(opt.window_px), max_span, lo, hi)
 
     # fine pass
     b1 = int(math.ceil(2.5 * sig)) + 4
@@ -713,6 +836,6 @@ def detect_line(image: np.ndarray, weights: np.ndarray | None, options: LineDete
         uv = np.stack([idx, u], axis=1)
     uv[~np.isfinite(u)] = np.nan
     return LineDetection(uv=uv, sigma_px=sigma_px, confidence=conf, width_px=width, peak=peak, snr=snr,
-                         reason=reason, noise=float(noise), axis=opt.axis, method=opt.method,
+                         reason=reason, noise=float(noise), clutter=clutter, axis=opt.axis, method=opt.method,
                          clipped=clipped.astype(bool),
                          diag={"draw": draw, "u_all": u_all})
