@@ -55,7 +55,8 @@ def test_measure_a_polyp_and_a_distance(calibrated, tmp_path):
     assert r.exit_code == 0, r.output
     m = json.loads(r.stdout)
     assert m["refused"] is None and 2.0 < m["distance_mm"] < 9.0
-    assert m["along_surface_mm"] >= m["distance_mm"] - 1e-9
+    # the surface is at least as long as the chord, within the along-surface answer's uncertainty
+    assert m["along_surface_mm"] >= m["distance_mm"] - 2 * m["along_surface_uncertainty_mm"]
     assert abs(m["from_px"][1] - 240) < 1.5 and abs(m["to_px"][1] - 330) < 1.5
 
 

@@ -43,7 +43,10 @@ def test_distances_on_a_frontal_plane():
     m = measure(prof, a + [3.0, 0.0], b - [2.0, 0.0])  # clicked a little off the line: snapped
     assert m.refused is None
     assert m.distance_mm == pytest.approx(np.linalg.norm(X[350] - X[50]), abs=2e-4)
-    assert m.along_surface_mm == pytest.approx(m.distance_mm, rel=1e-6)  # a straight profile
+    # a straight profile: the same length along the surface, within its uncertainty (the profile is
+    # exact but states 0.1 px of noise, whose bias the answer takes off)
+    assert abs(m.along_surface_mm - m.distance_mm) <= 2 * m.along_uncertainty_mm
+    assert m.along_surface_mm == pytest.approx(m.distance_mm, abs=0.02)
     assert m.from_px == pytest.approx(tuple(a)) and m.to_px == pytest.approx(tuple(b))
     # uncertainty from 0.1 px detection noise, compared with the seed's error model at 30 mm
     from endo3d.geometry.error_model import depth_error_mm
@@ -55,7 +58,8 @@ def test_along_surface_exceeds_straight_on_a_curved_wall():
     prof, X = _profile_on(lambda X: 30.0 + 0.02 * X[:, 1] ** 2)
     m = measure(prof, prof.uv[20], prof.uv[380])
     true_along = np.sum(np.linalg.norm(np.diff(X[20:381], axis=0), axis=1))
-    assert m.along_surface_mm == pytest.approx(true_along, rel=1e-4)
+    assert abs(m.along_surface_mm - true_along) <= 2 * m.along_uncertainty_mm
+    assert m.along_surface_mm == pytest.approx(true_along, rel=1e-3)
     assert m.along_surface_mm > m.distance_mm * 1.01
 
 

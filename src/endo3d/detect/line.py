@@ -390,6 +390,10 @@ class LineDetection:
     clutter : float
         The frame's clutter in the signal (:func:`clutter_level`): how strong the strongest ridge of
         a scan line is where the laser is not; the coarse pass needs ``min_clutter_ratio`` times it.
+    corr_rows : float
+        The centres' errors are correlated along the line: the detector smooths each row's signal
+        along it by a Gaussian of this sigma (scan lines, ``smooth_along_px``), so neighbouring
+        errors share their noise (see :class:`endo3d.measure.profile.LineProfile`).
     axis, method : str
     clipped : (M,) bool
         The peak was clipped (saturated): its centre is that of a Gaussian fitted to the flanks,
@@ -408,6 +412,7 @@ class LineDetection:
     reason: np.ndarray
     noise: float
     clutter: float = 0.0
+    corr_rows: float = 0.0
     axis: str = "rows"
     method: str = "cog"
     clipped: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
@@ -836,6 +841,7 @@ def detect_line(image: np.ndarray, weights: np.ndarray | None, options: LineDete
         uv = np.stack([idx, u], axis=1)
     uv[~np.isfinite(u)] = np.nan
     return LineDetection(uv=uv, sigma_px=sigma_px, confidence=conf, width_px=width, peak=peak, snr=snr,
-                         reason=reason, noise=float(noise), clutter=clutter, axis=opt.axis, method=opt.method,
+                         reason=reason, noise=float(noise), clutter=clutter,
+                         corr_rows=float(opt.smooth_along_px), axis=opt.axis, method=opt.method,
                          clipped=clipped.astype(bool),
                          diag={"draw": draw, "u_all": u_all})

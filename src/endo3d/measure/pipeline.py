@@ -46,7 +46,7 @@ class Ruler:
         self.check_frame(image, name)
         det = detect_line(image, self.weights, self.options.detect)
         return line_profile(det.uv, det.sigma_px, det.confidence, det.reason, self.model,
-                            self.options.measure.min_confidence)
+                            self.options.measure.min_confidence, det.corr_rows)
 
     def measure(self, profile: LineProfile, from_uv, to_uv) -> Measurement:
         return measure(profile, from_uv, to_uv, self.model.calib_rms_mm, self.options.measure)

@@ -9,6 +9,7 @@ Jacobian along the image axis that crosses the line), next to the calibration's 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -110,6 +111,9 @@ class LineProfile:
         a detection error e px moves the point by ``e * jac_mm_px``
     confidence : (M,)
     reason : (M,) int — 0 for valid points, else a detector code (1-9) or a PROFILE_REASONS code
+    corr_rows : float — the detection errors of neighbouring points are correlated: each is white
+        noise smoothed along the line by a Gaussian of this sigma (scan lines; the detector's
+        ``smooth_along_px``); 0: independent
     """
 
     uv: np.ndarray
@@ -118,6 +122,7 @@ class LineProfile:
     jac_mm_px: np.ndarray
     confidence: np.ndarray
     reason: np.ndarray
+    corr_rows: float = 0.0
 
     @property
     def valid(self) -> np.ndarray:
@@ -128,7 +133,7 @@ class LineProfile:
 
 
 def line_profile(uv: np.ndarray, sigma_px: np.ndarray, confidence: np.ndarray, det_reason: np.ndarray,
-                 model: RulerModel, min_confidence: float = 0.2) -> LineProfile:
+                 model: RulerModel, min_confidence: float = 0.2, corr_rows: float = 0.0) -> LineProfile:
     """Lift a line detection to 3D with the calibration model.
 
     Parameters
@@ -138,6 +143,8 @@ def line_profile(uv: np.ndarray, sigma_px: np.ndarray, confidence: np.ndarray, d
     model : RulerModel
     min_confidence : float
         Points below this confidence are kept out (reason 13).
+    corr_rows : float
+        Correlation of the detection errors along the line (see :class:`LineProfile`).
     """
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     reason = np.where(np.asarray(det_reason) != 0, np.asarray(det_reason), 0).astype(np.int32)
@@ -158,4 +165,389 @@ def line_profile(uv: np.ndarray, sigma_px: np.ndarray, confidence: np.ndarray, d
     X[bad] = np.nan
     sig = np.asarray(sigma_px, dtype=np.float64)
     J[bad] = np.nan
-    return LineProfile(uv, X, sig, J, np.asarray(confidence, dtype=np.float64), reason)
+    return LineProfile(uv, X, sig, J, np.asarray(confidence, dtype=np.float64), reason, float(corr_rows))
+
+
+# ------------------------------------------------------------------------ along the surface
+def profile_runs(profile: LineProfile, max_gap_px: float, split_jumps: bool = True,
+                 jump_mm: float = 0.3, jump_factor: float = 8.0) -> list[np.ndarray]:
+    """Index runs (in line order) of the valid points with no image gap longer than ``max_gap_px``
+    and (with ``split_jumps``) no jump in 3D: a step longer than ``jump_mm`` and ``jump_factor``
+    times the median step (an occlusion or a shadow edge: the surface between is hidden)."""
+    idx = np.nonzero(profile.valid)[0]
+    if idx.size == 0:
+        return []
+    cut = np.linalg.norm(np.diff(profile.uv[idx], axis=0), axis=1) > max_gap_px
+    if split_jumps and idx.size > 3:
+        step = np.linalg.norm(np.diff(profile.points[idx], axis=0), axis=1)
+        cut |= step > max(jump_mm, jump_factor * float(np.median(step)))
+    return np.split(idx, np.nonzero(cut)[0] + 1)
+
+
+@lru_cache(maxsize=64)
+def _quadratic_taps(h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Local quadratic (uniform weights) over 2h + 1 points: the taps at the window's centre (2h+1,)
+    and, for the first h points of a run, the taps of the window that starts there (h, 2h+1)."""
+    from scipy.signal import savgol_coeffs
+
+    N = 2 * h + 1
+    centre = savgol_coeffs(N, 2, use="dot")
+    edge = np.stack([savgol_coeffs(N, 2, pos=p, use="dot") for p in range(h)]) if h else np.zeros((0, N))
+    for a in (centre, edge):
+        a.setflags(write=False)
+    return centre, edge
+
+
+def smooth_run(P: np.ndarray, h: int) -> np.ndarray:
+    """The run's points P (n, 3) smoothed by a local quadratic over +-h points (a Savitzky-Golay
+    filter; the first and last h points take the window at the run's end). h = 0: P itself.
+
+    In the interior the fit at the centre is ``A sum_m x_{i+m} - B sum_m m^2 x_{i+m}``, computed from
+    running sums of x, k x and k^2 x (the cost does not grow with h).
+
+    Examples
+    --------
+    >>> t = np.arange(12.0)
+    >>> P = np.c_[t, 0.5 * t ** 2 - t, np.zeros(12)]   # a quadratic is kept exactly
+    >>> bool(np.allclose(smooth_run(P, 3), P))
+    True
+    """
+    n = P.shape[0]
+    N = 2 * h + 1
+    if h == 0 or n < N:
+        return P.copy()
+    centre, edge = _quadratic_taps(h)
+    Q = P - P.mean(axis=0)  # running sums of centred values lose less to rounding
+    k = np.arange(n, dtype=np.float64)[:, None] - 0.5 * (n - 1)
+    c0 = np.vstack([np.zeros((1, 3)), np.cumsum(Q, axis=0)])
+    c1 = np.vstack([np.zeros((1, 3)), np.cumsum(k * Q, axis=0)])
+    c2 = np.vstack([np.zeros((1, 3)), np.cumsum(k * k * Q, axis=0)])
+    i = np.arange(h, n - h)
+    s0 = c0[i + h + 1] - c0[i - h]
+    s1 = c1[i + h + 1] - c1[i - h]
+    s2 = c2[i + h + 1] - c2[i - h]
+    ki = k[i]
+    m2 = s2 - 2.0 * ki * s1 + ki * ki * s0  # sum_m m^2 x_{i+m}
+    S = np.empty_like(P)
+    # the centre taps are a - b m^2: two of them give a and b
+    b = (centre[h] - centre[h + 1])
+    a = centre[h]
+    S[h:n - h] = a * s0 - b * m2 + P.mean(axis=0)
+    S[:h] = edge @ P[:N]
+    S[n - h:] = (edge @ P[n - N:][::-1])[::-1]
+    return S
+
+
+def _corr_kernel(corr_rows: float) -> np.ndarray:
+    """The Gaussian the detection errors are smoothed by along the line (unit sum), [1] for none."""
+    if corr_rows <= 0.05:
+        return np.ones(1)
+    r = int(np.ceil(3.0 * corr_rows))
+    g = np.exp(-0.5 * (np.arange(-r, r + 1) / corr_rows) ** 2)
+    return g / g.sum()
+
+
+@lru_cache(maxsize=256)
+def _noise_gains(h: int, corr_rows: float) -> tuple[float, float, np.ndarray]:
+    """How the smoothing over +-h points passes the detection noise (variance factors).
+
+    Returns ``(G1, G2, E)``: the variance of the difference of two consecutive smoothed points, once
+    and twice smoothed (interior), and of a smoothed point at each position of the run's first
+    window (h + 1,: the run's end ... the window's centre), each in units of one point's variance.
+    The noise is white noise smoothed by the detector's Gaussian ``g`` along the line, so a filter
+    ``c`` passes ``|c * g|^2 / |g|^2`` of it.
+    """
+    g = _corr_kernel(corr_rows)
+    gg = float(g @ g)
+    centre, edge = _quadratic_taps(h) if h else (np.ones(1), np.zeros((0, 1)))
+
+    def gain(c: np.ndarray) -> float:
+        cg = np.convolve(c, g)
+        return float(cg @ cg) / gg
+
+    twice = np.convolve(centre, centre)
+    G1 = gain(np.r_[0.0, centre] - np.r_[centre, 0.0])
+    G2 = gain(np.r_[0.0, twice] - np.r_[twice, 0.0])
+    E = np.array([gain(row) for row in edge] + [gain(centre)])
+    E.setflags(write=False)
+    return G1, G2, E
+
+
+@dataclass(frozen=True)
+class SurfaceLength:
+    """The distance along the surface between two points of the line (see :func:`surface_length`).
+
+    Attributes
+    ----------
+    length_mm : float or None
+        None when refused.
+    sigma_mm : float or None
+        1 sigma from the detection noise and the remaining biases (the calibration's term is added
+        by the measurement).
+    half_window : int
+        Points on each side of the local quadratic the profile was smoothed with (0: none).
+    noise_bias_mm : float
+        The length the noise still adds to the smoothed profile, taken off.
+    relief_mm : float
+        The length the smoothing took off the surface's relief, estimated and put back.
+    refused : str or None
+    """
+
+    length_mm: float | None
+    sigma_mm: float | None
+    half_window: int
+    noise_bias_mm: float
+    relief_mm: float
+    refused: str | None = None
+
+
+@dataclass(frozen=True)
+class _Smoothed:
+    """One smoothing of a run of n points."""
+
+    h: int
+    S: np.ndarray  # (n, 3) the smoothed points
+    seg: np.ndarray  # (n - 1,) segment lengths, the noise bias taken off and the relief put back
+    bias: np.ndarray  # (n - 1,) noise bias of each segment of the smoothed points
+    relief: np.ndarray  # (n - 1,) length the smoothing took off each segment
+    rough: np.ndarray  # (n - 1,) variance of a segment's noise across the curve over its length^2
+
+
+def _segment_terms(S: np.ndarray, S2: np.ndarray, g: np.ndarray, G1: float,
+                   G2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per segment of a smoothed run S (n, 3) (S2 smoothed twice, g (n, 3) the points' 1-sigma
+    errors, G1 and G2 the noise gains of a segment's difference): the corrected length, the noise
+    bias, the relief a second pass takes off and the noise across the curve over the length
+    squared, each (n - 1,). (The compiled form is :func:`endo3d.measure._kernels.segment_terms`.)"""
+    d1 = np.diff(S, axis=0)
+    l1 = np.linalg.norm(d1, axis=1)
+    l2 = np.linalg.norm(np.diff(S2, axis=0), axis=1)
+    t = d1 / np.maximum(l1, 1e-12)[:, None]
+    # the noise across the curve, mean of a segment's two points
+    perp = 0.5 * (np.einsum("ij,ij->i", g[:-1], g[:-1]) - np.einsum("ij,ij->i", g[:-1], t) ** 2
+                  + np.einsum("ij,ij->i", g[1:], g[1:]) - np.einsum("ij,ij->i", g[1:], t) ** 2)
+    b1 = G1 * perp / (2.0 * np.maximum(l1, 1e-12))
+    b2 = G2 * perp / (2.0 * np.maximum(l2, 1e-12))
+    relief = (l1 - b1) - (l2 - b2)  # what a second pass takes off: about what the first one took
+    return l1 - b1 + relief, b1, relief, G1 * perp / np.maximum(l1 * l1, 1e-24)
+
+
+def _smoothed(P: np.ndarray, g: np.ndarray, h: int, corr_rows: float) -> _Smoothed:
+    """A run's points P (n, 3), noise vectors g (n, 3) (1 sigma, mm) smoothed over +-h points
+    (compiled: :func:`smooth_run` and :func:`_segment_terms` are its definitions)."""
+    from endo3d.measure import _kernels as _k
+
+    G1, G2, _ = _noise_gains(h, corr_rows)
+    n = P.shape[0]
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    g = np.ascontiguousarray(g, dtype=np.float64)
+    if h and n >= 2 * h + 1:
+        centre, edge = _quadratic_taps(h)
+        a, b = float(centre[h]), float(centre[h] - centre[h + 1])
+    else:
+        a, b, edge = 1.0, 0.0, np.zeros((0, 1))
+    S = np.empty_like(P)
+    S2 = np.empty_like(P)
+    _k.smooth_run(P, h, a, b, edge, S)
+    _k.smooth_run(S, h, a, b, edge, S2)
+    seg, bias, relief, rough = (np.empty(max(n - 1, 0)) for _ in range(4))
+    _k.segment_terms(S, S2, g, G1, G2, seg, bias, relief, rough)
+    return _Smoothed(h, S, seg, bias, relief, rough)
+
+
+def _foot(S: np.ndarray, X: np.ndarray, k: int, reach: int = 3) -> float:
+    """Fractional index along the polyline S (n, 3) of the point of it nearest to X (3,), near
+    point k (within ``reach`` segments)."""
+    n = S.shape[0]
+    k0, k1 = max(0, k - reach), min(n - 1, k + reach)
+    a = S[k0:k1]
+    d = S[k0 + 1:k1 + 1] - a
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-24)
+    tau = np.clip(np.einsum("ij,ij->i", X - a, d) / dd, 0.0, 1.0)
+    dist = np.linalg.norm(a + tau[:, None] * d - X, axis=1)
+    m = int(np.argmin(dist))
+    return float(k0 + m + tau[m])
+
+
+def _between(x: np.ndarray, fa: float, fb: float) -> float:
+    """Sum of the per-segment values x (n - 1,) between fractional indices 0 <= fa <= fb <= n - 1
+    (the ends' segments in proportion).
+
+    >>> _between(np.array([1.0, 2.0, 4.0]), 0.5, 2.25)
+    3.5
+    """
+    last = x.size - 1
+    ka, kb = min(int(fa), last), min(int(fb), last)
+    if ka == kb:
+        return float(x[ka] * (fb - fa))
+    return float(x[ka] * (1.0 - (fa - ka)) + x[ka + 1:kb].sum() + x[kb] * (fb - kb))
+
+
+#: Half-windows tried by :func:`surface_length` (points on each side).
+HALF_WINDOWS = (0, 2, 3, 4, 6, 8, 11, 16, 23, 32, 45, 64, 90, 128)
+
+
+@dataclass(frozen=True)
+class _Choice:
+    sm: _Smoothed
+    fa: float
+    fb: float
+    length: float
+    bias: float
+    relief: float
+    var: float  # of the corrections, and of the relief the trend says is still lost (mm^2)
+
+
+def _choose_smoothing(P: np.ndarray, g: np.ndarray, corr_rows: float, fa: float, fb: float,
+                      half_windows: tuple[int, ...], doubt: float, z: float = 2.0, Xa=None, Xb=None,
+                      max_rough: float = 0.1) -> _Choice | None:
+    """The smoothing of a run for the stretch between fractional indices fa, fb (the feet of Xa,
+    Xb on each smoothed curve when given); see :func:`surface_length`. None when the noise is not
+    small against the spacing of the points at any smoothing."""
+    from endo3d.measure import _kernels as _k
+
+    if Xa is not None:
+        Xa = np.asarray(Xa, dtype=np.float64)
+    if Xb is not None:
+        Xb = np.asarray(Xb, dtype=np.float64)
+    cands: list[tuple[int, _Choice]] = []
+    for h in half_windows:
+        if h and 2 * h + 1 > P.shape[0]:
+            break
+        sm = _smoothed(P, g, h, corr_rows)
+        a = _k.foot(sm.S, Xa, int(round(fa)), 3) if Xa is not None else fa
+        b = _k.foot(sm.S, Xb, int(round(fb)), 3) if Xb is not None else fb
+        lo, hi = min(a, b), max(a, b)
+        # the bias is a small-noise expansion: where the noise is not small against the spacing of
+        # the smoothed points it does not hold, and this smoothing is no answer (nor a reference)
+        if _between(sm.rough, lo, hi) > max_rough * max(hi - lo, 1e-9):
+            continue
+        A, B, R = _between(sm.seg, lo, hi), _between(sm.bias, lo, hi), _between(sm.relief, lo, hi)
+        # the noise's length scatters about its mean B: each segment's share is chi-square (sd
+        # sqrt(2) times its mean), correlated over the smoothing's span
+        span = 2 * h + 2 + 4 * corr_rows
+        scatter = np.sqrt(2.0 * min(1.0, span / max(hi - lo, 1.0))) * B
+        u2 = (doubt * B) ** 2 + (doubt * R) ** 2 + scatter ** 2
+        # a wider smoothing is kept only while it agrees with every narrower one (Lepski)
+        if any(abs(A - c.length) > z * np.sqrt(u2 + c.var) for _, c in cands):
+            break
+        cands.append((h, _Choice(sm, lo, hi, A, B, R, u2)))
+    if not cands:
+        return None
+    k = min(range(len(cands)), key=lambda q: cands[q][1].var)
+    h, best = cands[k]
+    if k == 0:
+        return best
+    # the relief the narrower smoothings still see: the trend of the lengths with the window
+    # (a kink, a polyp's base, loses length in proportion to the window), weighted by precision
+    hs = np.array([c[0] for c in cands[:k + 1]], float)
+    As = np.array([c[1].length for c in cands[:k + 1]])
+    w = 1.0 / np.maximum([c[1].var for c in cands[:k + 1]], 1e-18)
+    X = np.c_[np.ones_like(hs), hs]
+    cov = np.linalg.pinv(X.T @ (w[:, None] * X))
+    slope = float((cov @ (X.T @ (w * As)))[1])
+    lost = slope * h
+    return _Choice(best.sm, best.fa, best.fb, best.length, best.bias, best.relief,
+                   best.var + lost ** 2 + cov[1, 1] * h * h)
+
+
+def surface_length(profile: LineProfile, i: int, j: int, Xa: np.ndarray | None = None, Xb: np.ndarray | None = None,
+                   max_gap_px: float = 25.0, max_half_window: int = 128, doubt: float = 1.0) -> SurfaceLength:
+    """Distance along the surface between profile points ``i`` and ``j``: the arc length of the
+    profile smoothed at the scale of its own noise.
+
+    The arc length of noisy points is too long: a segment ``ds`` whose ends move by ``e`` across
+    the curve grows by ``|e_perp|^2 / (2 ds)``, so the raw sum over a line gains
+    ``sum var_perp / (2 ds)`` (13 mm over 150 mm on a real board). So the run of valid points
+    around the two ends (no image gap over ``max_gap_px``, no jump in depth: across an occlusion
+    the surface is hidden and the length is refused) is smoothed by a local quadratic over +-h
+    points, and for each h of :data:`HALF_WINDOWS` (at most ``max_half_window``):
+
+    - ``L1``: the arc length of the smoothed points between the ends: the feet on the smoothed
+      curve of ``Xa`` and ``Xb`` (the measurement's end positions) when given, else points i, j;
+    - noise bias ``B1 = sum_k G1 var_perp,k / (2 |dS_k|)``, with ``var_perp`` the variance of a
+      point across the curve (``g = sigma_px * jac_mm_px`` minus its part along the tangent) and
+      ``G1`` the share of it that reaches the difference of two smoothed points (the detection
+      noise is correlated along the line: white noise smoothed by a Gaussian of ``corr_rows``);
+    - relief ``R = (L1 - B1) - (L2 - B2)``: what a second pass of the same smoothing takes off
+      (``L2``, ``B2``), about what the first pass took off the surface's own relief;
+    - (a smoothing whose noise is not small against its points' spacing, ``mean G1 var_perp /
+      |dS|^2 > 0.1``, is left out: the expansion above does not hold there);
+    - the answer ``A_h = L1 - B1 + R`` and the variance of its corrections
+      ``u_h^2 = doubt^2 (B1^2 + R^2) + 2 min(1, span / n) B1^2`` (a share ``doubt`` of each,
+      whose model is approximate, and the scatter of the noise's length about its mean B1).
+
+    Wider windows are tried while their answer agrees with every narrower one,
+    ``|A_h - A_j| <= 2 sqrt(u_h^2 + u_j^2)`` (Lepski's rule: on a smooth surface the noise
+    averages out, at a polyp's base the wide windows cut the corner and disagree); of those, the
+    h with the smallest ``u_h`` is kept. The relief it may still cut is read off the trend of
+    ``A_j`` with j (a line fitted with weights ``1 / u_j^2``, slope ``c``): ``c h`` and its error
+    enter the uncertainty,
+
+        sigma^2 = (t_a . g_a)^2 + (t_b . g_b)^2 + u_h^2 + (c h)^2 + var(c) h^2,
+
+    with each end's detection error along the curve (``t`` the tangent; the error across the
+    curve does not change the length). When sigma exceeds a quarter of the length the relief
+    cannot be told from the noise and the answer is refused.
+
+    Parameters
+    ----------
+    profile : LineProfile
+    i, j : int
+        Valid profile points (either order).
+    Xa, Xb : (3,) mm, optional
+        The measurement's positions of the two ends (:func:`endo3d.measure.ruler.endpoint_position`);
+        the length is then the one between them along the smoothed profile.
+    max_gap_px, max_half_window, doubt
+        See above.
+    """
+    (i, Xa), (j, Xb) = sorted(((int(i), Xa), (int(j), Xb)), key=lambda q: q[0])
+    run = next((r for r in profile_runs(profile, max_gap_px) if r[0] <= i <= r[-1]), None)
+    if run is None or not (run[0] <= j <= run[-1]):
+        joined = next((r for r in profile_runs(profile, max_gap_px, split_jumps=False) if r[0] <= i <= r[-1]), None)
+        if joined is not None and joined[0] <= j <= joined[-1]:
+            return SurfaceLength(None, None, 0, 0.0, 0.0, "the line jumps in depth between the points (an occlusion "
+                                 "or a shadow): the surface there is hidden")
+        return SurfaceLength(None, None, 0, 0.0, 0.0, f"the line is interrupted between the points (a gap over "
+                             f"{max_gap_px:g} px)")
+    a = int(np.searchsorted(run, i))
+    b = int(np.searchsorted(run, j))
+    if run[a] != i or run[b] != j:
+        return SurfaceLength(None, None, 0, 0.0, 0.0, "an end of the distance is not a valid line point")
+    P = profile.points[run]
+    g = profile.jac_mm_px[run] * profile.sigma_px[run, None]
+    hw = tuple(h for h in HALF_WINDOWS if h <= max_half_window)
+    ch = _choose_smoothing(P, g, profile.corr_rows, float(a), float(b), hw, doubt, Xa=Xa, Xb=Xb)
+    if ch is None:
+        return SurfaceLength(None, None, 0, 0.0, 0.0, "the surface between the points cannot be told from the noise")
+    var = ch.var
+    for f, k in ((ch.fa, a), (ch.fb, b)):
+        s = int(np.clip(np.floor(f), 0, len(run) - 2))
+        t = ch.sm.S[s + 1] - ch.sm.S[s]
+        t = t / max(float(np.linalg.norm(t)), 1e-12)
+        var += float(t @ g[k]) ** 2
+    sig = float(np.sqrt(var))
+    L = ch.length
+    if not sig <= 0.25 * L:
+        return SurfaceLength(None, sig, ch.sm.h, ch.bias, ch.relief, "the surface between the points cannot be told "
+                             f"from the noise (uncertainty {sig:.2f} mm on {L:.2f} mm)")
+    return SurfaceLength(L, sig, ch.sm.h, ch.bias, ch.relief)
+
+
+#: Half-windows :func:`along_coordinates` tries (fewer: it runs on every frame of the live overlay).
+TICK_HALF_WINDOWS = (0, 3, 6, 11, 23, 45, 90)
+
+
+def along_coordinates(profile: LineProfile, run: np.ndarray, half_windows: tuple[int, ...] = TICK_HALF_WINDOWS,
+                      doubt: float = 1.0) -> np.ndarray:
+    """Distance along the surface (n,) mm of each point of a run (indices, in line order) from its
+    first point: the profile smoothed as in :func:`surface_length` (the smoothing chosen for the
+    whole run), never decreasing (a segment's corrected length is at least 0)."""
+    if len(run) < 2:
+        return np.zeros(len(run))
+    g = profile.jac_mm_px[run] * profile.sigma_px[run, None]
+    ch = _choose_smoothing(profile.points[run], g, profile.corr_rows, 0.0, float(len(run) - 1), half_windows, doubt)
+    if ch is None:  # noise beyond the points' spacing at every scale: the widest smoothing
+        return np.r_[0.0, np.cumsum(np.maximum(_smoothed(profile.points[run], g, max(
+            h for h in half_windows if 2 * h + 1 <= len(run)), profile.corr_rows).seg, 0.0))]
+    return np.r_[0.0, np.cumsum(np.maximum(ch.sm.seg, 0.0))]

@@ -8,18 +8,51 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from endo3d.measure.profile import LineProfile
+from endo3d.measure.profile import LineProfile, surface_length
 
 
 @dataclass(frozen=True)
 class MeasureOptions:
-    """Options of ``endo3d measure`` (shared by the API and the command line)."""
+    """Options of ``endo3d measure`` (shared by the API and the command line).
 
-    max_snap_px: float = 12.0  # a clicked point farther than this from the line is refused
-    max_gap_px: float = 25.0  # along-surface distance is refused across a longer gap in the line
+    Parameters
+    ----------
+    max_snap_px : float
+        A clicked point farther than this from the line is refused (px).
+    max_gap_px : float
+        The along-surface distance is refused across a longer gap in the line (px).
+    min_confidence : float
+        Endpoints below this detection confidence are refused.
+    max_relative_uncertainty : float
+        Refuse when the 1-sigma uncertainty exceeds this share of the distance.
+    min_polyp_height_mm : float
+        Smaller bumps are not proposed as polyps.
+    along_max_half_window : int
+        Widest smoothing of the profile before its arc length, points on each side
+        (:func:`endo3d.measure.profile.surface_length`).
+    along_doubt : float
+        Share of the along-surface length's estimated corrections (the noise's bias, the relief the
+        smoothing takes off) counted in its uncertainty.
+    """
+
+    max_snap_px: float = 12.0
+    max_gap_px: float = 25.0
     min_confidence: float = 0.2
-    max_relative_uncertainty: float = 0.25  # refuse when the 1-sigma uncertainty exceeds this share
-    min_polyp_height_mm: float = 0.25  # smaller bumps are not proposed as polyps
+    max_relative_uncertainty: float = 0.25
+    min_polyp_height_mm: float = 0.25
+    along_max_half_window: int = 128
+    along_doubt: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, val, lo, hi in (("max_snap_px", self.max_snap_px, 0.0, 1e4), ("max_gap_px", self.max_gap_px, 0.0, 1e4),
+                                  ("min_confidence", self.min_confidence, 0.0, 1.0),
+                                  ("max_relative_uncertainty", self.max_relative_uncertainty, 0.0, 10.0),
+                                  ("min_polyp_height_mm", self.min_polyp_height_mm, 0.0, 100.0),
+                                  ("along_doubt", self.along_doubt, 0.0, 10.0)):
+            if not (isinstance(val, (int, float)) and lo <= float(val) <= hi):
+                raise ValueError(f"{name}: must be within {lo:g}-{hi:g}, got {val!r}")
+        if not (isinstance(self.along_max_half_window, int) and self.along_max_half_window >= 0):
+            raise ValueError(f"along_max_half_window: must be an integer >= 0, got {self.along_max_half_window!r}")
 
 
 @dataclass
@@ -35,13 +68,14 @@ class Measurement:
     from_mm: tuple[float, float, float] | None
     to_mm: tuple[float, float, float] | None
     refused: str | None
+    along_refused: str | None = None  # why along_surface_mm is None while distance_mm is not
 
     def to_json(self) -> dict:
         return {
             "distance_mm": self.distance_mm, "along_surface_mm": self.along_surface_mm,
             "uncertainty_mm": self.uncertainty_mm, "along_surface_uncertainty_mm": self.along_uncertainty_mm,
             "from_px": self.from_px, "to_px": self.to_px, "from_mm": self.from_mm, "to_mm": self.to_mm,
-            "refused": self.refused,
+            "refused": self.refused, "along_surface_refused": self.along_refused,
         }
 
 
@@ -124,11 +158,16 @@ def measure(profile: LineProfile, from_uv, to_uv, calib_rms_mm: float = 0.0,
             options: MeasureOptions = MeasureOptions()) -> Measurement:
     """Distance between two image points snapped to the laser line.
 
-    Returns the straight 3D distance and the distance along the surface (the profile's arc length),
-    each with a 1-sigma uncertainty: the detection uncertainty propagated through the calibration
-    (independent per point) and the calibration's held-out triangulation RMS (per endpoint). Refuses,
-    with the reason, when a point is not near the line, the line there is unusable or outside the
-    calibrated depth range, or the uncertainty is too large for the distance.
+    Returns the straight 3D distance and the distance along the surface, each with a 1-sigma
+    uncertainty. Straight: ``d = |X_b - X_a|`` with ``sigma^2 = (e . J_a s_a)^2 + (e . J_b s_b)^2
+    + 2 rms_calib^2`` (``e`` the unit chord, ``J s`` an endpoint's detection error carried through
+    the calibration, ``rms_calib`` the calibration's held-out triangulation RMS). Along the surface:
+    the arc length of the profile smoothed at the scale of its own noise, its noise bias taken off
+    and its uncertainty from :func:`endo3d.measure.profile.surface_length`, plus the same
+    calibration term; when the relief cannot be told from the noise it is None with the reason in
+    ``along_refused``. Refuses, with the reason, when a point is not near the line, the line there
+    is unusable or outside the calibrated depth range, or the uncertainty is too large for the
+    distance.
     """
     a_uv, b_uv = np.asarray(from_uv, float), np.asarray(to_uv, float)
     ia, ra = snap(profile, a_uv, options.max_snap_px)
@@ -153,22 +192,25 @@ def measure(profile: LineProfile, from_uv, to_uv, calib_rms_mm: float = 0.0,
     e = (Xb - Xa) / d
     var_det = _sigma_point_along(profile, ia, e) ** 2 + _sigma_point_along(profile, ib, e) ** 2
     sigma = float(np.sqrt(var_det + 2.0 * calib_rms_mm ** 2))
-    # along the surface: the arc length over the valid points between the two ends
-    lo, hi = sorted((ia, ib))
-    idx = np.arange(lo, hi + 1)
-    seg_valid = profile.valid[idx]
-    along = None
-    along_sigma = None
-    pts = profile.points[idx][seg_valid]
-    uvs = profile.uv[idx][seg_valid]
-    if pts.shape[0] >= 2 and np.linalg.norm(np.diff(uvs, axis=0), axis=1).max() <= options.max_gap_px:
-        along = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
-        along_sigma = sigma  # endpoint and calibration terms, as for the straight distance
+    # along the surface: the arc length of the profile smoothed at the scale of its noise
+    sl = surface_length(profile, ia, ib, Xa, Xb, options.max_gap_px, options.along_max_half_window,
+                        options.along_doubt)
+    along = along_sigma = None
+    if sl.length_mm is not None:
+        along = sl.length_mm
+        along_sigma = float(np.sqrt(sl.sigma_mm ** 2 + 2.0 * calib_rms_mm ** 2))
+        if along_sigma > options.max_relative_uncertainty * along:
+            along = along_sigma = None
+            along_why = "the surface between the points cannot be told from the noise"
+        else:
+            along_why = None
+    else:
+        along_why = sl.refused
     Xa_t, Xb_t = tuple(map(float, Xa)), tuple(map(float, Xb))
     if sigma > options.max_relative_uncertainty * d:
         return Measurement(None, None, None, None, fa, fb, Xa_t, Xb_t,
                            f"uncertainty {sigma:.2f} mm is too large for a {d:.2f} mm distance")
-    return Measurement(d, along, sigma, along_sigma, fa, fb, Xa_t, Xb_t, None)
+    return Measurement(d, along, sigma, along_sigma, fa, fb, Xa_t, Xb_t, None, along_why)
 
 
 # ------------------------------------------------------------------------------------ polyps
