@@ -81,6 +81,17 @@ def test_refusals_exit_non_zero(calibrated, tmp_path):
     r = runner.invoke(app, ["measure", "--system", str(sysj), str(dark), "--from", "10,10", "--to", "50,50"])
     assert r.exit_code == 1 and "no laser line found" in r.output
     assert "mm" not in r.stdout
+    # the white-light frame of a textured scene (the laser off): no line either, in words
+    white = s / "scenes" / "polyp_cap_8mm" / "white.png"
+    r = runner.invoke(app, ["measure", "--system", str(sysj), str(white), "--polyp", "--json"])
+    rec = json.loads(r.stdout)
+    assert r.exit_code == 1 and rec["refused"] == "no laser line found"
+    assert rec["polyp"]["reason"] == "no laser line found"
+    from endo3d.io.system import load_system
+    from endo3d.video.process import make_processor
+
+    res = make_processor(load_system(sysj)).process(read_image(white))
+    assert res.record["refused"] == "no laser line found" and res.record["ruler"]["n_points"] == 0
 
 
 def test_bad_inputs(calibrated, tmp_path):

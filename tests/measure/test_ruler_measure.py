@@ -149,3 +149,22 @@ def test_flat_scale_is_wrong_on_a_tilted_wall():
     flat = flat_scale_distance_mm(CAM, prof.uv[i], prof.uv[j], mid)
     assert abs(m.distance_mm - true) < 1e-4
     assert abs(flat - true) > 0.1 * true
+
+
+@pytest.mark.parametrize("code", [1, 2, 3, 4, 5, 11, 12, 13])
+def test_a_refusal_near_an_unusable_line_says_why_in_words(code):
+    from endo3d.measure.profile import REASON_MESSAGES, reason_message
+
+    prof, _ = _profile_on(lambda X: np.full(len(X), 30.0))
+    reasons = np.zeros(len(prof), int)
+    reasons[80:120] = code
+    p2 = line_profile(prof.uv, prof.sigma_px, prof.confidence, reasons, MODEL)
+    r = measure(p2, prof.uv[100], prof.uv[300]).refused
+    assert r == f"from: the line near ({prof.uv[100, 0]:.0f}, {prof.uv[100, 1]:.0f}) is not usable: {reason_message(code)}"
+    assert "code" not in r and code in REASON_MESSAGES
+
+
+def test_no_line_at_all_is_said_so():
+    none = line_profile(np.full((10, 2), np.nan), np.ones(10), np.zeros(10), np.ones(10, int), MODEL)
+    assert measure(none, (10, 10), (20, 20)).refused == "from: no laser line found"
+    assert find_polyp(none).reason == "no laser line found"

@@ -26,6 +26,32 @@ PROFILE_REASONS = {
     13: "low detection confidence",
 }
 
+#: What a profile point's reason code means, as the end of a sentence for people ("the line near
+#: (u, v) is not usable: ..."): the detector's codes 1-5 (:data:`endo3d.detect.line.REASONS`) and
+#: the profile's own 10-13. See :func:`reason_message`.
+REASON_MESSAGES = {
+    1: "it is hidden, outside the pattern or too dark there",
+    2: "it falls on a bright blob there (a reflection on liquid), not on a line",
+    3: "the light there is not the laser's colour (a white highlight, or the tissue's own colour)",
+    4: "it is too faint there to be located",
+    5: "it is ambiguous there (two lines of similar strength, an edge, or a jump along it)",
+    10: "no laser line was found there",
+    11: "the camera's view there does not meet the laser's light sheet",
+    12: "it is outside the calibrated depth range",
+    13: "it is detected with too little confidence there",
+}
+
+
+def reason_message(code: int) -> str:
+    """The plain sentence for a profile point's reason code (never a bare number).
+
+    >>> reason_message(5)
+    'it is ambiguous there (two lines of similar strength, an edge, or a jump along it)'
+    >>> reason_message(99)
+    'it cannot be measured there'
+    """
+    return REASON_MESSAGES.get(int(code), "it cannot be measured there")
+
 
 @dataclass(frozen=True)
 class RulerModel:

@@ -85,7 +85,7 @@ def _refuse(reason: str, a=None, b=None) -> Measurement:
 
 def snap(profile: LineProfile, uv: np.ndarray, max_snap_px: float) -> tuple[int | None, str | None]:
     """Index of the valid profile point nearest to the image point ``uv`` (2,), or the refusal reason."""
-    from endo3d.measure.profile import PROFILE_REASONS
+    from endo3d.measure.profile import reason_message
 
     uv = np.asarray(uv, float)
     d_all = np.linalg.norm(profile.uv - uv, axis=1)
@@ -97,8 +97,7 @@ def snap(profile: LineProfile, uv: np.ndarray, max_snap_px: float) -> tuple[int 
         return i, None
     j = int(np.argmin(np.where(np.isfinite(d_all), d_all, np.inf)))
     if d_all[j] <= max_snap_px:
-        code = int(profile.reason[j])
-        why = PROFILE_REASONS.get(code, f"detector code {code}")
+        why = reason_message(int(profile.reason[j]))
         return None, f"the line near ({uv[0]:.0f}, {uv[1]:.0f}) is not usable: {why}"
     if not profile.valid.any():
         return None, "no usable laser line in the frame"
@@ -257,6 +256,8 @@ def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: Measure
     polyp, each branch longer than 20 points is searched on its own and the clearest bump is proposed.
     """
     v = profile.valid
+    if not np.isfinite(profile.uv).any():
+        return PolypProposal(False, "no laser line found")
     if v.sum() < 20:
         return PolypProposal(False, "too few line points to look for a polyp")
     P = profile.points[v]

@@ -70,7 +70,9 @@ class RulerProcessor:
         prop = self.ruler.polyp(prof)
         m = prop.as_measurement()
         z = prof.points[valid, 2]
-        refused = None if valid.any() else "no usable laser line in the frame"
+        refused = None
+        if not valid.any():
+            refused = "no laser line found" if not np.isfinite(prof.uv).any() else "no usable laser line in the frame"
         record = {
             "refused": refused,
             "ruler": {
