@@ -95,7 +95,8 @@ def _answers(line: Line, sigma_px: float, corr_rows: float, trials: int, seed: i
     for _ in range(trials):
         prof = line.noisy(sigma_px, corr_rows, rng)
         i0 = int(rng.integers(n // 4, n // 2))
-        for i, j in ((int(rng.integers(5, 40)), int(rng.integers(n - 40, n - 5))), (i0, i0 + int(rng.integers(30, 90)))):
+        long = (int(rng.integers(5, 40)), int(rng.integers(n - 40, n - 5)))
+        for i, j in (long, (i0, i0 + int(rng.integers(30, 90)))):
             m = measure(prof, line.uv[i], line.uv[j])
             assert m.refused is None, m.refused
             if m.along_surface_mm is None:
@@ -107,7 +108,7 @@ def _answers(line: Line, sigma_px: float, corr_rows: float, trials: int, seed: i
 
 # ------------------------------------------------------------------------------------ honesty
 def test_flat_boards_are_within_two_sigma_at_several_distances_and_noise_levels():
-    errs, sigmas, raw_bias = [], [], []
+    errs, sigmas = [], []
     refused = 0
     for z0 in (20.0, 30.0, 45.0, 60.0):
         line = Line(_flat(z0), z0)
@@ -239,6 +240,11 @@ def test_kernels_are_their_numpy_definitions(rng):
             X = ref[int(rng.integers(0, n))] + rng.normal(scale=0.5, size=3)
             k = int(rng.integers(0, n))
             assert _k.foot(ref, X, k, 3) == pytest.approx(_foot(ref, X, k, 3), abs=1e-12)
+        Xs = ref + rng.normal(scale=0.3, size=ref.shape)
+        out = np.empty(n)
+        _k.feet(ref, Xs, np.arange(n), 8, h + 1, out)
+        want = [_foot(ref, Xs[k], k, 8 if (k < h + 1 or k > n - 2 - h) else 3) for k in range(n)]
+        assert out == pytest.approx(want, abs=1e-12)
 
 
 def test_along_coordinates_are_the_distance_along_the_surface():

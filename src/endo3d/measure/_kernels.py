@@ -60,11 +60,11 @@ def smooth_run(P, h, a, b, edge, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def segment_terms(S, S2, g, G1, G2, seg, bias, relief, rough):
-    """Per segment of the smoothed run S (n, 3) (S2: smoothed twice; g (n, 3) the points' 1-sigma
-    errors): the corrected length ``seg``, the noise bias ``bias``, the ``relief`` a second pass
-    takes off and the noise across the curve over the length squared ``rough`` (each (n - 1,)), as
-    in :func:`endo3d.measure.profile._smoothed`."""
+def segment_terms(S, S2, g, G1, G2, c1, c2, bias, rough):
+    """:func:`endo3d.measure.profile._segment_terms` into ``c1``, ``c2``, ``bias``, ``rough`` (each
+    (n - 1,)): per segment of the smoothed run S (n, 3) (S2 smoothed twice; g (n, 3) the points'
+    1-sigma errors) the length less its noise bias along S and along S2, the bias along S and the
+    noise across the curve over the length squared."""
     n = S.shape[0]
     for k in range(n - 1):
         d0 = S[k + 1, 0] - S[k, 0]
@@ -82,12 +82,25 @@ def segment_terms(S, S2, g, G1, G2, seg, bias, relief, rough):
         perp = 0.5 * (g[k, 0] ** 2 + g[k, 1] ** 2 + g[k, 2] ** 2 - ga * ga
                       + g[k + 1, 0] ** 2 + g[k + 1, 1] ** 2 + g[k + 1, 2] ** 2 - gb * gb)
         b1 = G1 * perp / (2.0 * max(l1, 1e-12))
-        b2 = G2 * perp / (2.0 * max(l2, 1e-12))
-        r = (l1 - b1) - (l2 - b2)
-        seg[k] = l1 - b1 + r
+        c1[k] = l1 - b1
+        c2[k] = l2 - G2 * perp / (2.0 * max(l2, 1e-12))
         bias[k] = b1
-        relief[k] = r
         rough[k] = G1 * perp / max(l1 * l1, 1e-24)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _on_segment(S, X, s):
+    """(tau in [0, 1], squared distance) of X's nearest point on segment s of S."""
+    d0 = S[s + 1, 0] - S[s, 0]
+    d1 = S[s + 1, 1] - S[s, 1]
+    d2 = S[s + 1, 2] - S[s, 2]
+    dd = max(d0 * d0 + d1 * d1 + d2 * d2, 1e-24)
+    tau = ((X[0] - S[s, 0]) * d0 + (X[1] - S[s, 1]) * d1 + (X[2] - S[s, 2]) * d2) / dd
+    tau = min(max(tau, 0.0), 1.0)
+    e0 = S[s, 0] + tau * d0 - X[0]
+    e1 = S[s, 1] + tau * d1 - X[1]
+    e2 = S[s, 2] + tau * d2 - X[2]
+    return tau, e0 * e0 + e1 * e1 + e2 * e2
 
 
 @numba.njit(cache=True, nogil=True)
@@ -100,17 +113,20 @@ def foot(S, X, k, reach):
     best = np.inf
     f = float(k0)
     for s in range(k0, k1):
-        d0 = S[s + 1, 0] - S[s, 0]
-        d1 = S[s + 1, 1] - S[s, 1]
-        d2 = S[s + 1, 2] - S[s, 2]
-        dd = max(d0 * d0 + d1 * d1 + d2 * d2, 1e-24)
-        tau = ((X[0] - S[s, 0]) * d0 + (X[1] - S[s, 1]) * d1 + (X[2] - S[s, 2]) * d2) / dd
-        tau = min(max(tau, 0.0), 1.0)
-        e0 = S[s, 0] + tau * d0 - X[0]
-        e1 = S[s, 1] + tau * d1 - X[1]
-        e2 = S[s, 2] + tau * d2 - X[2]
-        dist = e0 * e0 + e1 * e1 + e2 * e2
+        tau, dist = _on_segment(S, X, s)
         if dist < best:
             best = dist
             f = s + tau
     return f
+
+
+@numba.njit(cache=True, nogil=True)
+def feet(S, X, hint, reach, edge, out):
+    """:func:`foot` of each point X[m] (m, 3) near run point hint[m], into ``out`` (m,): within
+    ``reach`` segments of the hint for hints within ``edge`` points of the run's ends (where a
+    one-sided fit moves points along the curve), within 3 elsewhere."""
+    n = S.shape[0]
+    for m in range(X.shape[0]):
+        k = hint[m]
+        r = reach if (k < edge or k > n - 1 - edge) else min(reach, 3)
+        out[m] = foot(S, X[m], k, r)

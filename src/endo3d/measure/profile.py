@@ -329,22 +329,25 @@ class SurfaceLength:
 
 @dataclass(frozen=True)
 class _Smoothed:
-    """One smoothing of a run of n points."""
+    """One smoothing of a run of n points: the curve once and twice smoothed, with each segment's
+    length less its noise bias (cumulative, (n,) from 0), the bias and the noise's roughness."""
 
     h: int
-    S: np.ndarray  # (n, 3) the smoothed points
-    seg: np.ndarray  # (n - 1,) segment lengths, the noise bias taken off and the relief put back
-    bias: np.ndarray  # (n - 1,) noise bias of each segment of the smoothed points
-    relief: np.ndarray  # (n - 1,) length the smoothing took off each segment
+    S: np.ndarray  # (n, 3) smoothed once
+    S2: np.ndarray  # (n, 3) smoothed twice
+    C1: np.ndarray  # (n,) cumulative corrected length along S
+    C2: np.ndarray  # (n,) cumulative corrected length along S2
+    bias: np.ndarray  # (n - 1,) noise bias of each segment of S
     rough: np.ndarray  # (n - 1,) variance of a segment's noise across the curve over its length^2
 
 
 def _segment_terms(S: np.ndarray, S2: np.ndarray, g: np.ndarray, G1: float,
                    G2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per segment of a smoothed run S (n, 3) (S2 smoothed twice, g (n, 3) the points' 1-sigma
-    errors, G1 and G2 the noise gains of a segment's difference): the corrected length, the noise
-    bias, the relief a second pass takes off and the noise across the curve over the length
-    squared, each (n - 1,). (The compiled form is :func:`endo3d.measure._kernels.segment_terms`.)"""
+    errors, G1 and G2 the noise gains of a segment's difference once and twice smoothed): the
+    lengths less their noise bias along S and along S2, the bias along S and the noise across the
+    curve over the length squared, each (n - 1,). (Compiled:
+    :func:`endo3d.measure._kernels.segment_terms`.)"""
     d1 = np.diff(S, axis=0)
     l1 = np.linalg.norm(d1, axis=1)
     l2 = np.linalg.norm(np.diff(S2, axis=0), axis=1)
@@ -354,8 +357,7 @@ def _segment_terms(S: np.ndarray, S2: np.ndarray, g: np.ndarray, G1: float,
                   + np.einsum("ij,ij->i", g[1:], g[1:]) - np.einsum("ij,ij->i", g[1:], t) ** 2)
     b1 = G1 * perp / (2.0 * np.maximum(l1, 1e-12))
     b2 = G2 * perp / (2.0 * np.maximum(l2, 1e-12))
-    relief = (l1 - b1) - (l2 - b2)  # what a second pass takes off: about what the first one took
-    return l1 - b1 + relief, b1, relief, G1 * perp / np.maximum(l1 * l1, 1e-24)
+    return l1 - b1, l2 - b2, b1, G1 * perp / np.maximum(l1 * l1, 1e-24)
 
 
 def _smoothed(P: np.ndarray, g: np.ndarray, h: int, corr_rows: float) -> _Smoothed:
@@ -376,14 +378,14 @@ def _smoothed(P: np.ndarray, g: np.ndarray, h: int, corr_rows: float) -> _Smooth
     S2 = np.empty_like(P)
     _k.smooth_run(P, h, a, b, edge, S)
     _k.smooth_run(S, h, a, b, edge, S2)
-    seg, bias, relief, rough = (np.empty(max(n - 1, 0)) for _ in range(4))
-    _k.segment_terms(S, S2, g, G1, G2, seg, bias, relief, rough)
-    return _Smoothed(h, S, seg, bias, relief, rough)
+    c1, c2, bias, rough = (np.empty(max(n - 1, 0)) for _ in range(4))
+    _k.segment_terms(S, S2, g, G1, G2, c1, c2, bias, rough)
+    return _Smoothed(h, S, S2, np.r_[0.0, np.cumsum(c1)], np.r_[0.0, np.cumsum(c2)], bias, rough)
 
 
 def _foot(S: np.ndarray, X: np.ndarray, k: int, reach: int = 3) -> float:
     """Fractional index along the polyline S (n, 3) of the point of it nearest to X (3,), near
-    point k (within ``reach`` segments)."""
+    point k (within ``reach`` segments). (Compiled: :func:`endo3d.measure._kernels.feet`.)"""
     n = S.shape[0]
     k0, k1 = max(0, k - reach), min(n - 1, k + reach)
     a = S[k0:k1]
@@ -411,53 +413,71 @@ def _between(x: np.ndarray, fa: float, fb: float) -> float:
 
 #: Half-windows tried by :func:`surface_length` (points on each side).
 HALF_WINDOWS = (0, 2, 3, 4, 6, 8, 11, 16, 23, 32, 45, 64, 90, 128)
+#: How far along the run (points) an anchor's foot on a smoothed curve is looked for.
+_REACH = 8
 
 
 @dataclass(frozen=True)
 class _Choice:
     sm: _Smoothed
-    fa: float
-    fb: float
-    length: float
+    feet: np.ndarray  # (m,) fractional indices of the anchors on S
+    coords: np.ndarray  # (m,) mm: the anchors' corrected distance along the surface from the first
     bias: float
     relief: float
     var: float  # of the corrections, and of the relief the trend says is still lost (mm^2)
 
 
-def _choose_smoothing(P: np.ndarray, g: np.ndarray, corr_rows: float, fa: float, fb: float,
-                      half_windows: tuple[int, ...], doubt: float, z: float = 2.0, Xa=None, Xb=None,
-                      max_rough: float = 0.1) -> _Choice | None:
-    """The smoothing of a run for the stretch between fractional indices fa, fb (the feet of Xa,
-    Xb on each smoothed curve when given); see :func:`surface_length`. None when the noise is not
-    small against the spacing of the points at any smoothing."""
+def _anchored(sm: _Smoothed, X: np.ndarray, hint: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(feet on S (m,), corrected coordinates (m,) mm from the first anchor, the relief the second
+    pass takes off up to each anchor (m,) mm) of anchor points X (m, 3) near run points ``hint``.
+
+    Each anchor is placed on each curve by its foot (the nearest point), so the smoothing's drift
+    of the points along the curve (its parametrisation) changes no length; the coordinate is
+    ``2 C1(foot on S) - C2(foot on S2)`` (the relief a second pass takes off, put back)."""
     from endo3d.measure import _kernels as _k
 
-    if Xa is not None:
-        Xa = np.asarray(Xa, dtype=np.float64)
-    if Xb is not None:
-        Xb = np.asarray(Xb, dtype=np.float64)
+    f1 = np.empty(X.shape[0])
+    f2 = np.empty(X.shape[0])
+    _k.feet(sm.S, X, hint, _REACH, sm.h + 1, f1)
+    _k.feet(sm.S2, X, hint, _REACH, 2 * sm.h + 1, f2)
+    k = np.arange(sm.C1.size, dtype=np.float64)
+    c1 = np.interp(f1, k, sm.C1)
+    c2 = np.interp(f2, k, sm.C2)
+    c1, c2 = c1 - c1[0], c2 - c2[0]
+    return f1, 2.0 * c1 - c2, c1 - c2
+
+
+def _choose_smoothing(P: np.ndarray, g: np.ndarray, corr_rows: float, X: np.ndarray, hint: np.ndarray,
+                      half_windows: tuple[int, ...], doubt: float, z: float = 2.0,
+                      max_rough: float = 0.1) -> _Choice | None:
+    """The smoothing of a run for the stretch between the first and the last anchor X (m, 3) (near
+    run points ``hint`` (m,), in order); see :func:`surface_length`. None when the noise is not
+    small against the spacing of the points at any smoothing."""
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    hint = np.ascontiguousarray(hint, dtype=np.int64)
     cands: list[tuple[int, _Choice]] = []
     for h in half_windows:
         if h and 2 * h + 1 > P.shape[0]:
             break
         sm = _smoothed(P, g, h, corr_rows)
-        a = _k.foot(sm.S, Xa, int(round(fa)), 3) if Xa is not None else fa
-        b = _k.foot(sm.S, Xb, int(round(fb)), 3) if Xb is not None else fb
-        lo, hi = min(a, b), max(a, b)
+        feet, coords, relief = _anchored(sm, X, hint)
+        lo, hi = float(feet[0]), float(feet[-1])
+        if hi <= lo:
+            continue
         # the bias is a small-noise expansion: where the noise is not small against the spacing of
         # the smoothed points it does not hold, and this smoothing is no answer (nor a reference)
-        if _between(sm.rough, lo, hi) > max_rough * max(hi - lo, 1e-9):
+        if _between(sm.rough, lo, hi) > max_rough * (hi - lo):
             continue
-        A, B, R = _between(sm.seg, lo, hi), _between(sm.bias, lo, hi), _between(sm.relief, lo, hi)
+        A, B, R = float(coords[-1]), _between(sm.bias, lo, hi), float(relief[-1])
         # the noise's length scatters about its mean B: each segment's share is chi-square (sd
         # sqrt(2) times its mean), correlated over the smoothing's span
         span = 2 * h + 2 + 4 * corr_rows
-        scatter = np.sqrt(2.0 * min(1.0, span / max(hi - lo, 1.0))) * B
+        scatter = np.sqrt(2.0 * min(1.0, span / (hi - lo))) * B
         u2 = (doubt * B) ** 2 + (doubt * R) ** 2 + scatter ** 2
         # a wider smoothing is kept only while it agrees with every narrower one (Lepski)
-        if any(abs(A - c.length) > z * np.sqrt(u2 + c.var) for _, c in cands):
+        if any(abs(A - float(c.coords[-1])) > z * np.sqrt(u2 + c.var) for _, c in cands):
             break
-        cands.append((h, _Choice(sm, lo, hi, A, B, R, u2)))
+        cands.append((h, _Choice(sm, feet, coords, B, R, u2)))
     if not cands:
         return None
     k = min(range(len(cands)), key=lambda q: cands[q][1].var)
@@ -467,14 +487,13 @@ def _choose_smoothing(P: np.ndarray, g: np.ndarray, corr_rows: float, fa: float,
     # the relief the narrower smoothings still see: the trend of the lengths with the window
     # (a kink, a polyp's base, loses length in proportion to the window), weighted by precision
     hs = np.array([c[0] for c in cands[:k + 1]], float)
-    As = np.array([c[1].length for c in cands[:k + 1]])
+    As = np.array([float(c[1].coords[-1]) for c in cands[:k + 1]])
     w = 1.0 / np.maximum([c[1].var for c in cands[:k + 1]], 1e-18)
-    X = np.c_[np.ones_like(hs), hs]
-    cov = np.linalg.pinv(X.T @ (w[:, None] * X))
-    slope = float((cov @ (X.T @ (w * As)))[1])
-    lost = slope * h
-    return _Choice(best.sm, best.fa, best.fb, best.length, best.bias, best.relief,
-                   best.var + lost ** 2 + cov[1, 1] * h * h)
+    M = np.c_[np.ones_like(hs), hs]
+    cov = np.linalg.pinv(M.T @ (w[:, None] * M))
+    slope = float((cov @ (M.T @ (w * As)))[1])
+    return _Choice(best.sm, best.feet, best.coords, best.bias, best.relief,
+                   best.var + (slope * h) ** 2 + cov[1, 1] * h * h)
 
 
 def surface_length(profile: LineProfile, i: int, j: int, Xa: np.ndarray | None = None, Xb: np.ndarray | None = None,
@@ -543,37 +562,55 @@ def surface_length(profile: LineProfile, i: int, j: int, Xa: np.ndarray | None =
     P = profile.points[run]
     g = profile.jac_mm_px[run] * profile.sigma_px[run, None]
     hw = tuple(h for h in HALF_WINDOWS if h <= max_half_window)
-    ch = _choose_smoothing(P, g, profile.corr_rows, float(a), float(b), hw, doubt, Xa=Xa, Xb=Xb)
+    X = np.array([P[a] if Xa is None else Xa, P[b] if Xb is None else Xb], dtype=np.float64)
+    ch = _choose_smoothing(P, g, profile.corr_rows, X, np.array([a, b]), hw, doubt)
     if ch is None:
         return SurfaceLength(None, None, 0, 0.0, 0.0, "the surface between the points cannot be told from the noise")
     var = ch.var
-    for f, k in ((ch.fa, a), (ch.fb, b)):
+    for f, k in zip(ch.feet, (a, b)):
         s = int(np.clip(np.floor(f), 0, len(run) - 2))
         t = ch.sm.S[s + 1] - ch.sm.S[s]
         t = t / max(float(np.linalg.norm(t)), 1e-12)
         var += float(t @ g[k]) ** 2
     sig = float(np.sqrt(var))
-    L = ch.length
+    L = float(ch.coords[-1])
     if not sig <= 0.25 * L:
         return SurfaceLength(None, sig, ch.sm.h, ch.bias, ch.relief, "the surface between the points cannot be told "
                              f"from the noise (uncertainty {sig:.2f} mm on {L:.2f} mm)")
     return SurfaceLength(L, sig, ch.sm.h, ch.bias, ch.relief)
 
 
-#: Half-windows :func:`along_coordinates` tries (fewer: it runs on every frame of the live overlay).
-TICK_HALF_WINDOWS = (0, 3, 6, 11, 23, 45, 90)
+#: Half-windows :func:`along_coordinates` chooses from.
+TICK_HALF_WINDOWS = (0, 2, 3, 4, 6, 8, 11, 16, 23, 32, 45)
 
 
 def along_coordinates(profile: LineProfile, run: np.ndarray, half_windows: tuple[int, ...] = TICK_HALF_WINDOWS,
-                      doubt: float = 1.0) -> np.ndarray:
+                      max_bias_share: float = 0.003) -> np.ndarray:
     """Distance along the surface (n,) mm of each point of a run (indices, in line order) from its
-    first point: the profile smoothed as in :func:`surface_length` (the smoothing chosen for the
-    whole run), never decreasing (a segment's corrected length is at least 0)."""
-    if len(run) < 2:
-        return np.zeros(len(run))
+    first point, for the scale drawn on every frame (:mod:`endo3d.measure.overlay`).
+
+    The run is smoothed once, by the narrowest local quadratic of ``half_windows`` whose noise
+    bias is at most ``max_bias_share`` of the length, predicted before smoothing from the points'
+    spacing ``ds`` and errors ``g``: ``G1 median(|g|^2) / (2 ds^2)`` (see :func:`surface_length`,
+    which also tries the wider ones and weighs the relief; this is its fast form). Each point's
+    coordinate is that of its foot on the smoothed curve, less the noise bias up to there, never
+    decreasing.
+    """
+    from endo3d.measure import _kernels as _k
+
+    n = len(run)
+    if n < 2:
+        return np.zeros(n)
+    P = np.ascontiguousarray(profile.points[run], dtype=np.float64)
     g = profile.jac_mm_px[run] * profile.sigma_px[run, None]
-    ch = _choose_smoothing(profile.points[run], g, profile.corr_rows, 0.0, float(len(run) - 1), half_windows, doubt)
-    if ch is None:  # noise beyond the points' spacing at every scale: the widest smoothing
-        return np.r_[0.0, np.cumsum(np.maximum(_smoothed(profile.points[run], g, max(
-            h for h in half_windows if 2 * h + 1 <= len(run)), profile.corr_rows).seg, 0.0))]
-    return np.r_[0.0, np.cumsum(np.maximum(ch.sm.seg, 0.0))]
+    m = max(1, min(8, n - 1))  # the spacing over a few points, little moved by the noise
+    ds = float(np.median(np.linalg.norm(P[m:] - P[:-m], axis=1))) / m
+    noise = float(np.median(np.einsum("ij,ij->i", g, g)))
+    usable = [h for h in half_windows if h == 0 or 2 * h + 1 <= n]
+    h = next((h for h in usable if _noise_gains(h, profile.corr_rows)[0] * noise / (2.0 * ds * ds) <= max_bias_share),
+             usable[-1])
+    sm = _smoothed(P, g, h, profile.corr_rows)
+    f = np.empty(n)
+    _k.feet(sm.S, P, np.arange(n), _REACH, h + 1, f)
+    c = np.interp(f, np.arange(n, dtype=np.float64), sm.C1)
+    return np.maximum.accumulate(c - c[0])
