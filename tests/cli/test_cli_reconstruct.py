@@ -56,6 +56,8 @@ def test_reconstruct_writes_points_depth_and_mesh_close_to_the_truth(calibrated)
     res = json.loads((out / "polyp_cap_8mm" / "result.json").read_text())
     assert res["refused"] is None and res["n_points"] > 3000
     assert (out / "polyp_cap_8mm" / "mesh.ply").exists() and (out / "polyp_cap_8mm" / "depth.png").exists()
+    pic = read_image(out / "polyp_cap_8mm" / "depth.png")  # the depth picture and its colour bar beside it
+    assert pic.shape[0] == depth.shape[0] and pic.shape[1] > depth.shape[1] + 40
     mesh = read_ply(out / "polyp_cap_8mm" / "mesh.ply")
     assert mesh["faces"].shape[0] > 1000 and "colors" in mesh
 

@@ -371,6 +371,23 @@ def test_depth_picture():
         depth_picture(depth, range_mm=(20.0, 10.0))
 
 
+def test_every_depth_picture_written_carries_its_colour_bar_in_mm():
+    from endo3d.reconstruct.dense import depth_bar_ticks, depth_picture_with_bar
+
+    depth = np.linspace(18.0, 52.0, 270 * 480).reshape(270, 480)
+    depth[:20, :40] = np.nan
+    pic = depth_picture_with_bar(depth, (15.0, 60.0))
+    assert pic.shape[0] == 270 and 480 + 40 < pic.shape[1] < 480 + 160 and pic.dtype == np.uint8
+    np.testing.assert_array_equal(pic[:, :480], depth_picture(depth, (15.0, 60.0)))
+    strip = pic[:, 480:]
+    # the bar: the colour map from near (top) to far (bottom), and light labels beside it
+    lut = depth_picture(np.array([[15.0, 60.0]]), (15.0, 60.0))[0]
+    col = strip[:, 4:40].reshape(-1, 3).astype(int)
+    assert np.min(np.abs(col - lut[0]).sum(1)) < 12 and np.min(np.abs(col - lut[1]).sum(1)) < 12
+    assert (strip.max(axis=2) > 200).sum() > 50  # the labels' pixels
+    assert depth_bar_ticks(15.0, 60.0).tolist() == [20.0, 30.0, 40.0, 50.0, 60.0]
+
+
 def test_depth_figure_writes_a_png(tmp_path):
     uv, _ = stripe_points()
     dd = dense_depth(uv, plane_z(uv), SHAPE)

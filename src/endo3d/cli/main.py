@@ -401,10 +401,11 @@ def measure_cmd(
     from endo3d.io.system import load_system
     from endo3d.measure.overlay import draw_scale
     from endo3d.measure.pipeline import Ruler, RulerOptions
-    from endo3d.measure.ruler import MeasureOptions
+    from endo3d.measure.ruler import MeasureOptions, format_length
 
     refused_any = False
     lines: list[tuple[str, bool]] = []  # (text, to stdout) in frame order, printed once all is written
+    pm = "+/-"  # the terminal may not print a ±
     with _errors():
         if not polyp and (from_ is None or to is None):
             raise CliError("measure: give --from U,V and --to U,V, or --polyp")
@@ -441,8 +442,12 @@ def measure_cmd(
                 if as_json:
                     lines.append((_json.dumps(rec), True))
                 elif m.refused is None:
-                    along = f", along the surface {m.along_surface_mm:.2f} mm" if m.along_surface_mm is not None else ""
-                    lines.append((f"{p}: {m.distance_mm:.2f} +/- {m.uncertainty_mm:.2f} mm{along}", True))
+                    if m.along_surface_mm is not None:
+                        al = format_length(m.along_surface_mm, m.along_uncertainty_mm, pm=pm)
+                        along = f", along the surface {al}"
+                    else:
+                        along = f" (along the surface: {m.along_refused})" if m.along_refused else ""
+                    lines.append((f"{p}: {format_length(m.distance_mm, m.uncertainty_mm, pm=pm)}{along}", True))
                 else:
                     lines.append((f"{p}: refused: {m.refused}", False))
                 if tmp is not None:
@@ -503,7 +508,7 @@ def reconstruct(
     from endo3d.io.pattern_files import resolve_pattern
     from endo3d.io.ply import write_mesh_ply, write_point_cloud_ply
     from endo3d.io.system import load_system
-    from endo3d.reconstruct.dense import depth_picture, mesh_from_depth
+    from endo3d.reconstruct.dense import depth_picture_with_bar, mesh_from_depth
     from endo3d.reconstruct.pipeline import Reconstructor
 
     refused_any = False
@@ -535,8 +540,8 @@ def reconstruct(
                     if dense:
                         dd = rec.dense(r)
                         np.save(d / "depth.npy", dd.depth_mm)
-                        write_png(d / "depth.png", depth_picture(dd.depth_mm, tuple(sysf.depth_range_mm),
-                                                                 dd.measured))
+                        write_png(d / "depth.png", depth_picture_with_bar(dd.depth_mm, tuple(sysf.depth_range_mm),
+                                                                          dd.measured))
                         summary["dense_share"] = float(np.isfinite(dd.depth_mm).mean())
                         if mesh:
                             m = mesh_from_depth(rec.camera, dd.depth_mm, white)

@@ -1,117 +1,312 @@
 """The 3D-aware virtual scale drawn on the white-light frame, and the flat scale it replaces.
 
-Ticks are placed every millimetre of *true 3D distance along the surface* (labels every 5 mm), so
-on a tilted or curved wall they bunch up where the wall recedes, unlike a flat virtual scale that
-assumes the wall faces the camera at one depth.
+Ticks are placed at steps of *true 3D distance along the surface* (the profile smoothed at the scale
+of its noise, :func:`endo3d.measure.profile.along_coordinates`), so on a tilted or curved wall they
+bunch up where the wall recedes, unlike a flat virtual scale that assumes the wall faces the camera
+at one depth. The step follows the image scale (1, 2, 5 or 10 mm, so that ticks stay apart on the
+image), the labels have a dark outline (legible on a white board) and sit beside the line, and each
+size is printed once with the digits its uncertainty supports (:func:`format_length`).
 """
 
 from __future__ import annotations
+
+import math
+import textwrap
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from endo3d.geometry.camera import Camera
-from endo3d.measure.profile import LineProfile
-from endo3d.measure.ruler import Measurement, PolypProposal
+from endo3d.measure.profile import LineProfile, along_coordinates, profile_runs
+from endo3d.measure.ruler import Measurement, PolypProposal, format_length
 
 SCALE_RGB = (80, 255, 120)
 MEASURE_RGB = (255, 230, 60)
 POLYP_RGB = (90, 200, 255)
+#: The labels' outline: near black, never black (the live overlay tells drawn pixels by their
+#: change on a black canvas, :func:`endo3d.video.overlay.overlay_from_drawing`).
+OUTLINE_RGB = (24, 24, 24)
 
 
-def _runs(valid: np.ndarray, uv: np.ndarray, max_gap_px: float) -> list[np.ndarray]:
-    """Index runs of consecutive valid points without image gaps longer than ``max_gap_px``."""
-    idx = np.nonzero(valid)[0]
-    if idx.size == 0:
-        return []
-    gaps = np.linalg.norm(np.diff(uv[idx], axis=0), axis=1) > max_gap_px
-    cuts = np.nonzero(gaps)[0] + 1
-    return [r for r in np.split(idx, cuts) if r.size >= 2]
+@dataclass(frozen=True)
+class ScaleOptions:
+    """How the scale is drawn (lengths in pixels of a 960 px wide frame; scaled with the frame).
 
-
-def tick_positions(profile: LineProfile, step_mm: float = 1.0, max_gap_px: float = 25.0,
-                   origin_index: int | None = None) -> list[tuple[float, np.ndarray, np.ndarray]]:
-    """Where the scale's ticks go: (distance along the surface in mm, uv (2,), unit normal in the image (2,)).
-
-    Distances are counted from ``origin_index`` (default: the first valid point of the longest run),
-    positive one way and negative the other, along the 3D profile.
+    Parameters
+    ----------
+    steps_mm : tuple of float
+        Tick spacings to choose from, increasing: the first whose ticks stay ``min_tick_px`` apart.
+    min_tick_px : float
+        Ticks at least this far apart on the image (on 95 % of the line: the scale shrinks where
+        the wall recedes).
+    label_steps_mm : tuple of float
+        Label spacings to choose from (multiples of the tick step): the first whose labels stay
+        ``min_label_px`` apart.
+    min_label_px : float
+        Labels' anchors at least this far apart on the image.
+    tick_px, major_tick_px : float
+        Half-lengths of a tick and of a labelled tick across the line.
+    max_gap_px : float
+        The scale does not continue across a longer gap in the line.
     """
-    runs = _runs(profile.valid, profile.uv, max_gap_px)
-    if not runs:
-        return []
-    run = max(runs, key=len) if origin_index is None else next((r for r in runs if origin_index in r), max(runs, key=len))
-    P = profile.points[run]
-    uv = profile.uv[run]
-    s = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1))]
-    if origin_index is not None and origin_index in run:
-        s = s - s[int(np.nonzero(run == origin_index)[0][0])]
-    ticks = []
+
+    steps_mm: tuple[float, ...] = (1.0, 2.0, 5.0, 10.0)
+    min_tick_px: float = 6.0
+    label_steps_mm: tuple[float, ...] = (5.0, 10.0, 20.0, 50.0, 100.0)
+    min_label_px: float = 40.0
+    tick_px: float = 5.0
+    major_tick_px: float = 9.0
+    max_gap_px: float = 25.0
+
+    def __post_init__(self) -> None:
+        for name, steps in (("steps_mm", self.steps_mm), ("label_steps_mm", self.label_steps_mm)):
+            if not (len(steps) > 0 and all(isinstance(s, (int, float)) and s > 0 for s in steps)
+                    and list(steps) == sorted(steps)):
+                raise ValueError(f"{name}: must be positive and increasing, got {steps!r}")
+        for name, val in (("min_tick_px", self.min_tick_px), ("min_label_px", self.min_label_px),
+                          ("tick_px", self.tick_px), ("major_tick_px", self.major_tick_px),
+                          ("max_gap_px", self.max_gap_px)):
+            if not (isinstance(val, (int, float)) and 0 < float(val) <= 1e4):
+                raise ValueError(f"{name}: must be within 0-1e4 (exclusive of 0), got {val!r}")
+
+
+def _runs(profile: LineProfile, max_gap_px: float) -> list[np.ndarray]:
+    """Index runs of the line along which the scale is counted (no image gap, no jump in depth)."""
+    return [r for r in profile_runs(profile, max_gap_px) if r.size >= 2]
+
+
+def _spread_px(s: np.ndarray, c_px: np.ndarray, step: float) -> float:
+    """The image distance (px) that ``step`` mm along the surface spans, on the tight 5 % of the
+    line: ``s`` (n,) mm and ``c_px`` (n,) px are cumulative along the same points."""
+    marks = np.arange(math.ceil(s[0] / step), math.floor(s[-1] / step) + 1) * step
+    if marks.size < 2:
+        return math.inf
+    d = np.diff(np.interp(marks, s, c_px))
+    return float(np.quantile(d, 0.05))
+
+
+def _ticks(s: np.ndarray, uv: np.ndarray, step_mm: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """(mm, uv (2,), unit tangent in the image (2,)) at each multiple of ``step_mm`` of the run's
+    along-surface coordinates ``s`` (n,) mm, its pixels ``uv`` (n, 2)."""
+    out = []
     for k in np.arange(np.ceil(s[0] / step_mm), np.floor(s[-1] / step_mm) + 1):
         sk = k * step_mm
         j = int(np.clip(np.searchsorted(s, sk), 1, len(s) - 1))
         f = (sk - s[j - 1]) / max(s[j] - s[j - 1], 1e-12)
         p = uv[j - 1] + f * (uv[j] - uv[j - 1])
         t = uv[min(j + 2, len(uv) - 1)] - uv[max(j - 3, 0)]
-        t = t / max(np.linalg.norm(t), 1e-9)
-        ticks.append((float(sk), p, np.array([-t[1], t[0]])))
-    return ticks
+        out.append((float(sk), p, t / max(np.linalg.norm(t), 1e-9)))
+    return out
+
+
+def _scale_run(profile: LineProfile, max_gap_px: float, origin_index: int | None):
+    """(run, along-surface coordinates (n,) mm from the origin) of the run the scale is drawn on:
+    the one holding ``origin_index``, else the longest (counted from its first point)."""
+    runs = _runs(profile, max_gap_px)
+    if not runs:
+        return None, None
+    run = next((r for r in runs if origin_index in r), None) if origin_index is not None else None
+    run = run if run is not None else max(runs, key=len)
+    s = along_coordinates(profile, run)
+    if origin_index is not None and origin_index in run:
+        s = s - s[int(np.nonzero(run == origin_index)[0][0])]
+    return run, s
+
+
+def tick_positions(profile: LineProfile, step_mm: float | None = 1.0, max_gap_px: float = 25.0,
+                   origin_index: int | None = None, options: ScaleOptions | None = None,
+                   px_scale: float = 1.0) -> list[tuple[float, np.ndarray, np.ndarray]]:
+    """Where the scale's ticks go: (distance along the surface in mm, uv (2,), unit normal in the image (2,)).
+
+    Distances are counted from ``origin_index`` (default: the first valid point of the longest run),
+    positive one way and negative the other, along the 3D profile smoothed at the scale of its noise.
+    ``step_mm`` None: the step of ``options`` that keeps the ticks ``min_tick_px * px_scale`` apart.
+    """
+    run, s = _scale_run(profile, max_gap_px, origin_index)
+    if run is None:
+        return []
+    uv = profile.uv[run]
+    if step_mm is None:
+        step_mm = choose_steps(s, uv, options or ScaleOptions(), px_scale)[0]
+    return [(sk, p, np.array([-t[1], t[0]])) for sk, p, t in _ticks(s, uv, step_mm)]
+
+
+def choose_steps(s: np.ndarray, uv: np.ndarray, options: ScaleOptions, px_scale: float = 1.0) -> tuple[float, float]:
+    """(tick step, label step) in mm for a run with along-surface coordinates ``s`` (n,) mm and
+    pixels ``uv`` (n, 2): the first steps of ``options`` that keep ticks and labels apart on the
+    image (their largest when none does).
+
+    Examples
+    --------
+    >>> s = np.linspace(0.0, 40.0, 401)             # 40 mm along the line ...
+    >>> uv = np.c_[np.full(401, 100.0), np.linspace(0.0, 200.0, 401)]   # ... over 200 px: 5 px/mm
+    >>> choose_steps(s, uv, ScaleOptions())
+    (2.0, 10.0)
+    """
+    c_px = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(uv, axis=0), axis=1))]
+    step = next((st for st in options.steps_mm if _spread_px(s, c_px, st) >= options.min_tick_px * px_scale),
+                options.steps_mm[-1])
+    labels = [L for L in options.label_steps_mm if L >= 2 * step and abs(L / step - round(L / step)) < 1e-9]
+    label = next((L for L in labels if _spread_px(s, c_px, L) >= options.min_label_px * px_scale),
+                 labels[-1] if labels else 5 * step)
+    return float(step), float(label)
+
+
+# ------------------------------------------------------------------------------------ text
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+
+
+def _text_size(text: str, fs: float, th: int) -> tuple[int, int]:
+    """(width, height above the baseline) of a text as :func:`_put_text` draws it (± as one glyph)."""
+    w = 0
+    for k, part in enumerate(text.split("±")):
+        if k:
+            w += cv2.getTextSize("+", _FONT, fs, th)[0][0]
+        if part:
+            w += cv2.getTextSize(part, _FONT, fs, th)[0][0]
+    return w, cv2.getTextSize("0", _FONT, fs, th)[0][1]
+
+
+def _put_text(ops: list, text: str, org: tuple[int, int], fs: float, colour, th: int) -> None:
+    """Drawing calls for a text with a dark outline (legible on white and on dark tissue); the
+    Hershey fonts have no ±, drawn as a + over a bar."""
+    aa = cv2.LINE_AA
+    x, y = org
+    pieces = []
+    for k, part in enumerate(text.split("±")):
+        if k:
+            gw = cv2.getTextSize("+", _FONT, fs, th)[0][0]
+            pieces.append(("+", x, y - max(1, int(round(2 * fs)))))
+            pieces.append(("bar", x, y, gw))
+            x += gw
+        if part:
+            pieces.append((part, x, y))
+            x += cv2.getTextSize(part, _FONT, fs, th)[0][0]
+    for colour_, thick in ((OUTLINE_RGB, th + 2), (colour, th)):
+        for pc in pieces:
+            if pc[0] == "bar":
+                _, bx, by, gw = pc
+                pad = max(1, gw // 6)
+                ops.append((cv2.line, ((bx + pad, by), (bx + gw - pad, by), colour_, thick, aa), {}))
+            else:
+                ops.append((cv2.putText, (pc[0], (pc[1], pc[2]), _FONT, fs, colour_, thick, aa), {}))
+
+
+def _beside(p: np.ndarray, n: np.ndarray, gap: float, size: tuple[int, int], shape: tuple[int, int]) -> tuple[int, int]:
+    """Origin (bottom left) of a text box of ``size`` (w, h) set ``gap`` px from point ``p`` along
+    the unit normal ``n``, clear of the line (the box's extent along n is added), and inside the
+    frame where it fits (else on the other side)."""
+    w, h = size
+    H, W = shape
+    for side in (1.0, -1.0):
+        m = side * n
+        reach = gap + 0.5 * (abs(m[0]) * w + abs(m[1]) * h)
+        cx, cy = p + m * reach
+        x0, y0 = cx - 0.5 * w, cy + 0.5 * h
+        if 0 <= x0 and x0 + w < W and 0 <= y0 - h and y0 < H:
+            break
+    return int(round(x0)), int(round(y0))
+
+
+def _side_normal(t: np.ndarray, major_vertical: bool) -> np.ndarray:
+    """The unit normal of a direction t (2,) on the labels' side: right of a line that runs down
+    the image, below one that runs across it."""
+    n = np.array([-t[1], t[0]]) / max(float(np.hypot(*t)), 1e-9)
+    if (major_vertical and n[0] < 0) or (not major_vertical and n[1] < 0):
+        n = -n
+    return n
 
 
 def scale_primitives(shape: tuple[int, int], profile: LineProfile, measurement: Measurement | None = None,
-                     polyp: PolypProposal | None = None, step_mm: float = 1.0,
-                     label_every: int = 5) -> list[tuple]:
+                     polyp: PolypProposal | None = None, step_mm: float | None = None,
+                     label_every: int | None = None, options: ScaleOptions = ScaleOptions()) -> list[tuple]:
     """What :func:`draw_scale` draws on a frame of ``shape`` (rows, cols): the 3D-aware scale, the
     measurement and the proposed polyp base, as OpenCV drawing calls (:func:`draw_primitives`).
 
-    The geometry (runs, ticks, texts) is computed here once; the live overlay draws the same
-    primitives on two canvases (:func:`endo3d.video.overlay.ruler_overlay`).
+    The tick step (``step_mm``) and the labels (every ``label_every`` ticks) follow the image
+    scale unless given. The tick labels sit on one side of the line, the measurement's and the
+    polyp's on the other; a measurement between the polyp's own base points is the polyp's size,
+    printed once (as the polyp's). The geometry (runs, ticks, texts) is computed here once; the
+    live overlay draws the same primitives on two canvases
+    (:func:`endo3d.video.overlay.ruler_overlay`).
     """
     scale = max(1.0, shape[1] / 960.0)
     th = max(1, int(round(scale)))
     aa = cv2.LINE_AA
-    font = cv2.FONT_HERSHEY_SIMPLEX
     ops: list[tuple] = []
-    for run in _runs(profile.valid, profile.uv, 25.0):
-        pts = np.round(profile.uv[run] * 16).astype(np.int32).reshape(-1, 1, 2)
-        ops.append((cv2.polylines, ([pts], False, SCALE_RGB, th, aa), {"shift": 4}))
+    for r in profile_runs(profile, options.max_gap_px, split_jumps=False):
+        if r.size >= 2:
+            pts = np.round(profile.uv[r] * 16).astype(np.int32).reshape(-1, 1, 2)
+            ops.append((cv2.polylines, ([pts], False, SCALE_RGB, th, aa), {"shift": 4}))
+    is_polyp = (measurement is not None and polyp is not None and polyp.found
+                and measurement.from_px == polyp.base_from_px and measurement.to_px == polyp.base_to_px)
+    if is_polyp:
+        measurement = None  # the polyp's size: printed once, as the polyp's
+    valid_uv = profile.uv[profile.valid]
+    major_vertical = bool(valid_uv.shape[0] < 2 or np.ptp(valid_uv[:, 1]) >= np.ptp(valid_uv[:, 0]))
     origin = None
     if measurement is not None and measurement.from_px is not None:
         d = np.linalg.norm(profile.uv - np.array(measurement.from_px), axis=1)
         origin = int(np.nanargmin(np.where(profile.valid, d, np.inf)))
-    for s_mm, p, n in tick_positions(profile, step_mm, origin_index=origin):
-        k = int(round(s_mm / step_mm))
-        major = k % label_every == 0
-        L = (9 if major else 5) * scale
-        a = p - n * L
-        b = p + n * L
-        ops.append((cv2.line, (tuple(np.round(a * 16).astype(int)), tuple(np.round(b * 16).astype(int)), SCALE_RGB,
-                               th, aa), {"shift": 4}))
-        if major and k != 0:
-            q = p + n * (L + 4 * scale)
-            ops.append((cv2.putText, (f"{abs(s_mm):g}", (int(q[0]), int(q[1] + 4 * scale)), font, 0.4 * scale,
-                                      SCALE_RGB, th, aa), {}))
+    run, s = _scale_run(profile, options.max_gap_px, origin)
+    if run is not None:
+        uv = profile.uv[run]
+        step, label_mm = choose_steps(s, uv, options, scale)
+        if step_mm is not None:
+            step, label_mm = float(step_mm), float(step_mm) * (label_every or 5)
+        elif label_every is not None:
+            label_mm = step * label_every
+        fs = 0.4 * scale
+        first_label = True
+        for s_mm, p, t in _ticks(s, uv, step):
+            n = _side_normal(t, major_vertical)
+            major = abs(s_mm / label_mm - round(s_mm / label_mm)) < 1e-6
+            L = (options.major_tick_px if major else options.tick_px) * scale
+            a, b = p - n * L, p + n * L
+            ops.append((cv2.line, (tuple(np.round(a * 16).astype(int)), tuple(np.round(b * 16).astype(int)), SCALE_RGB,
+                                   th, aa), {"shift": 4}))
+            if major and abs(s_mm) > 1e-9:
+                txt = f"{abs(s_mm):g}" + (" mm" if first_label else "")
+                first_label = False
+                _put_text(ops, txt, _beside(p, n, L + 3 * scale, _text_size(txt, fs, th), shape), fs, SCALE_RGB, th)
+    fs = 0.5 * scale
     if measurement is not None and measurement.from_px is not None and measurement.to_px is not None:
         a, b = np.array(measurement.from_px), np.array(measurement.to_px)
         for q in (a, b):
             ops.append((cv2.circle, ((int(round(q[0])), int(round(q[1]))), int(5 * scale), MEASURE_RGB, th, aa), {}))
         if measurement.refused is None:
-            txt = f"{measurement.distance_mm:.1f} +/- {measurement.uncertainty_mm:.1f} mm"
-            if measurement.along_surface_mm is not None:
-                txt += f" (surface {measurement.along_surface_mm:.1f})"
+            texts = [format_length(measurement.distance_mm, measurement.uncertainty_mm)]
+            al, sa = measurement.along_surface_mm, measurement.along_uncertainty_mm
+            # the length along the surface is news only where it is clearly longer than the chord
+            if al is not None and al - measurement.distance_mm > 2.0 * math.hypot(sa, measurement.uncertainty_mm):
+                texts.append("surface " + format_length(al, sa))
         else:
-            txt = f"refused: {measurement.refused}"[:70]
-        m = (a + b) / 2
-        ops.append((cv2.putText, (txt, (int(m[0] + 12 * scale), int(m[1])), font, 0.5 * scale, MEASURE_RGB, th, aa),
-                    {}))
+            texts = textwrap.wrap(f"refused: {measurement.refused}", 48)[:3]
+        _label_block(ops, texts, (a + b) / 2, b - a, major_vertical, shape, fs, MEASURE_RGB, th, scale)
     if polyp is not None and polyp.found:
         for q in (polyp.base_from_px, polyp.base_to_px):
             c = (int(round(q[0])), int(round(q[1])))
             ops.append((cv2.drawMarker, (c, POLYP_RGB, cv2.MARKER_TILTED_CROSS, int(12 * scale), th, aa), {}))
-        q = np.array(polyp.apex_px)
-        ops.append((cv2.putText, (f"polyp {polyp.size_mm:.1f} +/- {polyp.uncertainty_mm:.1f} mm",
-                                  (int(q[0] + 14 * scale), int(q[1] + 22 * scale)), font, 0.5 * scale, POLYP_RGB, th,
-                                  aa), {}))
+        t = np.array(polyp.base_to_px) - np.array(polyp.base_from_px)
+        _label_block(ops, ["polyp " + format_length(polyp.size_mm, polyp.uncertainty_mm)], np.array(polyp.apex_px), t,
+                     major_vertical, shape, fs, POLYP_RGB, th, scale)
     return ops
+
+
+def _label_block(ops: list, texts: list[str], p: np.ndarray, t: np.ndarray, major_vertical: bool,
+                 shape: tuple[int, int], fs: float, colour, th: int, scale: float) -> None:
+    """Lines of text beside point ``p`` of the line (direction ``t``), on the side away from the
+    tick labels."""
+    sizes = [_text_size(x, fs, th) for x in texts]
+    lh = max(h for _, h in sizes)
+    gapl = int(round(0.6 * lh))
+    block = (max(w for w, _ in sizes), len(texts) * lh + (len(texts) - 1) * gapl)
+    n = -_side_normal(t if np.any(t) else np.array([0.0, 1.0]), major_vertical)
+    x0, y0 = _beside(p, n, 12 * scale, block, shape)
+    top = y0 - block[1]
+    for k, x in enumerate(texts):
+        _put_text(ops, x, (x0, top + (k + 1) * lh + k * gapl), fs, colour, th)
 
 
 def draw_primitives(img: np.ndarray, ops: list[tuple]) -> np.ndarray:
@@ -123,7 +318,8 @@ def draw_primitives(img: np.ndarray, ops: list[tuple]) -> np.ndarray:
 
 
 def draw_scale(white_rgb: np.ndarray, profile: LineProfile, measurement: Measurement | None = None,
-               polyp: PolypProposal | None = None, step_mm: float = 1.0, label_every: int = 5) -> np.ndarray:
+               polyp: PolypProposal | None = None, step_mm: float | None = None,
+               label_every: int | None = None) -> np.ndarray:
     """The white-light frame with the 3D-aware scale, the measurement and the proposed polyp base.
 
     Returns a new (H, W, 3) uint8 RGB image and leaves the input as it is (the live overlay draws

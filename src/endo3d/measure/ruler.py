@@ -4,6 +4,7 @@ uncertainties, refusals with reasons, and polyp sizing (the bump a polyp makes i
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -44,7 +45,8 @@ class MeasureOptions:
     along_doubt: float = 1.0
 
     def __post_init__(self) -> None:
-        for name, val, lo, hi in (("max_snap_px", self.max_snap_px, 0.0, 1e4), ("max_gap_px", self.max_gap_px, 0.0, 1e4),
+        for name, val, lo, hi in (("max_snap_px", self.max_snap_px, 0.0, 1e4),
+                                  ("max_gap_px", self.max_gap_px, 0.0, 1e4),
                                   ("min_confidence", self.min_confidence, 0.0, 1.0),
                                   ("max_relative_uncertainty", self.max_relative_uncertainty, 0.0, 10.0),
                                   ("min_polyp_height_mm", self.min_polyp_height_mm, 0.0, 100.0),
@@ -77,6 +79,40 @@ class Measurement:
             "from_px": self.from_px, "to_px": self.to_px, "from_mm": self.from_mm, "to_mm": self.to_mm,
             "refused": self.refused, "along_surface_refused": self.along_refused,
         }
+
+
+def format_length(value_mm: float | None, sigma_mm: float | None, unit: str = "mm", pm: str = "±") -> str:
+    """A length with the digits its uncertainty supports: the uncertainty rounded to one
+    significant digit (two when that digit is a 1), the value to the same decimal place.
+
+    Examples
+    --------
+    >>> format_length(16.8612, 0.0213)
+    '16.86 ± 0.02 mm'
+    >>> format_length(16.8612, 0.0153)
+    '16.861 ± 0.015 mm'
+    >>> format_length(7.488, 0.31), format_length(7.488, 0.96)
+    ('7.5 ± 0.3 mm', '7.5 ± 1.0 mm')
+    >>> format_length(123.4, 12.0), format_length(123.4, 36.0, pm="+/-")
+    ('123 ± 12 mm', '120 +/- 40 mm')
+    >>> format_length(3.14159, None), format_length(None, None)
+    ('3.14 mm', '-')
+    """
+    if value_mm is None or not math.isfinite(value_mm):
+        return "-"
+    if sigma_mm is None or not (math.isfinite(sigma_mm) and sigma_mm > 0):
+        return f"{value_mm:.2f} {unit}"
+    e = math.floor(math.log10(sigma_mm))
+    digits = 2 if sigma_mm / 10 ** e < 2 else 1
+    dec = digits - 1 - e
+    s = round(sigma_mm, dec)
+    if s >= 10 ** (e + 1) and digits == 1:  # rounded up to a leading 1: two digits of it
+        dec = 1 - (e + 1)
+        s = round(sigma_mm, dec)
+    if dec > 0:
+        return f"{value_mm:.{dec}f} {pm} {s:.{dec}f} {unit}"
+    q = 10 ** (-dec)
+    return f"{int(round(value_mm / q) * q)} {pm} {int(round(s / q) * q)} {unit}"
 
 
 def _refuse(reason: str, a=None, b=None) -> Measurement:

@@ -8,9 +8,10 @@ from endo3d.reconstruct.dense import (
     dense_depth,
     depth_figure,
     depth_picture,
+    depth_picture_with_bar,
     mesh_from_depth,
     points_from_depth,
 )
 
-__all__ = ["DenseDepth", "DenseOptions", "Mesh", "dense_depth", "depth_figure", "depth_picture", "mesh_from_depth",
-           "points_from_depth"]
+__all__ = ["DenseDepth", "DenseOptions", "Mesh", "dense_depth", "depth_figure", "depth_picture",
+           "depth_picture_with_bar", "mesh_from_depth", "points_from_depth"]

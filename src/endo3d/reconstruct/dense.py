@@ -25,7 +25,7 @@ from endo3d.io.images import as_rgb8
 from endo3d.reconstruct import _kernels as _k
 
 __all__ = ["DenseDepth", "DenseOptions", "Mesh", "dense_depth", "depth_figure", "depth_picture",
-           "mesh_from_depth", "points_from_depth"]
+           "depth_picture_with_bar", "mesh_from_depth", "points_from_depth"]
 
 
 @dataclass(frozen=True)
@@ -361,6 +361,68 @@ def depth_picture(depth_mm: np.ndarray, range_mm: tuple[float, float] | None = N
         mark = measured & finite
         pic[mark] = ((pic[mark].astype(np.uint16) + 255) // 2).astype(np.uint8)
     return pic
+
+
+def depth_bar_ticks(near_mm: float, far_mm: float, max_ticks: int = 6) -> np.ndarray:
+    """Depths (mm) to label on a colour bar from ``near_mm`` to ``far_mm``: the multiples of the
+    first step of 1, 2, 5, 10, 20, 50, ... mm that gives at most ``max_ticks`` of them.
+
+    >>> depth_bar_ticks(15.0, 60.0).tolist()
+    [20.0, 30.0, 40.0, 50.0, 60.0]
+    >>> depth_bar_ticks(27.3, 29.9).tolist()
+    [27.5, 28.0, 28.5, 29.0, 29.5]
+    """
+    span = far_mm - near_mm
+    step = 1.0
+    for k in range(-3, 6):
+        for m in (1.0, 2.0, 5.0):
+            step = m * 10.0 ** k
+            if span / step <= max_ticks:
+                return np.arange(math.ceil(near_mm / step - 1e-9), math.floor(far_mm / step + 1e-9) + 1) * step
+    return np.array([near_mm, far_mm])
+
+
+def depth_picture_with_bar(depth_mm: np.ndarray, range_mm: tuple[float, float] | None = None,
+                           measured: np.ndarray | None = None, cmap: str = "turbo") -> np.ndarray:
+    """:func:`depth_picture` with its colour bar in mm on the right: the picture as it is (one
+    pixel per depth pixel), then a strip with the bar (near at the top, as on the live overlay)
+    and its depths labelled (:func:`depth_bar_ticks`).
+
+    Returns
+    -------
+    (H, W + strip, 3) uint8 RGB
+
+    Examples
+    --------
+    >>> pic = depth_picture_with_bar(np.linspace(20.0, 40.0, 200 * 300).reshape(200, 300))
+    >>> pic.shape[0], pic.shape[1] > 300, bool((pic[:, :300] == depth_picture(
+    ...     np.linspace(20.0, 40.0, 200 * 300).reshape(200, 300))).all())
+    (200, True, True)
+    """
+    import cv2
+
+    depth = np.asarray(depth_mm, dtype=np.float64)
+    pic = depth_picture(depth, range_mm, measured, cmap)
+    lo, hi = _depth_range(depth, range_mm)
+    H = depth.shape[0]
+    sc = max(0.6, min(3.0, H / 540.0))
+    pad = max(4, int(round(10 * sc)))
+    bar_w = max(6, int(round(16 * sc)))
+    fs, th = 0.4 * sc, max(1, int(round(sc)))
+    labels = [(float(z), f"{z:g}") for z in depth_bar_ticks(lo, hi)]
+    text_w = max(cv2.getTextSize(t + " mm", cv2.FONT_HERSHEY_SIMPLEX, fs, th)[0][0] for _, t in labels) if labels else 0
+    strip = np.full((H, 2 * pad + bar_w + pad + text_w, 3), 32, np.uint8)
+    top, bot = pad + int(round(8 * sc)), H - pad
+    if bot - top >= 8:
+        col = depth_picture(np.linspace(lo, hi, bot - top)[:, None].repeat(bar_w, axis=1), (lo, hi), cmap=cmap)
+        strip[top:bot, pad:pad + bar_w] = col
+        x = pad + bar_w + pad
+        for k, (z, t) in enumerate(labels):
+            y = int(round(top + (z - lo) / (hi - lo) * (bot - top - 1)))
+            cv2.line(strip, (pad + bar_w, y), (pad + bar_w + pad // 2, y), (230, 230, 230), th)
+            cv2.putText(strip, t + (" mm" if k == 0 else ""), (x, y + int(4 * sc)), cv2.FONT_HERSHEY_SIMPLEX, fs,
+                        (230, 230, 230), th, cv2.LINE_AA)
+    return np.concatenate([pic, strip], axis=1)
 
 
 def depth_figure(path: str | Path, depth_mm: np.ndarray, range_mm: tuple[float, float] | None = None,
