@@ -95,7 +95,8 @@ def test_board_views_with_the_laser_off_have_no_line(dev):
 
 
 def _faint_line(clear_amp: float, rng) -> np.ndarray:
-    """A red line, 7 DN in rows 150-250 and ``clear_amp`` elsewhere, among red specks of 14 DN (on 1 % of the pixels)."""
+    """A red line, 7 DN in rows 150-250 and ``clear_amp`` elsewhere, among red specks of 14 DN (on 1 %
+    of the pixels)."""
     H, W = 400, 320
     v = np.arange(H, dtype=float)[:, None]
     u = np.arange(W, dtype=float)[None, :]
@@ -130,6 +131,29 @@ def test_clutter_options_are_validated_and_switch_off():
     assert clutter_level(np.array([])) == 0.0
 
 
+def test_the_clutter_is_the_second_ridge_of_each_coarse_row(scene_frames):
+    """The kernels' best and second-best ridges (block maxima) are those of the signal binned 2 x 2."""
+    from endo3d.detect.line import laser_signal
+
+    frames, weights = scene_frames
+    for img in (frames["polyp_cap_8mm"].pattern, frames["tilted_30deg"].white):
+        det = detect_line(img, weights)
+        s = laser_signal(img, weights).astype(np.float64)
+        v = det.diag["coarse_v"]
+        W = s.shape[1] // 2 * 2
+        b = 0.25 * (s[v, 0:W:2] + s[v, 1:W:2] + s[v + 1, 0:W:2] + s[v + 1, 1:W:2])
+        d = 2  # round(1.3 line_sigma_px)
+        sc = b[:, d:-d] - np.maximum(b[:, :-2 * d], b[:, 2 * d:])
+        best = sc.argmax(axis=1)
+        excl = 2 * d + (LineDetectOptions().window_px + 1) // 2
+        away = sc.copy()
+        for r, i in enumerate(best):
+            away[r, max(0, i - excl):i + excl + 1] = -np.inf
+        np.testing.assert_allclose(det.diag["coarse_score"], sc.max(axis=1), rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(det.diag["coarse_second"], away.max(axis=1), rtol=1e-4, atol=1e-3)
+        assert det.clutter == pytest.approx(clutter_level(away.max(axis=1)), rel=1e-3, abs=1e-3)
+
+
 def test_coarse_track_kernel_is_the_numpy_rule(rng):
     for _ in range(2000):
         n = int(rng.integers(0, 40))
@@ -137,7 +161,8 @@ def test_coarse_track_kernel_is_the_numpy_rule(rng):
         u = rng.choice([100.0, 130.0, 400.0], n) + rng.normal(0, 10, n)
         ok = rng.random(n) < 0.7
         seed = rng.random(n) < 0.5
-        span, ext, skip = float(rng.choice([24.0, 48.0])), float(rng.choice([0.0, 8.0, 16.0, 40.0])), int(rng.integers(0, 3))
+        span, ext = float(rng.choice([24.0, 48.0])), float(rng.choice([0.0, 8.0, 16.0, 40.0]))
+        skip = int(rng.integers(0, 3))
         want = coarse_track(v, u, ok, span, ext, seed, skip)
         assert np.array_equal(_k.coarse_track(v, u, ok, seed, span, ext, skip), want)
         assert not (want & ~ok).any()

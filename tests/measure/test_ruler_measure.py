@@ -160,7 +160,8 @@ def test_a_refusal_near_an_unusable_line_says_why_in_words(code):
     reasons[80:120] = code
     p2 = line_profile(prof.uv, prof.sigma_px, prof.confidence, reasons, MODEL)
     r = measure(p2, prof.uv[100], prof.uv[300]).refused
-    assert r == f"from: the line near ({prof.uv[100, 0]:.0f}, {prof.uv[100, 1]:.0f}) is not usable: {reason_message(code)}"
+    u, v = prof.uv[100]
+    assert r == f"from: the line near ({u:.0f}, {v:.0f}) is not usable: {reason_message(code)}"
     assert "code" not in r and code in REASON_MESSAGES
 
 

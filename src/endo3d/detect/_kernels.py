@@ -72,13 +72,14 @@ def _trimmed_mean(d, n):
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True)
-def _ridge_max(buf, nb, dbin, scb):
+def _ridge_max(buf, nb, dbin, scb, blk_max):
     """(index, value) of the largest ridge score buf[b] - max(buf[b - dbin], buf[b + dbin]).
 
-    Vectorised: the scores, then the maxima of blocks of 16, then the best block's element."""
+    Vectorised: the scores (into ``scb``), then the maxima of blocks of 16 (into ``blk_max``),
+    then the best block's element."""
     ns_ = nb - 2 * dbin
     if ns_ <= 0:
-        return -1, np.float32(-np.inf)
+        return -1, np.float32(-3.0e38)
     bl = buf[0:ns_]
     bc = buf[dbin:dbin + ns_]
     br = buf[2 * dbin:2 * dbin + ns_]
@@ -92,6 +93,7 @@ def _ridge_max(buf, nb, dbin, scb):
         blk = scb[16 * k:16 * k + 16]
         for j in range(16):
             m = max(m, blk[j])
+        blk_max[k] = m
         if m > best:
             best = m
             bb = k
@@ -110,6 +112,28 @@ def _ridge_max(buf, nb, dbin, scb):
     return bi + dbin, best
 
 
+@numba.njit(cache=True, fastmath=True, nogil=True)
+def _max_outside(scb, n, blk_max, a, b):
+    """Largest of the scores scb[:n] outside the index range [a, b] (-3e38 when there is none),
+    from the blocks of 16 that :func:`_ridge_max` took the maxima of, and the elements of the blocks
+    the range cuts and of the tail (fastmath vectorises the maxima but assumes no infinities)."""
+    m = np.float32(-3.0e38)
+    nblk = n // 16 if n > 0 else 0
+    for k in range(nblk):
+        lo = 16 * k
+        hi = lo + 15
+        if hi < a or lo > b:
+            m = max(m, blk_max[k])
+        elif lo < a or hi > b:
+            for j in range(lo, hi + 1):
+                if j < a or j > b:
+                    m = max(m, scb[j])
+    for j in range(16 * nblk, max(n, 0)):
+        if j < a or j > b:
+            m = max(m, scb[j])
+    return m
+
+
 @numba.njit(cache=True, nogil=True)
 def coarse_pass(img, white, has_white, p, pw, c0, c1, step, dbin, excl, out_v, out_u, out_score, out_second):
     """Scan rows ``step // 2 + i * step`` (2 x 2 bins) for the strongest ridge of the signal.
@@ -118,7 +142,7 @@ def coarse_pass(img, white, has_white, p, pw, c0, c1, step, dbin, excl, out_v, o
     so a line scores its amplitude while the inside and the edges of a wide plateau score ~0.
     Fills, per coarse row i: ``out_v[i]`` (row), ``out_u[i]`` (column of the best ridge, px),
     ``out_score[i]`` (its score) and ``out_second[i]`` (the best score farther than ``excl`` bins
-    from it: what the row holds besides the line, the frame's clutter).
+    from it: what the row holds besides the line, the frame's clutter; -3e38 where there is none).
     Returns the robust per-pixel noise of the signal: the median over every 4th coarse row of the
     trimmed mean |difference| of adjacent pixels (the line's flanks and edges are trimmed off).
     """
@@ -137,6 +161,7 @@ def coarse_pass(img, white, has_white, p, pw, c0, c1, step, dbin, excl, out_v, o
     wbuf = np.empty(max(nb, 1), np.float32)
     wdbuf = np.empty(max(nb, 1), np.float32)
     scb = np.empty(max(nb, 1), np.float32)
+    blk_max = np.empty(max(nb // 16, 1), np.float32)
     rown = np.empty((n + 3) // 4, np.float64)
     for i in range(n):
         v = step // 2 + i * step
@@ -153,27 +178,15 @@ def coarse_pass(img, white, has_white, p, pw, c0, c1, step, dbin, excl, out_v, o
         if i % 4 == 0:
             rown[i // 4] = _trimmed_mean(dbuf, nb)
         # ridge score, then its maximum, and the best one away from it
-        bi, best = _ridge_max(buf, nb, dbin, scb)
+        bi, best = _ridge_max(buf, nb, dbin, scb, blk_max)
         out_u[i] = c0 + 2 * bi + 0.5 if bi >= 0 else np.nan
         out_score[i] = best
-        out_second[i] = _max_outside(scb, nb - 2 * dbin, bi - dbin - excl, bi - dbin + excl) if bi >= 0 else best
+        out_second[i] = (_max_outside(scb, nb - 2 * dbin, blk_max, bi - dbin - excl, bi - dbin + excl) if bi >= 0
+                         else np.float32(-3.0e38))
     if n == 0:
         return 0.0
     # |d| of N(0, 2 sigma^2) has mean 1.128 sigma; the trim keeps ~98 % of it
     return 0.92 * np.median(rown)
-
-
-@numba.njit(cache=True, nogil=True)
-def _max_outside(x, n, a, b):
-    """Largest of x[:n] outside the index range [a, b] (-inf when there is none)."""
-    m = np.float32(-np.inf)
-    lo = x[0:max(min(a, n), 0)]
-    for j in range(lo.shape[0]):
-        m = max(m, lo[j])
-    hi = x[max(b + 1, 0):max(n, 0)]
-    for j in range(hi.shape[0]):
-        m = max(m, hi[j])
-    return m
 
 
 @numba.njit(cache=True, nogil=True)

@@ -101,7 +101,7 @@ _SCATTER_HALF_ROWS = 40  # half-window of the smooth trace the realised scatter 
 
 def clutter_level(second: np.ndarray, quantile: float = 0.9) -> float:
     """The frame's clutter (signal units): a high quantile of each coarse row's strongest ridge
-    away from its best one (``second``, (n,), -inf or NaN where a row has none).
+    away from its best one (``second``, (n,), -inf, -3e38 or NaN where a row has none).
 
     In a row the line crosses, the best ridge is the line and the others are what the frame holds
     besides it; in a row it does not cross, the best is clutter too and the second best is close to
@@ -119,7 +119,7 @@ def clutter_level(second: np.ndarray, quantile: float = 0.9) -> float:
     0.0
     """
     x = np.asarray(second, dtype=np.float64)
-    x = x[np.isfinite(x)]
+    x = x[np.isfinite(x) & (x > -1e30)]  # the kernels mark "none" by -3e38 (they run with fastmath)
     if x.size == 0:
         return 0.0
     k = int(round(quantile * (x.size - 1)))  # the nearest rank (a partition, not a sort: per frame)
@@ -400,7 +400,9 @@ class LineDetection:
         or the middle of the plateau.
     diag : dict
         Internal quantities for benchmarks and debugging: ``draw`` (offset of each raw row's centre
-        from the smoothed one) and ``u_all`` (the centres before the checks along the line).
+        from the smoothed one), ``u_all`` (the centres before the checks along the line), and per
+        coarse row its scan line ``coarse_v``, best ridge ``coarse_score`` and strongest ridge away
+        from it ``coarse_second`` (-3e38: none).
     """
 
     uv: np.ndarray
@@ -844,4 +846,4 @@ def detect_line(image: np.ndarray, weights: np.ndarray | None, options: LineDete
                          reason=reason, noise=float(noise), clutter=clutter,
                          corr_rows=float(opt.smooth_along_px), axis=opt.axis, method=opt.method,
                          clipped=clipped.astype(bool),
-                         diag={"draw": draw, "u_all": u_all})
+                         diag={"draw": draw, "u_all": u_all, "coarse_v": cv, "coarse_score": cs, "coarse_second": second})
