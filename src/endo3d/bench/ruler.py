@@ -207,6 +207,8 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
     log("distances on the standard set")
     per_depth: dict[str, list] = {}
     samples: list[PairSample] = []
+    along_z: list[float] = []  # along-surface error / stated sigma, on the flat walls (truth: the chord)
+    along_refused = 0
     scene_dirs = sorted((std / "scenes").iterdir())
     n_pairs = 15 if quick else 40
     for d in scene_dirs:
@@ -224,6 +226,11 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
             flat = flat_scale_distance_mm(cam, prof.uv[i], prof.uv[j], float(prof.points[(i + j) // 2, 2])
                                           if np.isfinite(prof.points[(i + j) // 2, 2]) else zmed)
             samples.append(PairSample(d.name, zmed, dist, m.distance_mm, m.uncertainty_mm, m.refused, flat))
+            if m.refused is None and (d.name.startswith("plane") or d.name.startswith("tilted")):
+                if m.along_surface_mm is None:
+                    along_refused += 1
+                else:
+                    along_z.append((m.along_surface_mm - dist) / m.along_uncertainty_mm)
     meas = [s for s in samples if s.measured_mm is not None]
     e = np.array([s.measured_mm - s.true_mm for s in meas])
     rel = np.array([1 - abs(s.measured_mm - s.true_mm) / s.true_mm for s in meas])
@@ -232,6 +239,10 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
     res.add("distances", "relative accuracy (mean of 1 - |error| / distance)", float(100 * np.mean(rel)), "%",
             ">= 98", float(100 * np.mean(rel)) >= 98)
     res.add("distances", "refused on the standard set", float(len(samples) - len(meas)), "pairs")
+    if along_z:
+        share = 100 * float(np.mean(np.abs(along_z) <= 2.0))
+        res.add("distances", f"along the surface on the flat walls ({len(along_z)} pairs, {along_refused} refused): "
+                "within 2 stated sigmas", share, "%", ">= 95", share >= 95)
     depth_series = res.series.setdefault("ruler_depth", [])
     for name, vals in sorted(per_depth.items(), key=lambda kv: kv[1][0][0]):
         z, rms = vals[0]
