@@ -72,8 +72,27 @@ class ScaleOptions:
 
 
 def _runs(profile: LineProfile, max_gap_px: float) -> list[np.ndarray]:
-    """Index runs of the line along which the scale is counted (no image gap, no jump in depth)."""
-    return [r for r in profile_runs(profile, max_gap_px) if r.size >= 2]
+    """Index runs of the line along which the scale is counted: no image gap over ``max_gap_px``."""
+    return [r for r in profile_runs(profile, max_gap_px, split_jumps=False) if r.size >= 2]
+
+
+def _run_coordinates(profile: LineProfile, run: np.ndarray, max_gap_px: float) -> np.ndarray:
+    """Distance along the surface (n,) mm of each point of a run from its first: each stretch
+    between jumps in depth (an occlusion, a shadow) by :func:`along_coordinates`, a jump by its 3D
+    chord (the hidden surface is at least that long)."""
+    s = np.zeros(len(run))
+    off, prev = 0.0, None
+    for piece in profile_runs(profile, max_gap_px):
+        if piece[0] < run[0] or piece[-1] > run[-1]:
+            continue
+        k0 = int(np.searchsorted(run, piece[0]))
+        if prev is not None:
+            off += float(np.linalg.norm(profile.points[piece[0]] - profile.points[prev]))
+        c = along_coordinates(profile, piece)
+        s[k0:k0 + len(piece)] = off + c
+        off += float(c[-1])
+        prev = piece[-1]
+    return s
 
 
 def _spread_px(s: np.ndarray, c_px: np.ndarray, step: float) -> float:
@@ -108,7 +127,7 @@ def _scale_run(profile: LineProfile, max_gap_px: float, origin_index: int | None
         return None, None
     run = next((r for r in runs if origin_index in r), None) if origin_index is not None else None
     run = run if run is not None else max(runs, key=len)
-    s = along_coordinates(profile, run)
+    s = _run_coordinates(profile, run, max_gap_px)
     if origin_index is not None and origin_index in run:
         s = s - s[int(np.nonzero(run == origin_index)[0][0])]
     return run, s
