@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import textwrap
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -76,13 +77,13 @@ def _runs(profile: LineProfile, max_gap_px: float) -> list[np.ndarray]:
     return [r for r in profile_runs(profile, max_gap_px, split_jumps=False) if r.size >= 2]
 
 
-def _run_coordinates(profile: LineProfile, run: np.ndarray, max_gap_px: float) -> np.ndarray:
-    """Distance along the surface (n,) mm of each point of a run from its first: each stretch
-    between jumps in depth (an occlusion, a shadow) by :func:`along_coordinates`, a jump by its 3D
-    chord (the hidden surface is at least that long)."""
+def _run_coordinates(profile: LineProfile, run: np.ndarray, pieces: list[np.ndarray]) -> np.ndarray:
+    """Distance along the surface (n,) mm of each point of a run from its first: each of its
+    ``pieces`` (the stretches between jumps in depth: an occlusion, a shadow) by
+    :func:`along_coordinates`, a jump by its 3D chord (the hidden surface is at least that long)."""
     s = np.zeros(len(run))
     off, prev = 0.0, None
-    for piece in profile_runs(profile, max_gap_px):
+    for piece in pieces:
         if piece[0] < run[0] or piece[-1] > run[-1]:
             continue
         k0 = int(np.searchsorted(run, piece[0]))
@@ -102,21 +103,22 @@ def _spread_px(s: np.ndarray, c_px: np.ndarray, step: float) -> float:
     if marks.size < 2:
         return math.inf
     d = np.diff(np.interp(marks, s, c_px))
-    return float(np.quantile(d, 0.05))
+    q = 0.05 * (d.size - 1)  # the 5 % quantile, as np.quantile has it, from a partial sort
+    k = int(q)
+    part = np.partition(d, [k, min(k + 1, d.size - 1)])
+    return float(part[k] + (q - k) * (part[min(k + 1, d.size - 1)] - part[k]))
 
 
-def _ticks(s: np.ndarray, uv: np.ndarray, step_mm: float) -> list[tuple[float, np.ndarray, np.ndarray]]:
-    """(mm, uv (2,), unit tangent in the image (2,)) at each multiple of ``step_mm`` of the run's
-    along-surface coordinates ``s`` (n,) mm, its pixels ``uv`` (n, 2)."""
-    out = []
-    for k in np.arange(np.ceil(s[0] / step_mm), np.floor(s[-1] / step_mm) + 1):
-        sk = k * step_mm
-        j = int(np.clip(np.searchsorted(s, sk), 1, len(s) - 1))
-        f = (sk - s[j - 1]) / max(s[j] - s[j - 1], 1e-12)
-        p = uv[j - 1] + f * (uv[j] - uv[j - 1])
-        t = uv[min(j + 2, len(uv) - 1)] - uv[max(j - 3, 0)]
-        out.append((float(sk), p, t / max(np.linalg.norm(t), 1e-9)))
-    return out
+def _ticks(s: np.ndarray, uv: np.ndarray, step_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each multiple of ``step_mm`` of a run's along-surface coordinates ``s`` (n,) mm, its pixels
+    ``uv`` (n, 2): (mm (K,), uv (K, 2), unit tangent in the image (K, 2))."""
+    sk = np.arange(np.ceil(s[0] / step_mm), np.floor(s[-1] / step_mm) + 1) * step_mm
+    n = len(s)
+    j = np.clip(np.searchsorted(s, sk), 1, n - 1)
+    f = (sk - s[j - 1]) / np.maximum(s[j] - s[j - 1], 1e-12)
+    p = uv[j - 1] + f[:, None] * (uv[j] - uv[j - 1])
+    t = uv[np.minimum(j + 2, n - 1)] - uv[np.maximum(j - 3, 0)]
+    return sk, p, t / np.maximum(np.linalg.norm(t, axis=1), 1e-9)[:, None]
 
 
 def _scale_run(profile: LineProfile, max_gap_px: float, origin_index: int | None):
@@ -127,7 +129,7 @@ def _scale_run(profile: LineProfile, max_gap_px: float, origin_index: int | None
         return None, None
     run = next((r for r in runs if origin_index in r), None) if origin_index is not None else None
     run = run if run is not None else max(runs, key=len)
-    s = _run_coordinates(profile, run, max_gap_px)
+    s = _run_coordinates(profile, run, profile_runs(profile, max_gap_px))
     if origin_index is not None and origin_index in run:
         s = s - s[int(np.nonzero(run == origin_index)[0][0])]
     return run, s
@@ -148,7 +150,8 @@ def tick_positions(profile: LineProfile, step_mm: float | None = 1.0, max_gap_px
     uv = profile.uv[run]
     if step_mm is None:
         step_mm = choose_steps(s, uv, options or ScaleOptions(), px_scale)[0]
-    return [(sk, p, np.array([-t[1], t[0]])) for sk, p, t in _ticks(s, uv, step_mm)]
+    sk, p, t = _ticks(s, uv, step_mm)
+    return [(float(a), b, np.array([-c[1], c[0]])) for a, b, c in zip(sk, p, t)]
 
 
 def choose_steps(s: np.ndarray, uv: np.ndarray, options: ScaleOptions, px_scale: float = 1.0) -> tuple[float, float]:
@@ -176,6 +179,7 @@ def choose_steps(s: np.ndarray, uv: np.ndarray, options: ScaleOptions, px_scale:
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
+@lru_cache(maxsize=512)
 def _text_size(text: str, fs: float, th: int) -> tuple[int, int]:
     """(width, height above the baseline) of a text as :func:`_put_text` draws it (± as one glyph)."""
     w = 0
@@ -228,13 +232,18 @@ def _beside(p: np.ndarray, n: np.ndarray, gap: float, size: tuple[int, int], sha
     return int(round(x0)), int(round(y0))
 
 
-def _side_normal(t: np.ndarray, major_vertical: bool) -> np.ndarray:
-    """The unit normal of a direction t (2,) on the labels' side: right of a line that runs down
-    the image, below one that runs across it."""
-    n = np.array([-t[1], t[0]]) / max(float(np.hypot(*t)), 1e-9)
-    if (major_vertical and n[0] < 0) or (not major_vertical and n[1] < 0):
-        n = -n
+def _side_normals(t: np.ndarray, major_vertical: bool) -> np.ndarray:
+    """Unit normals (K, 2) of directions t (K, 2) on the labels' side: right of a line that runs
+    down the image, below one that runs across it."""
+    n = np.c_[-t[:, 1], t[:, 0]] / np.maximum(np.hypot(t[:, 0], t[:, 1]), 1e-9)[:, None]
+    flip = (n[:, 0] < 0) if major_vertical else (n[:, 1] < 0)
+    n[flip] = -n[flip]
     return n
+
+
+def _side_normal(t: np.ndarray, major_vertical: bool) -> np.ndarray:
+    """:func:`_side_normals` of one direction t (2,)."""
+    return _side_normals(np.asarray(t, dtype=np.float64)[None], major_vertical)[0]
 
 
 def scale_primitives(shape: tuple[int, int], profile: LineProfile, measurement: Measurement | None = None,
@@ -277,18 +286,21 @@ def scale_primitives(shape: tuple[int, int], profile: LineProfile, measurement: 
         elif label_every is not None:
             label_mm = step * label_every
         fs = 0.4 * scale
+        sk, P, T = _ticks(s, uv, step)
+        N = _side_normals(T, major_vertical)
+        major = np.abs(sk / label_mm - np.round(sk / label_mm)) < 1e-6
+        L = np.where(major, options.major_tick_px, options.tick_px) * scale
+        A = np.round((P - N * L[:, None]) * 16).astype(int)
+        Bq = np.round((P + N * L[:, None]) * 16).astype(int)
         first_label = True
-        for s_mm, p, t in _ticks(s, uv, step):
-            n = _side_normal(t, major_vertical)
-            major = abs(s_mm / label_mm - round(s_mm / label_mm)) < 1e-6
-            L = (options.major_tick_px if major else options.tick_px) * scale
-            a, b = p - n * L, p + n * L
-            ops.append((cv2.line, (tuple(np.round(a * 16).astype(int)), tuple(np.round(b * 16).astype(int)), SCALE_RGB,
-                                   th, aa), {"shift": 4}))
-            if major and abs(s_mm) > 1e-9:
-                txt = f"{abs(s_mm):g}" + (" mm" if first_label else "")
+        for k in range(sk.size):
+            ops.append((cv2.line, ((int(A[k, 0]), int(A[k, 1])), (int(Bq[k, 0]), int(Bq[k, 1])), SCALE_RGB, th, aa),
+                        {"shift": 4}))
+            if major[k] and abs(sk[k]) > 1e-9:
+                txt = f"{abs(sk[k]):g}" + (" mm" if first_label else "")
                 first_label = False
-                _put_text(ops, txt, _beside(p, n, L + 3 * scale, _text_size(txt, fs, th), shape), fs, SCALE_RGB, th)
+                _put_text(ops, txt, _beside(P[k], N[k], L[k] + 3 * scale, _text_size(txt, fs, th), shape), fs,
+                          SCALE_RGB, th)
     fs = 0.5 * scale
     if measurement is not None and measurement.from_px is not None and measurement.to_px is not None:
         a, b = np.array(measurement.from_px), np.array(measurement.to_px)
