@@ -9,6 +9,7 @@ Jacobian along the image axis that crosses the line), next to the calibration's 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -24,6 +25,32 @@ PROFILE_REASONS = {
     12: "outside the calibrated depth range",
     13: "low detection confidence",
 }
+
+#: What a profile point's reason code means, as the end of a sentence for people ("the line near
+#: (u, v) is not usable: ..."): the detector's codes 1-5 (:data:`endo3d.detect.line.REASONS`) and
+#: the profile's own 10-13. See :func:`reason_message`.
+REASON_MESSAGES = {
+    1: "it is hidden, outside the pattern or too dark there",
+    2: "it falls on a bright blob there (a reflection on liquid), not on a line",
+    3: "the light there is not the laser's colour (a white highlight, or the tissue's own colour)",
+    4: "it is too faint there to be located",
+    5: "it is ambiguous there (two lines of similar strength, an edge, or a jump along it)",
+    10: "no laser line was found there",
+    11: "the camera's view there does not meet the laser's light sheet",
+    12: "it is outside the calibrated depth range",
+    13: "it is detected with too little confidence there",
+}
+
+
+def reason_message(code: int) -> str:
+    """The plain sentence for a profile point's reason code (never a bare number).
+
+    >>> reason_message(5)
+    'it is ambiguous there (two lines of similar strength, an edge, or a jump along it)'
+    >>> reason_message(99)
+    'it cannot be measured there'
+    """
+    return REASON_MESSAGES.get(int(code), "it cannot be measured there")
 
 
 @dataclass(frozen=True)
@@ -110,6 +137,9 @@ class LineProfile:
         a detection error e px moves the point by ``e * jac_mm_px``
     confidence : (M,)
     reason : (M,) int — 0 for valid points, else a detector code (1-9) or a PROFILE_REASONS code
+    corr_rows : float — the detection errors of neighbouring points are correlated: each is white
+        noise smoothed along the line by a Gaussian of this sigma (scan lines; the detector's
+        ``smooth_along_px``); 0: independent
     """
 
     uv: np.ndarray
@@ -118,6 +148,7 @@ class LineProfile:
     jac_mm_px: np.ndarray
     confidence: np.ndarray
     reason: np.ndarray
+    corr_rows: float = 0.0
 
     @property
     def valid(self) -> np.ndarray:
@@ -128,7 +159,7 @@ class LineProfile:
 
 
 def line_profile(uv: np.ndarray, sigma_px: np.ndarray, confidence: np.ndarray, det_reason: np.ndarray,
-                 model: RulerModel, min_confidence: float = 0.2) -> LineProfile:
+                 model: RulerModel, min_confidence: float = 0.2, corr_rows: float = 0.0) -> LineProfile:
     """Lift a line detection to 3D with the calibration model.
 
     Parameters
@@ -138,6 +169,8 @@ def line_profile(uv: np.ndarray, sigma_px: np.ndarray, confidence: np.ndarray, d
     model : RulerModel
     min_confidence : float
         Points below this confidence are kept out (reason 13).
+    corr_rows : float
+        Correlation of the detection errors along the line (see :class:`LineProfile`).
     """
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     reason = np.where(np.asarray(det_reason) != 0, np.asarray(det_reason), 0).astype(np.int32)
@@ -158,4 +191,426 @@ def line_profile(uv: np.ndarray, sigma_px: np.ndarray, confidence: np.ndarray, d
     X[bad] = np.nan
     sig = np.asarray(sigma_px, dtype=np.float64)
     J[bad] = np.nan
-    return LineProfile(uv, X, sig, J, np.asarray(confidence, dtype=np.float64), reason)
+    return LineProfile(uv, X, sig, J, np.asarray(confidence, dtype=np.float64), reason, float(corr_rows))
+
+
+# ------------------------------------------------------------------------ along the surface
+def profile_runs(profile: LineProfile, max_gap_px: float, split_jumps: bool = True,
+                 jump_mm: float = 0.3, jump_factor: float = 8.0) -> list[np.ndarray]:
+    """Index runs (in line order) of the valid points with no image gap longer than ``max_gap_px``
+    and (with ``split_jumps``) no jump in 3D: a step longer than ``jump_mm`` and ``jump_factor``
+    times the median step (an occlusion or a shadow edge: the surface between is hidden)."""
+    idx = np.nonzero(profile.valid)[0]
+    if idx.size == 0:
+        return []
+    cut = np.linalg.norm(np.diff(profile.uv[idx], axis=0), axis=1) > max_gap_px
+    if split_jumps and idx.size > 3:
+        step = np.linalg.norm(np.diff(profile.points[idx], axis=0), axis=1)
+        cut |= step > max(jump_mm, jump_factor * float(np.median(step)))
+    return np.split(idx, np.nonzero(cut)[0] + 1)
+
+
+@lru_cache(maxsize=64)
+def _quadratic_taps(h: int) -> tuple[np.ndarray, np.ndarray]:
+    """Local quadratic (uniform weights) over 2h + 1 points: the taps at the window's centre (2h+1,)
+    and, for the first h points of a run, the taps of the window that starts there (h, 2h+1)."""
+    from scipy.signal import savgol_coeffs
+
+    N = 2 * h + 1
+    centre = savgol_coeffs(N, 2, use="dot")
+    edge = np.stack([savgol_coeffs(N, 2, pos=p, use="dot") for p in range(h)]) if h else np.zeros((0, N))
+    for a in (centre, edge):
+        a.setflags(write=False)
+    return centre, edge
+
+
+def smooth_run(P: np.ndarray, h: int) -> np.ndarray:
+    """The run's points P (n, 3) smoothed by a local quadratic over +-h points (a Savitzky-Golay
+    filter; the first and last h points take the window at the run's end). h = 0: P itself.
+
+    In the interior the fit at the centre is ``A sum_m x_{i+m} - B sum_m m^2 x_{i+m}``, computed from
+    running sums of x, k x and k^2 x (the cost does not grow with h).
+
+    Examples
+    --------
+    >>> t = np.arange(12.0)
+    >>> P = np.c_[t, 0.5 * t ** 2 - t, np.zeros(12)]   # a quadratic is kept exactly
+    >>> bool(np.allclose(smooth_run(P, 3), P))
+    True
+    """
+    n = P.shape[0]
+    N = 2 * h + 1
+    if h == 0 or n < N:
+        return P.copy()
+    centre, edge = _quadratic_taps(h)
+    Q = P - P.mean(axis=0)  # running sums of centred values lose less to rounding
+    k = np.arange(n, dtype=np.float64)[:, None] - 0.5 * (n - 1)
+    c0 = np.vstack([np.zeros((1, 3)), np.cumsum(Q, axis=0)])
+    c1 = np.vstack([np.zeros((1, 3)), np.cumsum(k * Q, axis=0)])
+    c2 = np.vstack([np.zeros((1, 3)), np.cumsum(k * k * Q, axis=0)])
+    i = np.arange(h, n - h)
+    s0 = c0[i + h + 1] - c0[i - h]
+    s1 = c1[i + h + 1] - c1[i - h]
+    s2 = c2[i + h + 1] - c2[i - h]
+    ki = k[i]
+    m2 = s2 - 2.0 * ki * s1 + ki * ki * s0  # sum_m m^2 x_{i+m}
+    S = np.empty_like(P)
+    # the centre taps are a - b m^2: two of them give a and b
+    b = (centre[h] - centre[h + 1])
+    a = centre[h]
+    S[h:n - h] = a * s0 - b * m2 + P.mean(axis=0)
+    S[:h] = edge @ P[:N]
+    S[n - h:] = (edge @ P[n - N:][::-1])[::-1]
+    return S
+
+
+def _corr_kernel(corr_rows: float) -> np.ndarray:
+    """The Gaussian the detection errors are smoothed by along the line (unit sum), [1] for none."""
+    if corr_rows <= 0.05:
+        return np.ones(1)
+    r = int(np.ceil(3.0 * corr_rows))
+    g = np.exp(-0.5 * (np.arange(-r, r + 1) / corr_rows) ** 2)
+    return g / g.sum()
+
+
+@lru_cache(maxsize=256)
+def _noise_gains(h: int, corr_rows: float) -> tuple[float, float, np.ndarray]:
+    """How the smoothing over +-h points passes the detection noise (variance factors).
+
+    Returns ``(G1, G2, E)``: the variance of the difference of two consecutive smoothed points, once
+    and twice smoothed (interior), and of a smoothed point at each position of the run's first
+    window (h + 1,: the run's end ... the window's centre), each in units of one point's variance.
+    The noise is white noise smoothed by the detector's Gaussian ``g`` along the line, so a filter
+    ``c`` passes ``|c * g|^2 / |g|^2`` of it.
+    """
+    g = _corr_kernel(corr_rows)
+    gg = float(g @ g)
+    centre, edge = _quadratic_taps(h) if h else (np.ones(1), np.zeros((0, 1)))
+
+    def gain(c: np.ndarray) -> float:
+        cg = np.convolve(c, g)
+        return float(cg @ cg) / gg
+
+    twice = np.convolve(centre, centre)
+    G1 = gain(np.r_[0.0, centre] - np.r_[centre, 0.0])
+    G2 = gain(np.r_[0.0, twice] - np.r_[twice, 0.0])
+    E = np.array([gain(row) for row in edge] + [gain(centre)])
+    E.setflags(write=False)
+    return G1, G2, E
+
+
+@dataclass(frozen=True)
+class SurfaceLength:
+    """The distance along the surface between two points of the line (see :func:`surface_length`).
+
+    Attributes
+    ----------
+    length_mm : float or None
+        None when refused.
+    sigma_mm : float or None
+        1 sigma from the detection noise and the remaining biases (the calibration's term is added
+        by the measurement).
+    half_window : int
+        Points on each side of the local quadratic the profile was smoothed with (0: none).
+    noise_bias_mm : float
+        The length the noise still adds to the smoothed profile, taken off.
+    relief_mm : float
+        The length the smoothing took off the surface's relief, estimated and put back.
+    refused : str or None
+    """
+
+    length_mm: float | None
+    sigma_mm: float | None
+    half_window: int
+    noise_bias_mm: float
+    relief_mm: float
+    refused: str | None = None
+
+
+@dataclass(frozen=True)
+class _Smoothed:
+    """One smoothing of a run of n points: the curve once and twice smoothed, with each segment's
+    length less its noise bias (cumulative, (n,) from 0), the bias and the noise's roughness."""
+
+    h: int
+    S: np.ndarray  # (n, 3) smoothed once
+    S2: np.ndarray  # (n, 3) smoothed twice
+    C1: np.ndarray  # (n,) cumulative corrected length along S
+    C2: np.ndarray  # (n,) cumulative corrected length along S2
+    bias: np.ndarray  # (n - 1,) noise bias of each segment of S
+    rough: np.ndarray  # (n - 1,) variance of a segment's noise across the curve over its length^2
+
+
+def _segment_terms(S: np.ndarray, S2: np.ndarray, g: np.ndarray, G1: float,
+                   G2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per segment of a smoothed run S (n, 3) (S2 smoothed twice, g (n, 3) the points' 1-sigma
+    errors, G1 and G2 the noise gains of a segment's difference once and twice smoothed): the
+    lengths less their noise bias along S and along S2, the bias along S and the noise across the
+    curve over the length squared, each (n - 1,). (Compiled:
+    :func:`endo3d.measure._kernels.segment_terms`.)"""
+    d1 = np.diff(S, axis=0)
+    l1 = np.linalg.norm(d1, axis=1)
+    l2 = np.linalg.norm(np.diff(S2, axis=0), axis=1)
+    t = d1 / np.maximum(l1, 1e-12)[:, None]
+    # the noise across the curve, mean of a segment's two points
+    perp = 0.5 * (np.einsum("ij,ij->i", g[:-1], g[:-1]) - np.einsum("ij,ij->i", g[:-1], t) ** 2
+                  + np.einsum("ij,ij->i", g[1:], g[1:]) - np.einsum("ij,ij->i", g[1:], t) ** 2)
+    b1 = G1 * perp / (2.0 * np.maximum(l1, 1e-12))
+    b2 = G2 * perp / (2.0 * np.maximum(l2, 1e-12))
+    return l1 - b1, l2 - b2, b1, G1 * perp / np.maximum(l1 * l1, 1e-24)
+
+
+def _smoothed(P: np.ndarray, g: np.ndarray, h: int, corr_rows: float) -> _Smoothed:
+    """A run's points P (n, 3), noise vectors g (n, 3) (1 sigma, mm) smoothed over +-h points
+    (compiled: :func:`smooth_run` and :func:`_segment_terms` are its definitions)."""
+    from endo3d.measure import _kernels as _k
+
+    G1, G2, _ = _noise_gains(h, corr_rows)
+    n = P.shape[0]
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    g = np.ascontiguousarray(g, dtype=np.float64)
+    if h and n >= 2 * h + 1:
+        centre, edge = _quadratic_taps(h)
+        a, b = float(centre[h]), float(centre[h] - centre[h + 1])
+    else:
+        a, b, edge = 1.0, 0.0, np.zeros((0, 1))
+    S = np.empty_like(P)
+    S2 = np.empty_like(P)
+    _k.smooth_run(P, h, a, b, edge, S)
+    _k.smooth_run(S, h, a, b, edge, S2)
+    c1, c2, bias, rough = (np.empty(max(n - 1, 0)) for _ in range(4))
+    _k.segment_terms(S, S2, g, G1, G2, c1, c2, bias, rough)
+    return _Smoothed(h, S, S2, np.r_[0.0, np.cumsum(c1)], np.r_[0.0, np.cumsum(c2)], bias, rough)
+
+
+def _foot(S: np.ndarray, X: np.ndarray, k: int, reach: int = 3) -> float:
+    """Fractional index along the polyline S (n, 3) of the point of it nearest to X (3,), near
+    point k (within ``reach`` segments). (Compiled: :func:`endo3d.measure._kernels.feet`.)"""
+    n = S.shape[0]
+    k0, k1 = max(0, k - reach), min(n - 1, k + reach)
+    a = S[k0:k1]
+    d = S[k0 + 1:k1 + 1] - a
+    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-24)
+    tau = np.clip(np.einsum("ij,ij->i", X - a, d) / dd, 0.0, 1.0)
+    dist = np.linalg.norm(a + tau[:, None] * d - X, axis=1)
+    m = int(np.argmin(dist))
+    return float(k0 + m + tau[m])
+
+
+def _between(x: np.ndarray, fa: float, fb: float) -> float:
+    """Sum of the per-segment values x (n - 1,) between fractional indices 0 <= fa <= fb <= n - 1
+    (the ends' segments in proportion).
+
+    >>> _between(np.array([1.0, 2.0, 4.0]), 0.5, 2.25)
+    3.5
+    """
+    last = x.size - 1
+    ka, kb = min(int(fa), last), min(int(fb), last)
+    if ka == kb:
+        return float(x[ka] * (fb - fa))
+    return float(x[ka] * (1.0 - (fa - ka)) + x[ka + 1:kb].sum() + x[kb] * (fb - kb))
+
+
+#: Half-windows tried by :func:`surface_length` (points on each side).
+HALF_WINDOWS = (0, 2, 3, 4, 6, 8, 11, 16, 23, 32, 45, 64, 90, 128)
+#: How far along the run (points) an anchor's foot on a smoothed curve is looked for.
+_REACH = 8
+
+
+@dataclass(frozen=True)
+class _Choice:
+    sm: _Smoothed
+    feet: np.ndarray  # (m,) fractional indices of the anchors on S
+    coords: np.ndarray  # (m,) mm: the anchors' corrected distance along the surface from the first
+    bias: float
+    relief: float
+    var: float  # of the corrections, and of the relief the trend says is still lost (mm^2)
+
+
+def _anchored(sm: _Smoothed, X: np.ndarray, hint: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(feet on S (m,), corrected coordinates (m,) mm from the first anchor, the relief the second
+    pass takes off up to each anchor (m,) mm) of anchor points X (m, 3) near run points ``hint``.
+
+    Each anchor is placed on each curve by its foot (the nearest point), so the smoothing's drift
+    of the points along the curve (its parametrisation) changes no length; the coordinate is
+    ``2 C1(foot on S) - C2(foot on S2)`` (the relief a second pass takes off, put back)."""
+    from endo3d.measure import _kernels as _k
+
+    f1 = np.empty(X.shape[0])
+    f2 = np.empty(X.shape[0])
+    _k.feet(sm.S, X, hint, _REACH, sm.h + 1, f1)
+    _k.feet(sm.S2, X, hint, _REACH, 2 * sm.h + 1, f2)
+    k = np.arange(sm.C1.size, dtype=np.float64)
+    c1 = np.interp(f1, k, sm.C1)
+    c2 = np.interp(f2, k, sm.C2)
+    c1, c2 = c1 - c1[0], c2 - c2[0]
+    return f1, 2.0 * c1 - c2, c1 - c2
+
+
+def _choose_smoothing(P: np.ndarray, g: np.ndarray, corr_rows: float, X: np.ndarray, hint: np.ndarray,
+                      half_windows: tuple[int, ...], doubt: float, z: float = 2.0,
+                      max_rough: float = 0.1) -> _Choice | None:
+    """The smoothing of a run for the stretch between the first and the last anchor X (m, 3) (near
+    run points ``hint`` (m,), in order); see :func:`surface_length`. None when the noise is not
+    small against the spacing of the points at any smoothing."""
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    hint = np.ascontiguousarray(hint, dtype=np.int64)
+    cands: list[tuple[int, _Choice]] = []
+    for h in half_windows:
+        if h and 2 * h + 1 > P.shape[0]:
+            break
+        sm = _smoothed(P, g, h, corr_rows)
+        feet, coords, relief = _anchored(sm, X, hint)
+        lo, hi = float(feet[0]), float(feet[-1])
+        if hi <= lo:
+            continue
+        # the bias is a small-noise expansion: where the noise is not small against the spacing of
+        # the smoothed points it does not hold, and this smoothing is no answer (nor a reference)
+        if _between(sm.rough, lo, hi) > max_rough * (hi - lo):
+            continue
+        A, B, R = float(coords[-1]), _between(sm.bias, lo, hi), float(relief[-1])
+        # the noise's length scatters about its mean B: each segment's share is chi-square (sd
+        # sqrt(2) times its mean), correlated over the smoothing's span
+        span = 2 * h + 2 + 4 * corr_rows
+        scatter = np.sqrt(2.0 * min(1.0, span / (hi - lo))) * B
+        u2 = (doubt * B) ** 2 + (doubt * R) ** 2 + scatter ** 2
+        # a wider smoothing is kept only while it agrees with every narrower one (Lepski)
+        if any(abs(A - float(c.coords[-1])) > z * np.sqrt(u2 + c.var) for _, c in cands):
+            break
+        cands.append((h, _Choice(sm, feet, coords, B, R, u2)))
+    if not cands:
+        return None
+    k = min(range(len(cands)), key=lambda q: cands[q][1].var)
+    h, best = cands[k]
+    if k == 0:
+        return best
+    # the relief the narrower smoothings still see: the trend of the lengths with the window
+    # (a kink, a polyp's base, loses length in proportion to the window), weighted by precision
+    hs = np.array([c[0] for c in cands[:k + 1]], float)
+    As = np.array([float(c[1].coords[-1]) for c in cands[:k + 1]])
+    w = 1.0 / np.maximum([c[1].var for c in cands[:k + 1]], 1e-18)
+    M = np.c_[np.ones_like(hs), hs]
+    cov = np.linalg.pinv(M.T @ (w[:, None] * M))
+    slope = float((cov @ (M.T @ (w * As)))[1])
+    return _Choice(best.sm, best.feet, best.coords, best.bias, best.relief,
+                   best.var + (slope * h) ** 2 + cov[1, 1] * h * h)
+
+
+def surface_length(profile: LineProfile, i: int, j: int, Xa: np.ndarray | None = None, Xb: np.ndarray | None = None,
+                   max_gap_px: float = 25.0, max_half_window: int = 128, doubt: float = 1.0) -> SurfaceLength:
+    """Distance along the surface between profile points ``i`` and ``j``: the arc length of the
+    profile smoothed at the scale of its own noise.
+
+    The arc length of noisy points is too long: a segment ``ds`` whose ends move by ``e`` across
+    the curve grows by ``|e_perp|^2 / (2 ds)``, so the raw sum over a line gains
+    ``sum var_perp / (2 ds)`` (13 mm over 150 mm on a real board). So the run of valid points
+    around the two ends (no image gap over ``max_gap_px``, no jump in depth: across an occlusion
+    the surface is hidden and the length is refused) is smoothed by a local quadratic over +-h
+    points, and for each h of :data:`HALF_WINDOWS` (at most ``max_half_window``):
+
+    - ``L1``: the arc length of the smoothed points between the ends: the feet on the smoothed
+      curve of ``Xa`` and ``Xb`` (the measurement's end positions) when given, else points i, j;
+    - noise bias ``B1 = sum_k G1 var_perp,k / (2 |dS_k|)``, with ``var_perp`` the variance of a
+      point across the curve (``g = sigma_px * jac_mm_px`` minus its part along the tangent) and
+      ``G1`` the share of it that reaches the difference of two smoothed points (the detection
+      noise is correlated along the line: white noise smoothed by a Gaussian of ``corr_rows``);
+    - relief ``R = (L1 - B1) - (L2 - B2)``: what a second pass of the same smoothing takes off
+      (``L2``, ``B2``), about what the first pass took off the surface's own relief;
+    - (a smoothing whose noise is not small against its points' spacing, ``mean G1 var_perp /
+      |dS|^2 > 0.1``, is left out: the expansion above does not hold there);
+    - the answer ``A_h = L1 - B1 + R`` and the variance of its corrections
+      ``u_h^2 = doubt^2 (B1^2 + R^2) + 2 min(1, span / n) B1^2`` (a share ``doubt`` of each,
+      whose model is approximate, and the scatter of the noise's length about its mean B1).
+
+    Wider windows are tried while their answer agrees with every narrower one,
+    ``|A_h - A_j| <= 2 sqrt(u_h^2 + u_j^2)`` (Lepski's rule: on a smooth surface the noise
+    averages out, at a polyp's base the wide windows cut the corner and disagree); of those, the
+    h with the smallest ``u_h`` is kept. The relief it may still cut is read off the trend of
+    ``A_j`` with j (a line fitted with weights ``1 / u_j^2``, slope ``c``): ``c h`` and its error
+    enter the uncertainty,
+
+        sigma^2 = (t_a . g_a)^2 + (t_b . g_b)^2 + u_h^2 + (c h)^2 + var(c) h^2,
+
+    with each end's detection error along the curve (``t`` the tangent; the error across the
+    curve does not change the length). When sigma exceeds a quarter of the length the relief
+    cannot be told from the noise and the answer is refused.
+
+    Parameters
+    ----------
+    profile : LineProfile
+    i, j : int
+        Valid profile points (either order).
+    Xa, Xb : (3,) mm, optional
+        The measurement's positions of the two ends (:func:`endo3d.measure.ruler.endpoint_position`);
+        the length is then the one between them along the smoothed profile.
+    max_gap_px, max_half_window, doubt
+        See above.
+    """
+    (i, Xa), (j, Xb) = sorted(((int(i), Xa), (int(j), Xb)), key=lambda q: q[0])
+    run = next((r for r in profile_runs(profile, max_gap_px) if r[0] <= i <= r[-1]), None)
+    if run is None or not (run[0] <= j <= run[-1]):
+        joined = next((r for r in profile_runs(profile, max_gap_px, split_jumps=False) if r[0] <= i <= r[-1]), None)
+        if joined is not None and joined[0] <= j <= joined[-1]:
+            return SurfaceLength(None, None, 0, 0.0, 0.0, "the line jumps in depth between the points (an occlusion "
+                                 "or a shadow): the surface there is hidden")
+        return SurfaceLength(None, None, 0, 0.0, 0.0, f"the line is interrupted between the points (a gap over "
+                             f"{max_gap_px:g} px)")
+    a = int(np.searchsorted(run, i))
+    b = int(np.searchsorted(run, j))
+    if run[a] != i or run[b] != j:
+        return SurfaceLength(None, None, 0, 0.0, 0.0, "an end of the distance is not a valid line point")
+    P = profile.points[run]
+    g = profile.jac_mm_px[run] * profile.sigma_px[run, None]
+    hw = tuple(h for h in HALF_WINDOWS if h <= max_half_window)
+    X = np.array([P[a] if Xa is None else Xa, P[b] if Xb is None else Xb], dtype=np.float64)
+    ch = _choose_smoothing(P, g, profile.corr_rows, X, np.array([a, b]), hw, doubt)
+    if ch is None:
+        return SurfaceLength(None, None, 0, 0.0, 0.0, "the surface between the points cannot be told from the noise")
+    var = ch.var
+    for f, k in zip(ch.feet, (a, b)):
+        s = int(np.clip(np.floor(f), 0, len(run) - 2))
+        t = ch.sm.S[s + 1] - ch.sm.S[s]
+        t = t / max(float(np.linalg.norm(t)), 1e-12)
+        var += float(t @ g[k]) ** 2
+    sig = float(np.sqrt(var))
+    L = float(ch.coords[-1])
+    if not sig <= 0.25 * L:
+        return SurfaceLength(None, sig, ch.sm.h, ch.bias, ch.relief, "the surface between the points cannot be told "
+                             f"from the noise (uncertainty {sig:.2f} mm on {L:.2f} mm)")
+    return SurfaceLength(L, sig, ch.sm.h, ch.bias, ch.relief)
+
+
+#: Half-windows :func:`along_coordinates` chooses from.
+TICK_HALF_WINDOWS = (0, 2, 3, 4, 6, 8, 11, 16, 23, 32, 45)
+
+
+def along_coordinates(profile: LineProfile, run: np.ndarray, half_windows: tuple[int, ...] = TICK_HALF_WINDOWS,
+                      max_bias_share: float = 0.003) -> np.ndarray:
+    """Distance along the surface (n,) mm of each point of a run (indices, in line order) from its
+    first point, for the scale drawn on every frame (:mod:`endo3d.measure.overlay`).
+
+    The run is smoothed once, by the narrowest local quadratic of ``half_windows`` whose noise
+    bias is at most ``max_bias_share`` of the length, predicted before smoothing from the points'
+    spacing ``ds`` and errors ``g``: ``G1 median(|g|^2) / (2 ds^2)`` (see :func:`surface_length`,
+    which also tries the wider ones and weighs the relief; this is its fast form). Each point's
+    coordinate is that of its foot on the smoothed curve, less the noise bias up to there, never
+    decreasing.
+    """
+    from endo3d.measure import _kernels as _k
+
+    n = len(run)
+    if n < 2:
+        return np.zeros(n)
+    P = np.ascontiguousarray(profile.points[run], dtype=np.float64)
+    g = profile.jac_mm_px[run] * profile.sigma_px[run, None]
+    m = max(1, min(8, n - 1))  # the spacing over a few points, little moved by the noise
+    ds = float(np.median(np.linalg.norm(P[m:] - P[:-m], axis=1))) / m
+    noise = float(np.median(np.einsum("ij,ij->i", g, g)))
+    usable = [h for h in half_windows if h == 0 or 2 * h + 1 <= n]
+    h = next((h for h in usable if _noise_gains(h, profile.corr_rows)[0] * noise / (2.0 * ds * ds) <= max_bias_share),
+             usable[-1])
+    sm = _smoothed(P, g, h, profile.corr_rows)
+    f = np.empty(n)
+    _k.feet(sm.S, P, np.arange(n), _REACH, h + 1, f)
+    c = np.interp(f, np.arange(n, dtype=np.float64), sm.C1)
+    return np.maximum.accumulate(c - c[0])

@@ -4,22 +4,57 @@ uncertainties, refusals with reasons, and polyp sizing (the bump a polyp makes i
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from endo3d.measure.profile import LineProfile
+from endo3d.measure.profile import LineProfile, surface_length
 
 
 @dataclass(frozen=True)
 class MeasureOptions:
-    """Options of ``endo3d measure`` (shared by the API and the command line)."""
+    """Options of ``endo3d measure`` (shared by the API and the command line).
 
-    max_snap_px: float = 12.0  # a clicked point farther than this from the line is refused
-    max_gap_px: float = 25.0  # along-surface distance is refused across a longer gap in the line
+    Parameters
+    ----------
+    max_snap_px : float
+        A clicked point farther than this from the line is refused (px).
+    max_gap_px : float
+        The along-surface distance is refused across a longer gap in the line (px).
+    min_confidence : float
+        Endpoints below this detection confidence are refused.
+    max_relative_uncertainty : float
+        Refuse when the 1-sigma uncertainty exceeds this share of the distance.
+    min_polyp_height_mm : float
+        Smaller bumps are not proposed as polyps.
+    along_max_half_window : int
+        Widest smoothing of the profile before its arc length, points on each side
+        (:func:`endo3d.measure.profile.surface_length`).
+    along_doubt : float
+        Share of the along-surface length's estimated corrections (the noise's bias, the relief the
+        smoothing takes off) counted in its uncertainty.
+    """
+
+    max_snap_px: float = 12.0
+    max_gap_px: float = 25.0
     min_confidence: float = 0.2
-    max_relative_uncertainty: float = 0.25  # refuse when the 1-sigma uncertainty exceeds this share
-    min_polyp_height_mm: float = 0.25  # smaller bumps are not proposed as polyps
+    max_relative_uncertainty: float = 0.25
+    min_polyp_height_mm: float = 0.25
+    along_max_half_window: int = 128
+    along_doubt: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, val, lo, hi in (("max_snap_px", self.max_snap_px, 0.0, 1e4),
+                                  ("max_gap_px", self.max_gap_px, 0.0, 1e4),
+                                  ("min_confidence", self.min_confidence, 0.0, 1.0),
+                                  ("max_relative_uncertainty", self.max_relative_uncertainty, 0.0, 10.0),
+                                  ("min_polyp_height_mm", self.min_polyp_height_mm, 0.0, 100.0),
+                                  ("along_doubt", self.along_doubt, 0.0, 10.0)):
+            if not (isinstance(val, (int, float)) and lo <= float(val) <= hi):
+                raise ValueError(f"{name}: must be within {lo:g}-{hi:g}, got {val!r}")
+        if not (isinstance(self.along_max_half_window, int) and self.along_max_half_window >= 0):
+            raise ValueError(f"along_max_half_window: must be an integer >= 0, got {self.along_max_half_window!r}")
 
 
 @dataclass
@@ -35,14 +70,49 @@ class Measurement:
     from_mm: tuple[float, float, float] | None
     to_mm: tuple[float, float, float] | None
     refused: str | None
+    along_refused: str | None = None  # why along_surface_mm is None while distance_mm is not
 
     def to_json(self) -> dict:
         return {
             "distance_mm": self.distance_mm, "along_surface_mm": self.along_surface_mm,
             "uncertainty_mm": self.uncertainty_mm, "along_surface_uncertainty_mm": self.along_uncertainty_mm,
             "from_px": self.from_px, "to_px": self.to_px, "from_mm": self.from_mm, "to_mm": self.to_mm,
-            "refused": self.refused,
+            "refused": self.refused, "along_surface_refused": self.along_refused,
         }
+
+
+def format_length(value_mm: float | None, sigma_mm: float | None, unit: str = "mm", pm: str = "±") -> str:
+    """A length with the digits its uncertainty supports: the uncertainty rounded to one
+    significant digit (two when that digit is a 1), the value to the same decimal place.
+
+    Examples
+    --------
+    >>> format_length(16.8612, 0.0213)
+    '16.86 ± 0.02 mm'
+    >>> format_length(16.8612, 0.0153)
+    '16.861 ± 0.015 mm'
+    >>> format_length(7.488, 0.31), format_length(7.488, 0.96)
+    ('7.5 ± 0.3 mm', '7.5 ± 1.0 mm')
+    >>> format_length(123.4, 12.0), format_length(123.4, 36.0, pm="+/-")
+    ('123 ± 12 mm', '120 +/- 40 mm')
+    >>> format_length(3.14159, None), format_length(None, None)
+    ('3.14 mm', '-')
+    """
+    if value_mm is None or not math.isfinite(value_mm):
+        return "-"
+    if sigma_mm is None or not (math.isfinite(sigma_mm) and sigma_mm > 0):
+        return f"{value_mm:.2f} {unit}"
+    e = math.floor(math.log10(sigma_mm))
+    digits = 2 if sigma_mm / 10 ** e < 2 else 1
+    dec = digits - 1 - e
+    s = round(sigma_mm, dec)
+    if s >= 10 ** (e + 1) and digits == 1:  # rounded up to a leading 1: two digits of it
+        dec = 1 - (e + 1)
+        s = round(sigma_mm, dec)
+    if dec > 0:
+        return f"{value_mm:.{dec}f} {pm} {s:.{dec}f} {unit}"
+    q = 10 ** (-dec)
+    return f"{int(round(value_mm / q) * q)} {pm} {int(round(s / q) * q)} {unit}"
 
 
 def _refuse(reason: str, a=None, b=None) -> Measurement:
@@ -51,7 +121,7 @@ def _refuse(reason: str, a=None, b=None) -> Measurement:
 
 def snap(profile: LineProfile, uv: np.ndarray, max_snap_px: float) -> tuple[int | None, str | None]:
     """Index of the valid profile point nearest to the image point ``uv`` (2,), or the refusal reason."""
-    from endo3d.measure.profile import PROFILE_REASONS
+    from endo3d.measure.profile import reason_message
 
     uv = np.asarray(uv, float)
     d_all = np.linalg.norm(profile.uv - uv, axis=1)
@@ -63,8 +133,7 @@ def snap(profile: LineProfile, uv: np.ndarray, max_snap_px: float) -> tuple[int 
         return i, None
     j = int(np.argmin(np.where(np.isfinite(d_all), d_all, np.inf)))
     if d_all[j] <= max_snap_px:
-        code = int(profile.reason[j])
-        why = PROFILE_REASONS.get(code, f"detector code {code}")
+        why = reason_message(int(profile.reason[j]))
         return None, f"the line near ({uv[0]:.0f}, {uv[1]:.0f}) is not usable: {why}"
     if not profile.valid.any():
         return None, "no usable laser line in the frame"
@@ -124,11 +193,16 @@ def measure(profile: LineProfile, from_uv, to_uv, calib_rms_mm: float = 0.0,
             options: MeasureOptions = MeasureOptions()) -> Measurement:
     """Distance between two image points snapped to the laser line.
 
-    Returns the straight 3D distance and the distance along the surface (the profile's arc length),
-    each with a 1-sigma uncertainty: the detection uncertainty propagated through the calibration
-    (independent per point) and the calibration's held-out triangulation RMS (per endpoint). Refuses,
-    with the reason, when a point is not near the line, the line there is unusable or outside the
-    calibrated depth range, or the uncertainty is too large for the distance.
+    Returns the straight 3D distance and the distance along the surface, each with a 1-sigma
+    uncertainty. Straight: ``d = |X_b - X_a|`` with ``sigma^2 = (e . J_a s_a)^2 + (e . J_b s_b)^2
+    + 2 rms_calib^2`` (``e`` the unit chord, ``J s`` an endpoint's detection error carried through
+    the calibration, ``rms_calib`` the calibration's held-out triangulation RMS). Along the surface:
+    the arc length of the profile smoothed at the scale of its own noise, its noise bias taken off
+    and its uncertainty from :func:`endo3d.measure.profile.surface_length`, plus the same
+    calibration term; when the relief cannot be told from the noise it is None with the reason in
+    ``along_refused``. Refuses, with the reason, when a point is not near the line, the line there
+    is unusable or outside the calibrated depth range, or the uncertainty is too large for the
+    distance.
     """
     a_uv, b_uv = np.asarray(from_uv, float), np.asarray(to_uv, float)
     ia, ra = snap(profile, a_uv, options.max_snap_px)
@@ -153,22 +227,25 @@ def measure(profile: LineProfile, from_uv, to_uv, calib_rms_mm: float = 0.0,
     e = (Xb - Xa) / d
     var_det = _sigma_point_along(profile, ia, e) ** 2 + _sigma_point_along(profile, ib, e) ** 2
     sigma = float(np.sqrt(var_det + 2.0 * calib_rms_mm ** 2))
-    # along the surface: the arc length over the valid points between the two ends
-    lo, hi = sorted((ia, ib))
-    idx = np.arange(lo, hi + 1)
-    seg_valid = profile.valid[idx]
-    along = None
-    along_sigma = None
-    pts = profile.points[idx][seg_valid]
-    uvs = profile.uv[idx][seg_valid]
-    if pts.shape[0] >= 2 and np.linalg.norm(np.diff(uvs, axis=0), axis=1).max() <= options.max_gap_px:
-        along = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
-        along_sigma = sigma  # endpoint and calibration terms, as for the straight distance
+    # along the surface: the arc length of the profile smoothed at the scale of its noise
+    sl = surface_length(profile, ia, ib, Xa, Xb, options.max_gap_px, options.along_max_half_window,
+                        options.along_doubt)
+    along = along_sigma = None
+    if sl.length_mm is not None:
+        along = sl.length_mm
+        along_sigma = float(np.sqrt(sl.sigma_mm ** 2 + 2.0 * calib_rms_mm ** 2))
+        if along_sigma > options.max_relative_uncertainty * along:
+            along = along_sigma = None
+            along_why = "the surface between the points cannot be told from the noise"
+        else:
+            along_why = None
+    else:
+        along_why = sl.refused
     Xa_t, Xb_t = tuple(map(float, Xa)), tuple(map(float, Xb))
     if sigma > options.max_relative_uncertainty * d:
         return Measurement(None, None, None, None, fa, fb, Xa_t, Xb_t,
                            f"uncertainty {sigma:.2f} mm is too large for a {d:.2f} mm distance")
-    return Measurement(d, along, sigma, along_sigma, fa, fb, Xa_t, Xb_t, None)
+    return Measurement(d, along, sigma, along_sigma, fa, fb, Xa_t, Xb_t, None, along_why)
 
 
 # ------------------------------------------------------------------------------------ polyps
@@ -215,6 +292,8 @@ def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: Measure
     polyp, each branch longer than 20 points is searched on its own and the clearest bump is proposed.
     """
     v = profile.valid
+    if not np.isfinite(profile.uv).any():
+        return PolypProposal(False, "no laser line found")
     if v.sum() < 20:
         return PolypProposal(False, "too few line points to look for a polyp")
     P = profile.points[v]
