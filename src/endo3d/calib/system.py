@@ -212,8 +212,12 @@ def _calibrate_laser(cam_res: CameraCalibResult, board: Board, pairs, w: np.ndar
             results.append(PairResult(name, False, pose, note=pair.note, file=pair.label))
             continue
         R, t = pose
-        # the line read in the flat-fielded frame: the same on paper, on ink and across square edges
+        # the line read in the flat-fielded frame: the same on paper, on ink and across square edges;
+        # where dividing by a dark background leaves more clutter than the detector accepts, in the
+        # frame as it is
         det = detect_line(flat_field(pair, options.detect.line_sigma_px, options.detect.axis), w, options.detect)
+        if not det.found:
+            det = detect_line(pair.pattern, w, options.detect)
         v = det.valid()
         if v.sum() == 0:
             results.append(PairResult(name, False, f"{pair.label}: no laser line found", note=pair.note,
