@@ -120,11 +120,13 @@ def load_pairs(folder: str | Path, size: tuple[int, int]) -> list[CalibPair]:
     return pairs
 
 
-def laser_colour(pairs: list[CalibPair], detect: LineDetectOptions = LineDetectOptions()) -> np.ndarray:
+def laser_colour(pairs: list[CalibPair], detect: LineDetectOptions = LineDetectOptions(),
+                 many_lines: bool = False) -> np.ndarray:
     """(3,) the laser's colour as this camera sees it (sum of absolute values 1), median over the pairs.
 
     From the difference with the laser-off frame where there is one, else from the line against its
-    own neighbourhood. Where some pairs show a coloured line and others a grey one (a narrow strip
+    own neighbourhood (``many_lines``: a coded pattern's stripes). Where some pairs show a coloured
+    line and others a grey one (a narrow strip
     of paper reads like a line in a frame without laser), the coloured ones tell: a laser is
     coloured unless it is near-infrared, and then every pair reads grey. Grey frames give equal
     weights.
@@ -142,7 +144,7 @@ def laser_colour(pairs: list[CalibPair], detect: LineDetectOptions = LineDetectO
             if p.white is not None and p.white.ndim == 3:
                 weights.append(laser_weights_from_frames(p.pattern, p.white))
             else:
-                weights.append(laser_weights_from_frame(p.pattern, detect.line_sigma_px, detect.axis))
+                weights.append(laser_weights_from_frame(p.pattern, detect.line_sigma_px, detect.axis, many_lines))
         except ValueError:
             failed.append(p.label)
     if weights:

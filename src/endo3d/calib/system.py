@@ -154,7 +154,7 @@ def calibrate_system(calib_dir: str | Path, pattern: Pattern, options: Calibrate
     try:
         pairs = load_pairs(proj_dir, cam_res.camera.size)
         # the laser's colour, as seen by this camera in the calibration pairs (grey frames: equal weights)
-        w = laser_colour(pairs, options.detect)
+        w = laser_colour(pairs, options.detect, many_lines=len(pattern.stripes) > 1)
         if len(pattern.stripes) != 1:
             from endo3d.calib.coded import calibrate_coded_pairs
 

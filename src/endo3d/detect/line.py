@@ -580,7 +580,8 @@ def laser_weights_from_frames(pattern_rgb: np.ndarray, white_rgb: np.ndarray) ->
     return col / col.max()
 
 
-def laser_weights_from_frame(pattern_rgb: np.ndarray, line_sigma_px: float = 1.5, axis: str = "rows") -> np.ndarray:
+def laser_weights_from_frame(pattern_rgb: np.ndarray, line_sigma_px: float = 1.5, axis: str = "rows",
+                             many_lines: bool = False) -> np.ndarray:
     """(3,) laser colour (max 1) from a pattern frame alone: the line against its own neighbourhood.
 
     For rigs that take no laser-off frame. Across the line (along each row for ``axis="rows"``, each
@@ -591,6 +592,9 @@ def laser_weights_from_frame(pattern_rgb: np.ndarray, line_sigma_px: float = 1.5
     centres, less the top-hat's level beside the line (that of the noise), normalised, is the
     laser's. A frame where no line is found (unsaturated centres on fewer than a tenth of the
     scan lines, or 20) is a ValueError: it has no colour to tell. Grey frames give equal weights.
+    ``many_lines``: the pattern is many stripes (a coded pattern), found by
+    :func:`endo3d.detect.stripes.detect_stripes` in the top-hat instead, and the noise's level taken
+    over the whole frame (beside a stripe lies its neighbour).
 
     Examples
     --------
@@ -614,6 +618,20 @@ def laser_weights_from_frame(pattern_rgb: np.ndarray, line_sigma_px: float = 1.5
         D[..., c] = cv2.morphologyEx(np.ascontiguousarray(P[..., c]), cv2.MORPH_TOPHAT, se)
     sat = _default_saturation(np.asarray(pattern_rgb).dtype)
     unsat = P.max(axis=2) < sat
+    if many_lines:
+        from endo3d.detect.stripes import StripeDetectOptions, detect_stripes
+
+        st = detect_stripes(D, np.full(3, 1 / 3), StripeDetectOptions(line_sigma_px=line_sigma_px))
+        iu = np.clip(np.rint(st.uv[:, 0]).astype(np.int64), 0, P.shape[1] - 1)
+        iv = np.clip(np.rint(st.uv[:, 1]).astype(np.int64), 0, P.shape[0] - 1)
+        on = unsat[iv, iu]
+        if on.sum() < max(20, P.shape[0] // 10):
+            raise ValueError("pattern_rgb: no stripes stand out of the frame")
+        floor = np.median(D[::4, ::4].reshape(-1, 3), axis=0)
+        col = np.clip(np.median(D[iv[on], iu[on]], axis=0) - floor, 0.0, None)
+        if not col.max() > 0:
+            raise ValueError("pattern_rgb: no stripes stand out of the frame")
+        return (col / col.max()).astype(np.float64)
     det = detect_line(D, np.full(3, 1 / 3), LineDetectOptions(axis=axis, line_sigma_px=line_sigma_px))
     uv = det.uv[det.valid()]
     iu = np.clip(np.rint(uv[:, 0]).astype(np.int64), 0, P.shape[1] - 1)
