@@ -85,7 +85,7 @@ def _real_data_dir(*parts: str):
     return None
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def real_data():
     """``real_data("opencv-left", "calib")``: a folder of the licensed real photographs, or the test skips."""
     def find(*parts: str):

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 
 import cv2
@@ -30,37 +29,9 @@ REF_RMS_PX = 0.39259098975581364  # avg_reprojection_error of reference_opencv_l
 
 
 # ------------------------------------------------------------------------------------------ data
-def _real_root() -> Path | None:
-    """``shared/data/real/opencv-left``: from $ENDO3D_SHARED, or ../shared beside the clone."""
-    cands = []
-    if os.environ.get("ENDO3D_SHARED"):
-        env = Path(os.environ["ENDO3D_SHARED"])
-        cands += [env / "data" / "real" / "opencv-left", env / "real" / "opencv-left"]
-    cands.append(Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "opencv-left")
-    for c in cands:
-        if (c / "calib" / "camera").is_dir() and (c / "reference_opencv_left_intrinsics.yml").is_file():
-            return c
-    return None
-
-
-def _deltille_root() -> Path | None:
-    """``shared/data/real/deltille-fisheye`` (real circular-fisheye photographs): as :func:`_real_root`."""
-    cands = []
-    if os.environ.get("ENDO3D_SHARED"):
-        env = Path(os.environ["ENDO3D_SHARED"])
-        cands += [env / "data" / "real" / "deltille-fisheye", env / "real" / "deltille-fisheye"]
-    cands.append(Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real" / "deltille-fisheye")
-    for c in cands:
-        if (c / "fisheye").is_dir() and (c / "README.txt").is_file():
-            return c
-    return None
-
-
 @pytest.fixture(scope="module")
-def real():
-    root = _real_root()
-    if root is None:
-        pytest.skip("the real photographs (shared/data/real/opencv-left) are not here; set ENDO3D_SHARED")
+def real(real_data):
+    root = real_data("opencv-left", "reference_opencv_left_intrinsics.yml").parent
     fs = cv2.FileStorage(str(root / "reference_opencv_left_intrinsics.yml"), cv2.FILE_STORAGE_READ)
     ref = Camera.from_opencv("radtan", fs.getNode("camera_matrix").mat(), fs.getNode("distortion_coefficients").mat(),
                              (int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real())))
@@ -572,12 +543,9 @@ DELTILLE_BOARDS = ("0000.png", "0001.png", "0002.png", "0004.png", "0143.png", "
 
 
 @pytest.fixture(scope="module")
-def deltille(tmp_path_factory):
+def deltille(tmp_path_factory, real_data):
     """The Deltille photographs (1600x1200, circular fisheye) as a capture: calib/board.json and calib/camera/."""
-    root = _deltille_root()
-    if root is None:
-        pytest.skip("the real circular-fisheye photographs (shared/data/real/deltille-fisheye) are not here; "
-                    "set ENDO3D_SHARED")
+    root = real_data("deltille-fisheye", "fisheye").parent
     calib = tmp_path_factory.mktemp("deltille") / "calib"
     (calib / "camera").mkdir(parents=True)
     # patterns/checkerboard_8x11_20mm.pdf: 9x12 squares of 20 mm

@@ -9,8 +9,6 @@ clone); their tests skip when the folder is not there (CI has none).
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -169,35 +167,22 @@ def test_coarse_track_kernel_is_the_numpy_rule(rng):
 
 
 # ------------------------------------------------------------------------------------ real photographs
-def _real(*parts: str) -> Path:
-    """A folder of ``shared/data/real`` ($ENDO3D_SHARED, or ../shared beside the clone), or skip."""
-    cands = []
-    if os.environ.get("ENDO3D_SHARED"):
-        env = Path(os.environ["ENDO3D_SHARED"])
-        cands += [env / "data" / "real", env / "real"]
-    cands.append(Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real")
-    for c in cands:
-        if (c.joinpath(*parts)).is_dir():
-            return c.joinpath(*parts)
-    pytest.skip(f"the real photographs (shared/data/real/{'/'.join(parts)}) are not here; set ENDO3D_SHARED")
-
-
-def test_real_grey_chessboard_photos_have_no_line():
-    files = sorted(_real("opencv-left", "calib", "camera").glob("*.jpg"))
+def test_real_grey_chessboard_photos_have_no_line(real_data):
+    files = sorted(real_data("opencv-left", "calib", "camera").glob("*.jpg"))
     assert len(files) == 13
     for f in files:
         _assert_no_line(detect_line(read_image(f), None), f.name)
 
 
-def test_real_colour_photos_with_the_laser_off_have_no_line():
-    files = sorted(_real("b33boy-red-laser", "res", "cal_in").glob("*.jpg"))
+def test_real_colour_photos_with_the_laser_off_have_no_line(real_data):
+    files = sorted(real_data("b33boy-red-laser", "res", "cal_in").glob("*.jpg"))
     assert len(files) == 15
     for f in files:
         _assert_no_line(detect_line(read_image(f), RED), f.name)
 
 
-def test_real_photos_with_the_laser_on_keep_their_line():
-    root = _real("b33boy-red-laser", "res")
+def test_real_photos_with_the_laser_on_keep_their_line(real_data):
+    root = real_data("b33boy-red-laser", "res")
     planes = sorted((root / "cal_theta_in").glob("*.png"))
     samples = sorted((root / "laser_samples").glob("*.png"))
     assert len(planes) == 10 and len(samples) == 8

@@ -32,7 +32,7 @@ from endo3d.io.errors import InputError
 from endo3d.io.images import read_image
 
 __all__ = ["CalibPair", "find_pairs", "load_pairs", "laser_colour", "pair_board_pose", "line_mask",
-           "light_sheet_points", "board_line_points", "flat_field"]
+           "board_line_points", "flat_field"]
 
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -291,37 +291,6 @@ def pair_board_pose(pair: CalibPair, board: Board, camera: Camera, weights: np.n
         uv, obj = uv[keep], obj[keep]
     pose = _pose(camera, uv, obj)
     return f"{pair.label}: {pose}" if isinstance(pose, str) else pose
-
-
-def light_sheet_points(camera: Camera, board: Board, R: np.ndarray, t: np.ndarray, uv: np.ndarray,
-                       margin_mm: float = 0.0, line_sigma_px: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
-    """Lift line pixels (N, 2) onto the board plane; keep those on the paper squares of the board.
-
-    Where the printed squares change from ink to paper under the line, the line's cross profile is
-    no longer symmetric and its centre is pulled toward the paper: points within 3 line widths of a
-    square edge are left out, and so are points on ink (a twentieth of the light, so noisy). Returns
-    (uv (M, 2), points (M, 3) mm, camera frame).
-    """
-    rays = camera.unproject(uv)
-    n = R[:, 2]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        s = (n @ t) / (rays @ n)
-    X = rays * s[:, None]
-    Xb = (X - t) @ R
-    w, h = board.size_mm
-    inside = (np.isfinite(Xb).all(axis=1) & (s > 0) & (Xb[:, 0] >= margin_mm) & (Xb[:, 0] <= w - margin_mm)
-              & (Xb[:, 1] >= margin_mm) & (Xb[:, 1] <= h - margin_mm))
-    sq = board.square_mm
-    with np.errstate(invalid="ignore"):
-        gx, gy = Xb[:, 0] / sq, Xb[:, 1] / sq
-        edge = np.minimum(np.abs(gx - np.round(gx)), np.abs(gy - np.round(gy))) * sq
-        # the line's 1-sigma width on the board, mm: pixel footprint at that distance
-        foot = np.linalg.norm(X, axis=1) / camera.fx / np.clip(np.abs(rays @ n), 0.2, 1.0)
-        keep = inside & (edge > 3.0 * line_sigma_px * foot)
-        if board.type == "chessboard":
-            paper = (np.floor(gx).astype(np.int64) + np.floor(gy).astype(np.int64)) % 2 == 1
-            keep &= paper
-    return uv[keep], X[keep]
 
 
 def _on_trace(xy: np.ndarray, floor_mm: float) -> tuple[np.ndarray, float]:
