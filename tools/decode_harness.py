@@ -1,7 +1,7 @@
 """Equivalence and speed harness of the stripe decoder (developer tool, not part of the package).
 
-The reference is the numpy decoder of commit bb0e50d (``src/endo3d/decode/stripes.py`` there,
-read with ``git show`` and imported from a temporary file).
+The reference is the plain NumPy decoder kept in the package, :mod:`endo3d.decode.reference`
+(the CI tests compare it with the kernels on a few small frames; this runs many larger ones).
 
 ``render OUT``: renders a varied set of pattern frames with the simulator (both coded patterns, the
 standard and adverse scene presets, several devices), detects their stripes and saves, per frame,
@@ -20,21 +20,11 @@ from __future__ import annotations
 
 import argparse
 import collections
-import importlib.util
 import json
-import subprocess
-import sys
-import tempfile
 import time
-from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-
-REFERENCE_COMMIT = "bb0e50d"
-# the reference's settings where the defaults have changed since: every 2nd row for the code
-# score, the rays between the per-pixel rays (what is compared is the implementation)
-SAME_AS_REFERENCE = {"row_step": 2, "ray_grid_px": 1}
 
 DECODED_FIELDS = ("stripe", "stripe_id", "confidence", "reason", "track_label", "track_score",
                   "track_posterior", "track_reason", "track_best")
@@ -42,19 +32,11 @@ EXACT = ("stripe", "stripe_id", "reason", "track_label", "track_reason", "track_
 DET_FIELDS = ("uv", "sigma_px", "amplitude", "width_px", "segment", "track", "scatter_px")
 
 
-@lru_cache(maxsize=1)
 def reference_decoder():
-    """The module ``endo3d/decode/stripes.py`` of the reference commit."""
-    repo = Path(__file__).resolve().parents[1]
-    src = subprocess.run(["git", "-C", str(repo), "show", f"{REFERENCE_COMMIT}:src/endo3d/decode/stripes.py"],
-                         check=True, capture_output=True, text=True).stdout
-    path = Path(tempfile.mkdtemp(prefix="ref_decode_")) / "ref_decode.py"
-    path.write_text(src)
-    spec = importlib.util.spec_from_file_location("ref_decode", path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["ref_decode"] = mod  # (its dataclasses look their module up)
-    spec.loader.exec_module(mod)
-    return mod
+    """The plain NumPy decoder, :mod:`endo3d.decode.reference`."""
+    from endo3d.decode import reference
+
+    return reference
 
 
 def devices():
@@ -158,7 +140,7 @@ def compare(out: Path, timing: bool, repeat: int) -> int:
     from endo3d.decode import CodedModel, DecodeOptions, decode_stripes
     from endo3d.patterns import builtin_pattern
 
-    opts = DecodeOptions(**SAME_AS_REFERENCE)
+    opts = DecodeOptions()
 
     ref_decode = reference_decoder() if timing else None
     devs = devices()
@@ -180,7 +162,7 @@ def compare(out: Path, timing: bool, repeat: int) -> int:
         new = decode_stripes(det, model, opts)
         bad = compare_outputs(ref, new)
         if timing:  # the saved reference must still be what the reference code gives
-            live = ref_decode.decode_stripes(det, model)
+            live = ref_decode.decode_stripes(det, model, opts)
             bad += [f"reference not reproduced: {x}" for x in compare_outputs(ref, live)]
         for k in max_rel:
             a, b = ref[k], getattr(new, k)
@@ -196,7 +178,7 @@ def compare(out: Path, timing: bool, repeat: int) -> int:
             tr, tn = [], []
             for _ in range(repeat):
                 t0 = time.perf_counter()
-                ref_decode.decode_stripes(det, model)
+                ref_decode.decode_stripes(det, model, opts)
                 tr.append(time.perf_counter() - t0)
             for _ in range(repeat):
                 t0 = time.perf_counter()
