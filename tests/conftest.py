@@ -7,8 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from typer.testing import CliRunner
-
 from endo3d.sim.device import DeviceSpec, default_device, device_from_dict
 
 
@@ -42,18 +40,20 @@ def rng() -> np.random.Generator:
 
 
 def _simulate_and_calibrate(root, pattern: str, width: int, projector_views: int, seed: int):
-    from endo3d.cli.main import app
+    """Simulate a capture set and calibrate it through the public API (the command line is tested on
+    its own); the system and its report are written where ``endo3d calibrate -o`` would put them."""
+    import endo3d
+    from endo3d.calib.report import summary_lines, write_report
 
-    runner = CliRunner()
-    s = root / "S"
-    r = runner.invoke(app, ["simulate", "--out", str(s), "--pattern", pattern, "--width", str(width),
-                            "--camera-views", "12", "--projector-views", str(projector_views), "--seed", str(seed),
-                            "--only", "plane_30mm", "--only", "polyp_cap_8mm"])
-    assert r.exit_code == 0, r.output
-    sysj = root / "system.json"
-    r = runner.invoke(app, ["calibrate", str(s / "calib"), "--pattern", pattern, "-o", str(sysj)])
-    assert r.exit_code == 0, r.output
-    return root, s, sysj, r.output
+    dev = endo3d.default_device()
+    dev = dev.scaled(width, round(width * dev.camera.height / dev.camera.width))
+    pat = endo3d.builtin_pattern(pattern)
+    s = endo3d.simulate(root / "S", dev, pat, endo3d.SimulateOptions(
+        seed=seed, n_camera_views=12, n_projector_views=projector_views, scenes=("plane_30mm", "polyp_cap_8mm")))
+    res = endo3d.calibrate_system(s / "calib", pat)
+    sysj = endo3d.save_system(res.system, root / "system.json")
+    write_report(res, root / "system_report")
+    return root, s, sysj, "\n".join(summary_lines(res))
 
 
 @pytest.fixture(scope="session")

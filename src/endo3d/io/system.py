@@ -184,6 +184,9 @@ class PatternEntry(_M):
 
 
 class SystemFile(_M):
+    """``system.json``: a calibrated device (camera, laser, projector, stripes, depth range), versioned;
+    see docs/formats.md. Read with :func:`load_system`, written with :func:`save_system`."""
+
     kind: Literal["endo3d-system"] = SYSTEM_KIND
     version: int
     generator: str = ""
