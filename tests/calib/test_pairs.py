@@ -11,7 +11,8 @@ import pytest
 from endo3d.calib.camera import CameraCalibOptions
 from endo3d.calib.pairs import (CalibPair, board_line_points, find_pairs, flat_field, laser_colour, load_pairs,
                                 pair_board_pose)
-from endo3d.calib.system import calibrate_system
+from endo3d.calib.result import CalibrationResult
+from endo3d.calib.system import CalibrateOptions, calibrate_system
 from endo3d.detect.line import LineDetectOptions, detect_line, laser_weights_from_frame, laser_weights_from_frames
 from endo3d.geometry.projector import rotation_from_rotvec
 from endo3d.io.board import load_board
@@ -139,6 +140,7 @@ def test_off_board_points_are_left_out(sets):
 @pytest.mark.parametrize("kind", ["twins", "on_only"])
 def test_calibration_uses_every_pair_where_the_line_crosses_the_board(sets, kind):
     res = calibrate_system(sets[kind] / "calib", line_pattern())
+    assert isinstance(res, CalibrationResult) and not res.coded and res.laser is not None
     used = [r for r in res.pairs if r.ok]
     assert len(used) >= 0.8 * len(res.pairs), [(r.file, r.reason) for r in res.pairs if not r.ok]
     n, off = _truth_plane(sets[kind])
@@ -166,7 +168,7 @@ def test_calib_pair_labels():
 
 def test_a_pose_off_the_shared_light_sheet_is_left_out(rng):
     from endo3d.calib.laser import PoseSheet
-    from endo3d.calib.system import odd_sheets
+    from endo3d.calib.line import odd_sheets
 
     n = np.array([0.995, 0.0, -0.0998])
     n /= np.linalg.norm(n)
@@ -184,18 +186,32 @@ def test_a_pose_off_the_shared_light_sheet_is_left_out(rng):
 
 
 @pytest.mark.slow
-def test_a_coded_pattern_from_laser_on_photos_held_anywhere(tmp_path, hd_device):
+def test_a_coded_pattern_from_laser_on_photos_held_anywhere(tmp_path, hd_device, monkeypatch):
     """The 3D endoscope's stripes from laser-on photos (room light on) of boards held anywhere across the
-    pattern: the zero order is off many boards, every stripe covers the board's corners."""
+    pattern: the zero order is off many boards, every stripe covers the board's corners. The stripe
+    stages' options are the ones given in CalibrateOptions."""
+    from endo3d.calib import coded
+    from endo3d.calib.stripes import StripesCalibOptions
+    from endo3d.detect.stripes import StripeDetectOptions
     from endo3d.patterns import builtin_pattern
+
+    seen = []
+    real_fit, real_detect = coded.calibrate_stripes, coded.detect_stripes
+    monkeypatch.setattr(coded, "calibrate_stripes", lambda *a: seen.append(a[-1]) or real_fit(*a))
+    monkeypatch.setattr(coded, "detect_stripes", lambda *a: seen.append(a[-1]) or real_detect(*a))
+    # the defaults' values in instances of their own: the stages must be handed these very objects
+    opts = CalibrateOptions(stripes=StripesCalibOptions(), stripe_detect=StripeDetectOptions())
 
     pat = builtin_pattern("direct")
     dev = hd_device.scaled(1280, 720)
     s = simulate_set(tmp_path / "S", dev, pat, SimulateOptions(seed=0, n_camera_views=16, n_projector_views=20,
                                                                scenes=("plane_30mm",), line_placement="anywhere",
                                                                laser_on_only=True))
-    res = calibrate_system(s / "calib", pat)
+    res = calibrate_system(s / "calib", pat, opts)
+    assert isinstance(res, CalibrationResult) and res.coded and res.laser is None
+    assert seen and all(o is opts.stripes or o is opts.stripe_detect for o in seen)
     used = [r for r in res.pairs if r.ok]
+    assert all(r.n_stripes >= 3 for r in used)
     assert len(used) >= 0.8 * len(res.pairs), [(r.file, r.reason) for r in res.pairs if not r.ok]
     P = res.system.projector.to_projector()
     T = load_device(s / "device.json").projector_model(pat)

@@ -18,40 +18,19 @@ perpendicular to x, fixes the roll.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from endo3d import __version__
 from endo3d.calib.laser import PoseSheet
-from endo3d.calib.stripes import StripesCalibOptions, calibrate_stripes, projector_entry, to_stripe_entries
-from endo3d.detect.stripes import StripeDetectOptions, detect_stripes, find_zero_order, relative_amplitude
+from endo3d.calib.pairs import board_line_points, flat_field, pair_board_pose
+from endo3d.calib.result import CalibrationResult, PairResult
+from endo3d.calib.stripes import calibrate_stripes, projector_entry, to_stripe_entries
+from endo3d.detect.stripes import detect_stripes, find_zero_order, relative_amplitude
 from endo3d.geometry.projector import rotvec_from_rotation
 from endo3d.io.errors import InputError
 from endo3d.io.system import (SYSTEM_FILE_VERSION, CameraEntry, LaserEntry, PatternEntry, SystemFile, now_iso,
                               pattern_fingerprint)
 from endo3d.patterns.pattern import Pattern
-
-
-@dataclass
-class CodedPairResult:
-    name: str
-    ok: bool
-    reason: str | None
-    n_stripes: int = 0
-    n_points: int = 0
-    depth_mm: float | None = None
-    note: str = ""  # how the pair was taken (CalibPair.note)
-    file: str = ""  # its pattern frame's file name
-
-
-@dataclass
-class CodedCalibResult:
-    system: SystemFile
-    camera: object
-    stripes: object
-    pairs: list[CodedPairResult]
-    poses: list[dict[int, PoseSheet]]
 
 
 def bootstrap_projector(zero_pts: list[np.ndarray], central_pts: list[np.ndarray], track_pts: list[np.ndarray],
@@ -139,7 +118,7 @@ def check_coded_pattern(pattern: Pattern) -> None:
 
 
 def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, pattern: Pattern, options,
-                          step) -> CodedCalibResult:
+                          step) -> CalibrationResult:
     """Every stripe of a coded pattern from the board/pattern pairs, the camera calibrated (see the
     module docstring; called by :func:`endo3d.calib.system.calibrate_system`).
 
@@ -151,21 +130,26 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
     w : (3,) the laser's colour weights
     proj_dir : Path, for the messages
     pattern : Pattern, coded
-    options : CalibrateOptions
+    options : CalibrateOptions — its ``camera``, ``detect`` (the board poses), ``stripe_detect`` and
+        ``stripes`` stages
     step : callable(label)
-    """
-    from endo3d.calib.pairs import board_line_points, flat_field, pair_board_pose
 
+    Raises
+    ------
+    InputError
+        The zero order found on fewer than 2 boards, or too few usable pairs.
+    """
     check_coded_pattern(pattern)
     cam = cam_res.camera
     al = np.array([s.alpha for s in pattern.stripes])
-    results: list[CodedPairResult] = []
+    results: list[PairResult] = []
     poses: list[dict[int, PoseSheet]] = []
     zero_pts = []
     found = []  # (name, lifted tracks, central track) of the boards with the zero order: the bootstrap
     found_all = []  # (name, lifted tracks, None) of every board with tracks: labelled by the projector
     no_zero: dict[str, str] = {}  # why a board gave no zero order (it is labelled by the projector then)
-    sopt = StripeDetectOptions()
+    sopt = options.stripe_detect
+    copt = options.stripes
     for k, pair in enumerate(loaded):
         name, pat = pair.name, pair.pattern
         step(f"stripe pair {name} ({k + 1}/{len(loaded)})")
@@ -174,7 +158,7 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
         pose = pair_board_pose(pair, board, cam, w, options.camera, options.detect,
                                centres=det.uv if pair.laser_on_only else None)
         if isinstance(pose, str):
-            results.append(CodedPairResult(name, False, pose))
+            results.append(PairResult(name, False, pose))
             continue
         R, t = pose
         # the stripes read in the flat-fielded frame (the board's print divided out: they read alike
@@ -192,7 +176,7 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
             if X.shape[0] >= 10:
                 lifted[tr] = (uv, X)
         if not lifted:
-            results.append(CodedPairResult(name, False, f"{pair.label}: no stripe on the board's paper"))
+            results.append(PairResult(name, False, f"{pair.label}: no stripe on the board's paper"))
             continue
         found_all.append((name, lifted, None))
         zo = find_zero_order(pat, w, min_ratio=1.5)
@@ -229,12 +213,12 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
     for name, _, _ in found_all:
         if name not in labelled:
             extra = f" (and no zero order: {no_zero[name]})" if name in no_zero else ""
-            results.append(CodedPairResult(name, False, f"{label_of[name]}: fewer than 3 stripes identified on the "
+            results.append(PairResult(name, False, f"{label_of[name]}: fewer than 3 stripes identified on the "
                                                         f"board{extra}"))
     alphas = {s.id: s.alpha for s in pattern.stripes}
     warnings: list[str] = []
     try:
-        res = calibrate_stripes(cam, poses, alphas, StripesCalibOptions())
+        res = calibrate_stripes(cam, poses, alphas, copt)
         # the first labels came from the bootstrap pose: label again with the fitted projector (its
         # direction cosines are exact to a small share of the spacing) and fit once more
         if res.projector is not None and res.projector.ok:
@@ -247,13 +231,13 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
                 pattern.stripe(sid).alpha).residual(sh.points)) for sid, sh in pz.items()])) for pz in poses2])
             lim = max(4.0 * float(np.median(med)), 0.02)
             keep = med <= lim
-            odd = [CodedPairResult(nm, False, f"its stripes lie {m_ * 1e3:.0f} um from the fitted cones (the "
+            odd = [PairResult(nm, False, f"its stripes lie {m_ * 1e3:.0f} um from the fitted cones (the "
                                               f"others' median {np.median(med) * 1e3:.0f} um): a poor board pose")
                    for (nm, _), m_, k_ in zip(ok2, med, keep) if not k_]
             poses2 = [p_ for p_, k_ in zip(poses2, keep) if k_]
             ok2 = [o_ for o_, k_ in zip(ok2, keep) if k_]
-            if len(poses2) >= StripesCalibOptions().min_poses:
-                res2 = calibrate_stripes(cam, poses2, alphas, StripesCalibOptions())
+            if len(poses2) >= copt.min_poses:
+                res2 = calibrate_stripes(cam, poses2, alphas, copt)
                 if res2.projector is not None and res2.projector.ok:
                     res, poses, ok_pairs = res2, poses2, ok2
                     results += odd
@@ -263,7 +247,7 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
     for name, sheets in ok_pairs:
         n = sum(sh.points.shape[0] for sh in sheets.values())
         zmed = float(np.median(np.concatenate([sh.points[:, 2] for sh in sheets.values()])))
-        results.append(CodedPairResult(name, True, None, len(sheets), n, zmed))
+        results.append(PairResult(name, True, None, n, zmed, n_stripes=len(sheets)))
     by_name = {p.name: p for p in loaded}
     for r in results:
         r.note, r.file = by_name[r.name].note, by_name[r.name].label
@@ -304,4 +288,4 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
                  **{f"stripes_heldout_rms_mm_{k}": float(v) for k, v in res.heldout_rms_mm.items()}},
         warnings=warnings,
     )
-    return CodedCalibResult(sysf, cam_res, res, results, poses)
+    return CalibrationResult(sysf, cam_res, results, stripes=res, poses=poses)

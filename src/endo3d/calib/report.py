@@ -114,7 +114,7 @@ def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
                              f"centre ({circle[0]:.1f}, {circle[1]:.1f}) px, radius {circle[2]:.1f} px"))
         if las is not None:
             rows = cam_rows + _laser_section(plt, result, tmp, figs)
-        elif hasattr(result, "stripes"):
+        elif getattr(result, "stripes", None) is not None:
             rows = cam_rows + _coded_section(plt, result, tmp, figs)
         else:
             rows = cam_rows
@@ -276,8 +276,8 @@ def summary_lines(result) -> list[str]:
     """What a calibration did, for people: the camera, the pairs and stripes used and how, the
     held-out errors (unusable methods said so), then its warnings; one line each.
 
-    ``result``: :class:`~endo3d.calib.system.SystemCalibResult`,
-    :class:`~endo3d.calib.coded.CodedCalibResult` or :class:`~endo3d.calib.system.CameraOnlyResult`.
+    ``result``: :class:`~endo3d.calib.result.CalibrationResult` or
+    :class:`~endo3d.calib.result.CameraOnlyResult`.
     """
     c = result.camera
     lines = []
@@ -297,7 +297,7 @@ def summary_lines(result) -> list[str]:
         used = [p for p in pairs if p.ok]
         alone = sum(1 for p in used if getattr(p, "note", "").startswith("laser-on only"))
         how = f" ({alone} laser-on only, {len(used) - alone} with a laser-off frame)" if alone else ""
-        if hasattr(result, "laser"):
+        if getattr(result, "laser", None) is not None:
             las = result.laser
             lines.append(f"laser: {len(used)} of {len(pairs)} pairs used{how}, {las.n_points} points; held-out "
                          f"triangulation RMS: {heldout_text(las.heldout_rms_mm)}; default {las.default_method} "
