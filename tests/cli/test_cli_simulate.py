@@ -166,7 +166,9 @@ def test_corrupt_pattern_folder(tmp_path):
     assert r.exit_code == 2 and "wavelength_nm" in r.output
 
 
+@pytest.mark.slow
 def test_demo_small(tmp_path):
+    """The whole demo at 480 px (the 3D part at 1280 px), run twice: ~80 s, end to end."""
     out = tmp_path / "demo"
     r = _run(["demo", "--out", str(out), "--width", "480"])
     assert r.exit_code == 0, r.output
