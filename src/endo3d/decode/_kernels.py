@@ -14,15 +14,18 @@ Everything works on flat arrays, one entry per track, candidate, sampled row or 
 * its ``m k`` elements (candidate, sampled row) are ``eoff[t]:eoff[t + 1]`` in the element arrays
   (``state``, the soft-step arguments), candidate by candidate.
 
-Rounding. The results are bit for bit those of the numpy decoder these kernels replaced: the
-formulas are evaluated in the same order as its numpy expressions, without ``fastmath``. The cone
+Rounding. The results are bit for bit those of the plain numpy decoder, :mod:`endo3d.decode.reference`:
+the formulas are evaluated in the same order as its numpy expressions, without ``fastmath``. The cone
 intersections are :mod:`endo3d.geometry._kernels`' (what ``CodedModel.cone_points`` uses), sums
-along a track are added in numpy's order (:func:`_candidate_sums`, :func:`pairwise_sum`),
-remainders round as numpy's ``%`` (:func:`py_mod`), medians and percentiles are numpy's. ``exp``
-and ``log`` of the per-row soft steps and likelihoods run in vectorised passes of their own
-(:func:`exp_inplace`, :func:`log_inplace`, within 2 ulp of numpy's, which rounds differently from
-one CPU to another anyway). That the order of the decisions does not depend on rounding noise
-keeps the identities the same; it is checked on simulated frames by ``tools/decode_harness.py``.
+along a track are added in numpy's order (:func:`_candidate_sums`,
+:func:`endo3d.numerics.pairwise_sum`), remainders round as numpy's ``%``
+(:func:`endo3d.numerics.py_mod`), medians and percentiles are numpy's (:mod:`endo3d.numerics`).
+``exp`` and ``log`` of the per-row soft steps and likelihoods run in vectorised passes of their own
+(:func:`endo3d.numerics.exp_inplace`, :func:`~endo3d.numerics.log_inplace`, within 2 ulp of numpy's,
+which rounds differently from one CPU to another anyway). That the order of the decisions does not
+depend on rounding noise keeps the identities the same; it is checked against the reference on
+small frames in CI (``tests/decode/test_decode_reference.py``) and on a larger set by
+``tools/decode_harness.py``.
 
 Indices. Where a kernel indexes by indices it loaded (a track's peaks, a peak's segment), it
 makes them unsigned first (:func:`uidx`): for a signed index numba adds a negative-index
@@ -36,11 +39,10 @@ import math
 
 import numba
 import numpy as np
-from llvmlite import ir
-from numba import types
-from numba.extending import intrinsic
 
 from endo3d.geometry._kernels import cone_hit, ray_terms
+from endo3d.numerics import (block_extrema, exp_inplace, finite_median, interp_increasing, log_inplace, median,
+                              pairwise_sum, percentile, py_mod, uidx)
 
 # per-track state of the decoding (``Decoded.track_reason`` codes where they apply)
 SKIPPED = 1  # too short to read a code
@@ -57,152 +59,6 @@ _DASHED = 3  # on a dashed stripe: the prediction is a soft step (see ``arg``)
 
 
 @numba.njit(cache=True, inline="always")
-def uidx(i):
-    """``i`` (>= 0) as an unsigned index: no negative-index wraparound where it indexes."""
-    return np.uint64(i)
-
-
-@intrinsic
-def _fma(typingctx, x, y, z):
-    """x * y + z with a single rounding (LLVM's fma intrinsic: one instruction where the CPU has it)."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):
-        fnty = ir.FunctionType(ir.DoubleType(), [ir.DoubleType()] * 3)
-        fn = builder.module.declare_intrinsic("llvm.fma.f64", fnty=fnty)
-        return builder.call(fn, [context.cast(builder, a, t, types.float64)
-                                 for a, t in zip(args, signature.args)])
-
-    return sig, codegen
-
-
-@intrinsic
-def _bits(typingctx, x):
-    """The IEEE bits of a float64, as an int64 (a bit cast, no conversion)."""
-    sig = types.int64(types.float64)
-
-    def codegen(context, builder, signature, args):
-        return builder.bitcast(args[0], ir.IntType(64))
-
-    return sig, codegen
-
-
-@intrinsic
-def _from_bits(typingctx, b):
-    """The float64 whose IEEE bits are the int64 ``b`` (a bit cast, no conversion)."""
-    sig = types.float64(types.int64)
-
-    def codegen(context, builder, signature, args):
-        return builder.bitcast(args[0], ir.DoubleType())
-
-    return sig, codegen
-
-
-# exp and log in loops that vectorise (see exp_inplace, log_inplace)
-_LN2_HI = 6.93147180369123816490e-01  # ln 2 in its 32 leading bits (k * _LN2_HI is exact)
-_LN2_LO = 1.90821492927058770002e-10  # ln 2 - _LN2_HI
-_INV_LN2 = 1.4426950408889634
-_ROUND = 6755399441055744.0  # 1.5 * 2**52: x + _ROUND rounds x to an integer held in the low bits
-_ROUND_BITS = 0x4338000000000000  # the bits of _ROUND
-_MANTISSA = 0x000FFFFFFFFFFFFF
-_ONE_BITS = 0x3FF0000000000000  # exponent bits of [1, 2)
-_HALF_BITS = 0x3FE0000000000000  # exponent bits of [1/2, 1)
-_SQRT2_MANTISSA = 0x6A09E667F3BCD  # mantissa bits of sqrt(2)
-_E = tuple(1.0 / math.factorial(k) for k in range(14))  # exp's Taylor coefficients
-
-
-@numba.njit(cache=True, error_model="numpy", nogil=True)
-def exp_inplace(a):
-    """a[:] = exp(a), within 2 ulp of the correctly rounded value, in a loop that vectorises.
-
-    Numba without SVML calls the scalar libm exp, and numpy's SIMD exp needs AVX-512 (elsewhere it
-    is libm's too): on the decoder's ~1e5 soft-step arguments either costs ~1 ms on an AVX2 CPU,
-    this ~0.6 ms. exp(x) = 2^k exp(r), k = round(x / ln 2), |r| <= ln(2) / 2 (Cody-Waite: ln 2 in
-    two parts), exp(r) by its Taylor polynomial of degree 13 (truncation < 1e-17) evaluated by
-    Estrin's scheme with fused multiply-adds, 2^k from its bits. Arrays with a value outside
-    [-708, 709] (or NaN) go through math.exp throughout, which handles overflow, underflow to the
-    subnormals and NaN.
-    """
-    n = a.shape[0]
-    ok = True
-    for i in range(n):
-        ok &= abs(a[i]) <= 708.0  # False for NaN
-    if not ok:
-        for i in range(n):
-            a[i] = math.exp(a[i])
-        return
-    c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13 = _E
-    for i in range(n):
-        x = a[i]
-        kf = _fma(x, _INV_LN2, _ROUND)
-        k = kf - _ROUND
-        r = _fma(-k, _LN2_LO, _fma(-k, _LN2_HI, x))
-        r2 = r * r
-        r4 = r2 * r2
-        q0 = _fma(r2, _fma(r, c3, c2), _fma(r, c1, c0))
-        q1 = _fma(r2, _fma(r, c7, c6), _fma(r, c5, c4))
-        q2 = _fma(r2, _fma(r, c11, c10), _fma(r, c9, c8))
-        p = _fma(r4 * r4, _fma(r4, _fma(r, c13, c12), q2), _fma(r4, q1, q0))
-        a[i] = p * _from_bits((_bits(kf) - _ROUND_BITS + 1023) << 52)
-
-
-@numba.njit(cache=True, error_model="numpy", nogil=True)
-def log_inplace(a):
-    """a[:] = log(a), within 2 ulp of the correctly rounded value, in a loop that vectorises (see
-    :func:`exp_inplace` for why).
-
-    log(y) = e ln 2 + log(m), y = m 2^e with m in [sqrt(1/2), sqrt(2)) from the bits;
-    log(m) = 2 atanh(s), s = (m - 1) / (m + 1), |s| < 0.172, by its series to s^21 (truncation
-    < 1e-17). Arrays with a value that is not a positive normal number (0, negative, subnormal,
-    inf, NaN) go through math.log throughout.
-    """
-    n = a.shape[0]
-    ok = True
-    for i in range(n):
-        y = a[i]
-        ok &= (y >= 2.2250738585072014e-308) & (y <= 1.7976931348623157e308)
-    if not ok:
-        for i in range(n):
-            a[i] = math.log(a[i])
-        return
-    for i in range(n):
-        b = _bits(a[i])
-        mant = b & _MANTISSA
-        big = mant > _SQRT2_MANTISSA
-        m = _from_bits(mant | (_HALF_BITS if big else _ONE_BITS))
-        # the exponent as a float through the bits of _ROUND (AVX2 has no int64 -> float64)
-        e = _from_bits(_ROUND_BITS + (b >> 52) - 1023 + (1 if big else 0)) - _ROUND
-        s = (m - 1.0) / (m + 1.0)
-        z = s * s
-        z2 = z * z
-        z4 = z2 * z2
-        # sum_k 2 z^k / (2k + 3) for k = 0..9, by Estrin's scheme
-        b0 = _fma(z2, _fma(z, 2.0 / 9.0, 2.0 / 7.0), _fma(z, 2.0 / 5.0, 2.0 / 3.0))
-        b1 = _fma(z2, _fma(z, 2.0 / 17.0, 2.0 / 15.0), _fma(z, 2.0 / 13.0, 2.0 / 11.0))
-        p = _fma(z4 * z4, _fma(z, 2.0 / 21.0, 2.0 / 19.0), _fma(z4, b1, b0))
-        a[i] = _fma(e, _LN2_HI, _fma(s * z, p, _fma(e, _LN2_LO, 2.0 * s)))
-
-
-@numba.njit(cache=True, error_model="numpy", nogil=True)
-def py_mod(x, p):
-    """``x % p`` with numpy's (Python's) rounding, for ``p > 0``: the floored remainder, exact as
-    fmod plus one rounding for negative ``x``, at a fraction of fmod's cost (and vectorisable).
-
-    ``x - n p`` for the floored quotient ``n`` is either exact (``x >= 0``) or the single rounding
-    of ``fmod(x, p) + p``; a fused multiply-add gives it. The rounded quotient ``floor(x / p)`` is
-    off by at most one, which the sign and size of the remainder tell (a remainder that rounds up
-    to ``p`` is right when one quotient more would make it negative).
-    """
-    n = np.floor(x / p)
-    r = _fma(-n, p, x)
-    r_less = _fma(-(n - 1.0), p, x)
-    r_more = _fma(-(n + 1.0), p, x)
-    if r < 0.0:
-        return r_less
-    return r_more if (r >= p) & (r_more >= 0.0) else r
-
-
-@numba.njit(cache=True, inline="always")
 def longest_span(off):
     """The longest run ``off[i + 1] - off[i]`` of an offsets array ``off`` (n + 1,) int64 (0 if n = 0):
     the size of the scratch buffers a loop over the runs needs."""
@@ -210,76 +66,6 @@ def longest_span(off):
     for i in range(off.shape[0] - 1):
         m = max(m, off[i + 1] - off[i])
     return m
-
-
-@numba.njit(cache=True, nogil=True)
-def _block_sum(a, lo, n):
-    """Sum of ``a[lo:lo + n]``, n <= 128, as numpy adds a block: 8 accumulators (below 8 values,
-    one after the other)."""
-    if n < 8:
-        res = 0.0
-        for i in range(lo, lo + n):
-            res += a[i]
-        return res
-    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-    i = lo + 8
-    end8 = lo + n - n % 8
-    while i < end8:
-        r0 += a[i]
-        r1 += a[i + 1]
-        r2 += a[i + 2]
-        r3 += a[i + 3]
-        r4 += a[i + 4]
-        r5 += a[i + 5]
-        r6 += a[i + 6]
-        r7 += a[i + 7]
-        i += 8
-    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-    while i < lo + n:
-        res += a[i]
-        i += 1
-    return res
-
-
-@numba.njit(cache=True, nogil=True)
-def pairwise_sum(a, lo, n):
-    """Sum of ``a[lo:lo + n]`` as numpy adds a contiguous row: blocks of up to 128 values
-    (:func:`_block_sum`), a longer run split in two (the first half a multiple of 8) and the
-    halves' sums added. numpy's recursion is unrolled here into a stack (numba cannot cache
-    recursive functions)."""
-    if n <= 128:
-        return _block_sum(a, lo, n)
-    # post-order walk: phase 0 = split, 1 = left half summed, 2 = both halves summed
-    st_lo = np.empty(64, np.int64)
-    st_n = np.empty(64, np.int64)
-    st_phase = np.zeros(64, np.int64)
-    st_left = np.empty(64)
-    st_lo[0], st_n[0], st_phase[0] = lo, n, 0
-    top = 1
-    total = 0.0
-    while top > 0:
-        k = top - 1
-        lo_k, n_k = st_lo[k], st_n[k]
-        n2 = n_k // 2
-        n2 -= n2 % 8
-        if n_k > 128 and st_phase[k] < 2:
-            st_lo[top] = lo_k if st_phase[k] == 0 else lo_k + n2
-            st_n[top] = n2 if st_phase[k] == 0 else n_k - n2
-            st_phase[top] = 0
-            top += 1
-            continue
-        val = _block_sum(a, lo_k, n_k) if n_k <= 128 else st_left[k] + total
-        top -= 1
-        if top == 0:
-            return val
-        p = top - 1
-        if st_phase[p] == 0:
-            st_left[p] = val
-        else:
-            total = val  # the right half of the parent, consumed at once
-        st_phase[p] += 1
-    return total
 
 
 @numba.njit(cache=True, nogil=True)
@@ -312,127 +98,6 @@ def _candidate_sums(vals, starts, m, out):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _interp_increasing(x, nx, xp, fp, n, out):
-    """``out[:nx] = np.interp(x[:nx], xp[:n], fp[:n])`` for increasing ``xp`` and ``x``, with
-    numpy's formula and its handling of exact nodes and of NaN (one merge pass instead of a binary
-    search per value)."""
-    if n == 1:
-        for q in range(nx):
-            out[q] = fp[0]
-        return
-    a = 0
-    for q in range(nx):
-        xv = x[q]
-        if xv != xv:
-            out[q] = xv
-        elif xv < xp[0]:
-            out[q] = fp[0]
-        elif xv >= xp[n - 1]:
-            out[q] = fp[n - 1]  # x > xp[-1] gives the right value, x == xp[-1] the last one: both
-        else:
-            if xp[a] > xv:  # x not increasing after all: search from the start
-                a = 0
-            while xp[a + 1] <= xv:  # the interval xp[a] <= x < xp[a + 1]
-                a += 1
-            if xp[a] == xv:
-                out[q] = fp[a]
-            else:
-                slope = (fp[a + 1] - fp[a]) / (xp[a + 1] - xp[a])
-                y = slope * (xv - xp[a]) + fp[a]
-                if y != y:  # NaN one way: numpy tries the other
-                    y = slope * (xv - xp[a + 1]) + fp[a + 1]
-                    if y != y and fp[a] == fp[a + 1]:
-                        y = fp[a]
-                out[q] = y
-
-
-@numba.njit(cache=True, nogil=True)
-def _select(x, n, k):
-    """Reorder ``x[:n]`` (no NaN) so that ``x[k]`` is its k-th smallest value, with none larger
-    before it and none smaller after it; returns it (quickselect, median-of-three pivots)."""
-    lo, hi = 0, n - 1
-    while hi > lo:
-        mid = (lo + hi) >> 1
-        if x[mid] < x[lo]:
-            x[mid], x[lo] = x[lo], x[mid]
-        if x[hi] < x[lo]:
-            x[hi], x[lo] = x[lo], x[hi]
-        if x[hi] < x[mid]:
-            x[hi], x[mid] = x[mid], x[hi]
-        pivot = x[mid]
-        i, j = lo, hi
-        while i <= j:
-            while x[i] < pivot:
-                i += 1
-            while x[j] > pivot:
-                j -= 1
-            if i <= j:
-                x[i], x[j] = x[j], x[i]
-                i += 1
-                j -= 1
-        # x[lo..j] <= pivot <= x[i..hi], and x[j + 1..i - 1] == pivot
-        if k <= j:
-            hi = j
-        elif k >= i:
-            lo = i
-        else:
-            break
-    return x[k]
-
-
-@numba.njit(cache=True, nogil=True)
-def _median(buf, n):
-    """``np.median(buf[:n])`` (no NaN; ``buf`` reordered): the middle value, or the mean of the two
-    middle ones for even n."""
-    h = n // 2
-    upper = _select(buf, n, h)
-    if n % 2:
-        return upper
-    lower = buf[0]
-    for i in range(1, h):
-        lower = max(lower, buf[i])
-    return (lower + upper) / 2.0
-
-
-@numba.njit(cache=True, nogil=True)
-def _finite_median(buf, n):
-    """Median of the finite values of ``buf[:n]`` (reordered in place), NaN if there are none."""
-    k = 0
-    for i in range(n):
-        if np.isfinite(buf[i]):
-            buf[k] = buf[i]
-            k += 1
-    if k == 0:
-        return np.nan
-    return _median(buf, k)
-
-
-@numba.njit(cache=True, error_model="numpy", nogil=True)
-def _percentile(buf, n, q):
-    """``np.percentile(buf[:n], q)`` (linear method; no NaN; ``buf`` reordered), ``q`` in [0, 100]."""
-    if n == 1:
-        return buf[0]
-    virtual = (n - 1) * (q / 100.0)
-    i = int(np.floor(virtual))
-    if i >= n - 1:
-        return _select(buf, n, n - 1)
-    a = _select(buf, n, i)
-    b = buf[i + 1]
-    for k in range(i + 2, n):
-        b = min(b, buf[k])
-    gamma = virtual - i
-    diff = b - a
-    if gamma >= 0.5:
-        return b - diff * (1.0 - gamma)
-    return a + diff * gamma
-
-
-# ------------------------------------------------------------------------------------------------
-# geometry
-# ------------------------------------------------------------------------------------------------
-
-
-@numba.njit(cache=True, error_model="numpy", nogil=True)
 def proj_beta(x0, x1, x2, apex, R):
     """Projector direction cosine beta of the camera-frame point x (mm), NaN behind the projector
     (as :meth:`endo3d.geometry.projector.Projector.dircos_from_cam`; ``apex`` the projector centre
@@ -462,42 +127,6 @@ def _camera_ray_hit(terms, al, rays, i, apex, axis, front, tols):
 # ------------------------------------------------------------------------------------------------
 # sampling the tracks
 # ------------------------------------------------------------------------------------------------
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def block_extrema(x, n, size, hi, lo, tail_hi, tail_lo):
-    """Van Herk's running extrema of ``x[:n]`` over blocks of ``size`` values, written into the
-    (>= n) buffers: ``hi[i]``, ``lo[i]`` the max and min from the start of i's block to i;
-    ``tail_hi[i]``, ``tail_lo[i]`` from i to the end of its block (or of ``x``). A window of
-    ``size`` values starting at s spans at most two blocks, so its max is
-    ``max(tail_hi[s], hi[s + size - 1])`` (its min likewise): O(1) per window, whatever its size.
-    The block boundaries are counted, not found by a remainder per value (an integer division by
-    a size known only at run time is tens of cycles)."""
-    k = 0  # i's place in its block
-    for i in range(n):
-        if k == 0:
-            hi[i] = x[i]
-            lo[i] = x[i]
-        else:
-            hi[i] = max(hi[i - 1], x[i])
-            lo[i] = min(lo[i - 1], x[i])
-        k += 1
-        if k == size:
-            k = 0
-    t_hi = -np.inf
-    t_lo = np.inf
-    end = (n - 1) // size * size - 1  # the last value of the block before i's (-1: none)
-    for i in range(n - 1, -1, -1):
-        if i == n - 1 or i == end:
-            t_hi = x[i]
-            t_lo = x[i]
-            if i == end:
-                end -= size
-        else:
-            t_hi = max(t_hi, x[i])
-            t_lo = min(t_lo, x[i])
-        tail_hi[i] = t_hi
-        tail_lo[i] = t_lo
 
 
 @numba.njit(cache=True, nogil=True)
@@ -637,7 +266,7 @@ def sample_tracks(uv, amplitude, tidx, toff, min_rows, step, rel_lit):
             ca[i] = rel_lit * a[i]
         for j in range(m):
             rows[lo + j] = first[t] + j * step
-        _interp_increasing(rows[lo:lo + m], m, v, uu, n, u[lo:lo + m])
+        interp_increasing(rows[lo:lo + m], m, v, uu, n, u[lo:lo + m])
         # a row is lit where a peak in it is strong (the peaks and the sampled rows are both by
         # row: a merge walk, not a division per peak)
         _above_running_median(a, ca, n, strong, scratch)
@@ -1217,8 +846,8 @@ def neighbour_links(decoded, roff, rows, u, sub_j, sub_f, step, cand, c_sub, sub
             prow_b[poff[p] + k] = eb
             buf[k] = u[eb] - u[ea]
             buf2[k] = u[ea]
-        gap[p] = _median(buf, n)
-        med_u[p] = _median(buf2, n)
+        gap[p] = median(buf, n)
+        med_u[p] = median(buf2, n)
         h = n // 2  # the rows are ascending
         r_hi = rows[prow[poff[p] + h]]
         med_r[p] = r_hi if n % 2 else (rows[prow[poff[p] + h - 1]] + r_hi) / 2.0
@@ -1247,7 +876,7 @@ def neighbour_links(decoded, roff, rows, u, sub_j, sub_f, step, cand, c_sub, sub
                     buf[n_near] = gap[o]
                     n_near += 1
                 k += direction
-        typ = _percentile(buf, n_near, 30.0)
+        typ = percentile(buf, n_near, 30.0)
         if typ <= 0:
             continue
         q = gap[p] / typ
@@ -1273,10 +902,10 @@ def neighbour_links(decoded, roff, rows, u, sub_j, sub_f, step, cand, c_sub, sub
             buf[k] = abs(za - _cand_depth(sub_z, c_sub, cb, sub_j, sub_f, eb)) / za
             if cn >= 0:
                 buf2[k] = abs(_cand_depth(sub_z, c_sub, cn, sub_j, sub_f, eb) - za) / za
-        rel = _finite_median(buf, n)
+        rel = finite_median(buf, n)
         if cn >= 0:
             # a third of the depth step that one stripe more would make (NaN: the largest)
-            third = _finite_median(buf2, n) / 3
+            third = finite_median(buf2, n) / 3
             tol = 0.005 if 0.005 > third else third
             tol = tol if tol < depth_rel else depth_rel
         else:
@@ -1529,7 +1158,7 @@ def segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_bet
         s, n = toff[t], toff[t + 1] - toff[t]
         for i in range(n):
             v[i] = uv[tidx[s + i], 1]
-        _interp_increasing(v, n, rows[lo:lo + m], row_beta, m, b)
+        interp_increasing(v, n, rows[lo:lo + m], row_beta, m, b)
         per, duty, phase = prm[k, 0], prm[k, 1], prm[k, 2]
         for i in range(n):  # vectorises (the scatter in a loop of its own)
             d = 0.5 * duty * per - abs(py_mod(b[i] - phase + 0.5 * per, per) - 0.5 * per)

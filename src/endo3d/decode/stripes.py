@@ -34,6 +34,7 @@ from endo3d.detect.stripes import StripeDetection
 from endo3d.geometry.camera import Camera
 from endo3d.geometry.projector import Projector
 from endo3d.geometry.rays import ALPHA_PLANE_TOL, PARALLEL_TOL, intersect_ray_cone
+from endo3d.numerics import exp_inplace
 from endo3d.patterns.pattern import Pattern
 
 #: Why a detected point has no identity (``Decoded.reason``).
@@ -240,7 +241,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     # badly with the code of its dash; it lowers the confidence of those points only
     seg_odds, on_dash = K.segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_beta, koff, kidx,
                                         tab.prm, track_label, 0.5 * opt.edge_tol_beta)
-    K.exp_inplace(seg_odds)
+    exp_inplace(seg_odds)
     stripe, stripe_id, conf, reason = K.point_outputs(seg_odds, tidx, toff, np.ascontiguousarray(det.segment), on_dash,
                                                       track_label, track_score, track_post, track_reason, tab.ids)
     return Decoded(stripe, stripe_id, conf, reason, track_label, track_score, track_post, track_reason, track_best)

@@ -28,7 +28,7 @@ import math
 import numba
 import numpy as np
 
-from endo3d.decode._kernels import block_extrema, uidx
+from endo3d.numerics import block_extrema, uidx
 from endo3d.detect.stripes import running_median
 from endo3d.geometry._kernels import cone_hit, grid_ray_raw, grid_steps, ray_terms, unit_ray
 
