@@ -40,16 +40,10 @@ def reference_decoder():
 
 
 def devices():
-    from endo3d.sim.device import default_device, device_from_dict
+    from endo3d.sim.device import default_device, other_device
 
     hd = default_device()
-    other = device_from_dict({
-        "name": "other-radtan-green",
-        "camera": {"model": "radtan", "width": 1280, "height": 720, "fx": 700.0, "fy": 702.0, "cx": 641.0,
-                   "cy": 358.5, "dist": [-0.28, 0.09, 0.0008, -0.0005, -0.012]},
-        "projector": {"rotvec_rad": [-0.02, 0.11, -0.03], "t_mm": [-3.2, 0.4, 0.2]},
-        "laser": {"wavelength_nm": 520.0},
-    })
+    other = other_device()
     wide = hd.model_copy(update=dict(
         name="hd-blue-8mm",
         projector=hd.projector.model_copy(update=dict(t_mm=(8.0, -0.5, 0.3), rotvec_rad=(0.0, -0.25, 0.01))),

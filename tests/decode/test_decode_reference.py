@@ -15,7 +15,7 @@ from endo3d.decode import reference
 from endo3d.detect.line import laser_weights_from_wavelength
 from endo3d.detect.stripes import detect_stripes
 from endo3d.patterns import builtin_pattern
-from endo3d.sim.device import default_device, device_from_dict
+from endo3d.sim.device import default_device, other_device
 from endo3d.sim.render import render_pair
 from endo3d.sim.scene import Plane, Scene, Sphere
 
@@ -29,18 +29,7 @@ SCENES = {
 }
 
 
-def _devices():
-    other = device_from_dict({
-        "name": "other-side-green",
-        "camera": {"model": "radtan", "width": 640, "height": 360, "fx": 350.0, "fy": 351.0, "cx": 320.5,
-                   "cy": 179.0, "dist": [-0.28, 0.09, 0.0008, -0.0005, -0.012]},
-        "projector": {"rotvec_rad": [-0.02, 0.11, -0.03], "t_mm": [-3.2, 0.4, 0.2]},
-        "laser": {"wavelength_nm": 520.0},
-    })
-    return {"default": default_device().scaled(640, 360), "other": other}
-
-
-DEVICES = _devices()
+DEVICES = {"default": default_device().scaled(640, 360), "other": other_device().scaled(640, 360)}
 
 
 @pytest.fixture(scope="module")

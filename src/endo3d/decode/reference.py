@@ -357,24 +357,11 @@ def _checkneighbour_links(links, pattern: Pattern, track_label: np.ndarray, trac
 
 
 def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptions = DecodeOptions()) -> Decoded:
-    """Identify every track of a stripe detection with a stripe of the pattern (or leave it out).
-
-    Parameters
-    ----------
-    det : StripeDetection
-    model : CodedModel
-    options : DecodeOptions
-
-    Returns
-    -------
-    Decoded
-    """
+    """What :func:`endo3d.decode.decode_stripes` returns, computed track by track in plain NumPy
+    (its arguments and result; ~10x slower: ~45 ms against ~4 ms on an HD frame)."""
     opt = options
     P = det.uv.shape[0]
-    z0, z1 = model.depth_range_mm
-    span = z1 - z0
-    zlo = min(z0 - opt.depth_margin * span, opt.hypothesis_range[0] * z0)
-    zhi = max(z1 + opt.depth_margin * span, opt.hypothesis_range[1] * z1)
+    zlo, zhi = opt.hypothesis_depths_mm(model.depth_range_mm)
     T = det.n_tracks
     track_label = np.full(T, -1, np.int32)
     track_score = np.zeros(T)

@@ -83,6 +83,18 @@ class DecodeOptions:
     neighbour_depth_rel: float = 0.15  # largest relative depth change between neighbouring tracks
     skip_penalty: float = 3.0  # log-odds cost of a hidden stripe between two neighbours
 
+    def hypothesis_depths_mm(self, depth_range_mm: tuple[float, float]) -> tuple[float, float]:
+        """(nearest, farthest) depth (mm) at which a stripe is still a hypothesis, for a calibrated
+        depth range: the range with its margin, or the ``hypothesis_range`` factors, whichever is wider.
+
+        >>> DecodeOptions().hypothesis_depths_mm((20.0, 50.0))
+        (10.0, 70.0)
+        """
+        z0, z1 = depth_range_mm
+        span = z1 - z0
+        return (min(z0 - self.depth_margin * span, self.hypothesis_range[0] * z0),
+                max(z1 + self.depth_margin * span, self.hypothesis_range[1] * z1))
+
 
 @dataclass(frozen=True)
 class CodedModel:
@@ -190,10 +202,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     Decoded
     """
     opt = options
-    z0, z1 = model.depth_range_mm
-    span = z1 - z0
-    zlo = min(z0 - opt.depth_margin * span, opt.hypothesis_range[0] * z0)
-    zhi = max(z1 + opt.depth_margin * span, opt.hypothesis_range[1] * z1)
+    zlo, zhi = opt.hypothesis_depths_mm(model.depth_range_mm)
     T = det.n_tracks
     track_label = np.full(T, -1, np.int32)
     track_score = np.zeros(T)

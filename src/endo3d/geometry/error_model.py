@@ -70,6 +70,13 @@ def _finite(x: ArrayLike, name: str) -> NDArray[np.float64]:
     return a
 
 
+def _depth_inputs(depth_mm: ArrayLike, baseline_mm: ArrayLike, focal_px: ArrayLike,
+                  sigma_px: ArrayLike) -> tuple[NDArray[np.float64], ...]:
+    """The inputs of the depth errors, checked: depth, baseline and focal > 0, sigma >= 0."""
+    return (_positive(depth_mm, "depth_mm"), _positive(baseline_mm, "baseline_mm"), _positive(focal_px, "focal_px"),
+            _non_negative(sigma_px, "sigma_px"))
+
+
 def _out(a: NDArray[np.float64]) -> FloatOrArray:
     return float(a) if a.ndim == 0 else a
 
@@ -105,10 +112,7 @@ def depth_error_mm(
     >>> round(depth_error_mm(30.0, 5.0, 1000.0, 0.1), 12)
     0.018
     """
-    z = _positive(depth_mm, "depth_mm")
-    d = _positive(baseline_mm, "baseline_mm")
-    f = _positive(focal_px, "focal_px")
-    s = _non_negative(sigma_px, "sigma_px")
+    z, d, f, s = _depth_inputs(depth_mm, baseline_mm, focal_px, sigma_px)
     return _out(z * z * s / (f * d))
 
 
@@ -143,10 +147,7 @@ def relative_depth_error(
     >>> round(relative_depth_error(30.0, 5.0, 1000.0, 0.1), 12)
     0.0006
     """
-    z = _positive(depth_mm, "depth_mm")
-    d = _positive(baseline_mm, "baseline_mm")
-    f = _positive(focal_px, "focal_px")
-    s = _non_negative(sigma_px, "sigma_px")
+    z, d, f, s = _depth_inputs(depth_mm, baseline_mm, focal_px, sigma_px)
     return _out(z * s / (f * d))
 
 

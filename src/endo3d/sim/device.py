@@ -250,3 +250,23 @@ def default_device() -> DeviceSpec:
     (True, 5.02)
     """
     return DeviceSpec()
+
+
+def other_device() -> DeviceSpec:
+    """A device unlike the default, for tests and benches that must not be tuned to one device:
+    1280x720 radial-tangential lens (strong barrel), 520 nm green laser, the projector 3.2 mm on
+    the camera's -x side (the default's is on +x), turned by a few degrees.
+
+    Examples
+    --------
+    >>> dev = other_device()
+    >>> dev.camera.model, dev.camera.width, dev.laser.wavelength_nm, round(dev.projector_model().baseline_mm, 2)
+    ('radtan', 1280, 520.0, 3.23)
+    """
+    return device_from_dict({
+        "name": "other-radtan-green",
+        "camera": {"model": "radtan", "width": 1280, "height": 720, "fx": 700.0, "fy": 702.0, "cx": 641.0,
+                   "cy": 358.5, "dist": [-0.28, 0.09, 0.0008, -0.0005, -0.012]},
+        "projector": {"rotvec_rad": [-0.02, 0.11, -0.03], "t_mm": [-3.2, 0.4, 0.2]},
+        "laser": {"wavelength_nm": 520.0},
+    })
