@@ -18,6 +18,7 @@ contrast of the tissue from the laser.
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numba
 import numpy as np
@@ -321,11 +322,26 @@ def _sat_row(rsat, vi, Kv, ga, Ka, inv, j_from, j_to, out):
             o[j] += g * np.float32(r[j] > 0)
 
 
+# The fine pass's inputs and outputs, bundled by what they are (numba takes named tuples as they are).
+#: The laser signal's channel weights ``p`` and the plain signal's ``cw`` (3,) float; the white
+#: frame's share to take out of each, ``pw`` and ``qw`` (3,) (zeros without a white frame).
+FineColour = namedtuple("FineColour", "p cw pw qw")
+#: ``ga`` (2 Ka + 1): the along-line (vertical) smoothing kernel, ``ga1``, ``ga2`` its first and
+#: second derivatives (Steger's v derivatives); ``gs0``, ``gs1``, ``gs2`` (2 Rs + 1): Steger's Gaussian
+#: smoothing / derivative kernels along u, exact on polynomials up to degree 2; ``tab1``, ``tab2``:
+#: G' and G'' at fractional shifts (Newton refinement).
+FineKernels = namedtuple("FineKernels", "ga ga1 ga2 gs0 gs1 gs2 tab1 tab2")
+#: The estimator (``method``: COG, GAUSSIAN, PARABOLIC or STEGER), the line's sigma (px), the
+#: smallest SNR, the signal's per-pixel noise, the widest accepted FWHM (px), the smallest purity,
+#: the ambiguity ratio and the centre-of-gravity half width (px).
+FineSettings = namedtuple("FineSettings", "method line_sigma min_snr noise_px max_width_fwhm min_purity "
+                                          "ambiguity_ratio cog_half")
+#: Per row (H,): centre u, FWHM, peak, SNR, raw-row offset (float64), reason (int8), clipped (uint8).
+RowOutputs = namedtuple("RowOutputs", "u width peak snr draw reason clipped")
+
+
 @numba.njit(cache=True, nogil=True)
-def fine_pass(img, white, has_white, p, cw, pw, qw, sat_level, lo, hi, margin,
-              ga, ga1, ga2, gs0, gs1, gs2, tab1, tab2, method, line_sigma, min_snr, noise_px, max_width_fwhm,
-              min_purity, ambiguity_ratio, cog_half,
-              out_u, out_width, out_peak, out_snr, out_draw, out_reason, out_clipped):
+def fine_pass(img, white, has_white, colour, sat_level, lo, hi, margin, kernels, settings, out):
     """Sub-pixel line centre per row within [lo[v], hi[v]] (see the module docstring).
 
     Rows are processed in blocks of 64: each block reads the signal of its rows (and ``Ka`` rows
@@ -333,16 +349,18 @@ def fine_pass(img, white, has_white, p, cw, pw, qw, sat_level, lo, hi, margin,
     for a clipped plateau) into a small buffer with a fixed column layout, so that the smoothing
     along the line is a vectorised sum of buffer rows (:func:`_fine_rows` does the rows).
 
-    ``ga`` (2 Ka + 1): the along-line (vertical) smoothing kernel, ``ga1``, ``ga2`` its first and
-    second derivatives (Steger's v derivatives); ``gs0``, ``gs1``, ``gs2`` (2 Rs + 1): Steger's
-    Gaussian smoothing / derivative kernels along u, exact on polynomials up to degree 2;
-    ``tab1``, ``tab2``: G' and G'' at fractional shifts (Newton refinement).
-    Outputs per row: centre u (NaN if none), FWHM (px), peak amplitude above the local baseline,
-    SNR (peak over the per-pixel noise ``noise_px`` of the signal: the smoothing along the line
-    averages the noise but not the clutter of the tissue's texture), the offset of the raw
-    (unsmoothed) row's centre by the same method from the centre (for the uncertainty: it
-    measures the speckle and the noise), reason code, and whether the peak is clipped.
+    ``colour``: :class:`FineColour`, the channel weights; ``kernels``: :class:`FineKernels`, the
+    smoothing and derivative kernels; ``settings``: :class:`FineSettings`; ``out``:
+    :class:`RowOutputs`, filled per row: centre u (NaN if none), FWHM (px), peak amplitude above
+    the local baseline, SNR (peak over the per-pixel noise ``settings.noise_px`` of the signal: the
+    smoothing along the line averages the noise but not the clutter of the tissue's texture), the
+    offset of the raw (unsmoothed) row's centre by the same method from the centre (for the
+    uncertainty: it measures the speckle and the noise), reason code, and whether the peak is
+    clipped.
     """
+    p, cw, pw, qw = colour
+    max_width_fwhm = settings.max_width_fwhm
+    ga, gs0 = kernels.ga, kernels.gs0
     H = img.shape[0]
     W = img.shape[1]
     nch = img.shape[2]
@@ -401,13 +419,13 @@ def fine_pass(img, white, has_white, p, cw, pw, qw, sat_level, lo, hi, margin,
     dvb = np.empty(2 * Rs + 3, np.float64)
     dvvb = np.empty(2 * Rs + 3, np.float64)
     for v in range(H):
-        out_u[v] = np.nan
-        out_width[v] = np.nan
-        out_peak[v] = np.nan
-        out_snr[v] = np.nan
-        out_draw[v] = np.nan
-        out_clipped[v] = 0
-        out_reason[v] = NO_PEAK
+        out.u[v] = np.nan
+        out.width[v] = np.nan
+        out.peak[v] = np.nan
+        out.snr[v] = np.nan
+        out.draw[v] = np.nan
+        out.clipped[v] = 0
+        out.reason[v] = NO_PEAK
     for bi in range(nblk):
         r0 = bi * BR
         r1 = min(r0 + BR, H)
@@ -457,10 +475,8 @@ def fine_pass(img, white, has_white, p, cw, pw, qw, sat_level, lo, hi, margin,
                     else:
                         ds[j] -= w0 * np.float32(wsrc[j, 0])
                         dr[j] = ds[j]
-        _fine_rows(r0, r1, va, vb, cl, lo, hi, elo, ehi, H, rs_, rr_, rsat, rowsat, sm, smr, ssat, y, dvb, dvvb,
-                   ga, ga1, ga2, gs0, gs1, gs2, tab1, tab2, Ka, Rs, method, line_sigma, min_snr, noise_px,
-                   max_width_fwhm, min_purity, ambiguity_ratio, cog_half, margin, extra,
-                   out_u, out_width, out_peak, out_snr, out_draw, out_reason, out_clipped)
+        _fine_rows(r0, r1, va, vb, cl, (lo, hi, elo, ehi, margin, extra), (rs_, rr_, rsat, rowsat),
+                   (sm, smr, ssat, y, dvb, dvvb), kernels, settings, out)
 
 
 @numba.njit(cache=True, inline="always")
@@ -488,14 +504,23 @@ def _side_means(buf, cl, lref, rref, b0, b1, wl, wh):
 
 
 @numba.njit(cache=True, nogil=True)
-def _fine_rows(r0, r1, va, vb, cl, lo, hi, elo, ehi, H, rs_, rr_, rsat, rowsat, sm, smr, ssat, y, dvb, dvvb,
-               ga, ga1, ga2, gs0, gs1, gs2, tab1, tab2, Ka, Rs, method, line_sigma, min_snr, noise_px,
-               max_width_fwhm, min_purity, ambiguity_ratio, cog_half, margin, extra,
-               out_u, out_width, out_peak, out_snr, out_draw, out_reason, out_clipped):
+def _fine_rows(r0, r1, va, vb, cl, window, block, scratch, kernels, settings, out):
     """Rows r0..r1-1 of :func:`fine_pass` (one block: block rows from ``va``, columns from ``cl``).
 
-    One call per block, not per row: every array passed to a compiled function costs reference
-    counting on each call."""
+    ``window``: each row's search window ``lo``, ``hi`` and evaluation range ``elo``, ``ehi`` (H,),
+    the margin and the extra room for a clipped plateau (px); ``block``: the block's laser signal,
+    plain signal, saturation flags and per-row saturation; ``scratch``: row buffers. One call per
+    block, not per row: every array passed to a compiled function costs reference counting on each
+    call."""
+    lo, hi, elo, ehi, margin, extra = window
+    rs_, rr_, rsat, rowsat = block
+    sm, smr, ssat, y, dvb, dvvb = scratch
+    ga, ga1, ga2, gs0, gs1, gs2, tab1, tab2 = kernels
+    method, line_sigma, min_snr, noise_px, max_width_fwhm, min_purity, ambiguity_ratio, cog_half = settings
+    out_u, out_width, out_peak, out_snr, out_draw, out_reason, out_clipped = out
+    H = lo.shape[0]
+    Ka = (ga.shape[0] - 1) // 2
+    Rs = (gs0.shape[0] - 1) // 2
     nrows = vb - va
     for v in range(r0, r1):
         if lo[v] > hi[v]:

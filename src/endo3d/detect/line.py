@@ -903,10 +903,12 @@ def detect_line(image: np.ndarray, weights: np.ndarray | None, options: LineDete
     draw = np.empty(M)
     reason = np.empty(M, np.int8)
     clipped = np.empty(M, np.uint8)
-    _k.fine_pass(arr, wa, has_white, p, cw, pw, qw, sat_level, lo, hi, margin,
-                 ga, ga1, ga2, gs0, gs1, gs2, tab1, tab2, _METHOD_CODE[opt.method], sig, float(opt.min_peak_snr),
-                 noise, float(opt.max_width_factor) * _FWHM * sig, float(opt.min_purity),
-                 float(opt.ambiguity_ratio), cog_half, u, width, peak, snr, draw, reason, clipped)
+    settings = _k.FineSettings(_METHOD_CODE[opt.method], float(sig), float(opt.min_peak_snr), float(noise),
+                               float(opt.max_width_factor) * _FWHM * sig, float(opt.min_purity),
+                               float(opt.ambiguity_ratio), float(cog_half))
+    _k.fine_pass(arr, wa, has_white, _k.FineColour(p, cw, pw, qw), sat_level, lo, hi, margin,
+                 _k.FineKernels(ga, ga1, ga2, gs0, gs1, gs2, tab1, tab2), settings,
+                 _k.RowOutputs(u, width, peak, snr, draw, reason, clipped))
     u_all = u.copy()
     sigma_px = np.empty(M)
     conf = np.empty(M)
