@@ -437,6 +437,25 @@ class StripesCalibOptions:
     max_centre_std_mm: float = 0.5
 
 
+def seen_depth_range(depths_by_pose: list[np.ndarray]) -> tuple[float, float]:
+    """The depth range (mm) that the calibration covers: from the second nearest board's nearest
+    point to the second farthest board's farthest (with one board, its own extent).
+
+    A depth seen by one board only is fitted but not validated by any other, and one steeply tilted
+    board near the tip would stretch the range far beyond the others (a decoder then weighs
+    hypotheses at depths the pattern's code was not designed to tell apart).
+
+    >>> seen_depth_range([np.array([9.7, 26.0]), np.array([15.8, 27.4]), np.array([43.5, 56.5]),
+    ...                   np.array([47.8, 56.2])])
+    (15.8, 56.2)
+    """
+    lo = sorted(float(np.min(z)) for z in depths_by_pose if z.size)
+    hi = sorted((float(np.max(z)) for z in depths_by_pose if z.size), reverse=True)
+    if not lo:
+        raise ValueError("no calibration points")
+    return lo[min(1, len(lo) - 1)], hi[min(1, len(hi) - 1)]
+
+
 @dataclass
 class StripeCalib:
     """The calibration of one stripe.
@@ -781,15 +800,16 @@ def calibrate_stripes(camera: Camera, poses: Sequence[Mapping[int, PoseSheet]], 
     if not stripes:
         raise ValueError("no stripe could be calibrated: " + "; ".join(warnings))
 
-    # calibrated depth range: the inlier points of all poses
-    zs = []
+    # calibrated depth range: the inlier points of all poses, each end reached by two boards
+    z_by_pose: dict[str, list[np.ndarray]] = {}
     for sid, shs in by_all.items():
-        Z = np.concatenate([s.points[:, 2] for s in shs])
-        if proj.ok and sid in proj.inliers_by_stripe:
-            Z = Z[proj.inliers_by_stripe[sid]]
-        zs.append(Z)
-    z = np.concatenate(zs)
-    zr = (float(np.min(z)), float(np.max(z)))
+        at = np.cumsum([0] + [s.points.shape[0] for s in shs])
+        keep = proj.inliers_by_stripe[sid] if proj.ok and sid in proj.inliers_by_stripe else np.ones(at[-1], bool)
+        for sh, a, b in zip(shs, at[:-1], at[1:]):
+            z_by_pose.setdefault(sh.name, []).append(sh.points[keep[a:b], 2])
+    z_pose = [np.concatenate(v) for v in z_by_pose.values()]
+    zr = seen_depth_range(z_pose)
+    n_in = int(sum(z.size for z in z_pose))
     if zr[1] / max(zr[0], 1e-6) < 1.5:
         warnings.append(f"the calibration poses span only {zr[0]:.1f}-{zr[1]:.1f} mm: capture nearer and farther poses")
     if proj.ok:
@@ -799,7 +819,7 @@ def calibrate_stripes(camera: Camera, poses: Sequence[Mapping[int, PoseSheet]], 
         heldout_rms_mm=heldout, heldout_rms_common_mm=common,
         heldout_errors_mm={m: np.concatenate(list(e_by[m].values())) for m in METHODS if e_by[m]},
         train_poses=[p[0] for p in train], heldout_poses=[p[0] for p in held], depth_range_mm=zr,
-        n_points=int(z.size), left_out=left_out, warnings=warnings)
+        n_points=n_in, left_out=left_out, warnings=warnings)
 
 
 # ------------------------------------------------------------------------------------ calibration file
