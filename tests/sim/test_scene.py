@@ -157,3 +157,35 @@ def test_scene_file_round_trip_and_errors(tmp_path):
     p.write_text(json.dumps({"name": "w"}))
     with pytest.raises(SceneError, match="primitives"):
         load_scene(p)
+
+
+def test_the_kernels_columns_are_where_the_primitives_write_them():
+    """The named columns of the kernels' parameter table (sim._kernels) read what sim.scene writes."""
+    from endo3d.sim import _kernels as K
+
+    kind, P = Plane(point=(1.0, 2.0, 30.0), normal=(0.0, 0.0, 2.0))._kernel_table()
+    assert kind == K.KIND_PLANE
+    np.testing.assert_allclose(P[0, K.PLANE_NORMAL:K.PLANE_NORMAL + 3], (0, 0, 1))
+    np.testing.assert_allclose(P[0, K.PLANE_POINT:K.PLANE_POINT + 3], (1, 2, 30))
+    kind, P = Sphere(centre=(1.0, 0.0, 25.0), radius_mm=4.0)._kernel_table()
+    assert kind == K.KIND_ELLIPSOID and P[0, K.ELL_BOUND] == 4.0
+    np.testing.assert_allclose(P[0, K.ELL_CENTRE:K.ELL_CENTRE + 3], (1, 0, 25))
+    np.testing.assert_allclose(P[0, K.ELL_INV_RADII:K.ELL_INV_RADII + 3], 0.25)
+    np.testing.assert_allclose(P[0, K.ELL_ROT:K.ELL_ROT + 9], np.eye(3).ravel())
+    kind, P = Ellipsoid(centre=(0.0, 0.0, 30.0), radii_mm=(2.0, 3.0, 6.0))._kernel_table()
+    assert P[0, K.ELL_BOUND] == 6.0
+    kind, P = Lumen(axis_point=(0.0, 1.0, 0.0), axis_dir=(0.0, 0.0, 3.0), radius_mm=14.0)._kernel_table()
+    assert kind == K.KIND_LUMEN and P[0, K.LUMEN_RADIUS] == 14.0
+    np.testing.assert_allclose(P[0, K.LUMEN_AXIS:K.LUMEN_AXIS + 3], (0, 0, 1))
+    np.testing.assert_allclose(P[0, K.LUMEN_POINT:K.LUMEN_POINT + 3], (0, 1, 0))
+    kind, P = StepEdge(point=(0.0, 0.0, 30.0), normal=(0.0, 0.0, 1.0), step_dir=(1.0, 0.0, 0.0),
+                       height_mm=2.0)._kernel_table()
+    assert kind == K.KIND_STEP and P[0, K.STEP_HEIGHT] == 2.0
+    np.testing.assert_allclose(P[0, K.STEP_DIR:K.STEP_DIR + 3], (1, 0, 0))
+    np.testing.assert_allclose(P[0, K.STEP_RAISED:K.STEP_RAISED + 3], (0, 0, 28))
+    kind, P = Capsule(p0=(0.0, 0.0, 20.0), p1=(0.0, 0.0, 30.0), radius_mm=2.0)._kernel_table()
+    assert kind == K.KIND_CAPSULE and P.shape[0] == 3  # its row, then its two end spheres
+    assert P[0, K.CAP_LENGTH] == 10.0 and P[0, K.CAP_RADIUS] == 2.0 and P[0, K.CAP_BOUND] == 7.0
+    np.testing.assert_allclose(P[0, K.CAP_MID:K.CAP_MID + 3], (0, 0, 25))
+    np.testing.assert_allclose(P[0, K.CAP_AXIS:K.CAP_AXIS + 3], (0, 0, 1))
+    np.testing.assert_allclose(P[2, K.ELL_CENTRE:K.ELL_CENTRE + 3], (0, 0, 30))

@@ -43,6 +43,14 @@ def _view_residuals(cam_res):
     return out
 
 
+def _keep(plt, fig, folder: Path, name: str, caption: str, figs: list[tuple[str, str]]) -> None:
+    """Lay out ``fig``, save it as ``folder/name`` (PNG) and list it with its caption for the page."""
+    fig.tight_layout()
+    fig.savefig(folder / name, dpi=110)
+    plt.close(fig)
+    figs.append((name, caption))
+
+
 def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
     """Write ``index.html`` and its PNG figures into ``out_dir`` (all or nothing); returns the HTML path.
 
@@ -71,10 +79,7 @@ def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
         ax.set_ylabel("reprojection RMS (px)")
         ax.set_title(f"camera: {cam_res.model} model, per-view reprojection error")
         ax.legend()
-        fig.tight_layout()
-        fig.savefig(tmp / "camera_per_view.png", dpi=110)
-        plt.close(fig)
-        figs.append(("camera_per_view.png", "Per-view reprojection RMS"))
+        _keep(plt, fig, tmp, "camera_per_view.png", "Per-view reprojection RMS", figs)
 
         # 2. residual vectors and 3. coverage
         vr = _view_residuals(cam_res)
@@ -87,10 +92,7 @@ def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
                           cmap="viridis", width=0.002)
             fig.colorbar(q, ax=ax, label="residual (px)")
             _image_axes(ax, W, H, "reprojection residuals over the image (arrows x200)")
-            fig.tight_layout()
-            fig.savefig(tmp / "camera_residuals.png", dpi=110)
-            plt.close(fig)
-            figs.append(("camera_residuals.png", "Residual vectors over the image"))
+            _keep(plt, fig, tmp, "camera_residuals.png", "Residual vectors over the image", figs)
             fig, ax = plt.subplots(figsize=(8, 8 * H / W + 0.6))
             for name, p, _ in vr:
                 ax.plot(p[:, 0], p[:, 1], ".", ms=2, label=name)
@@ -98,10 +100,7 @@ def write_report(result, out_dir: str | Path | OutputFolder) -> Path:
                 ax.add_patch(plt.Circle(circle[:2], circle[2], fill=False, color="tab:orange", lw=1.0))
             _image_axes(ax, W, H, "coverage: board corners of the accepted views"
                         + (" (orange: the image circle)" if circle is not None else ""))
-            fig.tight_layout()
-            fig.savefig(tmp / "camera_coverage.png", dpi=110)
-            plt.close(fig)
-            figs.append(("camera_coverage.png", "Coverage of the image"))
+            _keep(plt, fig, tmp, "camera_coverage.png", "Coverage of the image", figs)
 
         cam_rows = [
             ("camera model", cam_res.model),
@@ -168,10 +167,7 @@ def _laser_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
     ax.set_ylabel("distance to the light surface (um)")
     ax.set_title(f"light-sheet points vs the fitted {las.surface_model} (RMS "
                  f"{(las.cone.rms_mm if las.surface_model == 'cone' and las.cone else las.plane.rms_mm) * 1e3:.1f} um)")
-    fig.tight_layout()
-    fig.savefig(tmp / "laser_residuals.png", dpi=110)
-    plt.close(fig)
-    figs.append(("laser_residuals.png", "Light-surface residuals"))
+    _keep(plt, fig, tmp, "laser_residuals.png", "Light-surface residuals", figs)
 
     # 5. methods compared on the held-out poses
     held = [s for s in result.sheets if s.name in las.heldout_poses]
@@ -189,10 +185,7 @@ def _laser_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
         ax.set_ylabel("triangulation error (um)")
         ax.set_title("held-out poses: model-based surfaces vs the cubic-spline calibration")
         ax.legend()
-        fig.tight_layout()
-        fig.savefig(tmp / "laser_methods.png", dpi=110)
-        plt.close(fig)
-        figs.append(("laser_methods.png", "The two calibration methods on held-out poses"))
+        _keep(plt, fig, tmp, "laser_methods.png", "The two calibration methods on held-out poses", figs)
 
     return [
         ("light surface", las.surface_model),
@@ -217,10 +210,7 @@ def _coded_section(plt, result, tmp: Path, figs: list) -> list[tuple[str, str]]:
     ax.set_ylabel("held-out triangulation RMS (um)")
     ax.set_title(f"every stripe on held-out poses (default: {res.default_method})")
     ax.legend()
-    fig.tight_layout()
-    fig.savefig(tmp / "stripes_heldout.png", dpi=110)
-    plt.close(fig)
-    figs.append(("stripes_heldout.png", "The calibration methods per stripe, on held-out poses"))
+    _keep(plt, fig, tmp, "stripes_heldout.png", "The calibration methods per stripe, on held-out poses", figs)
     p = res.projector
     rows = [("stripes calibrated", f"{len(ids)} of the pattern's"),
             ("held-out triangulation RMS", heldout_text(res.heldout_rms_mm)),

@@ -10,6 +10,7 @@ reference counting on every call).
 from __future__ import annotations
 
 import math
+from collections import namedtuple
 
 import numba
 import numpy as np
@@ -71,6 +72,16 @@ KIND_STEP = 3
 KIND_CAPSULE = 4
 KIND_PRE = 5  # precomputed (t, normal) arrays, for primitives without a kernel
 N_PARAMS = 16
+
+# Columns of the parameter table, by kind: where each quantity starts in a primitive's row (vectors
+# take 3 columns, the rotation 9, row-major). ``sim.scene``'s ``_kernel_table`` methods write the
+# rows in this order; a capsule's row is followed by the rows of its two end spheres (ellipsoids).
+PLANE_NORMAL, PLANE_POINT = 0, 3  # unit normal into the tissue; a point of the plane (mm)
+ELL_CENTRE, ELL_ROT, ELL_INV_RADII, ELL_BOUND = 0, 3, 12, 15  # centre; R (columns: semi-axes); 1/radii; bounding radius
+LUMEN_AXIS, LUMEN_POINT, LUMEN_RADIUS = 0, 3, 6  # unit axis; a point on it; radius (mm)
+STEP_NORMAL, STEP_DIR, STEP_POINT, STEP_HEIGHT, STEP_RAISED = 0, 3, 6, 9, 10  # n, s, p, h, p - h n
+CAP_P0, CAP_AXIS, CAP_LENGTH, CAP_RADIUS, CAP_MID, CAP_BOUND = 0, 6, 9, 10, 11, 15  # p0 (p1 at 3), axis, L, r, centre
+PRE_INDEX = 0  # KIND_PRE: which of the precomputed (t, normal) arrays
 
 _INF = np.inf
 _NAN = np.nan
@@ -226,35 +237,46 @@ def entry_prim(O, D, kind, P, cull, t_out, n_out):
         dx, dy, dz = D[i, 0], D[i, 1], D[i, 2]
         jr = 0
         if kind == KIND_PLANE:
-            t = _plane_t(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5])
-            nx, ny, nz = -P[jr, 0], -P[jr, 1], -P[jr, 2]
+            t = _plane_t(ox, oy, oz, dx, dy, dz, P[jr, PLANE_NORMAL], P[jr, PLANE_NORMAL + 1],
+                         P[jr, PLANE_NORMAL + 2], P[jr, PLANE_POINT], P[jr, PLANE_POINT + 1], P[jr, PLANE_POINT + 2])
+            nx, ny, nz = -P[jr, PLANE_NORMAL], -P[jr, PLANE_NORMAL + 1], -P[jr, PLANE_NORMAL + 2]
         elif kind == KIND_ELLIPSOID:
-            t, nx, ny, nz = _hit_ellipsoid(
-                ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5],
-                P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10], P[jr, 11], P[jr, 12], P[jr, 13],
-                P[jr, 14], P[jr, 15], cull)
+            t, nx, ny, nz = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P[jr, ELL_CENTRE], P[jr, ELL_CENTRE + 1],
+                                           P[jr, ELL_CENTRE + 2], P[jr, ELL_ROT], P[jr, ELL_ROT + 1],
+                                           P[jr, ELL_ROT + 2], P[jr, ELL_ROT + 3], P[jr, ELL_ROT + 4],
+                                           P[jr, ELL_ROT + 5], P[jr, ELL_ROT + 6], P[jr, ELL_ROT + 7],
+                                           P[jr, ELL_ROT + 8], P[jr, ELL_INV_RADII], P[jr, ELL_INV_RADII + 1],
+                                           P[jr, ELL_INV_RADII + 2], P[jr, ELL_BOUND], cull)
         elif kind == KIND_LUMEN:
-            t, nx, ny, nz = _hit_lumen(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3],
-                                       P[jr, 4], P[jr, 5], P[jr, 6])
+            t, nx, ny, nz = _hit_lumen(ox, oy, oz, dx, dy, dz, P[jr, LUMEN_AXIS], P[jr, LUMEN_AXIS + 1],
+                                       P[jr, LUMEN_AXIS + 2], P[jr, LUMEN_POINT], P[jr, LUMEN_POINT + 1],
+                                       P[jr, LUMEN_POINT + 2], P[jr, LUMEN_RADIUS])
         elif kind == KIND_STEP:
-            t, nx, ny, nz = _hit_step(
-                ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5],
-                P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10], P[jr, 11], P[jr, 12])
+            t, nx, ny, nz = _hit_step(ox, oy, oz, dx, dy, dz, P[jr, STEP_NORMAL], P[jr, STEP_NORMAL + 1],
+                                      P[jr, STEP_NORMAL + 2], P[jr, STEP_DIR], P[jr, STEP_DIR + 1],
+                                      P[jr, STEP_DIR + 2], P[jr, STEP_POINT], P[jr, STEP_POINT + 1],
+                                      P[jr, STEP_POINT + 2], P[jr, STEP_HEIGHT], P[jr, STEP_RAISED],
+                                      P[jr, STEP_RAISED + 1], P[jr, STEP_RAISED + 2])
         elif kind == KIND_CAPSULE:
-            if cull and not _cull_sphere(ox, oy, oz, dx, dy, dz, P[jr, 11], P[jr, 12], P[jr, 13], P[jr, 15]):
+            if cull and not _cull_sphere(ox, oy, oz, dx, dy, dz, P[jr, CAP_MID], P[jr, CAP_MID + 1],
+                                         P[jr, CAP_MID + 2], P[jr, CAP_BOUND]):
                 t, nx, ny, nz = _INF, _NAN, _NAN, _NAN
             else:
-                t, nx, ny, nz = _hit_cylinder(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2],
-                                              P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10])
+                t, nx, ny, nz = _hit_cylinder(ox, oy, oz, dx, dy, dz, P[jr, CAP_P0], P[jr, CAP_P0 + 1],
+                                              P[jr, CAP_P0 + 2], P[jr, CAP_AXIS], P[jr, CAP_AXIS + 1],
+                                              P[jr, CAP_AXIS + 2], P[jr, CAP_LENGTH], P[jr, CAP_RADIUS])
                 for js in range(jr + 1, jr + 3):  # the end spheres
-                    t1, n1x, n1y, n1z = _hit_ellipsoid(
-                        ox, oy, oz, dx, dy, dz, P[js, 0], P[js, 1], P[js, 2], P[js, 3], P[js, 4], P[js, 5],
-                        P[js, 6], P[js, 7], P[js, 8], P[js, 9], P[js, 10], P[js, 11], P[js, 12], P[js, 13],
-                        P[js, 14], P[js, 15], cull)
+                    t1, n1x, n1y, n1z = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P[js, ELL_CENTRE],
+                                                       P[js, ELL_CENTRE + 1], P[js, ELL_CENTRE + 2], P[js, ELL_ROT],
+                                                       P[js, ELL_ROT + 1], P[js, ELL_ROT + 2], P[js, ELL_ROT + 3],
+                                                       P[js, ELL_ROT + 4], P[js, ELL_ROT + 5], P[js, ELL_ROT + 6],
+                                                       P[js, ELL_ROT + 7], P[js, ELL_ROT + 8], P[js, ELL_INV_RADII],
+                                                       P[js, ELL_INV_RADII + 1], P[js, ELL_INV_RADII + 2],
+                                                       P[js, ELL_BOUND], cull)
                     if t1 < t:
                         t, nx, ny, nz = t1, n1x, n1y, n1z
         else:
-            k = int(P[jr, 0])
+            k = int(P[jr, PRE_INDEX])
             t, nx, ny, nz = pre_t[k, i], pre_n[k, i, 0], pre_n[k, i, 1], pre_n[k, i, 2]
         t_out[i] = t
         n_out[i, 0] = nx
@@ -286,35 +308,46 @@ def cast_scene(O, D, kinds, rows, P, pre_t, pre_n, t_out, n_out, prim_out):
                 kind = kinds[j]
                 jr = rows[j]
                 if kind == KIND_PLANE:
-                    t = _plane_t(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5])
-                    nx, ny, nz = -P[jr, 0], -P[jr, 1], -P[jr, 2]
+                    t = _plane_t(ox, oy, oz, dx, dy, dz, P[jr, PLANE_NORMAL], P[jr, PLANE_NORMAL + 1],
+                                 P[jr, PLANE_NORMAL + 2], P[jr, PLANE_POINT], P[jr, PLANE_POINT + 1],
+                                 P[jr, PLANE_POINT + 2])
+                    nx, ny, nz = -P[jr, PLANE_NORMAL], -P[jr, PLANE_NORMAL + 1], -P[jr, PLANE_NORMAL + 2]
                 elif kind == KIND_ELLIPSOID:
-                    t, nx, ny, nz = _hit_ellipsoid(
-                        ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5],
-                        P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10], P[jr, 11], P[jr, 12], P[jr, 13],
-                        P[jr, 14], P[jr, 15], cull)
+                    t, nx, ny, nz = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P[jr, ELL_CENTRE], P[jr, ELL_CENTRE + 1],
+                                                   P[jr, ELL_CENTRE + 2], P[jr, ELL_ROT], P[jr, ELL_ROT + 1],
+                                                   P[jr, ELL_ROT + 2], P[jr, ELL_ROT + 3], P[jr, ELL_ROT + 4],
+                                                   P[jr, ELL_ROT + 5], P[jr, ELL_ROT + 6], P[jr, ELL_ROT + 7],
+                                                   P[jr, ELL_ROT + 8], P[jr, ELL_INV_RADII], P[jr, ELL_INV_RADII + 1],
+                                                   P[jr, ELL_INV_RADII + 2], P[jr, ELL_BOUND], cull)
                 elif kind == KIND_LUMEN:
-                    t, nx, ny, nz = _hit_lumen(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3],
-                                               P[jr, 4], P[jr, 5], P[jr, 6])
+                    t, nx, ny, nz = _hit_lumen(ox, oy, oz, dx, dy, dz, P[jr, LUMEN_AXIS], P[jr, LUMEN_AXIS + 1],
+                                               P[jr, LUMEN_AXIS + 2], P[jr, LUMEN_POINT], P[jr, LUMEN_POINT + 1],
+                                               P[jr, LUMEN_POINT + 2], P[jr, LUMEN_RADIUS])
                 elif kind == KIND_STEP:
-                    t, nx, ny, nz = _hit_step(
-                        ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2], P[jr, 3], P[jr, 4], P[jr, 5],
-                        P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10], P[jr, 11], P[jr, 12])
+                    t, nx, ny, nz = _hit_step(ox, oy, oz, dx, dy, dz, P[jr, STEP_NORMAL], P[jr, STEP_NORMAL + 1],
+                                              P[jr, STEP_NORMAL + 2], P[jr, STEP_DIR], P[jr, STEP_DIR + 1],
+                                              P[jr, STEP_DIR + 2], P[jr, STEP_POINT], P[jr, STEP_POINT + 1],
+                                              P[jr, STEP_POINT + 2], P[jr, STEP_HEIGHT], P[jr, STEP_RAISED],
+                                              P[jr, STEP_RAISED + 1], P[jr, STEP_RAISED + 2])
                 elif kind == KIND_CAPSULE:
-                    if cull and not _cull_sphere(ox, oy, oz, dx, dy, dz, P[jr, 11], P[jr, 12], P[jr, 13], P[jr, 15]):
+                    if cull and not _cull_sphere(ox, oy, oz, dx, dy, dz, P[jr, CAP_MID], P[jr, CAP_MID + 1],
+                                                 P[jr, CAP_MID + 2], P[jr, CAP_BOUND]):
                         t, nx, ny, nz = _INF, _NAN, _NAN, _NAN
                     else:
-                        t, nx, ny, nz = _hit_cylinder(ox, oy, oz, dx, dy, dz, P[jr, 0], P[jr, 1], P[jr, 2],
-                                                      P[jr, 6], P[jr, 7], P[jr, 8], P[jr, 9], P[jr, 10])
+                        t, nx, ny, nz = _hit_cylinder(ox, oy, oz, dx, dy, dz, P[jr, CAP_P0], P[jr, CAP_P0 + 1],
+                                                      P[jr, CAP_P0 + 2], P[jr, CAP_AXIS], P[jr, CAP_AXIS + 1],
+                                                      P[jr, CAP_AXIS + 2], P[jr, CAP_LENGTH], P[jr, CAP_RADIUS])
                         for js in range(jr + 1, jr + 3):  # the end spheres
                             t1, n1x, n1y, n1z = _hit_ellipsoid(
-                                ox, oy, oz, dx, dy, dz, P[js, 0], P[js, 1], P[js, 2], P[js, 3], P[js, 4], P[js, 5],
-                                P[js, 6], P[js, 7], P[js, 8], P[js, 9], P[js, 10], P[js, 11], P[js, 12], P[js, 13],
-                                P[js, 14], P[js, 15], cull)
+                                ox, oy, oz, dx, dy, dz, P[js, ELL_CENTRE], P[js, ELL_CENTRE + 1],
+                                P[js, ELL_CENTRE + 2], P[js, ELL_ROT], P[js, ELL_ROT + 1], P[js, ELL_ROT + 2],
+                                P[js, ELL_ROT + 3], P[js, ELL_ROT + 4], P[js, ELL_ROT + 5], P[js, ELL_ROT + 6],
+                                P[js, ELL_ROT + 7], P[js, ELL_ROT + 8], P[js, ELL_INV_RADII],
+                                P[js, ELL_INV_RADII + 1], P[js, ELL_INV_RADII + 2], P[js, ELL_BOUND], cull)
                             if t1 < t:
                                 t, nx, ny, nz = t1, n1x, n1y, n1z
                 else:
-                    k = int(P[jr, 0])
+                    k = int(P[jr, PRE_INDEX])
                     t, nx, ny, nz = pre_t[k, i], pre_n[k, i, 0], pre_n[k, i, 1], pre_n[k, i, 2]
                 if t < best:
                     best = t
@@ -627,12 +660,31 @@ def _exp_neg32(y):
     return e if y < np.float32(87.0) else np.float32(0.0)
 
 
+# The inputs of :func:`render_shade`, bundled by what they are (numba takes named tuples as they are).
+#: The geometry pass's result: rays (H, W, 3), hit distance t (H W,), normals, primitive index per
+#: pixel, which primitives are metal, the projector's irradiance E, and the projector's centre (3,).
+ShadeHits = namedtuple("ShadeHits", "rays t nrm prim metal E tp")
+#: The wet film and the liquid blobs: the noise field per pixel that both threshold, each one's
+#: threshold and whether it is on.
+ShadeFilms = namedtuple("ShadeFilms", "w_wet thr_wet wet_on w_liq thr_liq liq_on")
+#: The tissue texture: on/off and the solid noise's two layers (5 octaves at 4 mm, 2 at 7 mm): each
+#: layer's wave vectors, phases and amplitudes (``sim.render._noise_params``).
+ShadeTexture = namedtuple("ShadeTexture", "tex_on kd1 ph1 am1 kd2 ph2 am2")
+#: The laser's channel weights (3,) and the tissue, metal and vessel colours (3,) float32.
+ShadeColours = namedtuple("ShadeColours", "lw tissue metal_rgb vessel_rgb")
+#: Specular highlights on/off and their gain, the white light's reference distance (mm) and scale,
+#: the SNR scale and the laser's gain.
+ShadeScales = namedtuple("ShadeScales", "spec_on spec_gain ref_mm white_scale snr laser_scale")
+
+
 @numba.njit(cache=True, error_model="numpy")
-def render_shade(rays, t, nrm, prim, metal, E, tp, w_wet, thr_wet, wet_on, w_liq, thr_liq, liq_on,
-                 tex_on, kd1, ph1, am1, kd2, ph2, am2, spec_on, spec_gain, lw, tissue, metal_rgb, vessel_rgb,
-                 ref_mm, white_scale, snr, laser_scale, white_out, laser_out, bbox):
+def render_shade(hits, films, texture, colours, scales, white_out, laser_out, bbox):
     """Second per-pixel pass: albedo (texture, vessels, metal), wet and liquid specular strengths,
     white-light radiance (3, H, W) and laser radiance (H, W), float32, zero where nothing is hit.
+
+    The inputs, by what they are: ``hits`` (:class:`ShadeHits`), ``films`` (:class:`ShadeFilms`),
+    ``texture`` (:class:`ShadeTexture`), ``colours`` (:class:`ShadeColours`), ``scales``
+    (:class:`ShadeScales`).
 
     White light comes from the tip: albedo cos / r^2 (relative to ``ref_mm``) plus a highlight
     cos^60 (the half vector is the eye direction); the laser: albedo at its wavelength (``lw``
@@ -642,6 +694,11 @@ def render_shade(rays, t, nrm, prim, metal, E, tp, w_wet, thr_wet, wet_on, w_liq
     Row by row, in branch-free loops over the row (vectorised); the laser's highlight, only where
     the pattern lights a point, in a scalar loop.
     """
+    rays, t, nrm, prim, metal, E, tp = hits
+    w_wet, thr_wet, wet_on, w_liq, thr_liq, liq_on = films
+    tex_on, kd1, ph1, am1, kd2, ph2, am2 = texture
+    lw, tissue, metal_rgb, vessel_rgb = colours
+    spec_on, spec_gain, ref_mm, white_scale, snr, laser_scale = scales
     H, W = rays.shape[0], rays.shape[1]
     xs = np.zeros(W, np.float32)
     ys = np.zeros(W, np.float32)
@@ -1412,7 +1469,7 @@ def _bumpy_host_eval(px, py, pz, n, host_kind, HP, out):
 
 @numba.njit(cache=True, error_model="numpy")
 def bumpy_entry(O, D, host_kind, HP, BP, SP, cull, t_out, n_out):
-    """Entry into a bumpy wall: rays through a bump's bounding sphere (rows SP, radius SP[k, 15]) are
+    """Entry into a bumpy wall: rays through a bump's bounding sphere (rows SP, radius SP[k, ELL_BOUND]) are
     sampled at 48 points from the sphere entry to just past the host, the first crossing is refined
     by 40 bisections, and the normal is the implicit function's central-difference gradient; other
     rays keep the host's hit.
@@ -1450,11 +1507,14 @@ def bumpy_entry(O, D, host_kind, HP, BP, SP, cull, t_out, n_out):
         near = False
         lo = _INF
         for k in range(SP.shape[0]):
-            tb, _a, _b, _c = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, SP[k, 0], SP[k, 1], SP[k, 2], SP[k, 3], SP[k, 4],
-                                            SP[k, 5], SP[k, 6], SP[k, 7], SP[k, 8], SP[k, 9], SP[k, 10], SP[k, 11],
-                                            SP[k, 12], SP[k, 13], SP[k, 14], SP[k, 15], cull)
-            ex, ey, ez = ox - SP[k, 0], oy - SP[k, 1], oz - SP[k, 2]
-            if math.sqrt(ex * ex + ey * ey + ez * ez) < SP[k, 15]:
+            tb, _a, _b, _c = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, SP[k, ELL_CENTRE], SP[k, ELL_CENTRE + 1],
+                                            SP[k, ELL_CENTRE + 2], SP[k, ELL_ROT], SP[k, ELL_ROT + 1],
+                                            SP[k, ELL_ROT + 2], SP[k, ELL_ROT + 3], SP[k, ELL_ROT + 4],
+                                            SP[k, ELL_ROT + 5], SP[k, ELL_ROT + 6], SP[k, ELL_ROT + 7],
+                                            SP[k, ELL_ROT + 8], SP[k, ELL_INV_RADII],
+                                            SP[k, ELL_INV_RADII + 1], SP[k, ELL_INV_RADII + 2], SP[k, ELL_BOUND], cull)
+            ex, ey, ez = ox - SP[k, ELL_CENTRE], oy - SP[k, ELL_CENTRE + 1], oz - SP[k, ELL_CENTRE + 2]
+            if math.sqrt(ex * ex + ey * ey + ez * ez) < SP[k, ELL_BOUND]:
                 tb = 0.0  # the ray starts inside the bound: search from its start
             if tb < _INF:
                 near = True

@@ -642,13 +642,16 @@ def render_pair(device: DeviceSpec, projector: Projector, scene: Scene, rng: np.
     white = np.empty((3, H, W), np.float32)
     laser = np.empty((H, W), np.float32)
     bbox = np.empty(4, np.int64)
-    _k.render_shade(rays3, t, nrm, prim, metal, E, np.ascontiguousarray(projector.t_cam_from_proj, dtype=np.float64),
-                    w_film, np.float32(thr_wet), wet_on, w_film, np.float32(thr_liq), liq_on, bool(options.texture),
-                    kd1, ph1, am1, kd2, ph2, am2, bool(options.specular), float(options.specular_gain),
-                    resp / resp.sum(),
-                    TISSUE_RGB.astype(np.float32), METAL_RGB.astype(np.float32), VESSEL_RGB.astype(np.float32),
-                    REF_DISTANCE_MM, np.float32(device.sensor.white_level / TISSUE_RGB[0]),
-                    np.float32(options.snr_scale), np.float32(laser_gain(device)), white, laser, bbox)
+    _k.render_shade(
+        _k.ShadeHits(rays3, t, nrm, prim, metal, E, np.ascontiguousarray(projector.t_cam_from_proj, dtype=np.float64)),
+        _k.ShadeFilms(w_film, np.float32(thr_wet), wet_on, w_film, np.float32(thr_liq), liq_on),
+        _k.ShadeTexture(bool(options.texture), kd1, ph1, am1, kd2, ph2, am2),
+        _k.ShadeColours(resp / resp.sum(), TISSUE_RGB.astype(np.float32), METAL_RGB.astype(np.float32),
+                        VESSEL_RGB.astype(np.float32)),
+        _k.ShadeScales(bool(options.specular), float(options.specular_gain), REF_DISTANCE_MM,
+                       np.float32(device.sensor.white_level / TISSUE_RGB[0]), np.float32(options.snr_scale),
+                       np.float32(laser_gain(device))),
+        white, laser, bbox)
     depth = depth.reshape(H, W)
 
     if cam.circle is not None:
