@@ -10,26 +10,14 @@ import cv2
 import numpy as np
 import pytest
 
-from endo3d.geometry.camera import Camera
-from endo3d.geometry.projector import Projector
 from endo3d.measure.overlay import OUTLINE_RGB, SCALE_RGB, ScaleOptions, draw_scale, scale_primitives
-from endo3d.measure.profile import RulerModel, line_profile
+from endo3d.measure.profile import line_profile
 from endo3d.measure.ruler import find_polyp, format_length, measure
-
-CAM = Camera("radtan", 640, 480, 500.0, 500.0, 319.5, 239.5, (-0.1, 0.01, 0.0, 0.0, 0.0))
-PROJ = Projector.from_rotvec(np.array([0.0, -0.1651, 0.0]), np.array([5.0, 0.0, 0.0]))
-MODEL = RulerModel(CAM, PROJ.stripe_surface(0.0), None, "surface", (15.0, 60.0), 0.0)
+from ruler_rig import MODEL, line_on
 
 
 def _profile_on(surface_fn, n=480, sigma_px=0.05):
-    betas = np.linspace(-0.45, 0.45, n)
-    d = PROJ.rays_cam(np.zeros(n), betas)
-    t = np.full(n, 30.0)
-    for _ in range(60):
-        X = PROJ.centre_cam + t[:, None] * d
-        t -= (X[:, 2] - surface_fn(X)) / d[:, 2]
-    uv, _ = CAM.project(PROJ.centre_cam + t[:, None] * d)
-    uv = uv[np.argsort(uv[:, 1])]
+    uv, _ = line_on(surface_fn, n)
     return line_profile(uv, np.full(n, sigma_px), np.ones(n), np.zeros(n, int), MODEL, corr_rows=3.0)
 
 

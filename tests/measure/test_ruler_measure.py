@@ -5,32 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from endo3d.geometry.camera import Camera
-from endo3d.geometry.projector import Projector
 from endo3d.measure.overlay import draw_scale, flat_scale_distance_mm, tick_positions
 from endo3d.measure.profile import RulerModel, line_profile
+from ruler_rig import CAM, MODEL, PROJ, line_on
 from endo3d.measure.ruler import find_polyp, measure
-
-CAM = Camera("radtan", 640, 480, 500.0, 500.0, 319.5, 239.5, (-0.1, 0.01, 0.0, 0.0, 0.0))
-PROJ = Projector.from_rotvec(np.array([0.0, -0.1651, 0.0]), np.array([5.0, 0.0, 0.0]))
-MODEL = RulerModel(CAM, PROJ.stripe_surface(0.0), None, "surface", (15.0, 60.0), 0.0)
-
 
 def _profile_on(surface_fn, n=400, sigma_px=0.1):
     """Line pixels of the light plane on a surface given as z(y) along the line, by exact projection."""
-    betas = np.linspace(-0.45, 0.45, n)
-    d = PROJ.rays_cam(np.zeros(n), betas)
-    c = PROJ.centre_cam
-    # march along each ray to the surface z = surface_fn(X)
-    t = np.full(n, 30.0)
-    for _ in range(60):
-        X = c + t[:, None] * d
-        f = X[:, 2] - surface_fn(X)
-        t -= f / d[:, 2]
-    X = c + t[:, None] * d
-    uv, _ = CAM.project(X)
-    order = np.argsort(uv[:, 1])
-    uv, X = uv[order], X[order]
+    uv, X = line_on(surface_fn, n)
     prof = line_profile(uv, np.full(n, sigma_px), np.ones(n), np.zeros(n, int), MODEL)
     return prof, X
 

@@ -11,16 +11,8 @@ from hypothesis import strategies as st
 
 from endo3d.geometry.camera import Camera
 from endo3d.io.images import read_image
-from endo3d.reconstruct import (
-    DenseDepth,
-    DenseOptions,
-    Mesh,
-    dense_depth,
-    depth_figure,
-    depth_picture,
-    mesh_from_depth,
-    points_from_depth,
-)
+from endo3d.reconstruct import (DenseDepth, DenseOptions, Mesh, dense_depth, depth_figure, depth_picture,
+                                mesh_from_depth, points_from_depth)
 
 CAM = Camera("radtan", 320, 240, 300.0, 300.0, 160.0, 120.0, (0.0,) * 5)
 SHAPE = CAM.shape

@@ -45,6 +45,23 @@ def _save(fig, ax, path: Path, legend: dict | None = None, grid: bool = True) ->
 _LEGEND = {"fontsize": 8}
 
 
+def _series_plot(key: str, legend: dict | None = _LEGEND, grid: bool = True, min_rows: int = 1):
+    """A report plot of one series: ``draw(ax, rows)`` becomes ``plot(series, path) -> bool``, which
+    draws the series ``key`` on a new figure and saves it (False, nothing written, where the bench
+    did not make that series or it has fewer than ``min_rows`` rows)."""
+    def wrap(draw):
+        def plot(series: dict, path: Path) -> bool:
+            rows = series.get(key)
+            if not rows or len(rows) < min_rows:
+                return False
+            fig, ax = _fig()
+            draw(ax, rows)
+            return _save(fig, ax, path, legend, grid)
+        plot.__name__ = plot.__qualname__ = draw.__name__
+        return plot
+    return wrap
+
+
 def _plot_depth(series: dict, path: Path) -> bool:
     ruler, theory = series.get("ruler_depth"), series.get("ruler_theory") or series.get("3d_theory")
     three = series.get("3d_depth") or []
@@ -65,11 +82,8 @@ def _plot_depth(series: dict, path: Path) -> bool:
     return _save(fig, ax, path, _LEGEND)
 
 
-def _plot_pairs(series: dict, path: Path) -> bool:
-    pairs = series.get("ruler_pairs")
-    if not pairs:
-        return False
-    fig, ax = _fig()
+@_series_plot("ruler_pairs")
+def _plot_pairs(ax, pairs: list) -> None:
     z = np.array([p["depth_mm"] for p in pairs])
     e = np.array([p["measured_mm"] - p["true_mm"] for p in pairs])
     s = np.array([p["sigma_mm"] or np.nan for p in pairs])
@@ -78,14 +92,10 @@ def _plot_pairs(series: dict, path: Path) -> bool:
     ax.scatter(z, -3 * s, s=3, color="tab:red", alpha=0.4)
     ax.set(xlabel="depth of the scene (mm)", ylabel="distance error (mm)",
            title="Ruler: 2-25 mm distances, error against depth")
-    return _save(fig, ax, path, _LEGEND)
 
 
-def _plot_polyps(series: dict, path: Path) -> bool:
-    polyps = series.get("polyps")
-    if not polyps:
-        return False
-    fig, ax = _fig()
+@_series_plot("polyps", grid=False)
+def _plot_polyps(ax, polyps: list) -> None:
     for edge in (5.0, 10.0, 20.0):
         ax.axhline(edge, color="grey", lw=0.8, ls=":")
         ax.axvline(edge, color="grey", lw=0.8, ls=":")
@@ -99,14 +109,10 @@ def _plot_polyps(series: dict, path: Path) -> bool:
     ax.plot([0, hi], [0, hi], "k-", lw=0.6)
     ax.set(xlim=(0, hi), ylim=(0, hi), xlabel="true size (mm)", ylabel="measured size (mm)",
            title="Polyp sizes against the 5 / 10 / 20 mm classes")
-    return _save(fig, ax, path, _LEGEND, grid=False)
 
 
-def _plot_3d(series: dict, path: Path) -> bool:
-    rows = series.get("3d_scenes")
-    if not rows:
-        return False
-    fig, ax = _fig()
+@_series_plot("3d_scenes", legend={"fontsize": 7, "loc": "lower left"}, grid=False)
+def _plot_3d(ax, rows: list) -> None:
     patterns = sorted({r["pattern"] for r in rows})
     scenes = sorted({r["scene"] for r in rows})
     x = np.arange(len(scenes))
@@ -119,14 +125,10 @@ def _plot_3d(series: dict, path: Path) -> bool:
                 label=f"{p}: within 0.5 mm")
     ax.set_xticks(x + 0.4 - w / 2, scenes, rotation=70, fontsize=7)
     ax.set(ylabel="%", ylim=(0, 101), title="3D: well-positioned points and coverage per clean scene")
-    return _save(fig, ax, path, {"fontsize": 7, "loc": "lower left"}, grid=False)
 
 
-def _plot_throughput(series: dict, path: Path) -> bool:
-    rows = series.get("live_throughput")
-    if not rows:
-        return False
-    fig, ax = _fig()
+@_series_plot("live_throughput", grid=False)
+def _plot_throughput(ax, rows: list) -> None:
     labels = [f"{r['kind']}\n{r['size']}" for r in rows]
     x = np.arange(len(rows))
     ax.bar(x - 0.2, [r["fps_1"] for r in rows], 0.4, label="one core")
@@ -134,20 +136,15 @@ def _plot_throughput(series: dict, path: Path) -> bool:
     ax.axhline(100, color="tab:red", ls="--", lw=0.8, label="25 frames/s with 4x headroom")
     ax.set_xticks(x, labels, fontsize=8)
     ax.set(ylabel="alternating stream (frames/s)", title="Live pipeline: sustained stream rate, nothing dropped")
-    return _save(fig, ax, path, _LEGEND, grid=False)
 
 
-def _plot_memory(series: dict, path: Path) -> bool:
-    rows = series.get("memory")
-    if not rows or len(rows) < 2:
-        return False
-    fig, ax = _fig()
+@_series_plot("memory", min_rows=2)
+def _plot_memory(ax, rows: list) -> None:
     for kind in dict.fromkeys(r.get("kind", "ruler") for r in rows):
         mine = [r for r in rows if r.get("kind", "ruler") == kind]
         ax.plot([r["frames"] / 25.0 / 60.0 for r in mine], [r["rss_mb"] for r in mine], label=kind)
     ax.set(xlabel="stream time at 25 frames/s (min)", ylabel="resident memory (MB)",
            title="Live pipeline: memory over a long run")
-    return _save(fig, ax, path, _LEGEND)
 
 
 def bench_json(result: BenchResult, **extra) -> dict:

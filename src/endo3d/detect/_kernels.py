@@ -503,6 +503,28 @@ def _side_means(buf, cl, lref, rref, b0, b1, wl, wh):
     return sl_ / nl, sr_ / nr
 
 
+@numba.njit(cache=True, inline="always")
+def _cog_sums(y, cl, a0, a1, wl, wh, base0, bsl, x0):
+    """Sums of the centre of gravity over the window ``[a0, a1]`` (columns, fractional ends):
+    ``(sum w p, sum w p (u - x0))`` with ``p = y[u - cl] - (base0 + bsl u)`` (the samples above a
+    linear baseline) and ``w`` the share of pixel ``u`` inside the window, for columns ``wl..wh``.
+    The peak's centre is ``x0 + swx / sw`` where ``sw > 0``; the fine pass and the raw-row offset
+    (:func:`_raw_offset`) both use it.
+    """
+    sw = 0.0
+    swx = 0.0
+    for u in range(int(math.floor(a0 + 0.5)), int(math.ceil(a1 - 0.5)) + 1):
+        if u < wl or u > wh:
+            continue
+        wgt = min(u + 0.5, a1) - max(u - 0.5, a0)
+        if wgt <= 0:
+            continue
+        p = wgt * (y[u - cl] - (base0 + bsl * u))
+        sw += p
+        swx += p * (u - x0)
+    return sw, swx
+
+
 @numba.njit(cache=True, nogil=True)
 def _fine_rows(r0, r1, va, vb, cl, window, block, scratch, kernels, settings, out):
     """Rows r0..r1-1 of :func:`fine_pass` (one block: block rows from ``va``, columns from ``cl``).
@@ -744,19 +766,7 @@ def _fine_rows(r0, r1, va, vb, cl, window, block, scratch, kernels, settings, ou
         elif method == COG:
             c = float(k)
             for _ in range(3):
-                a0 = c - cog_half
-                a1 = c + cog_half
-                sw = 0.0
-                swx = 0.0
-                for u in range(int(math.floor(a0 + 0.5)), int(math.ceil(a1 - 0.5)) + 1):
-                    if u < wl or u > wh:
-                        continue
-                    wgt = min(u + 0.5, a1) - max(u - 0.5, a0)
-                    if wgt <= 0:
-                        continue
-                    yy = y[u - cl] * wgt
-                    sw += yy
-                    swx += yy * u
+                sw, swx = _cog_sums(y, cl, c - cog_half, c + cog_half, wl, wh, 0.0, 0.0, 0.0)
                 if sw <= 0:
                     break
                 cn = swx / sw
@@ -816,19 +826,7 @@ def _raw_offset(rs_, vi, cl, wl, wh, uc, xlb, xrb, rbl, rbr, method, clipped, co
     j = int(math.floor(uc + 0.5))
     d = np.nan
     if method == COG or clipped:
-        a0 = uc - cog_half
-        a1 = uc + cog_half
-        sw = 0.0
-        swx = 0.0
-        for u in range(int(math.floor(a0 + 0.5)), int(math.ceil(a1 - 0.5)) + 1):
-            if u < wl or u > wh:
-                continue
-            wgt = min(u + 0.5, a1) - max(u - 0.5, a0)
-            if wgt <= 0:
-                continue
-            yr = rs_[vi, u - cl] - (base0 + bsl * (u - k))
-            sw += wgt * yr
-            swx += wgt * yr * (u - uc)
+        sw, swx = _cog_sums(rs_[vi], cl, uc - cog_half, uc + cog_half, wl, wh, base0, bsl, uc)
         if sw > 0:
             d = swx / sw
     elif method == STEGER:

@@ -231,6 +231,17 @@ def _parse(path: Path, text: str, error: type[InputError]):
         raise error(f"{path}: not valid JSON ({_one_line(str(err).split(';')[0])})") from None
 
 
+def check_file_version(v: int, expected: int, kind: str) -> int:
+    """``v`` if it is the file version this endo3d reads, else a ValueError for a pydantic validator.
+
+    >>> check_file_version(1, 1, "scene")
+    1
+    """
+    if v != expected:
+        raise ValueError(f"unsupported {kind} file version {v}, this endo3d reads version {expected}")
+    return v
+
+
 def validate_file_model(model_cls, data: dict, source: str, error: type[InputError] = InputError):
     """``model_cls`` (a pydantic model) validated from ``data``, a file's parsed JSON; ``error`` naming
     the file and the fields on failure (:func:`format_validation_error`).

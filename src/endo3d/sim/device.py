@@ -14,7 +14,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_serializer, model_validator
 
 from endo3d.geometry.camera import N_DIST, Camera
-from endo3d.io.errors import InputError, read_json_object, validate_file_model
+from endo3d.io.errors import InputError, check_file_version, read_json_object, validate_file_model
 from endo3d.geometry.projector import Projector, rotation_from_rotvec
 
 DEVICE_FILE_VERSION = 1
@@ -175,9 +175,7 @@ class DeviceSpec(_Strict):
     @field_validator("version")
     @classmethod
     def _version(cls, v):
-        if v != DEVICE_FILE_VERSION:
-            raise ValueError(f"unsupported device file version {v}, this endo3d reads version {DEVICE_FILE_VERSION}")
-        return v
+        return check_file_version(v, DEVICE_FILE_VERSION, "device")
 
     def camera_model(self) -> Camera:
         return self.camera.to_camera()

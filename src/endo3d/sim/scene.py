@@ -17,7 +17,7 @@ from typing import Annotated, Literal, Union
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from endo3d.io.errors import InputError, read_json_object, validate_file_model
+from endo3d.io.errors import InputError, check_file_version, read_json_object, validate_file_model
 from endo3d.sim import _kernels as _k
 
 SCENE_FILE_VERSION = 1
@@ -310,9 +310,7 @@ class Scene(BaseModel):
     @field_validator("version")
     @classmethod
     def _version(cls, v):
-        if v != SCENE_FILE_VERSION:
-            raise ValueError(f"unsupported scene file version {v}, this endo3d reads version {SCENE_FILE_VERSION}")
-        return v
+        return check_file_version(v, SCENE_FILE_VERSION, "scene")
 
     @model_validator(mode="after")
     def _origin_free(self) -> Scene:
