@@ -147,8 +147,6 @@ def test_rendered_frames_detect_as_the_reference(rendered, frame, method):
 @pytest.mark.parametrize("case", list(HAND))
 def test_hand_made_frames_detect_as_the_reference(case, method):
     img, white, over = HAND[case]
-    if case.endswith("edge") and method == "steger":
-        pytest.skip("the Steger kernel reads beyond the evaluated columns at the image's edges")
     opt = LineDetectOptions(method=method, **over)
     fast = detect_line(img, RED, opt, white=white)
     plain = ref.detect_line(img, RED, opt, white=white)

@@ -740,13 +740,15 @@ def _fine_rows(r0, r1, va, vb, cl, window, block, scratch, kernels, settings, ou
         elif method == PARABOLIC:
             # on the profile smoothed by [1, 2, 1] / 4 across: a 3-point parabola's bias on a
             # Gaussian of sigma 1.5 px drops from 0.021 to 0.017 px (and the noise with it)
-            j = k - cl
-            ym = 0.25 * y[j - 2] + 0.5 * y[j - 1] + 0.25 * y[j]
-            y0 = 0.25 * y[j - 1] + 0.5 * y[j] + 0.25 * y[j + 1]
-            yp = 0.25 * y[j] + 0.5 * y[j + 1] + 0.25 * y[j + 2]
-            den = ym - 2.0 * y0 + yp
-            if den < 0:
-                uc = k + 0.5 * (ym - yp) / den
+            # (it needs columns k-2..k+2: nearer the window's ends, the fallback below takes the row)
+            if k - 2 >= wl and k + 2 <= wh:
+                j = k - cl
+                ym = 0.25 * y[j - 2] + 0.5 * y[j - 1] + 0.25 * y[j]
+                y0 = 0.25 * y[j - 1] + 0.5 * y[j] + 0.25 * y[j + 1]
+                yp = 0.25 * y[j] + 0.5 * y[j + 1] + 0.25 * y[j + 2]
+                den = ym - 2.0 * y0 + yp
+                if den < 0:
+                    uc = k + 0.5 * (ym - yp) / den
         elif method == GAUSSIAN:
             j = k - cl
             ym = y[j - 1]
@@ -775,7 +777,11 @@ def _fine_rows(r0, r1, va, vb, cl, window, block, scratch, kernels, settings, ou
                 c = cn
             uc = c
         else:  # STEGER
-            uc = _steger(sm, rs_, vi, v, H, cl, k, slope, ga1, ga2, gs0, gs1, gs2, Ka, Rs, dvb, dvvb)
+            # its derivative windows need columns k-1-Rs..k+1+Rs: nearer the window's ends (the
+            # image's edges) it fails, and the fallback below takes the row
+            uc = np.nan
+            if k - 1 - Rs >= wl and k + 1 + Rs <= wh:
+                uc = _steger(sm, rs_, vi, v, H, cl, k, slope, ga1, ga2, gs0, gs1, gs2, Ka, Rs, dvb, dvvb)
             if uc == uc:
                 uc = _newton_refine(sm, cl, uc, wl, wh, slope, tab1, tab2, Rs)
         lim = 1.5 + 0.5 * (rref - lref)

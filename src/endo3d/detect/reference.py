@@ -39,13 +39,12 @@ The steps, and the kernel each function mirrors:
 :func:`detect_line` runs the five steps as :func:`endo3d.detect.line.detect_line` does, with its
 arguments and its result.
 
-Two places where the kernels' result depends on how they lay out their work, which this module
-reproduces or states (see :func:`fine_pass`): with no smoothing along the line
-(``smooth_along_px=0``), the tests on the raw rows v-1..v+1 see only the rows of the kernel's block
-of 64 rows; and Steger's and the parabola's estimate read columns beyond the row's evaluated range
-when the peak is within a few pixels of the image's left or right edge (there the kernels read
-stale buffer contents; here the estimate fails and the row falls back to the middle of its
-half-level crossings).
+One place where the kernels' result depends on how they lay out their work, which this module
+reproduces (see :func:`fine_pass`): with no smoothing along the line (``smooth_along_px=0``), the
+tests on the raw rows v-1..v+1 see only the rows of the kernel's block of 64 rows. Steger's and the parabola's estimates need columns on either side of the peak; within
+a few pixels of the row's evaluated range (the image's left or right edge) they fail, and the row
+falls back to the middle of its half-level crossings (until 2026-12-20 the kernels read stale
+buffer contents there).
 
 Examples
 --------
@@ -381,8 +380,7 @@ def steger_point(S: np.ndarray, sm: np.ndarray, v: int, k: int, slope: float, ke
     through it meets the row at u = p_u + t / n_u. Of the pixels that hold their point, the one
     with the strongest curvature wins; when none does, the 1D Newton step from k (r_uu < 0), else
     NaN. The baseline's ``slope`` is taken out of r_u. Mirrors ``_steger``; NaN (the caller's
-    fallback) when the columns it needs, k-1-Rs..k+1+Rs, leave [wl, wh] (the kernel reads beyond
-    the evaluated range there, see the module docstring).
+    fallback) when the columns it needs, k-1-Rs..k+1+Rs, leave [wl, wh].
     """
     ga1, ga2, gs0, gs1, gs2 = kernels.ga1, kernels.ga2, kernels.gs0, kernels.gs1, kernels.gs2
     Ka = (ga1.shape[0] - 1) // 2
@@ -514,7 +512,7 @@ def _centre(method: int, y: np.ndarray, k: int, wl: int, wh: int, cog_half: floa
     the COG, 3-point Gaussian or parabolic method; NaN where the method fails."""
     if method == PARABOLIC:
         if k - 2 < wl or k + 2 > wh:
-            return math.nan  # the kernel reads beyond the evaluated range here (see the module docstring)
+            return math.nan  # its columns leave the evaluated range
         # on the profile smoothed by [1, 2, 1] / 4 across: less bias on a Gaussian of sigma 1.5 px
         ym = 0.25 * y[k - 2] + 0.5 * y[k - 1] + 0.25 * y[k]
         y0 = 0.25 * y[k - 1] + 0.5 * y[k] + 0.25 * y[k + 1]
