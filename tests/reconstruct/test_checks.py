@@ -1,6 +1,7 @@
 """The checks of the triangulated stripe points (reconstruct._kernels.point_checks) against their
 definition: range, depth jumps along a track (running median, window shifted inwards at the ends,
-short tracks not judged), confidence and depth uncertainty."""
+short tracks not judged), confidence and depth uncertainty; the faint segments, the selection and
+tally of the points and the median network, against endo3d.reconstruct.reference and by hand."""
 
 from __future__ import annotations
 
@@ -12,35 +13,17 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from endo3d.detect.stripes import group_by_label
+from endo3d.reconstruct import reference as R
 from endo3d.reconstruct._kernels import (POINT_DEPTH_JUMP, POINT_OK, POINT_OUT_OF_RANGE, POINT_VAGUE,
                                          point_checks)
 
 WINDOW = 9
 
 
-def reference(idx, track, pts, dX, sigma, conf_id, z_lo, z_hi, tol, min_conf, window=WINDOW):
-    """The same checks written out with NumPy, point by point."""
-    N = idx.size
-    good = np.isfinite(pts).all(axis=1) & np.isfinite(dX).all(axis=1) & (pts[:, 2] >= z_lo) & (pts[:, 2] <= z_hi)
-    status = np.where(good, POINT_OK, POINT_OUT_OF_RANGE)
-    s = sigma[idx]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        conf = conf_id[idx] * np.array([math.erf(v) for v in tol / (np.sqrt(2.0) * np.linalg.norm(dX, axis=1) * s)])
-    for t in np.unique(track[idx]):
-        if t < 0:
-            continue
-        members = np.nonzero(good & (track[idx] == t))[0]  # along the track (idx ascending)
-        n = members.size
-        if n < window:
-            continue
-        z = pts[members, 2]
-        for k in range(n):
-            lo = min(max(k - window // 2, 0), n - window)
-            med = np.median(z[lo:lo + window])
-            if abs(z[k] - med) > max(0.3, 0.02 * med):
-                status[members[k]] = POINT_DEPTH_JUMP
-    status[(status == POINT_OK) & (conf < min_conf)] = POINT_VAGUE
-    return status, conf, np.abs(dX[:, 2]) * s
+def reference(idx, track, pts, dX, sigma, conf_id, z_lo, z_hi, tol, min_conf):
+    """The plain NumPy checks (endo3d.reconstruct.reference.point_checks), as :func:`run` calls the kernel."""
+    return R.point_checks(idx, track, int(track.max()) + 1 if track.size else 0, pts, dX, sigma, conf_id, z_lo, z_hi,
+                          tol, min_conf, WINDOW)
 
 
 def run(idx, track, pts, dX, sigma, conf_id, z_lo=10.0, z_hi=60.0, tol=0.5, min_conf=0.5):
@@ -110,23 +93,6 @@ def test_matches_the_reference(seed, n, n_tracks):
     np.testing.assert_allclose(got[2][fin], ref[2][fin], rtol=1e-12)
 
 
-def faint_reference(amplitude, track, segment, window, share):
-    """Segments whose brightest peak over its track's running median (shifted-end windows) is below share."""
-    P = amplitude.size
-    rel = np.ones(P)
-    for t in np.unique(track[track >= 0]):
-        members = np.nonzero(track == t)[0]
-        n, w = members.size, min(window, members.size)
-        a = amplitude[members].astype(np.float64)
-        for k in range(n):
-            s = min(max(k - w // 2, 0), n - w)
-            med = np.sort(a[s:s + w])[(w - 1) // 2]
-            rel[members[k]] = a[k] / med
-    best = np.full(segment.max() + 1 if P else 0, -np.inf)
-    np.maximum.at(best, segment, rel)
-    return best[segment] < share
-
-
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), P=st.integers(1, 400), n_tracks=st.integers(1, 5),
        window=st.sampled_from([5, 8, 41]), share=st.sampled_from([0.1, 0.5, 1.0]))
@@ -140,8 +106,10 @@ def test_faint_segments_match_the_running_median_definition(seed, P, n_tracks, w
     amplitude = rng.uniform(50.0, 200.0, P).astype(np.float32)
     faint_seg = rng.random(segment.max() + 1) < 0.3
     amplitude[faint_seg[segment]] *= np.float32(rng.choice([0.01, 0.05, 0.3, 1.0]))
-    got = faint_segments(amplitude, *group_by_label(track, n_tracks), segment, int(segment.max()) + 1, window, share)
-    np.testing.assert_array_equal(got, faint_reference(amplitude, track, segment, window, share))
+    groups = group_by_label(track, n_tracks)
+    got = faint_segments(amplitude, *groups, segment, int(segment.max()) + 1, window, share)
+    np.testing.assert_array_equal(got, R.faint_segments(amplitude, *groups, segment, int(segment.max()) + 1, window,
+                                                        share))
 
 
 def test_faint_tail_of_a_track_is_found():
@@ -169,18 +137,12 @@ def test_point_selection_and_tally_are_the_numpy_masks(P, seed):
     faint = rng.uniform(size=P) < 0.2
     reason = rng.integers(0, 7, P).astype(np.int8)
     idx, n_vague, n_faint = select_points(stripe, conf_id, sigma, faint, 0.25, 0.5)
-    strong = (sigma <= 0.25) & ~faint
-    with np.errstate(invalid="ignore"):
-        np.testing.assert_array_equal(idx, np.nonzero((stripe >= 0) & (conf_id >= 0.5) & strong)[0])
-        assert n_vague == ((stripe >= 0) & (conf_id < 0.5)).sum()
-        assert n_faint == ((stripe >= 0) & (conf_id >= 0.5) & ~strong).sum()
+    want_idx, want_vague, want_faint = R.select_points(stripe, conf_id, sigma, faint, 0.25, 0.5)
+    np.testing.assert_array_equal(idx, want_idx)
+    assert (n_vague, n_faint) == (want_vague, want_faint)
     status = rng.integers(0, 4, idx.size).astype(np.int8)
-    rows, n_left, n_status = kept_points(idx, status, reason, 7)
-    np.testing.assert_array_equal(rows, np.nonzero(status == POINT_OK)[0])
-    ok = np.zeros(P, bool)
-    ok[idx[rows]] = True
-    np.testing.assert_array_equal(n_left, np.bincount(reason[~ok], minlength=7))
-    np.testing.assert_array_equal(n_status, np.bincount(status, minlength=4))
+    for got, want in zip(kept_points(idx, status, reason, 7), R.kept_points(idx, status, reason, 7)):
+        np.testing.assert_array_equal(got, want)
 
 
 @settings(max_examples=80, deadline=None)
@@ -201,3 +163,4 @@ def test_median9_network_is_the_running_median(sizes, seed, ties):
     long_ = np.isin(labels, np.nonzero(np.array(sizes) >= 9)[0])
     np.testing.assert_array_equal(got[long_], ref[long_])
     assert np.isnan(got[~long_]).all()
+    np.testing.assert_array_equal(got, R.running_median9(x, order, cuts))

@@ -21,6 +21,7 @@ from endo3d.reconstruct import (
     mesh_from_depth,
     points_from_depth,
 )
+from endo3d.reconstruct import reference as R
 
 CAM = Camera("radtan", 320, 240, 300.0, 300.0, 160.0, 120.0, (0.0,) * 5)
 SHAPE = CAM.shape
@@ -398,28 +399,6 @@ def test_depth_figure_writes_a_png(tmp_path):
     assert [p.name for p in out.parent.iterdir()] == ["depth.png"]
 
 
-def _reference_column_pass(depth, interp, max_gap, jump):
-    """The column pass written out column by column: consecutive known pixels 2..max_gap rows apart
-    whose inverse depths pass the jump test are joined linearly in inverse depth (float32, as the
-    map is)."""
-    depth, interp = depth.copy(), interp.copy()
-    H, W = depth.shape
-    for c in range(W):
-        rows = np.nonzero(np.isfinite(depth[:, c]))[0]
-        for r0, r1 in zip(rows[:-1], rows[1:]):
-            span = float(r1 - r0)
-            if not 2 <= r1 - r0 <= max_gap:
-                continue
-            w0, w1 = 1.0 / float(depth[r0, c]), 1.0 / float(depth[r1, c])
-            if abs(w1 - w0) * 100.0 > jump * min(w0, w1) * span:
-                continue
-            a, b = np.float32(w0), np.float32((w1 - w0) / span)
-            for rr in range(r0 + 1, r1):
-                depth[rr, c] = np.float32(1.0) / (a + np.float32(rr - r0) * b)
-                interp[rr, c] = True
-    return depth, interp
-
-
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), max_vgap=st.floats(0.0, 30.0) | st.just(1e12), jump=st.floats(0.0, 3.0),
        known_share=st.floats(0.05, 0.9), W=st.integers(1, 70))
@@ -435,7 +414,7 @@ def test_column_pass_is_the_column_by_column_fill(seed, max_vgap, jump, known_sh
     depth = np.where(known, rng.choice([20.0, 21.0, 35.0], size=(H, W)) + rng.uniform(0, 0.5, (H, W)),
                      np.nan).astype(np.float32)
     interp = rng.uniform(size=(H, W)) < 0.1
-    ref_d, ref_i = _reference_column_pass(depth, interp, max_vgap, jump)
+    ref_d, ref_i, _ = R.fill_columns(depth, interp, max_vgap, jump)
     d, i = depth.copy(), interp.copy()
     fill_columns(d, i, max_vgap, jump)
     np.testing.assert_array_equal(d, ref_d)
@@ -446,16 +425,10 @@ def test_column_pass_is_the_column_by_column_fill(seed, max_vgap, jump, known_sh
     fill_rows(u.astype(float), v.astype(float), depth[v, u].astype(float), 0.0, jump, d2, m2, i2, True, max_vgap)
     d3, m3, i3 = np.empty((H, W), np.float32), np.empty((H, W), bool), np.empty((H, W), bool)
     fill_rows(u.astype(float), v.astype(float), depth[v, u].astype(float), 0.0, jump, d3, m3, i3)
-    ref_d3, ref_i3 = _reference_column_pass(d3, i3, max_vgap, jump)
+    ref_d3, ref_i3, _ = R.fill_columns(d3, i3, max_vgap, jump)
     np.testing.assert_array_equal(d2, ref_d3)
     np.testing.assert_array_equal(i2, ref_i3)
     np.testing.assert_array_equal(m2, m3)
-
-
-def _runs_of(cols, W):
-    """Sorted disjoint half-open runs [lo, hi) of a boolean (W,) mask."""
-    d = np.diff(np.r_[0, cols.astype(np.int8), 0])
-    return np.nonzero(d == 1)[0], np.nonzero(d == -1)[0]
 
 
 @settings(max_examples=100, deadline=None)
@@ -465,9 +438,9 @@ def test_runs_minus_is_the_set_difference(seed, W, pa, pb):
 
     rng = np.random.default_rng(seed)
     a, b = rng.uniform(size=W) < pa, rng.uniform(size=W) < pb
-    (a_lo, a_hi), (b_lo, b_hi) = _runs_of(a, W), _runs_of(b, W)
+    (a_lo, a_hi), (b_lo, b_hi) = R.runs(a), R.runs(b)
     out_lo, out_hi = np.zeros(2 * W + 2, np.int64), np.zeros(2 * W + 2, np.int64)
     n = _runs_minus(a_lo, a_hi, a_lo.size, b_lo, b_hi, b_lo.size, out_lo, out_hi)
-    want_lo, want_hi = _runs_of(a & ~b, W)
+    want_lo, want_hi = R.runs_minus(a_lo, a_hi, b_lo, b_hi, W)
     np.testing.assert_array_equal(out_lo[:n], want_lo)
     np.testing.assert_array_equal(out_hi[:n], want_hi)
