@@ -15,8 +15,9 @@ from scipy.ndimage import gaussian_filter1d
 from endo3d.geometry.camera import Camera
 from endo3d.geometry.projector import Projector
 from endo3d.measure import _kernels as _k
-from endo3d.measure.profile import (RulerModel, _foot, _quadratic_taps, _segment_terms, along_coordinates,
-                                    line_profile, smooth_run, surface_length)
+from endo3d.measure import reference
+from endo3d.measure.profile import (RulerModel, _quadratic_taps, along_coordinates, line_profile, smooth_run,
+                                    surface_length)
 from endo3d.measure.ruler import MeasureOptions, measure
 
 CAM = Camera("radtan", 640, 480, 500.0, 500.0, 319.5, 239.5, (-0.1, 0.01, 0.0, 0.0, 0.0))
@@ -231,7 +232,7 @@ def test_kernels_are_their_numpy_definitions(rng):
             np.testing.assert_allclose(ref[i], coef[-1], atol=1e-8)
         S2 = smooth_run(ref, h)
         g = rng.normal(scale=0.01, size=(n, 3))
-        want = _segment_terms(ref, S2, g, 0.7, 0.4)
+        want = reference.segment_terms(ref, S2, g, 0.7, 0.4)
         got = [np.empty(n - 1) for _ in range(4)]
         _k.segment_terms(ref, S2, g, 0.7, 0.4, *got)
         for w_, g_ in zip(want, got):
@@ -239,11 +240,11 @@ def test_kernels_are_their_numpy_definitions(rng):
         for _ in range(5):
             X = ref[int(rng.integers(0, n))] + rng.normal(scale=0.5, size=3)
             k = int(rng.integers(0, n))
-            assert _k.foot(ref, X, k, 3) == pytest.approx(_foot(ref, X, k, 3), abs=1e-12)
+            assert _k.foot(ref, X, k, 3) == pytest.approx(reference.foot(ref, X, k, 3), abs=1e-12)
         Xs = ref + rng.normal(scale=0.3, size=ref.shape)
         out = np.empty(n)
         _k.feet(ref, Xs, np.arange(n), 8, h + 1, out)
-        want = [_foot(ref, Xs[k], k, 8 if (k < h + 1 or k > n - 2 - h) else 3) for k in range(n)]
+        want = [reference.foot(ref, Xs[k], k, 8 if (k < h + 1 or k > n - 2 - h) else 3) for k in range(n)]
         assert out == pytest.approx(want, abs=1e-12)
 
 

@@ -1,8 +1,8 @@
 """Numba kernels of the ruler's along-surface length (the smoothing of a profile run, tried at many
 scales for every measurement and every frame's scale; NumPy would take a dozen sweeps each).
 
-Each is the compiled form of a NumPy definition in :mod:`endo3d.measure.profile`, and is tested
-against it.
+Each is the compiled form of a NumPy definition in :mod:`endo3d.measure.reference` (the smoothing
+also in :func:`endo3d.measure.profile.smooth_run`), and is tested against it.
 """
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def smooth_run(P, h, a, b, edge, out):
 
 @numba.njit(cache=True, nogil=True)
 def segment_terms(S, S2, g, G1, G2, c1, c2, bias, rough):
-    """:func:`endo3d.measure.profile._segment_terms` into ``c1``, ``c2``, ``bias``, ``rough`` (each
+    """:func:`endo3d.measure.reference.segment_terms` into ``c1``, ``c2``, ``bias``, ``rough`` (each
     (n - 1,)): per segment of the smoothed run S (n, 3) (S2 smoothed twice; g (n, 3) the points'
     1-sigma errors) the length less its noise bias along S and along S2, the bias along S and the
     noise across the curve over the length squared."""
@@ -105,7 +105,7 @@ def _on_segment(S, X, s):
 
 @numba.njit(cache=True, nogil=True)
 def foot(S, X, k, reach):
-    """:func:`endo3d.measure.profile._foot`: fractional index along the polyline S (n, 3) of its
+    """:func:`endo3d.measure.reference.foot`: fractional index along the polyline S (n, 3) of its
     point nearest to X (3,), within ``reach`` segments of point k."""
     n = S.shape[0]
     k0 = max(0, k - reach)

@@ -341,28 +341,10 @@ class _Smoothed:
     rough: np.ndarray  # (n - 1,) variance of a segment's noise across the curve over its length^2
 
 
-def _segment_terms(S: np.ndarray, S2: np.ndarray, g: np.ndarray, G1: float,
-                   G2: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per segment of a smoothed run S (n, 3) (S2 smoothed twice, g (n, 3) the points' 1-sigma
-    errors, G1 and G2 the noise gains of a segment's difference once and twice smoothed): the
-    lengths less their noise bias along S and along S2, the bias along S and the noise across the
-    curve over the length squared, each (n - 1,). (Compiled:
-    :func:`endo3d.measure._kernels.segment_terms`.)"""
-    d1 = np.diff(S, axis=0)
-    l1 = np.linalg.norm(d1, axis=1)
-    l2 = np.linalg.norm(np.diff(S2, axis=0), axis=1)
-    t = d1 / np.maximum(l1, 1e-12)[:, None]
-    # the noise across the curve, mean of a segment's two points
-    perp = 0.5 * (np.einsum("ij,ij->i", g[:-1], g[:-1]) - np.einsum("ij,ij->i", g[:-1], t) ** 2
-                  + np.einsum("ij,ij->i", g[1:], g[1:]) - np.einsum("ij,ij->i", g[1:], t) ** 2)
-    b1 = G1 * perp / (2.0 * np.maximum(l1, 1e-12))
-    b2 = G2 * perp / (2.0 * np.maximum(l2, 1e-12))
-    return l1 - b1, l2 - b2, b1, G1 * perp / np.maximum(l1 * l1, 1e-24)
-
-
 def _smoothed(P: np.ndarray, g: np.ndarray, h: int, corr_rows: float) -> _Smoothed:
     """A run's points P (n, 3), noise vectors g (n, 3) (1 sigma, mm) smoothed over +-h points
-    (compiled: :func:`smooth_run` and :func:`_segment_terms` are its definitions)."""
+    (compiled: :func:`smooth_run` and :func:`endo3d.measure.reference.segment_terms` are its
+    definitions)."""
     from endo3d.measure import _kernels as _k
 
     G1, G2, _ = _noise_gains(h, corr_rows)
@@ -381,20 +363,6 @@ def _smoothed(P: np.ndarray, g: np.ndarray, h: int, corr_rows: float) -> _Smooth
     c1, c2, bias, rough = (np.empty(max(n - 1, 0)) for _ in range(4))
     _k.segment_terms(S, S2, g, G1, G2, c1, c2, bias, rough)
     return _Smoothed(h, S, S2, np.r_[0.0, np.cumsum(c1)], np.r_[0.0, np.cumsum(c2)], bias, rough)
-
-
-def _foot(S: np.ndarray, X: np.ndarray, k: int, reach: int = 3) -> float:
-    """Fractional index along the polyline S (n, 3) of the point of it nearest to X (3,), near
-    point k (within ``reach`` segments). (Compiled: :func:`endo3d.measure._kernels.feet`.)"""
-    n = S.shape[0]
-    k0, k1 = max(0, k - reach), min(n - 1, k + reach)
-    a = S[k0:k1]
-    d = S[k0 + 1:k1 + 1] - a
-    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-24)
-    tau = np.clip(np.einsum("ij,ij->i", X - a, d) / dd, 0.0, 1.0)
-    dist = np.linalg.norm(a + tau[:, None] * d - X, axis=1)
-    m = int(np.argmin(dist))
-    return float(k0 + m + tau[m])
 
 
 def _between(x: np.ndarray, fa: float, fb: float) -> float:
