@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from endo3d.video import _kernels as _k
+from endo3d.video import reference
 from endo3d.video.overlay import SparseOverlay, contour_mask, depth_overlay, overlay_from_drawing
 
 
@@ -51,15 +52,11 @@ def test_touched_pixels_as_numpy_computes_them():
     _draw(canvas)
     _draw(white)
     nz = cv2.findNonZero(canvas.reshape(40, 70 * 3)).reshape(-1, 2)
-    idx, b, keep, c_lo, c_hi = _k.touched_pixels(nz, canvas, white)
-    flat = nz[:, 1].astype(np.intp) * 70 + nz[:, 0] // 3
-    ref = flat[np.r_[True, flat[1:] != flat[:-1]]]
-    assert np.array_equal(idx, ref)
-    ref_b = canvas.reshape(-1, 3)[ref].astype(np.float32)
-    assert np.array_equal(b, ref_b)
-    assert np.array_equal(keep, (white.reshape(-1, 3)[ref].astype(np.float32) - ref_b).mean(axis=1, keepdims=True))
-    cols = ref % 70
-    assert (c_lo, c_hi) == (cols.min(), cols.max())
+    got = _k.touched_pixels(nz, canvas, white)
+    want = reference.touched_pixels(nz, canvas, white)
+    assert 0 < want[0].size < 40 * 70
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
 
 
 def test_empty_overlay_and_wrong_frames():
@@ -101,19 +98,10 @@ def test_contour_kernel_matches_its_definition(rng, stride):
     depth[rng.random(depth.shape) < 0.03] = np.inf  # not finite: unknown too
     depth[rng.random(depth.shape) < 0.03] = -np.inf
     index, level = _k.contour_pixels(depth, np.float32(1.5), stride, h, w)
-    known = np.isfinite(depth)
-    lv_map = np.floor(np.where(known, depth, 0.0) / np.float32(1.5))
-    want = np.full((h, w), -np.inf, np.float32)
-    for r in range(depth.shape[0]):
-        for c in range(depth.shape[1]):
-            for rr, cc in ((r, c - 1), (r - 1, c)):
-                if rr >= 0 and cc >= 0 and known[r, c] and known[rr, cc] and lv_map[r, c] != lv_map[rr, cc]:
-                    # the crossing's level on the map pixel's stride x stride block (the far one wins)
-                    blk = want[r * stride:(r + 1) * stride, c * stride:(c + 1) * stride]
-                    np.maximum(blk, max(lv_map[r, c], lv_map[rr, cc]) * 1.5, out=blk)
-    want_index = np.flatnonzero(np.isfinite(want))
-    assert np.array_equal(index, want_index)  # raster order, each pixel once
-    assert np.allclose(level, want.ravel()[want_index])
+    want_index, want_level = reference.contour_pixels(depth, np.float32(1.5), stride, h, w)
+    assert want_index.size > 0
+    np.testing.assert_array_equal(index, want_index)  # raster order, each pixel once
+    np.testing.assert_array_equal(level, want_level)
     mask, lev = contour_mask(depth, 1.5)
     if stride == 1:
         assert np.array_equal(np.flatnonzero(mask), index) and np.allclose(lev.ravel()[index], level)
