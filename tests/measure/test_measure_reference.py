@@ -6,7 +6,6 @@ point) and the feet on the curve (ties, NaN points, no segment to try)."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -19,8 +18,9 @@ from endo3d.measure.profile import _quadratic_taps, smooth_run
 # rounding, ~1e-10 mm per slide, adds up over the run to ~1e-9 mm (seen: 1.1e-9 at n = 310);
 # 2e-8 mm is still 1e6 times below a point's noise (~0.01 mm)
 SMOOTH_ATOL_MM = 2e-8
-# segment_terms and foot: the same formulas, summed in another order (np.linalg.norm, einsum):
-# a few ulp of values of order 1 (mm, and point indices)
+# segment_terms: the same formulas, summed in another order (np.linalg.norm, einsum): a few ulp of
+# values of order 1 mm. (foot and feet are compared exactly: their sums are written in the
+# kernel's order, so that near ties between two segments go the same way.)
 ULP_RTOL, ULP_ATOL = 1e-12, 1e-12
 
 
@@ -109,11 +109,12 @@ def test_foot_and_feet_are_the_reference(seed, n, reach, edge):
     X = S[hint] + rng.normal(0, 0.5, (12, 3))
     X[0] = S[hint[0]]  # on a point of the curve: two segments equally near
     X[1, 1] = np.nan
+    X[2] = 0.5 * (S[0] + S[-1])  # far from a closed-looking curve: near ties between distant segments
     for x, k in zip(X, hint):
-        assert K.foot(S, x, int(k), reach) == pytest.approx(R.foot(S, x, int(k), reach), rel=0, abs=ULP_ATOL)
+        assert K.foot(S, x, int(k), reach) == R.foot(S, x, int(k), reach)
     out = np.full(12, np.nan)
     K.feet(S, X, hint.astype(np.int64), reach, edge, out)
-    np.testing.assert_allclose(out, R.feet(S, X, hint, reach, edge), rtol=0, atol=ULP_ATOL)
+    np.testing.assert_array_equal(out, R.feet(S, X, hint, reach, edge))
 
 
 def test_foot_with_nothing_to_try():

@@ -147,10 +147,13 @@ def foot(S, X, k: int, reach: int) -> float:
         return float(k0)
     a = S[k0:k1]
     d = S[k0 + 1:k1 + 1] - a
-    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-24)  # (a segment of no length: its first point)
-    tau = np.clip(np.einsum("ij,ij->i", X - a, d) / dd, 0.0, 1.0)
+    # the sums written out in the kernel's order: near ties (a point about as near to two
+    # segments) then go the same way
+    dd = np.maximum(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] + d[:, 2] * d[:, 2], 1e-24)  # (no length: its start)
+    p = X - a
+    tau = np.clip((p[:, 0] * d[:, 0] + p[:, 1] * d[:, 1] + p[:, 2] * d[:, 2]) / dd, 0.0, 1.0)
     e = a + tau[:, None] * d - X
-    dist2 = np.einsum("ij,ij->i", e, e)
+    dist2 = e[:, 0] * e[:, 0] + e[:, 1] * e[:, 1] + e[:, 2] * e[:, 2]
     # a NaN distance is never the nearest
     dist2 = np.where(np.isnan(dist2), np.inf, dist2)
     m = int(np.argmin(dist2))
