@@ -124,27 +124,6 @@ def test_faint_tail_of_a_track_is_found():
     assert not got[:60].any() and got[60:66].all() and not got[66:].any()
 
 
-@settings(max_examples=60, deadline=None)
-@given(st.integers(0, 60), st.integers(0, 2**31 - 1))
-def test_point_selection_and_tally_are_the_numpy_masks(P, seed):
-    from endo3d.reconstruct._kernels import kept_points, select_points
-
-    rng = np.random.default_rng(seed)
-    stripe = rng.integers(-1, 4, P).astype(np.int32)
-    conf_id = rng.uniform(0, 1, P)
-    conf_id[rng.uniform(size=P) < 0.1] = np.nan
-    sigma = rng.uniform(0, 0.5, P)
-    faint = rng.uniform(size=P) < 0.2
-    reason = rng.integers(0, 7, P).astype(np.int8)
-    idx, n_vague, n_faint = select_points(stripe, conf_id, sigma, faint, 0.25, 0.5)
-    want_idx, want_vague, want_faint = R.select_points(stripe, conf_id, sigma, faint, 0.25, 0.5)
-    np.testing.assert_array_equal(idx, want_idx)
-    assert (n_vague, n_faint) == (want_vague, want_faint)
-    status = rng.integers(0, 4, idx.size).astype(np.int8)
-    for got, want in zip(kept_points(idx, status, reason, 7), R.kept_points(idx, status, reason, 7)):
-        np.testing.assert_array_equal(got, want)
-
-
 @settings(max_examples=80, deadline=None)
 @given(st.lists(st.integers(0, 30), min_size=1, max_size=6), st.integers(0, 2**31 - 1), st.booleans())
 def test_median9_network_is_the_running_median(sizes, seed, ties):

@@ -775,6 +775,19 @@ _METHOD_CODE = {"steger": _k.STEGER, "gaussian": _k.GAUSSIAN, "parabolic": _k.PA
 
 
 # ---------------------------------------------------------------------- detector
+def search_columns(options: LineDetectOptions, n_cols: int) -> tuple[int, int]:
+    """The columns ``[c0, c1)`` the detector searches (across the line): the whole width, or
+    ``options.search_range`` rounded outward and clipped to the image.
+
+    >>> search_columns(LineDetectOptions(search_range=(10.5, 99.2)), 64)
+    (10, 64)
+    """
+    if options.search_range is None:
+        return 0, n_cols
+    return (max(int(math.floor(options.search_range[0])), 0),
+            min(int(math.ceil(options.search_range[1])) + 1, n_cols))
+
+
 def detect_line(image: np.ndarray, weights: np.ndarray | None, options: LineDetectOptions = LineDetectOptions(),
                 white: np.ndarray | None = None, ambient_share: np.ndarray | None = None) -> LineDetection:
     """Detect the laser line in a pattern frame: one sub-pixel centre per scan line.
@@ -850,11 +863,7 @@ def detect_line(image: np.ndarray, weights: np.ndarray | None, options: LineDete
     Rs = (gs0.shape[0] - 1) // 2
 
     # coarse pass
-    if opt.search_range is not None:
-        c0 = max(int(math.floor(opt.search_range[0])), 0)
-        c1 = min(int(math.ceil(opt.search_range[1])) + 1, L)
-    else:
-        c0, c1 = 0, L
+    c0, c1 = search_columns(opt, L)
     if c1 - c0 < 8:
         raise ValueError(f"search_range: leaves fewer than 8 px to search in an image {L} px across")
     step = int(opt.coarse_step)

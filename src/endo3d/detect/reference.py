@@ -69,7 +69,7 @@ import numpy as np
 
 from endo3d.detect.line import (_FWHM, _SIGMA_FLOOR_PX, _SIGMA_GAIN, _SPECKLE_ROWS, LineDetection,
                                 LineDetectOptions, _default_saturation, _kernel_set, clutter_level,
-                                estimate_ambient_share, realised_scatter_px, signal_coefficients)
+                                estimate_ambient_share, realised_scatter_px, search_columns, signal_coefficients)
 
 # method codes (the order of line.METHODS) and reason codes (line.REASONS), as the kernels number them
 STEGER, GAUSSIAN, PARABOLIC, COG = 0, 1, 2, 3
@@ -208,19 +208,21 @@ def coarse_track(v: np.ndarray, u: np.ndarray, ok: np.ndarray, seed: np.ndarray,
     m = idx.size
     if m < 2:
         return out
-    nxt = np.full(m, -1)
-    for a in range(m):
-        for b in range(a + 1, min(a + max_skip + 2, m)):
-            if idx[b] - idx[a] > 1 + max_skip:
-                break
-            if abs(u[idx[b]] - u[idx[a]]) <= max_span:
-                nxt[a] = b
-                break
-    # each peak's track: that of its successor (processed from the last peak back)
-    track = np.arange(m)
-    for k in range(m - 1, -1, -1):
-        if nxt[k] >= 0:
-            track[k] = track[nxt[k]]
+    # the links: for each accepted peak a, the first of the next max_skip + 1 accepted peaks that is
+    # close enough in rows and in u (the accepted peaks are in row order)
+    a = np.arange(m)[:, None]
+    b = a + np.arange(1, max_skip + 2)[None, :]
+    inside = b < m
+    bb = np.minimum(b, m - 1)
+    near = inside & (idx[bb] - idx[a] <= 1 + max_skip) & (np.abs(u[idx[bb]] - u[idx[a]]) <= max_span)
+    nxt = np.where(near.any(axis=1), bb[np.arange(m), np.argmax(near, axis=1)], -1)
+    # each peak's track: the last peak its chain of links reaches (pointer jumping; links go forward)
+    track = np.where(nxt >= 0, nxt, np.arange(m))
+    while True:
+        jumped = track[track]
+        if np.array_equal(jumped, track):
+            break
+        track = jumped
     for t in np.unique(track):
         members = idx[track == t]
         seeded = v[members[seed[members]]]
@@ -974,11 +976,7 @@ def detect_line(image: np.ndarray, weights: np.ndarray | None, options: LineDete
     Rs = (gs0.shape[0] - 1) // 2
 
     # coarse pass, and the coarse peaks that make the line's track
-    if opt.search_range is not None:
-        c0 = max(int(math.floor(opt.search_range[0])), 0)
-        c1 = min(int(math.ceil(opt.search_range[1])) + 1, L)
-    else:
-        c0, c1 = 0, L
+    c0, c1 = search_columns(opt, L)
     step = int(opt.coarse_step)
     n_c = max((M - step // 2 + step - 1) // step, 1)
     dbin = max(1, int(round(1.3 * sig)))

@@ -363,8 +363,8 @@ def epipolar_dircos_of_pixel(
 
     Returns
     -------
-    ndarray, shape (n, 2)
-        ``(alpha, beta)`` per sample; ``NaN`` where the pixel has no forward ray or the projector
+    alpha_beta : (n, 2) float64
+        The projector's direction cosines per sample; ``NaN`` where the pixel has no forward ray or the projector
         cannot see the point.
 
     Examples

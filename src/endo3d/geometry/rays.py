@@ -359,13 +359,11 @@ class ConeSurface:
 
         Parameters
         ----------
-        points : array_like, shape (N, 3)
-            Points, mm.
+        points : (N, 3) array_like, mm
 
         Returns
         -------
-        ndarray, shape (N,)
-            Residual, mm.
+        residual : (N,) float64, mm
         """
         v = np.asarray(points, dtype=np.float64) - self.apex
         h = v @ self.axis

@@ -305,7 +305,8 @@ def hit_cylinder(O: np.ndarray, D: np.ndarray, p0: np.ndarray, a: np.ndarray, L:
         Unit axis from p0 to the other end.
     L : float, mm
         Length.
-    radius : float, mm
+    radius : float
+        The shaft's radius, mm.
 
     Returns
     -------
