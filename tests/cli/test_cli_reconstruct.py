@@ -17,14 +17,8 @@ runner = CliRunner()
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def calibrated(coded_calibration):
+def test_calibration_recovers_the_projector(coded_calibration):
     root, s, sysj, _ = coded_calibration
-    return root, s, sysj
-
-
-def test_calibration_recovers_the_projector(calibrated):
-    root, s, sysj = calibrated
     data = json.loads(sysj.read_text())
     assert data["pattern"]["name"] == "direct" and data["pattern"]["n_stripes"] == 37
     truth = json.loads((s / "device.json").read_text())["projector"]["t_mm"]
@@ -33,8 +27,8 @@ def test_calibration_recovers_the_projector(calibrated):
     assert (root / "system_report" / "index.html").exists()
 
 
-def test_reconstruct_writes_points_depth_and_mesh_close_to_the_truth(calibrated):
-    root, s, sysj = calibrated
+def test_reconstruct_writes_points_depth_and_mesh_close_to_the_truth(coded_calibration):
+    root, s, sysj, _ = coded_calibration
     out = root / "rec"
     r = runner.invoke(app, ["reconstruct", "--system", str(sysj), str(s / "scenes"), "-o", str(out)])
     assert r.exit_code == 0, r.output
@@ -62,8 +56,8 @@ def test_reconstruct_writes_points_depth_and_mesh_close_to_the_truth(calibrated)
     assert mesh["faces"].shape[0] > 1000 and "colors" in mesh
 
 
-def test_reconstruct_refusals_and_bad_input(calibrated, tmp_path):
-    root, s, sysj = calibrated
+def test_reconstruct_refusals_and_bad_input(coded_calibration, tmp_path):
+    root, s, sysj, _ = coded_calibration
     # the white-light frame in place of the pattern frame: no stripe decoded, an empty result with
     # the reason and a non-zero exit
     img = read_image(s / "scenes" / "plane_30mm" / "pattern.png")

@@ -44,6 +44,7 @@ from endo3d.sim.scene import (
     StepEdge,
     _scene_table,
     cast_rays,
+    kernel_entry,
 )
 
 # Float64 ray casting: the reference does the kernels' operations in the same order without
@@ -79,10 +80,7 @@ def _unit(v) -> np.ndarray:
 
 
 def _kernel_entry(kind, P, O, D):
-    t = np.empty(D.shape[0])
-    n = np.empty((D.shape[0], 3))
-    _k.entry_prim(np.ascontiguousarray(O), np.ascontiguousarray(D), kind, P, O.shape[0] == 1, t, n)
-    return t, n
+    return kernel_entry(kind, P, O, D)
 
 
 def _assert_hits_equal(t_k, n_k, t_r, n_r, what=""):

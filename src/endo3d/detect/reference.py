@@ -345,23 +345,14 @@ def flank_fit(y: np.ndarray, share: np.ndarray, wl: int, wh: int, k: int, xl: fl
             if not share[u] > 0.1 and not y[u] < 0.08 * A]
     if not any(u < k for u in cols) or not any(u >= k for u in cols) or len(cols) < 3:
         return math.nan
-    # the normal equations of the weighted fit, summed column by column (the kernels' order)
-    s = np.zeros(5)
-    t = np.zeros(3)
-    for u in cols:
-        x = float(u - k)
-        w = float(y[u]) * float(y[u])
-        ly = math.log(y[u])
-        s += [w, w * x, w * x * x, w * x * x * x, w * x * x * x * x]
-        t += [w * ly, w * ly * x, w * ly * x * x]
-    s0, s1, s2, s3, s4 = s
-    t0, t1, t2 = t
-    # Cramer's rule, written as the kernels write it (np.linalg.solve would round differently)
-    det = s0 * (s2 * s4 - s3 * s3) - s1 * (s1 * s4 - s3 * s2) + s2 * (s1 * s3 - s2 * s2)
-    if det == 0:
+    # log y = c0 + c1 x + c2 x^2 with weights y^2 (least squares on rows scaled by y); the kernel
+    # solves the same normal equations by Cramer's rule, so the centres agree to rounding
+    yc = y[cols].astype(np.float64)
+    x = np.asarray(cols, np.float64) - k
+    V = np.vander(x, 3, increasing=True)
+    (c0, c1, c2), _, rank, _ = np.linalg.lstsq(V * yc[:, None], np.log(yc) * yc, rcond=None)
+    if rank < 3:
         return math.nan
-    c1 = (s0 * (t1 * s4 - s3 * t2) - t0 * (s1 * s4 - s3 * s2) + s2 * (s1 * t2 - t1 * s2)) / det
-    c2 = (s0 * (s2 * t2 - t1 * s3) - s1 * (s1 * t2 - t1 * s2) + t0 * (s1 * s3 - s2 * s2)) / det
     if not c2 < 0:
         return math.nan
     sig = math.sqrt(-0.5 / c2)

@@ -316,8 +316,7 @@ def epipole_px(camera: CameraLike, projector: ProjectorLike) -> FloatArray:
     --------
     >>> import numpy as np
     >>> from types import SimpleNamespace
-    >>> cam = SimpleNamespace(project=lambda X: (500.0 * X[:, :2] / X[:, 2:3] + 320.0,
-    ...                                          X[:, 2] > 0))
+    >>> cam = SimpleNamespace(project=lambda X: (500.0 * X[:, :2] / X[:, 2:3] + 320.0, X[:, 2] > 0))
     >>> epipole_px(cam, SimpleNamespace(t_cam_from_proj=np.array([5.0, 0.0, 1.0]))).tolist()
     [2820.0, 320.0]
     >>> epipole_px(cam, SimpleNamespace(t_cam_from_proj=np.array([5.0, 0.0, -1.0]))).tolist()
@@ -356,10 +355,8 @@ def epipolar_dircos_of_pixel(
         Has ``dircos_from_cam``.
     uv : array_like, shape (2,)
         Distorted pixel (u, v).
-    depth_min_mm, depth_max_mm : float
-        Camera depth range, mm, ``0 < depth_min_mm < depth_max_mm``.
-    n : int, default 64
-        Number of samples (at least 2).
+    depth_min_mm, depth_max_mm, n :
+        The camera depth range (mm) and the number of samples, as for :func:`epipolar_curve_px`.
 
     Returns
     -------

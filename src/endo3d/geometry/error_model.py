@@ -123,14 +123,9 @@ def relative_depth_error(
 
     Parameters
     ----------
-    depth_mm : float or array_like
-        Working depth ``z``, mm, > 0.
-    baseline_mm : float or array_like
-        Baseline ``d``, mm, > 0.
-    focal_px : float or array_like
-        Focal length ``f``, pixels, > 0.
-    sigma_px : float or array_like
-        Pixel error ``sigma``, pixels, >= 0.
+    depth_mm, baseline_mm, focal_px, sigma_px : float or array_like
+        ``z`` (mm), ``d`` (mm), ``f`` (pixels) and ``sigma`` (pixels), as for
+        :func:`depth_error_mm`.
 
     Returns
     -------
@@ -245,14 +240,9 @@ def lateral_error_mm(
 
     Parameters
     ----------
-    depth_mm : float or array_like
-        Working depth ``z``, mm, > 0.
-    baseline_mm : float or array_like
-        Baseline ``d``, mm, > 0.
-    focal_px : float or array_like
-        Focal length ``f``, pixels, > 0.
-    sigma_px : float or array_like
-        Pixel error ``sigma``, pixels, >= 0.
+    depth_mm, baseline_mm, focal_px, sigma_px : float or array_like
+        ``z`` (mm), ``d`` (mm), ``f`` (pixels) and ``sigma`` (pixels), as for
+        :func:`depth_error_mm`.
     x_px : float or array_like
         Pixel offset of the point from the principal point (along the baseline), pixels.
 

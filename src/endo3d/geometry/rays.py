@@ -157,10 +157,8 @@ def intersect_ray_cone(
 
     Parameters
     ----------
-    origins : array_like, shape (3,) or (N, 3)
-        Ray origins, mm.
-    dirs : array_like, shape (N, 3)
-        Ray directions, any non-zero length.
+    origins, dirs :
+        The rays, as for :func:`intersect_ray_plane`.
     apex : array_like, shape (3,)
         Cone apex (the projector centre), mm.
     axis : array_like, shape (3,)
@@ -399,10 +397,8 @@ def intersect_ray_surface(
 
     Parameters
     ----------
-    origins : array_like, shape (3,) or (N, 3)
-        Ray origins, mm.
-    dirs : array_like, shape (N, 3)
-        Ray directions, any non-zero length.
+    origins, dirs :
+        The rays, as for :func:`intersect_ray_plane`.
     residual_fn : callable
         Vectorised ``f(points (M, 3)) -> (M,)``, continuous along the rays.
     t_min, t_max : float or array_like, shape (N,)

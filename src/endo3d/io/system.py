@@ -183,16 +183,23 @@ class PatternEntry(_M):
     fingerprint: str = Field(min_length=8)
 
 
-class SystemFile(_M):
-    """``system.json``: a calibrated device (camera, laser, projector, stripes, depth range), versioned;
-    see docs/formats.md. Read with :func:`load_system`, written with :func:`save_system`."""
+class _CalibrationFile(_M):
+    """The head that ``system.json`` and ``camera.json`` share: which file it is (``kind``, set by
+    each; the keys keep this order in the files), its version and writer, the image size and camera."""
 
-    kind: Literal["endo3d-system"] = SYSTEM_KIND
+    kind: str
     version: int
     generator: str = ""
     created: str = ""
     image_size: tuple[int, int]
     camera: CameraEntry
+
+
+class SystemFile(_CalibrationFile):
+    """``system.json``: a calibrated device (camera, laser, projector, stripes, depth range), versioned;
+    see docs/formats.md. Read with :func:`load_system`, written with :func:`save_system`."""
+
+    kind: Literal["endo3d-system"] = SYSTEM_KIND
     laser: LaserEntry
     pattern: PatternEntry
     stripes: list[StripeEntry] = Field(min_length=1)
@@ -291,16 +298,11 @@ CAMERA_KIND = "endo3d-camera"
 CAMERA_FILE_VERSION = 1
 
 
-class CameraFile(_M):
+class CameraFile(_CalibrationFile):
     """``camera.json`` (``endo3d calibrate --camera-only``): a calibrated camera on its own, to be
     reused by a later laser or stripe calibration (``--camera camera.json``)."""
 
     kind: Literal["endo3d-camera"] = CAMERA_KIND
-    version: int
-    generator: str = ""
-    created: str = ""
-    image_size: tuple[int, int]
-    camera: CameraEntry
     quality: dict[str, float | int | str] = {}
     warnings: list[str] = []
 

@@ -224,67 +224,6 @@ def _hit_cylinder(ox, oy, oz, dx, dy, dz, p0x, p0y, p0z, ax, ay, az, L, rad):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def entry_prim(O, D, kind, P, cull, t_out, n_out):
-    """Entry parameter and outward normal of every ray (O (1|N, 3), D (N, 3)) into the one primitive
-    of ``kind`` whose parameters start at row 0 of P (a capsule's end spheres follow it)."""
-    n = D.shape[0]
-    per_ray = O.shape[0] > 1
-    pre_t = np.empty((1, 1))
-    pre_n = np.empty((1, 1, 3))
-    for i in range(n):
-        r = i if per_ray else 0
-        ox, oy, oz = O[r, 0], O[r, 1], O[r, 2]
-        dx, dy, dz = D[i, 0], D[i, 1], D[i, 2]
-        jr = 0
-        if kind == KIND_PLANE:
-            t = _plane_t(ox, oy, oz, dx, dy, dz, P[jr, PLANE_NORMAL], P[jr, PLANE_NORMAL + 1],
-                         P[jr, PLANE_NORMAL + 2], P[jr, PLANE_POINT], P[jr, PLANE_POINT + 1], P[jr, PLANE_POINT + 2])
-            nx, ny, nz = -P[jr, PLANE_NORMAL], -P[jr, PLANE_NORMAL + 1], -P[jr, PLANE_NORMAL + 2]
-        elif kind == KIND_ELLIPSOID:
-            t, nx, ny, nz = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P[jr, ELL_CENTRE], P[jr, ELL_CENTRE + 1],
-                                           P[jr, ELL_CENTRE + 2], P[jr, ELL_ROT], P[jr, ELL_ROT + 1],
-                                           P[jr, ELL_ROT + 2], P[jr, ELL_ROT + 3], P[jr, ELL_ROT + 4],
-                                           P[jr, ELL_ROT + 5], P[jr, ELL_ROT + 6], P[jr, ELL_ROT + 7],
-                                           P[jr, ELL_ROT + 8], P[jr, ELL_INV_RADII], P[jr, ELL_INV_RADII + 1],
-                                           P[jr, ELL_INV_RADII + 2], P[jr, ELL_BOUND], cull)
-        elif kind == KIND_LUMEN:
-            t, nx, ny, nz = _hit_lumen(ox, oy, oz, dx, dy, dz, P[jr, LUMEN_AXIS], P[jr, LUMEN_AXIS + 1],
-                                       P[jr, LUMEN_AXIS + 2], P[jr, LUMEN_POINT], P[jr, LUMEN_POINT + 1],
-                                       P[jr, LUMEN_POINT + 2], P[jr, LUMEN_RADIUS])
-        elif kind == KIND_STEP:
-            t, nx, ny, nz = _hit_step(ox, oy, oz, dx, dy, dz, P[jr, STEP_NORMAL], P[jr, STEP_NORMAL + 1],
-                                      P[jr, STEP_NORMAL + 2], P[jr, STEP_DIR], P[jr, STEP_DIR + 1],
-                                      P[jr, STEP_DIR + 2], P[jr, STEP_POINT], P[jr, STEP_POINT + 1],
-                                      P[jr, STEP_POINT + 2], P[jr, STEP_HEIGHT], P[jr, STEP_RAISED],
-                                      P[jr, STEP_RAISED + 1], P[jr, STEP_RAISED + 2])
-        elif kind == KIND_CAPSULE:
-            if cull and not _cull_sphere(ox, oy, oz, dx, dy, dz, P[jr, CAP_MID], P[jr, CAP_MID + 1],
-                                         P[jr, CAP_MID + 2], P[jr, CAP_BOUND]):
-                t, nx, ny, nz = _INF, _NAN, _NAN, _NAN
-            else:
-                t, nx, ny, nz = _hit_cylinder(ox, oy, oz, dx, dy, dz, P[jr, CAP_P0], P[jr, CAP_P0 + 1],
-                                              P[jr, CAP_P0 + 2], P[jr, CAP_AXIS], P[jr, CAP_AXIS + 1],
-                                              P[jr, CAP_AXIS + 2], P[jr, CAP_LENGTH], P[jr, CAP_RADIUS])
-                for js in range(jr + 1, jr + 3):  # the end spheres
-                    t1, n1x, n1y, n1z = _hit_ellipsoid(ox, oy, oz, dx, dy, dz, P[js, ELL_CENTRE],
-                                                       P[js, ELL_CENTRE + 1], P[js, ELL_CENTRE + 2], P[js, ELL_ROT],
-                                                       P[js, ELL_ROT + 1], P[js, ELL_ROT + 2], P[js, ELL_ROT + 3],
-                                                       P[js, ELL_ROT + 4], P[js, ELL_ROT + 5], P[js, ELL_ROT + 6],
-                                                       P[js, ELL_ROT + 7], P[js, ELL_ROT + 8], P[js, ELL_INV_RADII],
-                                                       P[js, ELL_INV_RADII + 1], P[js, ELL_INV_RADII + 2],
-                                                       P[js, ELL_BOUND], cull)
-                    if t1 < t:
-                        t, nx, ny, nz = t1, n1x, n1y, n1z
-        else:
-            k = int(P[jr, PRE_INDEX])
-            t, nx, ny, nz = pre_t[k, i], pre_n[k, i, 0], pre_n[k, i, 1], pre_n[k, i, 2]
-        t_out[i] = t
-        n_out[i, 0] = nx
-        n_out[i, 1] = ny
-        n_out[i, 2] = nz
-
-
-@numba.njit(cache=True, error_model="numpy")
 def cast_scene(O, D, kinds, rows, P, pre_t, pre_n, t_out, n_out, prim_out):
     """First surface along each ray: the smallest entry over the primitives (earlier ones win ties).
 
@@ -677,6 +616,12 @@ ShadeColours = namedtuple("ShadeColours", "lw tissue metal_rgb vessel_rgb")
 ShadeScales = namedtuple("ShadeScales", "spec_on spec_gain ref_mm white_scale snr laser_scale")
 
 
+@numba.njit(cache=True, inline="always")
+def _grow_box(r0, r1, c0, c1, v, u):
+    """The box (rows r0..r1, columns c0..c1) grown to hold pixel (u, v)."""
+    return min(r0, v), max(r1, v), min(c0, u), max(c1, u)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def render_shade(hits, films, texture, colours, scales, white_out, laser_out, bbox):
     """Second per-pixel pass: albedo (texture, vessels, metal), wet and liquid specular strengths,
@@ -829,14 +774,7 @@ def render_shade(hits, films, texture, colours, scales, white_out, laser_out, bb
                         lz = a_l * e_i + spec_gain * sl[u] * e_i * (c64 * c16)  # ch^80
                         lo[u] = np.float32(np.float32(lz) * laser_scale) * snr
             if lo[u] > 0.0:
-                if v < r0:
-                    r0 = v
-                if v > r1:
-                    r1 = v
-                if u < c0:
-                    c0 = u
-                if u > c1:
-                    c1 = u
+                r0, r1, c0, c1 = _grow_box(r0, r1, c0, c1, v, u)
     bbox[0] = r0
     bbox[1] = r1
     bbox[2] = c0
@@ -1397,14 +1335,7 @@ def board_shade(tex, offs, hs, ws, xb, yb, foot, margin_mm, tpm, lim, bw, bh, ba
                 lo[u] = er[u] * alb[u] * laser_scale
             for u in range(W):
                 if lo[u] > 0.0:
-                    if v < r0:
-                        r0 = v
-                    if v > r1:
-                        r1 = v
-                    if u < c0:
-                        c0 = u
-                    if u > c1:
-                        c1 = u
+                    r0, r1, c0, c1 = _grow_box(r0, r1, c0, c1, v, u)
     bbox[0] = r0
     bbox[1] = r1
     bbox[2] = c0

@@ -19,8 +19,8 @@ from endo3d.io.board import Board
 from endo3d.sim import _kernels as _k
 from endo3d.sim.device import DeviceSpec
 from endo3d.sim.render import (REF_DISTANCE_MM, RenderOptions, _blank_outside, _blur_plan, _crop_box, _defocus_circle,
-                               _defocus_sigma, _frame_readout, _optics, _optics_pad, _pattern_args, channel_response,
-                               illumination_map, laser_gain, speckle_field)
+                               _defocus_sigma, _frame_readout, _optics, _optics_pad, _pattern_args, _speckled_crop,
+                               channel_response, illumination_map, laser_gain)
 
 PAPER_ALBEDO = 0.85
 INK_ALBEDO = 0.05
@@ -173,15 +173,7 @@ def render_board(device: DeviceSpec, camera: Camera, board: Board, tex: BoardTex
             sigma, smin, smax = _defocus_circle(device, camera, dist)
         plan = _blur_plan(sigma, smin, smax)
     box = _crop_box(bbox, _optics_pad(plan, None), H, W) if pat_on else None
-    laser_crop = None
-    if pat_on:
-        if options.speckle:
-            c = device.laser.speckle_contrast if options.speckle_contrast is None else options.speckle_contrast
-            S = speckle_field((H, W), device.laser.speckle_grain_px, c, rng)
-        if box is not None:
-            laser_crop = np.ascontiguousarray(laser[box[0]:box[1], box[2]:box[3]])
-            if options.speckle and c > 0:
-                _k.multiply_speckle(laser_crop, S, box[0], box[2])
+    laser_crop = _speckled_crop(laser, box, device, options, rng) if pat_on else None
     white_lin, laser_crop = _optics(white_lin, laser_crop, box, plan, None)
     vig = illumination_map(camera, device, options)
     lcoef = channel_response(device.laser.wavelength_nm).astype(np.float32) if pat_on else np.zeros(3, np.float32)

@@ -21,7 +21,8 @@ The stages, and the kernel each function mirrors (``_kernels.<name>``):
    :mod:`endo3d.sim._kernels`, written by ``sim.scene``'s ``_kernel_table`` methods):
    :func:`plane_t` (``_plane_t``), :func:`hit_ellipsoid` (``_hit_ellipsoid``), :func:`hit_lumen`
    (``_hit_lumen``), :func:`hit_step` (``_hit_step``), :func:`hit_cylinder` (``_hit_cylinder``),
-   :func:`hit_capsule` (the capsule branch of ``entry_prim``), :func:`entry_prim` (``entry_prim``),
+   :func:`hit_capsule` (the capsule branch of ``cast_scene``), :func:`entry_prim` (``cast_scene``
+   on one primitive, :func:`endo3d.sim.scene.kernel_entry`),
    :func:`cast_scene` (``cast_scene``) and :func:`cast_rays` (``sim.scene.cast_rays`` with the
    reference throughout, bumpy walls included);
 2. the pattern light: :func:`pattern_light` (``pattern_light``);
@@ -205,6 +206,17 @@ def _radial(q: np.ndarray, a: np.ndarray) -> np.ndarray:
     return q - _dot(q, a)[:, None] * a
 
 
+def _radial_quadratic(O: np.ndarray, D: np.ndarray, p: np.ndarray, a: np.ndarray, radius: float):
+    """``A t^2 + 2 B t + C = 0`` for the ray o + t d at ``radius`` from the axis through ``p`` along
+    ``a`` (unit): the coefficients A, B (N,) and the discriminant ``B^2 - A C`` (N,)."""
+    q = _radial(O - p, a)
+    u = _radial(D, a)
+    A = _dot(u, u)
+    B = _dot(u, q)
+    C = _dot(q, q) - radius * radius
+    return A, B, B * B - A * C
+
+
 def hit_lumen(O: np.ndarray, D: np.ndarray, a: np.ndarray, p: np.ndarray, radius: float):
     """Entry into the tissue *outside* an infinite cylinder, from inside it (``_kernels._hit_lumen``).
 
@@ -229,12 +241,7 @@ def hit_lumen(O: np.ndarray, D: np.ndarray, a: np.ndarray, p: np.ndarray, radius
     normal : (N, 3) float64
         Unit normal pointing toward the axis (out of the tissue), NaN where missed.
     """
-    q = _radial(O - p, a)
-    u = _radial(D, a)
-    A = _dot(u, u)
-    B = _dot(u, q)
-    C = _dot(q, q) - radius * radius
-    disc = B * B - A * C
+    A, B, disc = _radial_quadratic(O, D, p, a, radius)
     with np.errstate(divide="ignore", invalid="ignore"):
         t = (-B + np.sqrt(np.maximum(disc, 0.0))) / A
     t = _miss(t, (disc > 0.0) & (A > 1e-15) & (t > 0.0))
@@ -315,12 +322,7 @@ def hit_cylinder(O: np.ndarray, D: np.ndarray, p0: np.ndarray, a: np.ndarray, L:
     normal : (N, 3) float64
         Outward unit (radial) normal, NaN where missed.
     """
-    q = _radial(O - p0, a)
-    u = _radial(D, a)
-    A = _dot(u, u)
-    B = _dot(u, q)
-    C = _dot(q, q) - radius * radius
-    disc = B * B - A * C
+    A, B, disc = _radial_quadratic(O, D, p0, a, radius)
     ok = (disc > 0.0) & (A > 1e-15)
     with np.errstate(divide="ignore", invalid="ignore"):
         tc = (-B - np.sqrt(np.maximum(disc, 0.0))) / A
@@ -364,7 +366,7 @@ def hit_capsule(O: np.ndarray, D: np.ndarray, P: np.ndarray):
 
 
 def entry_prim(O: np.ndarray, D: np.ndarray, kind: int, P: np.ndarray, pre_t=None, pre_n=None):
-    """Entry parameter and outward normal of rays into one primitive (``_kernels.entry_prim``).
+    """Entry parameter and outward normal of rays into one primitive (``sim.scene.kernel_entry``).
 
     Parameters
     ----------

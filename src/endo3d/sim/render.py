@@ -526,6 +526,23 @@ def _frame_readout(white: np.ndarray, wcoef, laser: np.ndarray | None, box, lcoe
     return out_u8 if quantize else out_f
 
 
+def _speckled_crop(laser: np.ndarray, box, device: DeviceSpec, options: RenderOptions,
+                   rng: np.random.Generator) -> np.ndarray | None:
+    """The laser image (H, W) float32 cropped to ``box`` (rows r0:r1, columns c0:c1; None: no
+    light, no crop) and multiplied by the speckle pattern. The speckle field is drawn from ``rng``
+    whenever ``options.speckle`` is on, box or not, so that the frame's later noise is the same."""
+    S, contrast = None, 0.0
+    if options.speckle:
+        contrast = device.laser.speckle_contrast if options.speckle_contrast is None else options.speckle_contrast
+        S = speckle_field(laser.shape[:2], device.laser.speckle_grain_px, contrast, rng)
+    if box is None:
+        return None
+    crop = np.ascontiguousarray(laser[box[0]:box[1], box[2]:box[3]])
+    if S is not None and contrast > 0:
+        _k.multiply_speckle(crop, S, box[0], box[2])
+    return crop
+
+
 def _optics(planes: np.ndarray, laser: np.ndarray | None, box, plan: _BlurPlan | None,
             motion: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
     """Defocus blur and motion blur of white-light planes (P, H, W) and of a laser crop (at box).
@@ -665,14 +682,7 @@ def render_pair(device: DeviceSpec, projector: Projector, scene: Scene, rng: np.
         plan = _blur_plan(sigma, float(srange[0]), float(srange[1]))
         motion = _motion_kernel(scene.motion_blur_px, scene.motion_angle_deg)
     box = _crop_box(bbox, _optics_pad(plan, motion), H, W)
-    if options.speckle:
-        contrast = device.laser.speckle_contrast if options.speckle_contrast is None else options.speckle_contrast
-        S = speckle_field((H, W), device.laser.speckle_grain_px, contrast, rng)
-    laser_crop = None
-    if box is not None:
-        laser_crop = np.ascontiguousarray(laser[box[0]:box[1], box[2]:box[3]])
-        if options.speckle and contrast > 0:
-            _k.multiply_speckle(laser_crop, S, box[0], box[2])
+    laser_crop = _speckled_crop(laser, box, device, options, rng)
     white, laser_crop = _optics(white, laser_crop, box, plan, motion)
 
     vig = illumination_map(cam, device, options)

@@ -55,16 +55,35 @@ def _ellipsoid_row(centre, R: np.ndarray, radii) -> np.ndarray:
     return _rows(centre, R, 1.0 / radii, [float(np.max(radii))])
 
 
-def _kernel_entry(prim, o: np.ndarray, d: np.ndarray):
-    """``entry`` of a primitive with a numba kernel: (t (N,), normal (N, 3)), both float64."""
-    kind, P = prim._kernel_table()
+def kernel_entry(kind: int, P: np.ndarray, o: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Entry of rays into one primitive of the kernels' table (``kind``, its rows ``P``): the scene
+    caster on a scene of that primitive alone.
+
+    Parameters
+    ----------
+    kind : int — a ``KIND_*`` of :mod:`endo3d.sim._kernels`
+    P : (R, N_PARAMS) float64 — its parameter rows (a capsule's end spheres follow it)
+    o : (3,), (1, 3) or (N, 3) float64, mm — ray origins (one for all, or one per ray)
+    d : (N, 3) float64 — directions
+
+    Returns
+    -------
+    t : (N,) float64 — ray parameter of the entry, inf where the ray misses
+    normal : (N, 3) float64 — outward unit normal there, NaN where the ray misses
+    """
     O = np.ascontiguousarray(np.asarray(o, dtype=np.float64).reshape(-1, 3))
     D = np.ascontiguousarray(np.asarray(d, dtype=np.float64).reshape(-1, 3))
     t = np.empty(D.shape[0])
     n = np.empty((D.shape[0], 3))
     if D.shape[0]:
-        _k.entry_prim(O, D, kind, P, O.shape[0] == 1, t, n)
+        _k.cast_scene(O, D, np.array([kind], np.int64), np.zeros(1, np.int64), np.ascontiguousarray(P, np.float64),
+                      np.empty((1, 1)), np.empty((1, 1, 3)), t, n, np.empty(D.shape[0], np.int64))
     return t, n
+
+
+def _kernel_entry(prim, o: np.ndarray, d: np.ndarray):
+    """``entry`` of a primitive with a numba kernel: (t (N,), normal (N, 3)), both float64."""
+    return kernel_entry(*prim._kernel_table(), o, d)
 
 
 class _Prim(BaseModel):
