@@ -57,6 +57,13 @@ def ruler_calibration(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def small_coded_calibration(tmp_path_factory):
+    """The same for the direct-coded pattern at 640x360 and 10 pairs (~13 s): a valid coded system
+    for tests of the command line's checks and outputs, not of accuracy."""
+    return _simulate_and_calibrate(tmp_path_factory.mktemp("threed_small"), "direct", 640, 10, 3)
+
+
+@pytest.fixture(scope="session")
 def coded_calibration(tmp_path_factory):
     """(root, capture set, system.json, calibrate's output) of the direct-coded pattern at 1280x720."""
     return _simulate_and_calibrate(tmp_path_factory.mktemp("threed"), "direct", 1280, 16, 3)

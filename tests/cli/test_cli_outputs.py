@@ -56,8 +56,8 @@ def tiny(tmp_path_factory):
 
 
 @pytest.fixture
-def world(tmp_path, tiny, coded_calibration):
-    croot, cset, csys, _ = coded_calibration
+def world(tmp_path, tiny, small_coded_calibration):
+    croot, cset, csys, _ = small_coded_calibration
     (tmp_path / "frames").mkdir()
     shutil.copy(tiny / "S" / "scenes" / "polyp_cap_8mm" / "pattern.png", tmp_path / "frames" / "pattern.png")
     shutil.copy(tiny / "S" / "scenes" / "polyp_cap_8mm" / "white.png", tmp_path / "frames" / "white.png")
