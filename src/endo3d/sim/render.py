@@ -14,7 +14,7 @@ Radiometry (linear, in units of the sensor's full well):
 Colour: the three channels' spectral responses (smooth models of an RGB sensor's filters) weigh the
 laser wavelength, so a red, green or near-infrared laser lands in the channels it would on a real sensor.
 
-Implementation: the per-pixel work runs in numba kernels (``sim/_kernels.py``), single-threaded, in
+Implementation: the per-pixel work runs in numba kernels (``sim/_kernels/``), single-threaded, in
 two fused passes over the pixels plus one compose-and-readout pass per frame. Ray parameters and hit
 points are float64, radiometry float32. Blur and motion blur are linear, so the white light and the
 laser (a crop around the lit pixels) are blurred apart and added when a frame is read out. The
