@@ -463,7 +463,7 @@ def test_coverage_and_reach_warnings_use_the_circle():
 
 
 def test_fisheye_projection_and_its_jacobian():
-    from endo3d.calib.camera import _fisheye_project
+    from endo3d.calib.lens import _fisheye_project
 
     x = np.array([219.0, 221.0, 515.8, 389.1, 0.012, -0.003, 0.0004, -0.0001])
     cam = Camera("fisheye", 1032, 778, *x[:4], tuple(x[4:]), (515.8, 389.1, 370.0))

@@ -28,6 +28,7 @@ from endo3d.sim.render import (
     TISSUE_RGB,
     VESSEL_RGB,
     _noise_params,
+    _pupil_count,
     _pattern_args,
     channel_response,
     laser_gain,
@@ -547,7 +548,7 @@ def test_readout():
 
 def test_speckle():
     Hp, Wp, lim = 50, 72, (1.0 / (2.0 * 1.7)) ** 2
-    n = _k.pupil_count(Hp, Wp, lim)
+    n = _pupil_count(Hp, Wp, lim)
     assert n == ref.pupil_mask(Hp, Wp, lim).sum()
     z = ref.gauss_fill(np.uint64(11), 2 * n)
     field = np.empty((Hp, Wp), np.complex64)

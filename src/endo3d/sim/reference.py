@@ -37,7 +37,7 @@ The stages, and the kernel each function mirrors (``_kernels.<name>``):
    :func:`gauss_fill` (``gauss_fill``),
    :func:`readout` (``_readout``), :func:`readout_flat` (``readout_flat``),
    :func:`compose_readout` (``compose_readout``), and the speckle: :func:`pupil_mask`
-   (``pupil_count``), :func:`fill_pupil` (``fill_pupil``), :func:`speckle_from_field`
+   (``sim.render._pupil_count``), :func:`fill_pupil` (``fill_pupil``), :func:`speckle_from_field`
    (``speckle_from_field``), :func:`multiply_speckle` (``multiply_speckle``);
 5. calibration boards: :func:`board_pass` (``board_pass``), :func:`board_footprint`
    (``board_footprint``), :func:`sample_mip` (``_sample_points``, ``sample_mip``),
@@ -1182,7 +1182,7 @@ def compose_readout(white, wcoef, laser, lr0, lc0, lcoef, has_laser, vig, has_vi
 
 def pupil_mask(Hp: int, Wp: int, lim: float) -> np.ndarray:
     """(Hp, Wp) bool: the FFT frequencies (``np.fft.fftfreq`` order) with fx^2 + fy^2 <= lim
-    (``_kernels.pupil_count`` counts them): the imaging aperture in the frequency domain."""
+    (``sim.render._pupil_count`` counts them): the imaging aperture in the frequency domain."""
     fy = np.fft.fftfreq(Hp)[:, None]
     fx = np.fft.fftfreq(Wp)[None, :]
     return fx * fx + fy * fy <= lim

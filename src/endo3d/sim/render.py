@@ -426,7 +426,10 @@ def motion_blur(img: np.ndarray, length_px: float, angle_deg: float) -> np.ndarr
 
 @lru_cache(maxsize=32)
 def _pupil_count(Hp: int, Wp: int, lim: float) -> int:
-    return int(_k.pupil_count(Hp, Wp, lim))
+    # the FFT's frequencies (numpy's order) inside the aperture; _k.fill_pupil fills them in this order
+    fy = np.fft.fftfreq(Hp)[:, None]
+    fx = np.fft.fftfreq(Wp)[None, :]
+    return int(np.count_nonzero(fx ** 2 + fy ** 2 <= lim))
 
 
 def speckle_field(shape: tuple[int, int], grain_px: float, contrast: float, rng: np.random.Generator) -> np.ndarray:

@@ -11,7 +11,7 @@ import math
 import numba
 import numpy as np
 
-from endo3d.sim._kernels.shade import _grow_box
+from endo3d.sim._kernels.shade import _grow_box, _store_box
 
 
 # ====================================================================== calibration boards
@@ -234,7 +234,4 @@ def board_shade(tex, offs, hs, ws, xb, yb, foot, margin_mm, tpm, lim, bw, bh, ba
             for u in range(W):
                 if lo[u] > 0.0:
                     r0, r1, c0, c1 = _grow_box(r0, r1, c0, c1, v, u)
-    bbox[0] = r0
-    bbox[1] = r1
-    bbox[2] = c0
-    bbox[3] = c1
+    _store_box(bbox, r0, r1, c0, c1)

@@ -93,8 +93,9 @@ def _cull_sphere(ox, oy, oz, dx, dy, dz, cx, cy, cz, rb):
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _hit_lumen(ox, oy, oz, dx, dy, dz, ax, ay, az, px, py, pz, radius):
-    """Entry into the tissue outside a cylinder: unit axis a through p, radius."""
+def _radial_quadratic(ox, oy, oz, dx, dy, dz, ax, ay, az, px, py, pz, radius):
+    """``A t^2 + 2 B t + C = 0`` where the ray o + t d is ``radius`` from the axis through p along
+    the unit a: (A, B, B^2 - A C)."""
     qx, qy, qz = ox - px, oy - py, oz - pz
     qa = qx * ax + qy * ay + qz * az
     qx, qy, qz = qx - qa * ax, qy - qa * ay, qz - qa * az
@@ -103,7 +104,13 @@ def _hit_lumen(ox, oy, oz, dx, dy, dz, ax, ay, az, px, py, pz, radius):
     A = ux * ux + uy * uy + uz * uz
     B = ux * qx + uy * qy + uz * qz
     C = qx * qx + qy * qy + qz * qz - radius * radius
-    disc = B * B - A * C
+    return A, B, B * B - A * C
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _hit_lumen(ox, oy, oz, dx, dy, dz, ax, ay, az, px, py, pz, radius):
+    """Entry into the tissue outside a cylinder: unit axis a through p, radius."""
+    A, B, disc = _radial_quadratic(ox, oy, oz, dx, dy, dz, ax, ay, az, px, py, pz, radius)
     t = _INF
     if disc > 0.0 and A > 1e-15:
         t = (-B + math.sqrt(disc)) / A
@@ -148,15 +155,7 @@ def _hit_step(ox, oy, oz, dx, dy, dz, nx, ny, nz, sx, sy, sz, px, py, pz, h, qx,
 @numba.njit(cache=True, inline="always", error_model="numpy")
 def _hit_cylinder(ox, oy, oz, dx, dy, dz, p0x, p0y, p0z, ax, ay, az, L, rad):
     """The side of a capsule: entry into the cylinder of radius rad around p0 + s a, 0 <= s <= L."""
-    qx, qy, qz = ox - p0x, oy - p0y, oz - p0z
-    qa = qx * ax + qy * ay + qz * az
-    qx, qy, qz = qx - qa * ax, qy - qa * ay, qz - qa * az
-    da = dx * ax + dy * ay + dz * az
-    ux, uy, uz = dx - da * ax, dy - da * ay, dz - da * az
-    A = ux * ux + uy * uy + uz * uz
-    B = ux * qx + uy * qy + uz * qz
-    C = qx * qx + qy * qy + qz * qz - rad * rad
-    disc = B * B - A * C
+    A, B, disc = _radial_quadratic(ox, oy, oz, dx, dy, dz, ax, ay, az, p0x, p0y, p0z, rad)
     ok = disc > 0.0 and A > 1e-15
     tc = _INF
     tx = 0.0

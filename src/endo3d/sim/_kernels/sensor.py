@@ -11,7 +11,7 @@ import math
 import numba
 import numpy as np
 
-from endo3d.sim._kernels.shade import _HALF_32, _ONE_32, _QUARTER_32, _S11, _S3, _S5, _S7, _S9, _TWO_PI_32
+from endo3d.sim._kernels.shade import _HALF_32, _QUARTER_32, _sin_reduced32
 
 
 # ====================================================================== Gaussian random numbers
@@ -44,13 +44,7 @@ def _mix64(x):
 @numba.njit(cache=True, inline="always", error_model="numpy")
 def _sin_turns32(q):
     """sin(2 pi q) of a float32 q (turns) near [0, 1.25], by the same polynomial as :func:`_sin32`."""
-    q = q - np.floor(q + _HALF_32)
-    aq = abs(q)
-    if aq > _QUARTER_32:
-        q = (_HALF_32 - aq) if q > 0 else (aq - _HALF_32)
-    z = q * _TWO_PI_32
-    z2 = z * z
-    return z * (_ONE_32 + z2 * (_S3 + z2 * (_S5 + z2 * (_S7 + z2 * (_S9 + z2 * _S11)))))
+    return _sin_reduced32(q - np.floor(q + _HALF_32))
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -83,14 +77,22 @@ def gauss_pairs(seed, start, n, out, U, M, T):
         out[2 * j + 1] = r * _sin_turns32(q)
 
 
+#: Pairs of normals drawn per block by the kernels that draw many (the scratch arrays' length).
+_GAUSS_BLOCK = 4096
+
+
+@numba.njit(cache=True, inline="always")
+def _gauss_scratch(blk):
+    """The scratch arrays of :func:`gauss_pairs` for ``blk`` pairs: U (float64), M (int64), T (float32)."""
+    return np.empty(blk), np.empty(blk, np.int64), np.empty(blk, np.float32)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def gauss_fill(seed, out):
     """out (flat float32) = standard normals of counters 0, 1, ... (two per counter)."""
     n = out.shape[0]
-    blk = 4096
-    U = np.empty(blk)
-    M = np.empty(blk, np.int64)
-    T = np.empty(blk, np.float32)
+    blk = _GAUSS_BLOCK
+    U, M, T = _gauss_scratch(blk)
     buf = np.empty(2 * blk, np.float32)
     c = 0
     for i0 in range(0, n, 2 * blk):
@@ -207,10 +209,8 @@ def _readout(s, z, noise, fw, rn2, black, gain):
 def readout_flat(sig, seed, noise, fw, rn2, black, gain, quantize, out_u8, out_f32):
     """Sensor readout of a flat float32 signal, with normals of (seed, counter) when ``noise``."""
     n = sig.shape[0]
-    blk = 4096
-    U = np.empty(blk)
-    M = np.empty(blk, np.int64)
-    T = np.empty(blk, np.float32)
+    blk = _GAUSS_BLOCK
+    U, M, T = _gauss_scratch(blk)
     z = np.zeros(2 * blk, np.float32)
     c = 0
     for i0 in range(0, n, 2 * blk):
@@ -302,22 +302,6 @@ def fill_pupil(field, lim, z):
             else:
                 field[a, b] = 0
     return j
-
-
-@numba.njit(cache=True, error_model="numpy")
-def pupil_count(Hp, Wp, lim):
-    ih = 1.0 / Hp
-    iw = 1.0 / Wp
-    nh = (Hp - 1) // 2 + 1
-    nw = (Wp - 1) // 2 + 1
-    n = 0
-    for a in range(Hp):
-        fy = (a if a < nh else a - Hp) * ih
-        for b in range(Wp):
-            fx = (b if b < nw else b - Wp) * iw
-            if fx ** 2 + fy ** 2 <= lim:
-                n += 1
-    return n
 
 
 @numba.njit(cache=True, error_model="numpy")

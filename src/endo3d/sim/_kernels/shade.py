@@ -77,17 +77,24 @@ _S11 = np.float32(-1.0 / 39916800.0)
 
 
 @numba.njit(cache=True, inline="always", error_model="numpy")
-def _sin32(x):
-    """sin of a float32, vectorisable: exact range reduction in float64, odd Taylor polynomial to x^11
-    on [-pi/2, pi/2] in float32 (error < 4e-7)."""
-    q64 = np.float64(x) * _INV_2PI
-    q = np.float32(q64 - np.floor(q64 + 0.5))  # turns, in [-1/2, 1/2]
+def _sin_reduced32(q):
+    """sin(2 pi q) of float32 turns q in [-1/2, 1/2]: folded onto [-1/4, 1/4], then the odd
+    Taylor polynomial to x^11 in float32 (shared by :func:`_sin32` and the Gaussian pairs'
+    ``_sin_turns32``)."""
     aq = abs(q)
     if aq > _QUARTER_32:
         q = (_HALF_32 - aq) if q > 0 else (aq - _HALF_32)
     z = q * _TWO_PI_32
     z2 = z * z
     return z * (_ONE_32 + z2 * (_S3 + z2 * (_S5 + z2 * (_S7 + z2 * (_S9 + z2 * _S11)))))
+
+
+@numba.njit(cache=True, inline="always", error_model="numpy")
+def _sin32(x):
+    """sin of a float32, vectorisable: exact range reduction in float64, odd Taylor polynomial to x^11
+    on [-pi/2, pi/2] in float32 (error < 4e-7)."""
+    q64 = np.float64(x) * _INV_2PI
+    return _sin_reduced32(np.float32(q64 - np.floor(q64 + 0.5)))  # turns, in [-1/2, 1/2]
 
 
 _FM = {"nsz", "arcp", "contract", "afn"}  # fast-math without assuming finite values or reassociating sums
@@ -129,6 +136,12 @@ def solid_noise_fast(X, kdirs, phases, amps):
     return out
 
 
+@numba.njit(cache=True, inline="always")
+def _zero_rows3(W):
+    """Three float32 rows of W zeros: a row's x, y, z (the shading passes' per-row scratch)."""
+    return np.zeros(W, np.float32), np.zeros(W, np.float32), np.zeros(W, np.float32)
+
+
 @numba.njit(cache=True, error_model="numpy")
 def render_prepass(rays, t, nrm, w_on, kd_w, ph_w, am_w, pat_on, R, tp, img, colmask, a0, da, b0, db, ref_mm,
                    E, on_idx, w_film, depth, sig_on, blur_px, defocus_px_mm, focus_mm, sigma, srange):
@@ -145,9 +158,7 @@ def render_prepass(rays, t, nrm, w_on, kd_w, ph_w, am_w, pat_on, R, tp, img, col
     """
     H, W = rays.shape[0], rays.shape[1]
     rows, cols = img.shape
-    xs = np.zeros(W, np.float32)
-    ys = np.zeros(W, np.float32)
-    zs = np.zeros(W, np.float32)
+    xs, ys, zs = _zero_rows3(W)
     buf = np.empty(W, np.float32)
     cb = np.empty(W)
     rb = np.empty(W)
@@ -385,6 +396,15 @@ def _grow_box(r0, r1, c0, c1, v, u):
     return min(r0, v), max(r1, v), min(c0, u), max(c1, u)
 
 
+@numba.njit(cache=True, inline="always")
+def _store_box(bbox, r0, r1, c0, c1):
+    """bbox[:] = (r0, r1, c0, c1): the lit box a shading pass hands to the optics."""
+    bbox[0] = r0
+    bbox[1] = r1
+    bbox[2] = c0
+    bbox[3] = c1
+
+
 @numba.njit(cache=True, error_model="numpy")
 def render_shade(hits, films, texture, colours, scales, white_out, laser_out, bbox):
     """Second per-pixel pass: albedo (texture, vessels, metal), wet and liquid specular strengths,
@@ -408,9 +428,7 @@ def render_shade(hits, films, texture, colours, scales, white_out, laser_out, bb
     lw, tissue, metal_rgb, vessel_rgb = colours
     spec_on, spec_gain, ref_mm, white_scale, snr, laser_scale = scales
     H, W = rays.shape[0], rays.shape[1]
-    xs = np.zeros(W, np.float32)
-    ys = np.zeros(W, np.float32)
-    zs = np.zeros(W, np.float32)
+    xs, ys, zs = _zero_rows3(W)
     tn = np.zeros(W, np.float32)
     vn = np.zeros(W, np.float32)
     cw = np.empty(W)
@@ -538,7 +556,4 @@ def render_shade(hits, films, texture, colours, scales, white_out, laser_out, bb
                         lo[u] = np.float32(np.float32(lz) * laser_scale) * snr
             if lo[u] > 0.0:
                 r0, r1, c0, c1 = _grow_box(r0, r1, c0, c1, v, u)
-    bbox[0] = r0
-    bbox[1] = r1
-    bbox[2] = c0
-    bbox[3] = c1
+    _store_box(bbox, r0, r1, c0, c1)
