@@ -7,7 +7,7 @@ change a step here first, then in the kernels, and keep the two equal. It does n
 kernels; it uses the detector's non-kernel helpers (:mod:`endo3d.detect.line`: the channel
 weights, the kernel taps, the clutter level, the realised scatter). The stripe detector
 (:mod:`endo3d.detect.stripes`) does not call these kernels (its compiled helpers live in its own
-module) and is not covered here.
+module); its reference is :mod:`endo3d.detect.stripes_reference`.
 
 Conventions: images are (rows, cols) arrays (``(H, W, C)`` with channels); a point is (u, v) =
 (column, row), px. The detector's scan axis is the rows (the line crosses each row once; the
