@@ -95,3 +95,39 @@ def real_data():
             pytest.skip(f"the real photographs (shared/data/real/{'/'.join(parts)}) are not here; set ENDO3D_SHARED")
         return p
     return find
+
+
+@pytest.fixture(scope="session")
+def coded_frames():
+    """``coded_frames(width)``: {(device, pattern, scene): (pattern frame, laser weights, camera,
+    projector, pattern)} for the default and the other device resampled to ``width``, both coded
+    patterns, a tilted wall and a polyp on a wall (seed 7); rendered once per width."""
+    from endo3d.detect.line import laser_weights_from_wavelength
+    from endo3d.patterns import builtin_pattern
+    from endo3d.sim.render import render_pair
+    from endo3d.sim.scene import Plane, Scene, Sphere
+
+    scenes = {
+        "wall": Scene(name="wall", primitives=(Plane(point=(0.0, 0.0, 30.0), normal=(0.0, 0.2, 1.0)),)),
+        "polyp": Scene(name="polyp", primitives=(Plane(point=(0.0, 0.0, 28.0), normal=(0.1, 0.0, 1.0)),
+                                                 Sphere(centre=(1.0, 0.5, 29.5), radius_mm=4.0, name="polyp"))),
+    }
+    cache: dict[int, dict] = {}
+
+    def frames(width: int) -> dict:
+        if width not in cache:
+            out = {}
+            for dname, base in (("default", default_device()), ("other", sim_device.other_device())):
+                dev = base.scaled(width, round(width * base.camera.height / base.camera.width))
+                cam = dev.camera_model()
+                w = laser_weights_from_wavelength(dev.laser.wavelength_nm)
+                for pname in ("direct", "debruijn"):
+                    pat = builtin_pattern(pname)
+                    proj = dev.projector_model(pat)
+                    for sname, scene in scenes.items():
+                        img = render_pair(dev, proj, scene, np.random.default_rng(7), camera=cam).pattern
+                        out[dname, pname, sname] = (img, w, cam, proj, pat)
+            cache[width] = out
+        return cache[width]
+    return frames
+

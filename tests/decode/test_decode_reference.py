@@ -12,46 +12,25 @@ import pytest
 
 from endo3d.decode import CodedModel, DecodeOptions, decode_stripes
 from endo3d.decode import reference
-from endo3d.detect.line import laser_weights_from_wavelength
 from endo3d.detect.stripes import detect_stripes
-from endo3d.patterns import builtin_pattern
-from endo3d.sim.device import default_device, other_device
-from endo3d.sim.render import render_pair
-from endo3d.sim.scene import Plane, Scene, Sphere
 
 EXACT = ("stripe", "stripe_id", "reason", "track_label", "track_reason", "track_best")
 CLOSE = ("confidence", "track_score", "track_posterior")
 
-SCENES = {
-    "wall": Scene(name="wall", primitives=(Plane(point=(0.0, 0.0, 30.0), normal=(0.0, 0.2, 1.0)),)),
-    "polyp": Scene(name="polyp", primitives=(Plane(point=(0.0, 0.0, 28.0), normal=(0.1, 0.0, 1.0)),
-                                             Sphere(centre=(1.0, 0.5, 29.5), radius_mm=4.0, name="polyp"))),
-}
-
-
-DEVICES = {"default": default_device().scaled(640, 360), "other": other_device().scaled(640, 360)}
+#: the keys of ``coded_frames`` (tests/conftest.py)
+KEYS = [(d, p, sc) for d in ("default", "other") for p in ("direct", "debruijn") for sc in ("wall", "polyp")]
 
 
 @pytest.fixture(scope="module")
-def frames():
-    """(device, pattern, scene) -> (detection, model), rendered once."""
-    out = {}
-    for dname, dev in DEVICES.items():
-        cam = dev.camera_model()
-        w = laser_weights_from_wavelength(dev.laser.wavelength_nm)
-        for pname in ("direct", "debruijn"):
-            pat = builtin_pattern(pname)
-            proj = dev.projector_model(pat)
-            model = CodedModel(cam, proj, pat, 1.0, (15.0, 60.0))
-            for sname, scene in SCENES.items():
-                fr = render_pair(dev, proj, scene, np.random.default_rng(7))
-                out[dname, pname, sname] = (detect_stripes(fr.pattern, w), model)
-    return out
+def frames(coded_frames):
+    """(device, pattern, scene) -> (detection, model) of the 640x360 frames."""
+    return {key: (detect_stripes(img, w), CodedModel(cam, proj, pat, 1.0, (15.0, 60.0)))
+            for key, (img, w, cam, proj, pat) in coded_frames(640).items()}
 
 
 @pytest.mark.parametrize("options", [DecodeOptions(), DecodeOptions(row_step=2, ray_grid_px=1)],
                          ids=["defaults", "every-2nd-row-per-pixel-rays"])
-@pytest.mark.parametrize("key", [(d, p, s) for d in DEVICES for p in ("direct", "debruijn") for s in SCENES],
+@pytest.mark.parametrize("key", KEYS,
                          ids="-".join)
 def test_kernels_decode_as_the_reference(frames, key, options):
     det, model = frames[key]

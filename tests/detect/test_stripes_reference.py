@@ -30,10 +30,6 @@ from endo3d.detect import stripes as S
 from endo3d.detect import stripes_reference as ref
 from endo3d.detect.line import laser_weights_from_wavelength
 from endo3d.detect.stripes import StripeDetectOptions
-from endo3d.patterns import builtin_pattern
-from endo3d.sim.device import default_device, other_device
-from endo3d.sim.render import render_pair
-from endo3d.sim.scene import Plane, Scene, Sphere
 
 RED = laser_weights_from_wavelength(650.0)
 #: the signal kernel runs with fastmath: its float32 products and sums may be fused (FMA) or
@@ -49,27 +45,14 @@ NOISE_RTOL = 1e-5
 #: anchor row (its docstring: within 1e-7 px of direct fits); the reference fits directly
 FIT_ATOL = 1e-6
 
-SCENES = {
-    "wall": Scene(name="wall", primitives=(Plane(point=(0.0, 0.0, 30.0), normal=(0.0, 0.2, 1.0)),)),
-    "polyp": Scene(name="polyp", primitives=(Plane(point=(0.0, 0.0, 28.0), normal=(0.1, 0.0, 1.0)),
-                                             Sphere(centre=(1.0, 0.5, 29.5), radius_mm=4.0, name="polyp"))),
-}
-DEVICES = {"default": default_device().scaled(320, 180), "other": other_device().scaled(320, 180)}
-KEYS = [(d, p, s) for d in DEVICES for p in ("direct", "debruijn") for s in SCENES]
+#: the keys of ``coded_frames`` (tests/conftest.py)
+KEYS = [(d, p, sc) for d in ("default", "other") for p in ("direct", "debruijn") for sc in ("wall", "polyp")]
 
 
 @pytest.fixture(scope="module")
-def rendered():
-    """(device, pattern, scene) -> (pattern frame, laser weights), rendered once."""
-    out = {}
-    for dname, dev in DEVICES.items():
-        cam = dev.camera_model()
-        w = laser_weights_from_wavelength(dev.laser.wavelength_nm)
-        for pname in ("direct", "debruijn"):
-            proj = dev.projector_model(builtin_pattern(pname))
-            for sname, scene in SCENES.items():
-                out[dname, pname, sname] = (render_pair(dev, proj, scene, np.random.default_rng(7), camera=cam).pattern, w)
-    return out
+def rendered(coded_frames):
+    """(device, pattern, scene) -> (pattern frame, laser weights) of the 320x180 frames."""
+    return {key: (img, w) for key, (img, w, *_) in coded_frames(320).items()}
 
 
 # ---------------------------------------------------------------------- hand-made frames

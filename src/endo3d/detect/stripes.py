@@ -980,6 +980,16 @@ def _fill_field(f: np.ndarray) -> np.ndarray:
     return f
 
 
+def peak_window(options: StripeDetectOptions) -> tuple[int, float]:
+    """The peak search's half window (px: a top is the highest pixel within +-half) and the largest
+    squared RMS width (px^2) of a stripe's peak.
+
+    >>> peak_window(StripeDetectOptions())
+    (3, 10.890000000000002)
+    """
+    return max(2, int(round(2 * options.line_sigma_px))), (options.max_width_factor * options.line_sigma_px) ** 2
+
+
 def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
                    options: StripeDetectOptions = StripeDetectOptions()) -> StripeDetection:
     """Detect the stripe centres of a pattern frame and link them into segments and tracks.
@@ -998,8 +1008,7 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
     opt = options
     sig = stripe_signal(image, weights, opt)
     noise = noise_sigma(sig, 8)
-    half = max(2, int(round(2 * opt.line_sigma_px)))
-    max_w2 = (opt.max_width_factor * opt.line_sigma_px) ** 2
+    half, max_w2 = peak_window(opt)
     H, W = sig.shape
     cap = H * max(W // 6, 1)
     # the threshold in the signal's float32: a float64 one would widen every pixel compared with it

@@ -76,7 +76,7 @@ from scipy.ndimage import (
 )
 
 from endo3d.detect.line import signal_coefficients
-from endo3d.detect.stripes import StripeDetection, StripeDetectOptions, ZeroOrder
+from endo3d.detect.stripes import StripeDetection, StripeDetectOptions, ZeroOrder, peak_window
 
 #: the cells (px) of the slope field that short segments borrow their end slopes from
 FIELD_CELL = 64
@@ -568,24 +568,14 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
                    options: StripeDetectOptions = StripeDetectOptions()) -> StripeDetection:
     """Detect the stripe centres of a pattern frame and link them into segments and tracks.
 
-    The reference of :func:`endo3d.detect.stripes.detect_stripes`, with its arguments and its result.
-
-    Parameters
-    ----------
-    image : (H, W, 3) or (H, W) array
-        The pattern frame (uint8, uint16 or float).
-    weights : (3,) laser colour, or None for a grey frame
-    options : StripeDetectOptions
-
-    Returns
-    -------
-    StripeDetection
+    The reference of :func:`endo3d.detect.stripes.detect_stripes`, with its arguments (the pattern
+    frame, the laser colour or None for a grey frame, the options) and its result, a
+    :class:`~endo3d.detect.stripes.StripeDetection`.
     """
     opt = options
     sig = stripe_signal(image, weights, opt)
     noise = noise_sigma(sig, 8)
-    half = max(2, int(round(2 * opt.line_sigma_px)))
-    max_w2 = (opt.max_width_factor * opt.line_sigma_px) ** 2
+    half, max_w2 = peak_window(opt)
     H, W = sig.shape
     # the threshold in the signal's float32
     u, v, amp, wid, sgm = all_peaks(sig, np.float32(opt.min_snr * noise), half, float(max_w2), noise,
