@@ -557,6 +557,7 @@ def deltille(tmp_path_factory, real_data):
     return calibrate_camera_folder(calib / "camera", CameraCalibOptions(min_views=5)), calib / "camera"
 
 
+@pytest.mark.slow  # calibrates the real 1032x778 fisheye photographs (35-60 s)
 def test_real_circular_fisheye_photographs(deltille):
     res, folder = deltille
     assert len(res.detections) == 9 and res.model == "fisheye"
