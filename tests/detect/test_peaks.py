@@ -7,6 +7,11 @@ from hypothesis import strategies as st
 from endo3d.detect.stripes import _all_peaks, _segments
 
 
+def _one_tile(noise, H, W):
+    """A noise map of one tile: the same noise everywhere."""
+    return np.full((1, 1), noise), np.array([0, H]), np.array([0, W])
+
+
 def _reference_peaks(sig, thr, half, max_w2, noise):
     """The peak rule written out pixel by pixel: a top >= thr that is >= the half pixels before it
     and > the half after it, its centre of gravity over +-half of the positive signal, kept when
@@ -42,7 +47,7 @@ def test_peaks_follow_their_definition(half, H, W, seed):
         r, u = rng.integers(0, H), rng.uniform(0, W)
         sig[r] += (6 * np.exp(-0.5 * ((np.arange(W) - u) / rng.uniform(0.7, 3)) ** 2)).astype(np.float32)
     thr, max_w2, noise = np.float32(1.5), float(rng.uniform(1, 6)), 0.3
-    u, v, a, w, sg = _all_peaks(sig, thr, half, max_w2, noise, H * W)
+    u, v, a, w, sg = _all_peaks(sig, 5.0, half, max_w2, *_one_tile(noise, H, W), H * W)  # 5 x 0.3 = 1.5
     ref = _reference_peaks(sig, thr, half, max_w2, noise)
     got = np.c_[u, v, a, w, sg]
     assert got.shape == ref.shape
@@ -52,9 +57,9 @@ def test_peaks_follow_their_definition(half, H, W, seed):
 def test_peaks_stop_at_the_capacity_and_on_narrow_rows():
     sig = np.zeros((4, 40), np.float32)
     sig[:, 10] = sig[:, 25] = 5.0
-    u, v, *_ = _all_peaks(sig, np.float32(1.0), 3, 9.0, 0.1, 3)
+    u, v, *_ = _all_peaks(sig, 10.0, 3, 9.0, *_one_tile(0.1, 4, 40), 3)
     assert u.size == 3 and (v == [0, 0, 1]).all() and np.allclose(u, [10, 25, 10])
-    assert _all_peaks(sig[:, :8], np.float32(1.0), 3, 9.0, 0.1, 10)[0].size == 0
+    assert _all_peaks(sig[:, :8], 10.0, 3, 9.0, *_one_tile(0.1, 4, 8), 10)[0].size == 0
 
 
 def _reference_segments(u, v, link_px):

@@ -8,8 +8,9 @@ from hypothesis import strategies as st
 from scipy.ndimage import median_filter, minimum_filter1d
 
 from endo3d.detect.line import laser_signal
-from endo3d.detect.stripes import (StripeDetectOptions, _local_quadratic_residuals, _window_min, detect_stripes,
-                                   group_by_label, noise_sigma, running_median, stripe_signal)
+from endo3d.detect.stripes import (NoiseMap, StripeDetectOptions, _local_quadratic_residuals, _window_min,
+                                   detect_stripes, group_by_label, noise_at, noise_map, noise_sigma,
+                                   quantisation_sigma, running_median, stripe_signal, tile_edges)
 
 
 def _opencv_signal(img, weights, opt):
@@ -70,6 +71,98 @@ def test_group_by_label_is_a_stable_sort(labels):
 def test_noise_sigma_of_white_noise():
     sig = np.random.default_rng(5).normal(0, 0.7, (400, 300)).astype(np.float32)
     assert noise_sigma(sig, 4) == pytest.approx(0.7, rel=0.03)
+
+
+def test_noise_map_of_one_tile_is_the_frames_noise():
+    sig = np.random.default_rng(6).normal(0, 0.7, (90, 130)).astype(np.float32)
+    m = noise_map(sig, 0, 8)
+    assert m.sigma.shape == (1, 1) and m.sigma[0, 0] == noise_sigma(sig, 8)
+    assert m.row_edges.tolist() == [0, 90] and m.col_edges.tolist() == [0, 130]
+
+
+@pytest.mark.parametrize("n, tile", [(1, 128), (100, 32), (1080, 128), (1920, 128), (360, 0), (17, 16)])
+def test_tile_edges_cover_the_pixels_in_near_equal_tiles(n, tile):
+    e = tile_edges(n, tile)
+    assert e[0] == 0 and e[-1] == n and np.all(np.diff(e) >= 1)
+    assert np.ptp(np.diff(e)) <= 1
+    assert e.size - 1 == (1 if tile == 0 else max(1, round(n / tile)))
+
+
+def test_noise_map_follows_a_noise_that_grows_across_the_frame():
+    """Shot noise grows with the light: a frame whose noise rises 1 -> 4 from left to right is
+    measured as such (each tile within 15 % of its true sigma), not as one middle value."""
+    rng = np.random.default_rng(7)
+    H, W = 512, 1024
+    true = np.linspace(1.0, 4.0, W)
+    sig = (rng.normal(0, 1, (H, W)) * true).astype(np.float32)
+    m = noise_map(sig, 128, 8)
+    centres = 0.5 * (m.col_edges[:-1] + m.col_edges[1:] - 1)
+    expect = np.interp(centres, np.arange(W), true)
+    assert np.all(np.abs(m.sigma / expect[None, :] - 1) < 0.15)
+    # between the outer tiles' centres the noise follows the truth, beyond them it is the outer tiles'
+    x = np.arange(0, W, 7.0)
+    got = noise_at(m, np.c_[x, np.full(x.size, 300.0)])
+    inner = (x >= centres[0]) & (x <= centres[-1])
+    assert np.all(np.abs(got[inner] / np.interp(x[inner], np.arange(W), true) - 1) < 0.15)
+    assert np.all(got[x < centres[0]] == got[0]) and np.all(got[x > centres[-1]] == got[-1])
+
+
+def test_noise_at_is_bilinear_between_tile_centres_and_flat_beyond():
+    m = NoiseMap(np.array([[1.0, 2.0], [3.0, 6.0]]), np.array([0, 10, 20]), np.array([0, 10, 20]))
+    # centres at 4.5 and 14.5 in both directions
+    uv = np.array([[4.5, 4.5], [14.5, 4.5], [4.5, 14.5], [14.5, 14.5], [9.5, 9.5], [0.0, 0.0], [19.0, 19.0]])
+    np.testing.assert_allclose(noise_at(m, uv), [1.0, 2.0, 3.0, 6.0, 3.0, 1.0, 6.0])
+
+
+def test_quantisation_sigma_of_integer_and_float_frames():
+    opt = StripeDetectOptions()
+    g = cv2.getGaussianKernel(7, 1.0).ravel()
+    q = quantisation_sigma(np.zeros((3, 3), np.uint8), None, opt)
+    assert q == pytest.approx(np.sqrt(np.sum(g ** 2) / 12.0))
+    assert quantisation_sigma(np.zeros((3, 3), np.uint16), None, opt) == q
+    assert quantisation_sigma(np.zeros((3, 3), np.float32), None, opt) == 0.0
+
+
+def test_a_dark_integer_frame_has_no_peaks():
+    """Where a frame is dark its second differences are mostly 0; without the quantisation floor
+    the noise would be ~1e-6 and every lone 1-LSB pixel a peak."""
+    rng = np.random.default_rng(8)
+    img = (rng.random((200, 300)) < 0.03).astype(np.uint8)  # sparse 1-LSB pixels on black
+    det = detect_stripes(img, None)
+    assert det.uv.shape[0] == 0 and det.n_tracks == 0
+    assert det.noise >= quantisation_sigma(img, None, StripeDetectOptions())
+
+
+def test_stripes_under_a_bright_noisy_half_give_no_false_tracks():
+    """One noise for the whole frame: a mostly dark frame with a bright, noisy band, where the
+    frame's noise is far below the band's and the band's noise comes through as peaks and tracks
+    (a steep wall close to the tip). The noise map holds each part to its own noise."""
+    rng = np.random.default_rng(9)
+    H, W = 512, 768
+    centres = np.arange(30.0, W - 20, 48.0)
+    u = np.arange(W, dtype=float)
+    prof = sum(90.0 * np.exp(-0.5 * ((u - c) / 1.5) ** 2) for c in centres)
+    img = np.repeat(prof[None], H, 0) + 2.0
+    noisy = np.zeros((H, W), bool)
+    noisy[:128] = True  # a quarter of the frame: 40 grey levels with shot-like noise
+    img[noisy] += 40.0 + rng.normal(0, 4.0, noisy.sum())
+    img[~noisy] += rng.normal(0, 0.6, (~noisy).sum())
+    img = np.clip(np.round(img), 0, 255).astype(np.uint8)
+    for tile, false_ok in ((0, False), (128, True)):
+        det = detect_stripes(img, None, StripeDetectOptions(noise_tile_px=tile))
+        on = np.min(np.abs(det.uv[:, 0][:, None] - centres[None]), axis=1) < 1.0
+        long = [i for i in det.track_indices() if i.size >= 20]
+        false_tracks = sum(1 for i in long if np.mean(on[i]) < 0.5)
+        if false_ok:
+            # (the map is bilinear between tile centres: within ~30 rows of the band's sharp edge
+            # the threshold eases towards the quiet part's, and a few noise peaks pass there)
+            assert false_tracks == 0 and np.mean(~on[det.uv[:, 1] < 96]) < 0.005
+            assert np.mean(~on[det.uv[:, 1] < 128]) < 0.05
+            # every stripe is still found in every row of the quiet part
+            quiet = det.uv[:, 1] >= 160
+            assert np.sum(on & quiet) >= 0.99 * centres.size * (H - 160)
+        else:  # the failure it fixes
+            assert np.mean(~on[det.uv[:, 1] < 128]) > 0.2
 
 
 def _stripes_frame(centres, sigma=1.5, amp=120.0, noise=1.0, shape=(120, 160), seed=0):

@@ -246,18 +246,21 @@ def test_smoothing_along_the_stripes(smooth_px, rows):
                                atol=SIGNAL_RTOL * _scale(img, RED))
 
 
-def _peaks_args(sig, opt, noise):
+def _peaks_args(sig, opt, nmap):
     half = max(2, int(round(2 * opt.line_sigma_px)))
     H, W = sig.shape
-    return np.float32(opt.min_snr * noise), half, float((opt.max_width_factor * opt.line_sigma_px) ** 2), noise, \
-        H * max(W // 6, 1)
+    return (float(opt.min_snr), half, float((opt.max_width_factor * opt.line_sigma_px) ** 2), *nmap,
+            H * max(W // 6, 1))
 
 
 def _steps_equal(sig, opt, H, W):
     """Every step after the signal, each fed the kernel's inputs: equal (the scatter to FIT_ATOL)."""
-    noise = S.noise_sigma(sig, 8)
-    assert ref.noise_sigma(sig, 8) == noise
-    args = _peaks_args(sig, opt, noise)
+    assert ref.noise_sigma(sig, 8) == S.noise_sigma(sig, 8)
+    nmap = S.noise_map(sig, opt.noise_tile_px, S.NOISE_ROW_STEP, 0.1)
+    nmap_r = ref.noise_map(sig, opt.noise_tile_px, S.NOISE_ROW_STEP, 0.1)
+    for a, b in zip(nmap, nmap_r):
+        np.testing.assert_array_equal(b, a)
+    args = _peaks_args(sig, opt, nmap)
     fast = S._all_peaks(sig, *args)
     plain = ref.all_peaks(sig, *args)
     for name, a, b in zip(("u", "v", "amplitude", "width", "sigma"), fast, plain):
@@ -313,14 +316,14 @@ def test_peaks_at_other_half_widths(rendered, line_sigma):
     img, w = rendered["default", "debruijn", "polyp"]
     opt = StripeDetectOptions(line_sigma_px=line_sigma, min_snr=3.0)
     sig = _signal(img, w, opt)
-    args = _peaks_args(sig, opt, S.noise_sigma(sig, 8))
+    args = _peaks_args(sig, opt, S.noise_map(sig, opt.noise_tile_px))
     for name, a, b in zip(("u", "v", "amplitude", "width", "sigma"), S._all_peaks(sig, *args), ref.all_peaks(sig, *args)):
         np.testing.assert_array_equal(b, a, err_msg=name)
 
 
 def test_peaks_stop_at_the_cap():
     sig = np.tile(np.float32([0, 0, 0, 5, 0, 0, 0, 0]), (6, 4))  # 4 tops a row, 24 in all
-    args = (np.float32(1.0), 2, 10.0, 1.0, 10)
+    args = (1.0, 2, 10.0, np.ones((1, 1)), np.array([0, 6]), np.array([0, 32]), 10)
     fast, plain = S._all_peaks(sig, *args), ref.all_peaks(sig, *args)
     assert fast[0].size == 10
     for a, b in zip(fast, plain):

@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from functools import lru_cache
+from typing import NamedTuple
 
 import cv2
 import numba
@@ -27,6 +28,7 @@ import numpy as np
 from numba.cpython.unsafe.numbers import trailing_zeros
 
 from endo3d.detect.line import laser_signal, signal_coefficients
+from endo3d.numerics import median, select
 
 
 @dataclass(frozen=True)
@@ -37,6 +39,10 @@ class StripeDetectOptions:
     smooth_along_px: float = 1.0  # Gaussian smoothing along the stripes (rows) before peak finding
     background_px: int = 9  # width of the grey opening that estimates the background under the stripes
     min_snr: float = 6.0  # a peak must stand this many noise sigmas above the background
+    # the noise is measured in tiles of about this size (px), each the median of its 3 x 3 tiles, and
+    # interpolated between them, so that the threshold follows it (shot noise grows with the light,
+    # dark parts of a frame have little); 0: one noise for the whole frame
+    noise_tile_px: int = 128
     max_width_factor: float = 2.2  # wider (RMS width) than this times line_sigma: not a stripe
     link_px: float = 1.5  # largest shift of a stripe between two successive rows in a segment
     min_segment_rows: int = 3
@@ -48,6 +54,8 @@ class StripeDetectOptions:
             raise ValueError("line_sigma_px, min_snr, link_px: must be > 0")
         if not 3 <= self.background_px <= 31:
             raise ValueError("background_px: must be within [3, 31]")
+        if self.noise_tile_px != 0 and self.noise_tile_px < 16:
+            raise ValueError("noise_tile_px: must be 0 (one noise for the frame) or >= 16")
 
 
 @dataclass
@@ -62,11 +70,13 @@ class StripeDetection:
     width_px : (P,) float32 — RMS width of the peak across the stripe
     segment : (P,) int32 — segment index of each peak
     track : (P,) int32 — track index of each peak (-1: its segment was too short)
-    noise : float — robust noise sigma of the signal
+    noise : float — the median of ``noise_map``: the frame's typical noise sigma (signal units)
     n_tracks : int
     scatter_px : (P,) float64 — realised scatter of u about its track's local trace
         (:func:`track_scatter_px`; 0 off tracks): errors correlated along the stripe (texture,
         speckle, faint light) that ``sigma_px`` does not see
+    noise_map : NoiseMap or None — the noise sigma per tile, which the peaks' threshold and
+        ``sigma_px`` follow (:func:`noise_map`)
     """
 
     uv: np.ndarray
@@ -78,6 +88,7 @@ class StripeDetection:
     noise: float
     n_tracks: int
     scatter_px: np.ndarray | None = None
+    noise_map: "NoiseMap | None" = None
     _tracks: list | None = field(default=None, repr=False, compare=False)
     _groups: tuple | None = field(default=None, repr=False, compare=False)
 
@@ -321,6 +332,189 @@ def noise_sigma(sig: np.ndarray, row_step: int = 8) -> float:
     return 1.4826 * _middle(lo, hi, m % 2 == 1) / math.sqrt(6.0) + 1e-6
 
 
+#: The noise map samples every 16th row of a tile: ~1000 second differences in a 128 px tile, whose
+#: sigma, the median of its 3 x 3 tiles, is within -7/+12 % of the frame's (1st/99th percentiles on
+#: white noise under HD stripes 30-70 px apart), at half the cost of one estimate from every 8th row.
+NOISE_ROW_STEP = 16
+
+
+class NoiseMap(NamedTuple):
+    """The noise sigma of a frame's signal, per tile (:func:`noise_map`).
+
+    sigma : (TR, TC) float64 — robust noise sigma of each tile (signal units)
+    row_edges : (TR + 1,) int64 — the tiles' first rows, and H
+    col_edges : (TC + 1,) int64 — the tiles' first columns, and W
+
+    Between the tiles' centres the noise is bilinear (:func:`noise_at`); beyond the outer centres,
+    it is the outer tiles'.
+    """
+
+    sigma: np.ndarray
+    row_edges: np.ndarray
+    col_edges: np.ndarray
+
+
+def tile_edges(n: int, tile_px: int) -> np.ndarray:
+    """(k + 1,) int64 edges of k = max(1, round(n / tile_px)) tiles of near-equal size over n pixels
+    (one tile for ``tile_px`` 0).
+
+    >>> tile_edges(100, 32).tolist(), tile_edges(100, 0).tolist()
+    ([0, 33, 67, 100], [0, 100])
+    """
+    k = max(1, (n + tile_px // 2) // tile_px) if tile_px > 0 else 1
+    return (np.arange(k + 1, dtype=np.int64) * n + k // 2) // k
+
+
+@numba.njit(cache=True, nogil=True)
+def _robust_sigma(buf, n):
+    """What :func:`noise_sigma` makes of the n absolute second differences in ``buf[:n]`` (float32,
+    reordered): their median, the median of those below 5 times it, times 1.4826 / sqrt(6), + 1e-6."""
+    if n == 0:
+        return 1e-6
+    med = median(buf, n)
+    # the cut in float32, as numpy compares a float32 array with a Python float
+    cut = np.float32(5.0 * (med + 1e-6))
+    m = 0
+    for i in range(n):
+        if buf[i] < cut:
+            buf[m] = buf[i]
+            m += 1
+    if m == 0:
+        return 1e-6
+    return 1.4826 * median(buf, m) / math.sqrt(6.0) + 1e-6
+
+
+@numba.njit(cache=True, nogil=True)
+def _tile_noise(sig, row_step, row_edges, col_edges, floor):
+    """(TR, TC) float64: per tile, :func:`noise_sigma` of the tile (its every ``row_step``-th row from
+    its first, the second differences within its columns), at least ``floor``; then the median of
+    each tile's 3 x 3 tiles (the outer tiles repeated beyond the edges)."""
+    TR = row_edges.shape[0] - 1
+    TC = col_edges.shape[0] - 1
+    most = 0
+    for i in range(TR):
+        for j in range(TC):
+            k = ((row_edges[i + 1] - row_edges[i] + row_step - 1) // row_step) * max(col_edges[j + 1] - col_edges[j] - 2, 0)
+            most = max(most, k)
+    buf = np.empty(most, np.float32)
+    out = np.empty((TR, TC))
+    for i in range(TR):
+        for j in range(TC):
+            c0, c1 = col_edges[j], col_edges[j + 1]
+            n = 0
+            for r in range(row_edges[i], row_edges[i + 1], row_step):
+                s = sig[r]
+                for u in range(c0, c1 - 2):
+                    buf[n] = abs(s[u + 2] - 2.0 * s[u + 1] + s[u])
+                    n += 1
+            out[i, j] = max(_robust_sigma(buf, n), floor)
+    # a tile holds ~1000 values, a share of them on stripe flanks: one tile's estimate scatters by
+    # ~15 %, the median of nine by half that
+    med = np.empty((TR, TC))
+    nine = np.empty(9)
+    for i in range(TR):
+        for j in range(TC):
+            k = 0
+            for di in range(-1, 2):
+                for dj in range(-1, 2):
+                    nine[k] = out[min(max(i + di, 0), TR - 1), min(max(j + dj, 0), TC - 1)]
+                    k += 1
+            med[i, j] = select(nine, 9, 4)
+    return med
+
+
+def noise_map(sig: np.ndarray, tile_px: int = 128, row_step: int = NOISE_ROW_STEP, floor: float = 0.0) -> NoiseMap:
+    """The noise sigma of a background-free signal (H, W), per tile of about ``tile_px`` px.
+
+    Per tile, :func:`noise_sigma` of the tile, the median of its 3 x 3 tiles; at least ``floor`` (:func:`quantisation_sigma`: where a
+    frame is dark, the second differences of its integer pixels are mostly 0 and would say there is
+    no noise at all). One noise for the whole frame would be too low where the light is bright (shot
+    noise) and let the noise there through as peaks; too high where it is dark.
+
+    >>> rng = np.random.default_rng(0)
+    >>> sig = rng.normal(0, 1, (128, 256)).astype(np.float32) * np.r_[np.ones(128), 3 * np.ones(128)].astype(np.float32)
+    >>> m = noise_map(sig, 64, 4)
+    >>> m.sigma.shape, bool(np.all(np.abs(m.sigma[:, :2] - 1) < 0.1)), bool(np.all(np.abs(m.sigma[:, 2:] - 3) < 0.3))
+    ((2, 4), True, True)
+    """
+    H, W = sig.shape
+    re, ce = tile_edges(H, int(tile_px)), tile_edges(W, int(tile_px))
+    return NoiseMap(_tile_noise(np.ascontiguousarray(sig, dtype=np.float32), int(row_step), re, ce, float(floor)), re, ce)
+
+
+def quantisation_sigma(image: np.ndarray, weights: np.ndarray | None, options: "StripeDetectOptions") -> float:
+    """The noise sigma (signal units) that rounding to integer pixels puts in the stripe signal:
+    ``sqrt(sum p_c^2 / 12 * sum g_k^2)`` for the unmixing coefficients p and the taps g of the
+    smoothing along the stripes; 0 for a float image.
+
+    >>> round(quantisation_sigma(np.zeros((4, 4), np.uint8), None, StripeDetectOptions(smooth_along_px=0)), 6)
+    0.288675
+    """
+    img = np.asarray(image)
+    if not (np.issubdtype(img.dtype, np.integer) or img.dtype == np.bool_):
+        return 0.0
+    if img.ndim == 3 and img.shape[2] == 3 and weights is not None:
+        p = signal_coefficients(np.asarray(weights, float))[0].astype(np.float64)
+    else:
+        p = np.ones(1)
+    g = _along_taps(float(options.smooth_along_px)).astype(np.float64)
+    return math.sqrt(float(np.sum(p ** 2)) / 12.0 * float(np.sum(g ** 2)))
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _tile_pos(x, centres):
+    """(i, f): x lies between tile centres i and i + 1 at fraction f (clamped to [0, 1] beyond the
+    outer centres; i = 0, f = 0 for one tile)."""
+    n = centres.shape[0]
+    if n == 1:
+        return 0, 0.0
+    i = 0
+    while i < n - 2 and centres[i + 1] <= x:
+        i += 1
+    f = (x - centres[i]) / (centres[i + 1] - centres[i])
+    return i, min(max(f, 0.0), 1.0)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _tile_centres(edges):
+    """(k,) float64 centres (px) of the tiles between ``edges`` (k + 1,)."""
+    k = edges.shape[0] - 1
+    c = np.empty(k)
+    for i in range(k):
+        c[i] = 0.5 * (edges[i] + edges[i + 1] - 1)
+    return c
+
+
+@numba.njit(cache=True, nogil=True)
+def noise_at_kernel(sigma, row_edges, col_edges, uv):
+    """(N,) the noise map's sigma at points uv (N, 2) (see :func:`noise_at`)."""
+    rc = _tile_centres(row_edges)
+    cc = _tile_centres(col_edges)
+    TR, TC = sigma.shape
+    out = np.empty(uv.shape[0])
+    for q in range(uv.shape[0]):
+        i, fr = _tile_pos(uv[q, 1], rc)
+        j, fc = _tile_pos(uv[q, 0], cc)
+        i1 = min(i + 1, TR - 1)
+        j1 = min(j + 1, TC - 1)
+        a = sigma[i, j] * (1.0 - fr) + sigma[i1, j] * fr
+        b = sigma[i, j1] * (1.0 - fr) + sigma[i1, j1] * fr
+        out[q] = a * (1.0 - fc) + b * fc
+    return out
+
+
+def noise_at(nmap: NoiseMap, uv: np.ndarray) -> np.ndarray:
+    """(N,) float64 noise sigma at points uv (N, 2) px: bilinear between the tiles' centres (first
+    along the rows, then across the columns, as the peak search does).
+
+    >>> m = NoiseMap(np.array([[1.0, 3.0]]), np.array([0, 10]), np.array([0, 10, 20]))
+    >>> noise_at(m, np.array([[4.5, 3.0], [9.5, 3.0], [30.0, 0.0]])).tolist()
+    [1.0, 2.0, 3.0]
+    """
+    return noise_at_kernel(np.asarray(nmap.sigma, np.float64), nmap.row_edges, nmap.col_edges,
+                           np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2))
+
+
 def stripe_signal(image: np.ndarray, weights: np.ndarray | None, options: "StripeDetectOptions") -> np.ndarray:
     """(H, W) float32 background-free laser signal of a pattern frame, the input of the peak search.
 
@@ -408,17 +602,21 @@ def _top_peak(s, u, half, max_w2, noise):
 
 
 @numba.njit(cache=True, nogil=True)
-def _all_peaks(sig, thr, half, max_w2, noise, cap):
+def _all_peaks(sig, min_snr, half, max_w2, sigma, row_edges, col_edges, cap):
     """Peaks of the background-free signal ``sig`` (H, W), in row order then u: COG centre ``u``,
     row ``v``, amplitude, RMS width and centre sigma (at most ``cap``).
 
-    A peak is a pixel >= ``thr`` that is the highest within +-``half`` (noise and speckle split a
-    stripe's top into two local maxima). A row's tops are flagged in one vectorised pass
-    (:func:`_top_flags`) and then looked for 8 flags (one 64-bit word) at a time, since few pixels
-    are stripe tops; a word's set flags are found by counting its trailing zeros (a loop over its
-    8 bytes mispredicts about once a top). Each top's centre and width come from :func:`_top_peak`.
+    A peak is a pixel at least ``min_snr`` times the local noise (the noise map ``sigma`` (TR, TC)
+    on tiles between ``row_edges`` and ``col_edges``, bilinear between their centres: first along
+    the rows, then across the columns) that is the highest within +-``half`` (noise and speckle
+    split a stripe's top into two local maxima). A row's tops are flagged against the row's least
+    threshold in one vectorised pass (:func:`_top_flags`) and then looked for 8 flags (one 64-bit
+    word) at a time, since few pixels are stripe tops; a word's set flags are found by counting its
+    trailing zeros (a loop over its 8 bytes mispredicts about once a top). Each top is held to its
+    own threshold, and its centre, width and sigma (for the local noise) come from :func:`_top_peak`.
     """
     H, W = sig.shape
+    TR, TC = sigma.shape
     out_u = np.empty(cap)
     out_a = np.empty(cap, np.float32)
     out_w = np.empty(cap, np.float32)
@@ -427,17 +625,37 @@ def _all_peaks(sig, thr, half, max_w2, noise, cap):
     n_words = (W + 7) // 8
     f = np.zeros(8 * n_words, np.uint8)  # 0 where no top can be
     words = f.view(np.uint64)
+    rc = _tile_centres(row_edges)
+    cc = _tile_centres(col_edges)
+    # per column, its place between the tiles' centres (the same in every row)
+    cj = np.empty(W, np.int64)
+    cf = np.empty(W)
+    for u in range(W):
+        cj[u], cf[u] = _tile_pos(float(u), cc)
+    row_sigma = np.empty(TC)
     n = 0
     for r in range(H):
         if W < 2 * half + 3:
             break
+        i, fr = _tile_pos(float(r), rc)
+        i1 = min(i + 1, TR - 1)
+        least = np.inf
+        for j in range(TC):
+            row_sigma[j] = sigma[i, j] * (1.0 - fr) + sigma[i1, j] * fr
+            least = min(least, row_sigma[j])
         s = sig[r]
-        _top_flags(s, thr, half, f)
-        for j in range(n_words):
-            w = words[j]
+        # (a hair below the least: a top's own threshold, interpolated, may round below it)
+        _top_flags(s, np.float32(min_snr * least * (1.0 - 1e-9)), half, f)
+        for jw in range(n_words):
+            w = words[jw]
             while w != 0:  # the set flags of 8 pixels, lowest first
-                u = 8 * j + (trailing_zeros(w) >> 3)
+                u = 8 * jw + (trailing_zeros(w) >> 3)
                 w &= w - np.uint64(1)
+                j = cj[u]
+                fc = cf[u]
+                noise = row_sigma[j] * (1.0 - fc) + row_sigma[min(j + 1, TC - 1)] * fc
+                if s[u] < np.float32(min_snr * noise):
+                    continue
                 ok, c, wid, sg = _top_peak(s, u, half, max_w2, noise)
                 if not ok:
                     continue
@@ -1007,12 +1225,12 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
     """
     opt = options
     sig = stripe_signal(image, weights, opt)
-    noise = noise_sigma(sig, 8)
+    nmap = noise_map(sig, opt.noise_tile_px, NOISE_ROW_STEP, quantisation_sigma(image, weights, opt))
+    noise = float(np.median(nmap.sigma))
     half, max_w2 = peak_window(opt)
     H, W = sig.shape
     cap = H * max(W // 6, 1)
-    # the threshold in the signal's float32: a float64 one would widen every pixel compared with it
-    u, v, amp, wid, sgm = _all_peaks(sig, np.float32(opt.min_snr * noise), half, float(max_w2), noise, cap)
+    u, v, amp, wid, sgm = _all_peaks(sig, float(opt.min_snr), half, float(max_w2), *nmap, cap)
     del sig  # (8 MB at HD: nothing after the peaks reads it)
     sgm = np.sqrt(sgm ** 2 + 0.02 ** 2)  # a floor: the sub-pixel estimator's own bias
     seg, n_seg = _segments(u, v, float(opt.link_px))
@@ -1033,7 +1251,7 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
     uv[:, 1] = v
     return StripeDetection(uv=uv, sigma_px=sgm, amplitude=amp, width_px=wid,
                            segment=seg, track=track, noise=noise, n_tracks=int(n_tracks),
-                           scatter_px=scatter, _groups=groups)
+                           scatter_px=scatter, noise_map=nmap, _groups=groups)
 
 
 @dataclass

@@ -26,8 +26,10 @@ The steps, and the kernel each function mirrors:
    ``_open9_row`` and ``_window_min``): the colour unmixing (:func:`unmix`), a Gaussian along the
    columns (:func:`along_taps`, ``stripes._along_taps``) with the rows replicated at the borders
    (:func:`smooth_along`), minus the grey opening across them (:func:`minus_opening`);
-2. the noise (:func:`noise_sigma`, ``stripes.noise_sigma`` with ``_abs_second_differences``);
-3. the peaks (:func:`all_peaks`, ``stripes._all_peaks`` with ``_top_flags`` and ``_top_peak``);
+2. the noise per tile (:func:`noise_map`, ``stripes.noise_map`` with ``_tile_noise`` and
+   ``_robust_sigma``: :func:`noise_sigma` of each tile, at least :func:`quantisation_sigma`);
+3. the peaks (:func:`all_peaks`, ``stripes._all_peaks`` with ``_top_flags`` and ``_top_peak``), each
+   held to ``min_snr`` times the noise at its pixel (:func:`noise_image`);
 4. the segments: mutual nearest peaks of successive rows (:func:`segments`, ``stripes._segments``
    with ``_advance_nearest``);
 5. the tracks: each segment's ends and the slope field of the long segments
@@ -70,13 +72,14 @@ import math
 import numpy as np
 from scipy.ndimage import (
     distance_transform_edt,
+    median_filter,
     maximum_filter1d,
     minimum_filter1d,
     uniform_filter,
 )
 
 from endo3d.detect.line import signal_coefficients
-from endo3d.detect.stripes import StripeDetection, StripeDetectOptions, ZeroOrder, peak_window
+from endo3d.detect.stripes import NoiseMap, StripeDetection, StripeDetectOptions, ZeroOrder, peak_window
 
 #: the cells (px) of the slope field that short segments borrow their end slopes from
 FIELD_CELL = 64
@@ -214,9 +217,64 @@ def noise_sigma(sig: np.ndarray, row_step: int = 8) -> float:
     return 1.4826 * float(np.median(low)) / math.sqrt(6.0) + 1e-6
 
 
+def tile_edges(n: int, tile_px: int) -> np.ndarray:
+    """(k + 1,) int64 edges of k = max(1, round(n / tile_px)) near-equal tiles over n px (one tile for
+    ``tile_px`` 0): tile i spans [round(i n / k), round((i + 1) n / k)) (mirrors ``stripes.tile_edges``)."""
+    k = max(1, (n + tile_px // 2) // tile_px) if tile_px > 0 else 1
+    return np.array([(i * n + k // 2) // k for i in range(k + 1)], dtype=np.int64)
+
+
+def noise_map(sig: np.ndarray, tile_px: int = 128, row_step: int = 16, floor: float = 0.0) -> NoiseMap:
+    """The noise sigma per tile of ``sig`` (H, W): :func:`noise_sigma` of each tile (its every
+    ``row_step``-th row from its first), at least ``floor``, then the median of each tile's 3 x 3
+    tiles, the outer ones repeated beyond the edges (mirrors ``stripes.noise_map``)."""
+    H, W = sig.shape
+    re, ce = tile_edges(H, int(tile_px)), tile_edges(W, int(tile_px))
+    sigma = np.empty((re.size - 1, ce.size - 1))
+    for i in range(re.size - 1):
+        for j in range(ce.size - 1):
+            tile = sig[re[i]:re[i + 1], ce[j]:ce[j + 1]]
+            sigma[i, j] = max(noise_sigma(tile, row_step) if tile.shape[1] > 2 else 1e-6, floor)
+    return NoiseMap(median_filter(sigma, size=3, mode="nearest"), re, ce)
+
+
+def quantisation_sigma(image: np.ndarray, weights: np.ndarray | None, options: StripeDetectOptions) -> float:
+    """The noise that rounding to integer pixels puts in the signal: sqrt(sum p^2 / 12 * sum g^2) for
+    the unmixing coefficients p and the taps g along the stripes; 0 for a float image (mirrors
+    ``stripes.quantisation_sigma``)."""
+    img = np.asarray(image)
+    if not (np.issubdtype(img.dtype, np.integer) or img.dtype == np.bool_):
+        return 0.0
+    p = (signal_coefficients(np.asarray(weights, float))[0].astype(np.float64)
+         if img.ndim == 3 and img.shape[2] == 3 and weights is not None else np.ones(1))
+    g = along_taps(float(options.smooth_along_px)).astype(np.float64)
+    return math.sqrt(float(np.sum(p ** 2)) / 12.0 * float(np.sum(g ** 2)))
+
+
+def _tile_place(x: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per coordinate x (px), the tiles i, i + 1 between whose centres it lies and its fraction f
+    there (clamped to [0, 1] beyond the outer centres; i = i + 1 = 0, f = 0 for one tile)."""
+    c = 0.5 * (edges[:-1] + edges[1:] - 1).astype(np.float64)
+    if c.size == 1:
+        z = np.zeros(x.size, np.int64)
+        return z, z, np.zeros(x.size)
+    i = np.clip(np.searchsorted(c, x, side="right") - 1, 0, c.size - 2)
+    f = np.clip((x - c[i]) / (c[i + 1] - c[i]), 0.0, 1.0)
+    return i, i + 1, f
+
+
+def noise_image(nmap: NoiseMap, H: int, W: int) -> np.ndarray:
+    """(H, W) float64 the noise at every pixel: bilinear between the tiles' centres, along the rows
+    first and then across the columns (the kernels' order of operations)."""
+    i, i1, fr = _tile_place(np.arange(H, dtype=np.float64), nmap.row_edges)
+    j, j1, fc = _tile_place(np.arange(W, dtype=np.float64), nmap.col_edges)
+    rows = nmap.sigma[i] * (1.0 - fr)[:, None] + nmap.sigma[i1] * fr[:, None]  # (H, TC)
+    return rows[:, j] * (1.0 - fc) + rows[:, j1] * fc
+
+
 # ---------------------------------------------------------------------- 3. the peaks
-def top_flags(sig: np.ndarray, thr: np.float32, half: int) -> np.ndarray:
-    """(H, W) bool: the stripe tops, pixels ``>= thr`` that are the highest within +-``half`` (``>=``
+def top_flags(sig: np.ndarray, thr, half: int) -> np.ndarray:
+    """(H, W) bool: the stripe tops, pixels ``>= thr`` (float32, or (H, W) float32) that are the highest within +-``half`` (``>=``
     those before, ``>`` those after: of a flat top the rightmost pixel), for columns
     ``half < u < W - half - 1`` (mirrors ``_top_flags``: columns ``half`` and ``W - 1 - half``, whose
     windows would fit in the row, are not looked at either)."""
@@ -226,26 +284,29 @@ def top_flags(sig: np.ndarray, thr: np.float32, half: int) -> np.ndarray:
     if hi <= lo:
         return f
     x = sig[:, lo:hi]
+    thr = np.broadcast_to(thr, sig.shape)[:, lo:hi]
     left = np.max([sig[:, lo - k:hi - k] for k in range(1, half + 1)], axis=0)
     right = np.max([sig[:, lo + k:hi + k] for k in range(1, half + 1)], axis=0)
     f[:, lo:hi] = (x >= thr) & (x >= left) & (x > right)
     return f
 
 
-def all_peaks(sig: np.ndarray, thr: np.float32, half: int, max_w2: float, noise: float, cap: int):
+def all_peaks(sig: np.ndarray, min_snr: float, half: int, max_w2: float, sigma: np.ndarray,
+              row_edges: np.ndarray, col_edges: np.ndarray, cap: int):
     """The peaks of the background-free signal, in row order then u (mirrors ``_all_peaks``).
 
     Parameters
     ----------
     sig : (H, W) float32
-    thr : float32
-        The least height of a top (``min_snr`` noise sigmas, in the signal's float32).
+    min_snr : float
+        A top must be at least this many local noise sigmas high (the threshold in the signal's
+        float32: ``float32(min_snr * noise)``).
     half : int
         Half-width (px) of the top's neighbourhood and of the centre-of-gravity window.
     max_w2 : float
         Largest squared RMS width (px^2) of a stripe; wider tops are left out.
-    noise : float
-        Noise sigma of the signal (for the centre's uncertainty).
+    sigma, row_edges, col_edges : the noise map (:class:`~endo3d.detect.stripes.NoiseMap`): the
+        noise at each pixel (:func:`noise_image`) sets its threshold and the centre's uncertainty.
     cap : int
         At most this many peaks (the first ones in row order).
 
@@ -261,7 +322,9 @@ def all_peaks(sig: np.ndarray, thr: np.float32, half: int, max_w2: float, noise:
     empty = (np.zeros(0), np.zeros(0, np.int32), np.zeros(0, np.float32), np.zeros(0, np.float32), np.zeros(0))
     if W < 2 * half + 3:
         return empty
-    rows, cols = np.nonzero(top_flags(sig, thr, half))  # row-major: row order, then u
+    H = sig.shape[0]
+    noise = noise_image(NoiseMap(sigma, row_edges, col_edges), H, W)
+    rows, cols = np.nonzero(top_flags(sig, (min_snr * noise).astype(np.float32), half))  # row order, then u
     # the moments, added from k = -half to half in float64 as the kernel's loop does (float32 values
     # times small integers: these sums are exact, so they agree to the bit)
     m0 = np.zeros(rows.size)
@@ -282,7 +345,7 @@ def all_peaks(sig: np.ndarray, thr: np.float32, half: int, max_w2: float, noise:
     c, w2, e2, m0 = c[idx], w2[idx], e2[idx], m0[idx]
     width = np.where(w2 > 0, np.sqrt(np.maximum(w2, 0.0)), 0.0)
     return (cols[idx] + c, rows[idx].astype(np.int32), sig[rows[idx], cols[idx]].astype(np.float32),
-            width.astype(np.float32), noise * np.sqrt(e2) / m0)
+            width.astype(np.float32), noise[rows[idx], cols[idx]] * np.sqrt(e2) / m0)
 
 
 # ---------------------------------------------------------------------- 4. the segments
@@ -574,12 +637,11 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
     """
     opt = options
     sig = stripe_signal(image, weights, opt)
-    noise = noise_sigma(sig, 8)
+    nmap = noise_map(sig, opt.noise_tile_px, 16, quantisation_sigma(image, weights, opt))
+    noise = float(np.median(nmap.sigma))
     half, max_w2 = peak_window(opt)
     H, W = sig.shape
-    # the threshold in the signal's float32
-    u, v, amp, wid, sgm = all_peaks(sig, np.float32(opt.min_snr * noise), half, float(max_w2), noise,
-                                    H * max(W // 6, 1))
+    u, v, amp, wid, sgm = all_peaks(sig, float(opt.min_snr), half, float(max_w2), *nmap, H * max(W // 6, 1))
     sgm = np.sqrt(sgm ** 2 + 0.02 ** 2)  # a floor: the sub-pixel estimator's own bias
     seg, n_seg = segments(u, v, float(opt.link_px))
     if n_seg:
@@ -591,7 +653,7 @@ def detect_stripes(image: np.ndarray, weights: np.ndarray | None,
         track, n_tracks, scatter = np.zeros(0, np.int32), 0, np.zeros(0)
     return StripeDetection(uv=np.column_stack([u, v.astype(np.float64)]).reshape(-1, 2), sigma_px=sgm,
                            amplitude=amp, width_px=wid, segment=seg, track=track, noise=noise,
-                           n_tracks=int(n_tracks), scatter_px=scatter)
+                           n_tracks=int(n_tracks), scatter_px=scatter, noise_map=nmap)
 
 
 # ---------------------------------------------------------------------- along the tracks
