@@ -95,3 +95,22 @@ def test_nothing_to_decode(small_device, case):
     assert dec.track_label.shape == dec.track_reason.shape == (T,)
     assert (dec.stripe == -1).all() and (dec.track_label == -1).all()
     assert (dec.reason == (1 if T else 6)).all()
+
+
+def test_one_track_with_many_candidates_stays_within_its_buffers(small_device, monkeypatch):
+    """A frame of one track, whose depth range leaves it many candidate stripes: the per-candidate
+    scratch of the code score and likelihood is sized by the candidates, not by the tracks (sized
+    by the tracks it was written past its end, which corrupted the heap). Run as plain Python on
+    numpy arrays, which raise where a compiled kernel would write out of bounds."""
+    monkeypatch.setattr(K, "code_scores", K.code_scores.py_func)
+    monkeypatch.setattr(K, "code_loglik", K.code_loglik.py_func)
+    pat = builtin_pattern("direct")
+    cam = small_device.camera_model()
+    model = CodedModel(cam, small_device.projector_model(pat), pat, 1.0, (15.0, 60.0))
+    v = np.arange(20.0, 140.0)
+    det = StripeDetection(uv=np.c_[np.full(v.size, 0.5 * cam.width), v], sigma_px=np.full(v.size, 0.05),
+                          amplitude=np.full(v.size, 50.0, np.float32), width_px=np.full(v.size, 1.5, np.float32),
+                          segment=np.zeros(v.size, np.int32), track=np.zeros(v.size, np.int32), noise=1.0,
+                          n_tracks=1)
+    dec = decode_stripes(det, model, DecodeOptions(min_periods=0.0))
+    assert dec.track_reason.shape == (1,) and dec.track_reason[0] != 1  # read, not skipped

@@ -14,7 +14,7 @@ from endo3d.decode import CodedModel, DecodeOptions, decode_stripes
 from endo3d.decode import reference
 from endo3d.detect.stripes import detect_stripes
 
-EXACT = ("stripe", "stripe_id", "reason", "track_label", "track_reason", "track_best")
+EXACT = ("stripe", "stripe_id", "reason", "track_label", "track_reason", "track_best", "track_via")
 CLOSE = ("confidence", "track_score", "track_posterior")
 
 #: the keys of ``coded_frames`` (tests/conftest.py)

@@ -141,3 +141,11 @@ def test_touched_pixels_of_no_drawing_and_of_one_pixel():
     want = R.touched_pixels(_nonzero(black), black, white)
     assert want[0].tolist() == [9] and want[2][0, 0] == np.float32(301.0 / 3.0)
     _same(K.touched_pixels(_nonzero(black), black, white), want)
+
+
+def test_a_map_without_columns_writes_nothing():
+    """A 0-column map: the kernel wrote its first column's scratch past an empty buffer (run here as
+    plain Python on numpy arrays, which raise where the compiled kernel would write out of bounds)."""
+    empty = np.zeros((1, 0), np.float32)
+    for got in (K.contour_pixels.py_func(empty, np.float32(1.0), 1, 1, 0), K.contour_pixels(empty, np.float32(1.0), 1, 1, 0)):
+        assert got[0].size == 0 and got[1].size == 0

@@ -575,9 +575,12 @@ def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error
     n_tab = _max_elements(eoff)
     agree_tab = np.empty(n_tab)
     perfect_tab = np.empty(n_tab)
-    tab_rows = np.empty(coff.shape[0], np.int64)
-    agree_sum = np.empty(coff.shape[0])
-    perfect_sum = np.empty(coff.shape[0])
+    # per candidate of a track (sized by the most candidates a track has: a frame of few tracks can
+    # have more candidates per track than tracks)
+    max_k = longest_span(coff)
+    tab_rows = np.empty(max_k, np.int64)
+    agree_sum = np.empty(max_k)
+    perfect_sum = np.empty(max_k)
     gain = 1 - 2 * error_rate
     for t in range(T):
         lo, m = roff[t], roff[t + 1] - roff[t]
@@ -639,7 +642,7 @@ def code_loglik(log_step, roff, coff, c_row, good, w_obs):
     T = roff.shape[0] - 1
     C = coff[T]
     logl = np.full(C, -np.inf)
-    sums = np.empty(coff.shape[0])
+    sums = np.empty(longest_span(coff))  # per candidate of a track
     decoded = np.zeros(T, np.bool_)
     koff = np.zeros(T + 1, np.int64)
     kidx = np.empty(C, np.int64)
@@ -1116,16 +1119,196 @@ def identify_patches(odds, pos, moff, members, lo, ooff, links, cand, koff, kidx
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_beta, koff, kidx, prm,
-                  track_label, half_tol):
+def _row_value(sub_vals, c_sub, c, sub_j, sub_f, e):
+    """A candidate's beta or depth at sampled row ``e``, interpolated between its sub-sampled rows."""
+    return _at_row(sub_vals, c_sub[c], sub_j[e], sub_f[e])
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def _candidate_of(coff, cand, t, k):
+    """The candidate (index into the candidate arrays) of track t for stripe k, -1 if it has none."""
+    for c in range(coff[t], coff[t + 1]):
+        if cand[c] == k:
+            return c
+    return -1
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def own_agreement(t, c, roff, lit, sub_j, sub_f, c_sub, sub_beta, sub_z, prm, stripe, zlo, zhi, half_tol, buf_a,
+                  buf_p):
+    """(score, rows used): the code score of candidate ``c`` (stripe ``stripe``) of track t over all
+    its sampled rows in range, however short the track (what :func:`code_scores` computes for a
+    readable candidate: agreement over what a perfect observation would score)."""
+    st = prm[stripe]
+    dashed = st[3] > 0
+    per = st[0]
+    half_per, half_dash, phase, bmin, bmax = 0.5 * per, 0.5 * st[1] * per, st[2], st[4], st[5]
+    n = 0
+    for e in range(roff[t], roff[t + 1]):
+        b = _row_value(sub_beta, c_sub, c, sub_j, sub_f, e)
+        z = _row_value(sub_z, c_sub, c, sub_j, sub_f, e)
+        if not (np.isfinite(b) and z >= zlo and z <= zhi):
+            continue
+        x = 0.0
+        if b >= bmin and b <= bmax:
+            if dashed:
+                dd = half_dash - abs(py_mod(b - phase + half_per, per) - half_per)
+                x = 1.0 / (1.0 + math.exp(-dd / half_tol))
+            else:
+                x = 1.0
+        buf_a[n] = x if lit[e] else 1.0 - x
+        buf_p[n] = max(x, 1.0 - x)
+        n += 1
+    if n == 0:
+        return 0.0, 0
+    return pairwise_sum(buf_a, 0, n) / max(pairwise_sum(buf_p, 0, n), 1e-12), n
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def neighbour_fill(sampled, roff, rows, u, lit, sub_j, sub_f, step, coff, cand, c_sub, sub_z, sub_beta, prm, zlo,
+                   zhi, half_tol, depth_rel, min_shared, min_rows_used, min_score, prior, track_label, track_score,
+                   track_post, track_reason):
+    """Identify the tracks their code cannot (too short to read, or ambiguous) from an identified
+    neighbour: the stripe under which the track continues the neighbour's surface.
+
+    For each such track next to an identified one along image rows (in at least ``min_shared``
+    sampled rows), each of its candidates gives its depth in the shared rows; the one closest to the
+    neighbour's depth (median relative difference) is proposed if it is 1 to 3 stripes from the
+    neighbour's and within a third of the depth step that one stripe more or less would make (at
+    least 0.005, at most ``depth_rel``): along a ray, the candidates' depths are a stripe step
+    apart, so at most one can continue a surface. Neighbours on both sides must propose the same
+    stripe. The track is then identified if its own dashes agree with the proposed stripe's code
+    (:func:`own_agreement`, over at least ``min_rows_used`` rows, at least ``min_score``). The
+    identities at the call are the neighbours (one round: those of the patches; the decoder calls it
+    again for ``DecodeOptions.fill_rounds``, when the tracks filled before serve too).
+
+    Parameters
+    ----------
+    sampled : (T,) bool; roff, rows, u, lit, sub_j, sub_f : see :func:`sample_tracks`; step : int
+    coff, cand : see :func:`candidates`; c_sub, sub_z, sub_beta : see :func:`sub_geometry`
+    prm : see :func:`element_states`; zlo, zhi : float — the hypotheses' depth range, mm
+    half_tol : float; depth_rel : float; min_shared, min_rows_used : int; min_score : float
+    prior : float — the probability that a track continues its neighbour's surface (and does not lie
+        across an occlusion edge from it, where a code that happens to agree cannot tell)
+    track_label, track_score, track_post, track_reason : (T,) — written in place for the tracks
+        identified here (reason 0, the posterior the smallest of their neighbours' times ``prior``)
+
+    Returns
+    -------
+    via : (T,) bool — the tracks identified here
+    """
+    T = sampled.shape[0]
+    ident = track_label >= 0
+    open_ = np.zeros(T, np.bool_)
+    for t in range(T):
+        open_[t] = (sampled[t] and not ident[t] and coff[t + 1] > coff[t]
+                    and (track_reason[t] == NO_STRIPE or track_reason[t] == 3))
+    via = np.zeros(T, np.bool_)
+    if not open_.any():
+        return via
+    mask = ident | open_
+    right_of = _right_neighbours(mask, roff, rows, u, step)
+    R = rows.shape[0]
+    rec_w = np.empty(R, np.int64)
+    rec_n = np.empty(R, np.int64)
+    rec_ew = np.empty(R, np.int64)
+    rec_en = np.empty(R, np.int64)
+    n_rec = 0
+    for a in range(T):
+        if not mask[a]:
+            continue
+        for e in range(roff[a], roff[a + 1]):
+            b = right_of[e]
+            if b < 0:
+                continue
+            eb = roff[b] + (int(rows[e]) - int(rows[roff[b]])) // step
+            if open_[a] and ident[b]:
+                rec_w[n_rec], rec_n[n_rec], rec_ew[n_rec], rec_en[n_rec] = a, b, e, eb
+                n_rec += 1
+            elif open_[b] and ident[a]:
+                rec_w[n_rec], rec_n[n_rec], rec_ew[n_rec], rec_en[n_rec] = b, a, eb, e
+                n_rec += 1
+    order = np.argsort(rec_w[:n_rec] * T + rec_n[:n_rec], kind="mergesort")
+    prop = np.full(T, -1, np.int64)
+    conflict = np.zeros(T, np.bool_)
+    post = np.zeros(T)
+    buf = np.empty(max(n_rec, 1))
+    buf2 = np.empty(max(n_rec, 1))
+    g0 = 0
+    while g0 < n_rec:
+        w, nb = rec_w[order[g0]], rec_n[order[g0]]
+        g1 = g0
+        while g1 < n_rec and rec_w[order[g1]] == w and rec_n[order[g1]] == nb:
+            g1 += 1
+        n = g1 - g0
+        lab = track_label[nb]
+        cn = _candidate_of(coff, cand, nb, lab)
+        if n >= min_shared and cn >= 0:
+            best, best_rel = -1, np.inf
+            for c in range(coff[w], coff[w + 1]):
+                for k in range(n):
+                    q = order[g0 + k]
+                    zn = _row_value(sub_z, c_sub, cn, sub_j, sub_f, rec_en[q])
+                    buf[k] = abs(_row_value(sub_z, c_sub, c, sub_j, sub_f, rec_ew[q]) - zn) / zn
+                rel = finite_median(buf, n)
+                if rel < best_rel:
+                    best, best_rel = c, rel
+            if best >= 0 and 1 <= abs(cand[best] - lab) <= 3:
+                k_best = cand[best]
+                third = np.inf
+                for dk in (-1, 1):
+                    co = _candidate_of(coff, cand, w, k_best + dk)
+                    if co < 0:
+                        continue
+                    for k in range(n):
+                        ew = rec_ew[order[g0 + k]]
+                        zb = _row_value(sub_z, c_sub, best, sub_j, sub_f, ew)
+                        buf2[k] = abs(_row_value(sub_z, c_sub, co, sub_j, sub_f, ew) - zb) / zb
+                    d3 = finite_median(buf2, n) / 3
+                    if d3 < third:  # (False for NaN)
+                        third = d3
+                if third == np.inf:
+                    tol = depth_rel / 3
+                else:
+                    tol = 0.005 if 0.005 > third else third
+                    tol = tol if tol < depth_rel else depth_rel
+                if best_rel <= tol:
+                    if prop[w] < 0:
+                        prop[w] = k_best
+                        post[w] = track_post[nb]
+                    elif prop[w] != k_best:
+                        conflict[w] = True
+                    else:
+                        post[w] = min(post[w], track_post[nb])
+        g0 = g1
+    buf_a = np.empty(longest_span(roff))
+    buf_p = np.empty(longest_span(roff))
+    for w in range(T):
+        if prop[w] < 0 or conflict[w]:
+            continue
+        c = _candidate_of(coff, cand, w, prop[w])
+        sc, n_used = own_agreement(w, c, roff, lit, sub_j, sub_f, c_sub, sub_beta, sub_z, prm, prop[w], zlo, zhi,
+                                   half_tol, buf_a, buf_p)
+        if n_used >= min_rows_used and sc >= min_score:
+            track_label[w] = prop[w]
+            track_score[w] = sc
+            track_post[w] = post[w] * prior
+            track_reason[w] = 0
+            via[w] = True
+    return via
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
+def segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, coff, cand, c_sub, sub_beta, prm, track_label,
+                  half_tol):
     """Per peak of an identified dashed track, the exp argument of the soft dash step of its
     stripe at the peak's row (beta interpolated along the track); 0 elsewhere.
 
     Parameters
     ----------
     uv, tidx, toff : see :func:`sample_tracks`; roff, rows, sub_j, sub_f : see :func:`sample_tracks`
-    cand : see :func:`candidates`; c_sub, sub_beta : see :func:`sub_geometry`; koff, kidx : see
-        :func:`code_loglik`; prm : see :func:`element_states`
+    coff, cand : see :func:`candidates`; c_sub, sub_beta : see :func:`sub_geometry`; prm : see
+        :func:`element_states`
     track_label : (T,) int32 — identified stripe of each track, -1 if none
     half_tol : float — half the width (beta) of the soft step at a dash end
 
@@ -1147,11 +1330,8 @@ def segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_bet
         if k < 0 or not prm[k, 3] > 0:
             continue
         on_dash[t] = True
-        c = -1
-        for kk in range(koff[t], koff[t + 1]):
-            if cand[kidx[kk]] == k:
-                c = kidx[kk]
-                break
+        # (among all its candidates: a track identified from a neighbour has no kept ones)
+        c = _candidate_of(coff, cand, t, k)
         lo, m = roff[t], roff[t + 1] - roff[t]
         for i in range(m):
             row_beta[i] = _at_row(sub_beta, c_sub[c], sub_j[lo + i], sub_f[lo + i])

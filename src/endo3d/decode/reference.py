@@ -18,8 +18,10 @@ The steps (see :mod:`endo3d.decode.stripes` for why):
    log-likelihood of the dashes read there (:func:`score_track`);
 4. links between neighbouring tracks with the stripe step between them (:func:`neighbour_links`),
    patches of linked tracks (:func:`patches`), one offset per patch (:func:`identify_patch`);
-5. checks against the neighbours (:func:`check_links`) and, per point, the agreement of its dash
-   with the identified stripe's code (:func:`segment_agreement`).
+5. checks against the neighbours (:func:`check_links`);
+6. the tracks their code cannot identify, from an identified neighbour whose surface they continue
+   (:func:`neighbour_fill`), and, per point, the agreement of its dash with the identified stripe's
+   code (:func:`segment_agreement`).
 """
 
 from __future__ import annotations
@@ -54,6 +56,10 @@ class _Track:
     score: np.ndarray  # code score per candidate
     row_depth: np.ndarray  # (n_cand, n_rows) depth per sampled row
     row_beta: np.ndarray | None = None  # (n_cand, n_rows) projector beta per sampled row
+    # all the candidates the depth range leaves (readable or not), their depth and beta per row
+    cand_all: np.ndarray | None = None
+    depth_all: np.ndarray | None = None
+    beta_all: np.ndarray | None = None
 
 
 def track_samples(det: StripeDetection, idx: np.ndarray, step: int, rel_lit: float):
@@ -298,6 +304,95 @@ def identify_patch(members, pos, tracks, n_stripes, opt, track_label, track_scor
             track_reason[t] = _IDENTIFIED
 
 
+def own_agreement(tr: _Track, j: int, stripe, opt: DecodeOptions, zlo: float, zhi: float) -> tuple[float, int]:
+    """(score, rows used): the code score of the track's candidate ``j`` (of ``cand_all``), the
+    pattern stripe ``stripe``, over all its sampled rows in range, however short the track."""
+    b, z = tr.beta_all[j], tr.depth_all[j]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(b) & (z >= zlo) & (z <= zhi)
+    b = b[ok]
+    if b.size == 0:
+        return 0.0, 0
+    on = (b >= stripe.beta_min) & (b <= stripe.beta_max)
+    if stripe.dashed:
+        p = stripe.period
+        dd = 0.5 * stripe.duty * p - np.abs((b - stripe.phase + 0.5 * p) % p - 0.5 * p)
+        x = np.where(on, 1.0 / (1.0 + np.exp(-dd / (0.5 * opt.edge_tol_beta))), 0.0)
+    else:
+        x = np.where(on, 1.0, 0.0)
+    agree = np.where(tr.lit[ok], x, 1.0 - x)
+    return float(np.sum(agree) / max(np.sum(np.maximum(x, 1.0 - x)), 1e-12)), int(b.size)
+
+
+def neighbour_fill(sampled: dict[int, _Track], pattern: Pattern, opt: DecodeOptions, zlo: float, zhi: float,
+                   track_label, track_score, track_post, track_reason, T: int) -> np.ndarray:
+    """Identify the tracks their code cannot (too short to read, or ambiguous) from an identified
+    neighbour along image rows: the candidate whose depths continue the neighbour's surface (median
+    relative difference over the shared rows, within a third of the depth step one stripe more or
+    less would make, 1 to 3 stripes from the neighbour's), if neighbours on both sides agree and the
+    track's own dashes agree with that stripe's code (:func:`own_agreement`); its posterior is the
+    smallest of its neighbours' times ``fill_confidence``. In place; returns the (T,) mask of the
+    tracks identified here."""
+    via = np.zeros(T, bool)
+    ident = {t for t in sampled if track_label[t] >= 0}
+    open_ = {t for t, tr in sampled.items()
+             if track_label[t] < 0 and tr.cand_all.size and track_reason[t] in (_NO_STRIPE, _AMBIGUOUS)}
+    if not open_:
+        return via
+    both = {t: sampled[t] for t in sorted(ident | open_)}
+    shared: dict[tuple[int, int], list[np.ndarray]] = {}
+    for (a, b), rows in neighbour_pairs_rows(both).items():
+        if a in open_ and b in ident:
+            shared.setdefault((a, b), []).append(rows)
+        elif b in open_ and a in ident:
+            shared.setdefault((b, a), []).append(rows)
+    prop: dict[int, int] = {}
+    post: dict[int, float] = {}
+    conflict: set[int] = set()
+    for (w, nb), parts in sorted(shared.items()):
+        rows = np.concatenate(parts)
+        lab = int(track_label[nb])
+        trw, trn = sampled[w], sampled[nb]
+        jn = np.nonzero(trn.cand_all == lab)[0]
+        if rows.size < opt.fill_min_shared or jn.size == 0:
+            continue
+        zn = trn.depth_all[jn[0], np.searchsorted(trn.rows, rows)]
+        zw = trw.depth_all[:, np.searchsorted(trw.rows, rows)]  # (n_cand, n_shared)
+        rel = np.array([_finite_median(np.abs(z - zn) / zn) for z in zw])
+        if not np.isfinite(rel).any():
+            continue
+        best = int(np.nanargmin(rel))
+        k = int(trw.cand_all[best])
+        if not 1 <= abs(k - lab) <= 3:
+            continue
+        thirds = []
+        for dk in (-1, 1):
+            jo = np.nonzero(trw.cand_all == k + dk)[0]
+            if jo.size:
+                d3 = _finite_median(np.abs(zw[jo[0]] - zw[best]) / zw[best]) / 3
+                if np.isfinite(d3):
+                    thirds.append(d3)
+        tol = min(max(min(thirds), 0.005), opt.neighbour_depth_rel) if thirds else opt.neighbour_depth_rel / 3
+        if rel[best] <= tol:
+            if w not in prop:
+                prop[w], post[w] = k, float(track_post[nb])
+            elif prop[w] != k:
+                conflict.add(w)
+            else:
+                post[w] = min(post[w], float(track_post[nb]))
+    for w in sorted(prop):
+        if w in conflict:
+            continue
+        tr = sampled[w]
+        j = int(np.nonzero(tr.cand_all == prop[w])[0][0])
+        sc, n_used = own_agreement(tr, j, pattern.stripes[prop[w]], opt, zlo, zhi)
+        if n_used >= opt.fill_min_rows and sc >= opt.min_score:
+            track_label[w], track_score[w], track_reason[w] = prop[w], sc, _IDENTIFIED
+            track_post[w] = post[w] * opt.fill_confidence
+            via[w] = True
+    return via
+
+
 def segment_agreement(det: StripeDetection, tracks: dict, track_label: np.ndarray, pattern: Pattern,
                        opt: DecodeOptions) -> np.ndarray:
     """(P,) per peak, how well its segment (its dash) agrees with the identified stripe's code, in [0, 1].
@@ -310,11 +405,11 @@ def segment_agreement(det: StripeDetection, tracks: dict, track_label: np.ndarra
     out = np.ones(det.uv.shape[0])
     for t, tr in tracks.items():
         k = track_label[t]
-        if k < 0 or tr.row_beta is None or not pattern.stripes[k].dashed:
+        if k < 0 or tr.beta_all is None or not pattern.stripes[k].dashed:
             continue
         st = pattern.stripes[k]
-        j = int(np.nonzero(tr.cand == k)[0][0])
-        b = np.interp(det.uv[tr.idx, 1], tr.rows, tr.row_beta[j])
+        j = int(np.nonzero(tr.cand_all == k)[0][0])
+        b = np.interp(det.uv[tr.idx, 1], tr.rows, tr.beta_all[j])
         d = 0.5 * st.duty * st.period - np.abs(st.dash_offset(b))
         p_lit = 1.0 / (1.0 + np.exp(-d / (0.5 * opt.edge_tol_beta)))
         seg = det.segment[tr.idx]
@@ -368,7 +463,8 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     track_post = np.zeros(T)
     track_reason = np.full(T, _SKIPPED, np.int8)
     track_best = np.full(T, -1, np.int32)
-    tracks: dict[int, _Track] = {}
+    tracks: dict[int, _Track] = {}  # the tracks with a readable candidate
+    sampled: dict[int, _Track] = {}  # and those without
     cands = candidate_stripes(det, model, zlo, zhi, opt.ray_grid_px)
     todo = []
     for t, idx in enumerate(det.track_indices()):
@@ -405,11 +501,13 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
             pos += n
             score, logl, zrow, brow = score_track(model, rows, lit, cand, sub, bs, zs, opt, zlo, zhi)
             keep = np.isfinite(logl)
+            tr = _Track(idx, rows, u, lit, cand[keep], logl[keep], score[keep], zrow[keep], brow[keep],
+                        cand, zrow, brow)
+            sampled[t] = tr
             if not keep.any():
                 track_reason[t] = _NO_STRIPE
                 continue
-            tracks[t] = _Track(idx, rows, u, lit, cand[keep], logl[keep], score[keep], zrow[keep],
-                               brow[keep])
+            tracks[t] = tr
 
     # neighbourhood: link tracks that are neighbours along image rows into patches of surface, with
     # the stripe step between them; a patch is then identified as a whole (one offset for all its
@@ -422,7 +520,13 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
                         track_post, track_reason, track_best)
 
     _checkneighbour_links(links, model.pattern, track_label, track_reason)
-    seg_agree = segment_agreement(det, tracks, track_label, model.pattern, opt)
+    via = np.zeros(T, bool)
+    for _ in range(opt.fill_rounds if opt.fill_from_neighbours else 0):
+        new = neighbour_fill(sampled, model.pattern, opt, zlo, zhi, track_label, track_score, track_post, track_reason, T)
+        if not new.any():
+            break
+        via |= new
+    seg_agree = segment_agreement(det, sampled, track_label, model.pattern, opt)
 
     stripe = np.full(P, -1, np.int32)
     conf = np.zeros(P)
@@ -434,4 +538,5 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
             conf[idx] = track_post[t] * track_score[t] * seg_agree[idx]
     ids = np.array([s.id for s in model.pattern.stripes], np.int32)
     stripe_id = np.where(stripe >= 0, ids[np.maximum(stripe, 0)], -1).astype(np.int32)
-    return Decoded(stripe, stripe_id, conf, reason, track_label, track_score, track_post, track_reason, track_best)
+    return Decoded(stripe, stripe_id, conf, reason, track_label, track_score, track_post, track_reason, track_best,
+                   via)

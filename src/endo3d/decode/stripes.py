@@ -82,6 +82,17 @@ class DecodeOptions:
     min_posterior: float = 0.99
     neighbour_depth_rel: float = 0.15  # largest relative depth change between neighbouring tracks
     skip_penalty: float = 3.0  # log-odds cost of a hidden stripe between two neighbours
+    # a track too short to read, or ambiguous, next to an identified one: the stripe under which it
+    # continues that surface, if its own dashes agree with that stripe's code (min_score)
+    fill_from_neighbours: bool = True
+    fill_min_shared: int = 4  # sampled rows the two tracks must share
+    fill_min_rows: int = 5  # sampled rows in range the track's own code is read on
+    fill_rounds: int = 1  # rounds of the fill: from the second on, tracks filled before serve as neighbours
+    # a filled track's posterior is its neighbours' times this: the probability that it continues their
+    # surface. Across an occlusion edge (an instrument) a track can continue it under a wrong stripe
+    # whose dashes happen to agree; on the bench's adverse set 96.0 % of the filled points lay within
+    # 0.5 mm, on its clean set 99.8 % (2026-12-20), so 0.85 errs on the safe side
+    fill_confidence: float = 0.85
 
     def hypothesis_depths_mm(self, depth_range_mm: tuple[float, float]) -> tuple[float, float]:
         """(nearest, farthest) depth (mm) at which a stripe is still a hypothesis, for a calibrated
@@ -142,6 +153,8 @@ class Decoded:
     track_posterior: np.ndarray
     track_reason: np.ndarray
     track_best: np.ndarray  # per track, the most probable stripe index (even if not accepted), -1 if none
+    # per track, True if identified from a neighbour (its code alone could not tell; see DecodeOptions)
+    track_via: np.ndarray | None = None
 
     @property
     def n_identified_tracks(self) -> int:
@@ -246,11 +259,24 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
                        tab.dashed, opt.min_posterior, opt.min_score, track_label, track_score, track_post,
                        track_reason, track_best)
 
+    # tracks their code cannot identify (too short, ambiguous) next to an identified one: the stripe
+    # under which they continue its surface, if their own dashes agree
+    track_via = np.zeros(T, bool)
+    for _ in range(opt.fill_rounds if opt.fill_from_neighbours else 0):
+        new = K.neighbour_fill(sampled, roff, rows, u, lit, sub_j, sub_f, opt.row_step, coff, cand, c_sub, sub_z,
+                               sub_beta, tab.prm, zlo, zhi, 0.5 * opt.edge_tol_beta, opt.neighbour_depth_rel,
+                               opt.fill_min_shared, opt.fill_min_rows, opt.min_score, opt.fill_confidence,
+                               track_label, track_score, track_post, track_reason)
+        if not new.any():
+            break
+        track_via |= new
+
     # per point: a piece of another stripe's light linked into a track across an occlusion agrees
     # badly with the code of its dash; it lowers the confidence of those points only
-    seg_odds, on_dash = K.segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, cand, c_sub, sub_beta, koff, kidx,
+    seg_odds, on_dash = K.segment_steps(uv, tidx, toff, roff, rows, sub_j, sub_f, coff, cand, c_sub, sub_beta,
                                         tab.prm, track_label, 0.5 * opt.edge_tol_beta)
     exp_inplace(seg_odds)
     stripe, stripe_id, conf, reason = K.point_outputs(seg_odds, tidx, toff, np.ascontiguousarray(det.segment), on_dash,
                                                       track_label, track_score, track_post, track_reason, tab.ids)
-    return Decoded(stripe, stripe_id, conf, reason, track_label, track_score, track_post, track_reason, track_best)
+    return Decoded(stripe, stripe_id, conf, reason, track_label, track_score, track_post, track_reason, track_best,
+                   track_via)

@@ -36,7 +36,8 @@ def contour_pixels(depth_mm, step_mm, stride, h, w):
             cur[c] = q if q - q == 0 else nan32  # not finite: unknown
         # the far level crossed towards the left or the upper neighbour (NaN: none); branch-free,
         # so that it vectorises (a comparison with NaN is false)
-        best_row[0] = nan32
+        if ws > 0:  # (a map 0 columns wide: nothing to write)
+            best_row[0] = nan32
         for c in range(1, ws):
             lv = cur[c]
             lf = cur[c - 1]
