@@ -130,3 +130,44 @@ def test_invalid_image_circle_names_the_field(patch, field, words):
     msg = str(e.value)
     assert msg.startswith(f"device.json: field '{field}': "), msg
     assert words in msg, msg
+
+
+def test_random_devices_are_valid_reproducible_and_varied():
+    from endo3d.sim.device import RANDOM_DEVICE_RANGES as R
+    from endo3d.sim.device import device_from_dict, device_to_json, random_device
+
+    devs = [random_device(np.random.default_rng(seed)) for seed in range(40)]
+    assert random_device(np.random.default_rng(3)) == devs[3]
+    models, sides, sizes = set(), set(), set()
+    for d in devs:
+        assert device_from_dict(json.loads(device_to_json(d))) == d  # a device.json like any other
+        P = d.projector_model()
+        assert R["baseline_mm"][0] <= abs(d.projector.t_mm[0]) <= R["baseline_mm"][1]
+        assert 2.4 <= P.baseline_mm <= 6.2
+        # the projector looks forward, toward the camera's axis from its side
+        assert P.R_cam_from_proj[2, 2] > 0.97 and np.sign(d.projector.rotvec_rad[1]) != np.sign(d.projector.t_mm[0])
+        cam = d.camera_model()
+        lo, hi = R["fov_deg"][d.camera.model]
+        assert lo - 1.0 <= np.degrees(cam.diagonal_fov_rad()) <= hi + 1.0
+        assert R["wavelength_nm"][0] <= d.laser.wavelength_nm <= R["wavelength_nm"][1]
+        models.add(d.camera.model)
+        sides.add(np.sign(d.projector.t_mm[0]))
+        sizes.add((d.camera.width, d.camera.height))
+    assert models == {"fisheye", "radtan"} and sides == {-1.0, 1.0} and len(sizes) >= 4
+
+
+def test_a_random_device_at_a_given_size():
+    from endo3d.sim.device import random_device
+
+    d = random_device(np.random.default_rng(0), (640, 360))
+    assert (d.camera.width, d.camera.height) == (640, 360)
+
+
+def test_a_lens_that_folds_over_within_its_field_of_view_is_refused():
+    # k1 = -0.23: the image radius of this radial-tangential lens turns back at 100 degrees
+    with pytest.raises(ValueError, match="fov_deg.: the distortion folds over at 100 of the 124 degrees"):
+        device_from_dict({"camera": {"model": "radtan", "width": 1280, "height": 720, "fov_deg": 124.0,
+                                     "dist": [-0.227, 0.004, 0.0, -0.001, -0.004]}})
+    cam = device_from_dict({"camera": {"model": "radtan", "width": 1280, "height": 720, "fov_deg": 124.0,
+                                       "dist": [-0.1, 0.02, 0.0, 0.0, 0.0]}}).camera_model()  # a milder lens: fine
+    assert np.degrees(cam.diagonal_fov_rad()) == pytest.approx(124.0, abs=1.0)

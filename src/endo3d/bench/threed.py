@@ -88,6 +88,15 @@ def _edge_free(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return (rng[vi, ui] <= 0.5) & np.isfinite(depth[vi, ui])
 
 
+def _mirrored(rec, true_projector) -> bool:
+    """True when the calibrated projector's x axis is opposite to the true one (its stripes named in
+    mirror order: the same light, the other of a centrosymmetric pattern's two equal namings)."""
+    if rec.system.projector is None:
+        return False
+    x_cal = rec.system.projector.to_projector().R_cam_from_proj[:, 0]
+    return float(x_cal @ true_projector.R_cam_from_proj[:, 0]) < 0
+
+
 def evaluate_frame(rec, dev, pattern, scene_dir: Path) -> dict:
     """Accuracy figures of one reconstructed scene against its ground truth."""
     from endo3d.detect.stripes import detect_stripes
@@ -114,6 +123,11 @@ def evaluate_frame(rec, dev, pattern, scene_dir: Path) -> dict:
     t_idx, X = stripe_index_at_pixels(cam, proj, depth, r.uv)
     err = np.linalg.norm(r.points - X, axis=1)
     ids = np.array([s.id for s in pattern.stripes])
+    if _mirrored(rec, proj):
+        # a centrosymmetric pattern looks the same turned by 180 degrees about the projector's axis:
+        # the calibration names the stripes by convention from the camera toward the projector (see
+        # calib.coded.bootstrap_projector), the mirror of the design's names for a projector at -x
+        ids = ids[::-1]
     wrong = ok & (t_idx >= 0) & (ids[np.maximum(t_idx, 0)] != r.stripe_id)
     e = err[ok]
     dz = (r.points[:, 2] - X[:, 2])[ok]

@@ -677,7 +677,8 @@ def run_cmd(
 
 @app.command()
 def bench(
-    what: str = typer.Argument("all", help="which bench: all, sim (geometry and simulator), ruler, 3d or live"),
+    what: str = typer.Argument("all", help="which bench: all, sim (geometry and simulator), ruler, 3d, devices (the 3D "
+                               "endoscope on devices drawn at random) or live"),
     quick: bool = typer.Option(False, "--quick", help="fewer runs, views, pairs and sizes (what CI runs)"),
     work: Path = typer.Option(Path("endo3d-bench"), "--work", help="work folder for the simulated sets (new, "
                               "empty, or an earlier bench's: reused)"),
@@ -696,7 +697,7 @@ def bench(
     from endo3d.io.atomic import write_text_atomic
     from endo3d.io.outputs import check_output_file, check_output_folder, claim_folder, json_kind_is
 
-    benches = ("ruler", "3d", "live", "sim")
+    benches = ("ruler", "3d", "devices", "live", "sim")
     with _errors():
         if what not in ("all", *benches):
             raise CliError(f"bench: unknown bench {what!r}; choose all, {', '.join(benches)}")
@@ -720,6 +721,9 @@ def bench(
             if what in ("all", "3d"):
                 from endo3d.bench.threed import run_3d_bench
                 res.extend(run_3d_bench(work, quick=quick, progress=log))
+            if what in ("all", "devices"):
+                from endo3d.bench.devices import run_devices_bench
+                res.extend(run_devices_bench(work, quick=quick, progress=log))
             if what in ("all", "live"):
                 from endo3d.bench.live import run_live_bench
                 res.extend(run_live_bench(work, quick=quick, progress=log))

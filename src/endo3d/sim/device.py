@@ -88,6 +88,18 @@ class CameraSpec(_Strict):
             r_d = r_und * (1 + r2 * (k1 + r2 * (k2 + r2 * (k3 + r2 * k4))))
         if not (math.isfinite(r_d) and r_d > 0):
             raise ValueError(f"fov_deg: the distortion folds over before {fov:g} degrees")
+        # the image radius must grow with the field angle up to the edge: where it turns back, rays
+        # of two angles meet one pixel, and the frame's corners see a narrower field than asked for
+        th = np.linspace(0.0, half, 257)[1:]
+        ru = np.tan(th) if self.model == "radtan" else th
+        q = ru * ru
+        if self.model == "radtan":
+            rd = ru * (1 + q * (k1 + q * (k2 + q * k3)))
+        else:
+            rd = ru * (1 + q * (k1 + q * (k2 + q * (k3 + q * k4))))
+        if np.any(np.diff(rd) <= 0):
+            at = float(np.degrees(2 * th[int(np.argmax(np.diff(rd) <= 0))]))
+            raise ValueError(f"fov_deg: the distortion folds over at {at:.0f} of the {fov:g} degrees asked for")
         reach = self.image_circle_px if self.image_circle_px is not None else np.hypot(self.width / 2, self.height / 2)
         f = float(reach / r_d)
         if not math.isfinite(f):
@@ -268,3 +280,86 @@ def other_device() -> DeviceSpec:
         "projector": {"rotvec_rad": [-0.02, 0.11, -0.03], "t_mm": [-3.2, 0.4, 0.2]},
         "laser": {"wavelength_nm": 520.0},
     })
+
+
+#: The ranges :func:`random_device` draws from: devices that fit the conventions (the camera-projector
+#: baseline across the stripes, the projector looking forward beside the lens) and the built-in
+#: coded patterns' design (a baseline of at most 6 mm over 15-60 mm: ``patterns.coded.direct_pattern``).
+RANDOM_DEVICE_RANGES = {
+    "size_px": ((1920, 1080), (1600, 900), (1280, 720), (1280, 800), (1024, 768), (960, 540)),
+    "fisheye_share": 0.6,
+    "fov_deg": {"fisheye": (110.0, 160.0), "radtan": (95.0, 125.0)},  # (narrower: the bench board does not fit)
+    "baseline_mm": (2.5, 6.0),
+    "toe_in_rad": (0.0, 0.2),  # the projector turned toward the camera's axis
+    "tilt_rad": 0.04,  # +- about the other two axes
+    "offset_mm": (0.6, 0.8),  # +- across (y) and along (z) the baseline
+    "wavelength_nm": (450.0, 680.0),
+    "power": (0.6, 1.6),
+    "speckle_contrast": (0.1, 0.35),
+    "blur_sigma_px_hd": (0.5, 1.0),
+    "focus_mm": (20.0, 40.0),
+    "read_noise_e": (2.0, 8.0),
+    "white_level": (0.4, 0.7),
+}
+
+
+def random_device(rng: np.random.Generator, size_px: tuple[int, int] | None = None) -> DeviceSpec:
+    """A device drawn at random within :data:`RANDOM_DEVICE_RANGES`: lens model and field of view,
+    distortion, principal point, resolution, baseline on either side, projector tilts and offsets,
+    laser wavelength and power, speckle, blur, focus and noise. For tests and benches that must hold
+    for any device, not for the one the code was tuned on.
+
+    Parameters
+    ----------
+    rng : numpy Generator (the device is a function of its state)
+    size_px : (width, height), optional — else drawn from the ranges
+
+    Examples
+    --------
+    >>> a, b = random_device(np.random.default_rng(1)), random_device(np.random.default_rng(1))
+    >>> a == b, 2.5 <= a.projector_model().baseline_mm <= 6.1
+    (True, True)
+    """
+    R = RANDOM_DEVICE_RANGES
+    if size_px is None:
+        size_px = R["size_px"][int(rng.integers(len(R["size_px"])))]
+    W, H = int(size_px[0]), int(size_px[1])
+    s = W / 1920.0  # pixel sizes scale with the resolution
+    model = "fisheye" if rng.random() < R["fisheye_share"] else "radtan"
+    for _ in range(100):  # a draw whose distortion folds over within the field of view is drawn again
+        if model == "fisheye":
+            dist = (rng.uniform(-0.06, 0.03), rng.uniform(-0.01, 0.02), rng.uniform(-0.005, 0.005),
+                    rng.uniform(-0.001, 0.001))
+        else:
+            dist = (rng.uniform(-0.32, -0.05), rng.uniform(0.0, 0.1), rng.uniform(-1e-3, 1e-3),
+                    rng.uniform(-1e-3, 1e-3), rng.uniform(-0.015, 0.0))
+        try:
+            cam = CameraSpec(model=model, width=W, height=H, cx=W / 2 + rng.uniform(-0.01, 0.01) * W,
+                             cy=H / 2 + rng.uniform(-0.01, 0.01) * H, dist=dist,
+                             fov_deg=float(rng.uniform(*R["fov_deg"][model])))
+            break
+        except ValueError:
+            continue
+    else:  # pragma: no cover - the ranges are drawn from for valid lenses
+        raise RuntimeError("random_device: no valid lens in 100 draws")
+    side = 1.0 if rng.random() < 0.5 else -1.0
+    b = float(rng.uniform(*R["baseline_mm"]))
+    oy, oz = R["offset_mm"]
+    t = (side * b, float(rng.uniform(-oy, oy)), float(rng.uniform(-oz, oz)))
+    tilt = R["tilt_rad"]
+    rot = (float(rng.uniform(-tilt, tilt)), -side * float(rng.uniform(*R["toe_in_rad"])), float(rng.uniform(-tilt, tilt)))
+    wl = float(rng.uniform(*R["wavelength_nm"]))
+    return DeviceSpec(
+        name=f"random-{model}-{W}x{H}-{'+' if side > 0 else '-'}{b:.1f}mm-{wl:.0f}nm",
+        camera=cam,
+        projector=ProjectorSpec(rotvec_rad=rot, t_mm=t),
+        laser=LaserSpec(wavelength_nm=wl, power=float(rng.uniform(*R["power"])),
+                        speckle_contrast=float(rng.uniform(*R["speckle_contrast"])),
+                        speckle_grain_px=max(0.5, 1.6 * s * float(rng.uniform(0.8, 1.3)))),
+        optics=OpticsSpec(blur_sigma_px=float(rng.uniform(*R["blur_sigma_px_hd"])) * s,
+                          focus_mm=float(rng.uniform(*R["focus_mm"])), defocus_px_mm=12.0 * s * float(rng.uniform(0.6, 1.4)),
+                          vignetting=float(rng.uniform(0.3, 0.6))),
+        sensor=SensorSpec(read_noise_e=float(rng.uniform(*R["read_noise_e"])),
+                          white_level=float(rng.uniform(*R["white_level"])),
+                          ambient_leak=float(rng.uniform(0.02, 0.1))),
+    )
