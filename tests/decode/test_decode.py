@@ -108,3 +108,27 @@ def test_zero_order_is_found_where_the_projector_axis_meets_the_wall(half_hd):
     X = P.centre_cam + (30.0 - P.centre_cam[2]) / z[2] * z
     uv, _ = model.camera.project(X[None])
     assert np.linalg.norm(np.array(zo.uv) - uv[0]) < 1.5
+
+
+@pytest.mark.parametrize("pattern_name", ["direct", "debruijn"])
+def test_the_mirror_naming_of_a_centrosymmetric_pattern_decodes_alike(half_hd, pattern_name):
+    """A calibration names the stripes from the camera toward the projector: for a projector on the
+    camera's -x side, its x axis is the design's turned by 180 degrees about z, and the stripe index
+    falls with u. The same light, named the other way, must decode to the same tracks, each with
+    the mirror label (the links between neighbours run toward smaller labels then)."""
+    from endo3d.decode.stripes import stripe_order
+    from endo3d.detect.line import laser_weights_from_wavelength
+    from endo3d.geometry.projector import Projector
+
+    fr, model = _frame(half_hd, pattern_name, POLYP, seed=3)
+    P = model.projector
+    turned = Projector(P.R_cam_from_proj @ np.diag([-1.0, -1.0, 1.0]), P.centre_cam, P.pattern)
+    mirror = CodedModel(model.camera, turned, model.pattern, 1.0, model.depth_range_mm)
+    assert (stripe_order(model), stripe_order(mirror)) == (1, -1)
+    det = detect_stripes(fr.pattern, laser_weights_from_wavelength(half_hd.laser.wavelength_nm))
+    a, b = decode_stripes(det, model), decode_stripes(det, mirror)
+    n = len(model.pattern.stripes)
+    assert a.n_identified_tracks > 10
+    np.testing.assert_array_equal(b.track_label >= 0, a.track_label >= 0)
+    ok = a.track_label >= 0
+    np.testing.assert_array_equal(b.track_label[ok], n - 1 - a.track_label[ok])

@@ -804,14 +804,16 @@ def _cand_depth(sub_z, c_sub, c, sub_j, sub_f, e):
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
 def neighbour_links(decoded, roff, rows, u, sub_j, sub_f, step, cand, c_sub, sub_z, koff, kidx, logl,
-                    near_px, depth_rel):
+                    near_px, depth_rel, order):
     """Links (left, right, stripe step, shared rows) between tracks that are immediate neighbours
     along rows, the step read from the image spacing and the depths agreeing under it.
 
     The step is the gap between the two tracks over the typical gap between neighbours around
     them (the 30th percentile of the median gaps of the pairs within ``near_px`` in row and u:
     most neighbours are one stripe apart, and the spacing changes smoothly over a surface); it
-    must be within 0.3 of a whole number from 1 to 3. The depths of the left track's best candidate
+    must be within 0.3 of a whole number from 1 to 3; toward +u the stripe index changes by ``order``
+    (+1 or -1: :func:`endo3d.decode.stripes.stripe_order`) per step, so the link's step in labels is
+    ``order`` times it. The depths of the left track's best candidate
     and of the right track's candidate that step further must agree (median relative difference)
     within a third of the depth step one stripe more would make (at most ``depth_rel``, at least
     0.005; ``depth_rel / 3`` if there is no stripe further): a depth edge between them is no link.
@@ -822,10 +824,12 @@ def neighbour_links(decoded, roff, rows, u, sub_j, sub_f, step, cand, c_sub, sub
     cand : see :func:`candidates`; c_sub, sub_z : see :func:`sub_geometry`
     koff, kidx, logl : see :func:`code_loglik`
     near_px : float — neighbourhood of the typical gap (px); depth_rel : float
+    order : int — +1 if the stripe index grows with u in the image, -1 if it falls
 
     Returns
     -------
-    links : (L, 4) int64 — left, right, step, shared rows; ascending by (left, right)
+    links : (L, 4) int64 — left, right, step in stripe labels (label(right) - label(left)), shared
+        rows; ascending by (left, right)
     """
     left, right, poff, prow = neighbour_pairs(decoded, roff, rows, u, step)
     n_pairs = left.shape[0]
@@ -889,12 +893,13 @@ def neighbour_links(decoded, roff, rows, u, sub_j, sub_f, step, cand, c_sub, sub
         a, b = left[p], right[p]
         ca = best[a]
         ka = cand[ca]
+        d = order * d  # in labels
         cb = -1
         cn = -1
         for kk in range(koff[b], koff[b + 1]):
             if cand[kidx[kk]] == ka + d and cb < 0:
                 cb = kidx[kk]
-            if cand[kidx[kk]] == ka + d + 1 and cn < 0:
+            if cand[kidx[kk]] == ka + d + order and cn < 0:
                 cn = kidx[kk]
         if cb < 0:
             continue
@@ -1107,7 +1112,7 @@ def identify_patches(odds, pos, moff, members, lo, ooff, links, cand, koff, kidx
     for li in range(links.shape[0]):
         a, b, d = links[li, 0], links[li, 1], links[li, 2]
         la, lb = track_label[a], track_label[b]
-        if d == 1 and la >= 0 and lb == la + 1:
+        if abs(d) == 1 and la >= 0 and lb == la + d:
             if dashed[la]:
                 supported[b] = True
             if dashed[lb]:

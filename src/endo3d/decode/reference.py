@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import median_filter
 
-from endo3d.decode.stripes import CodedModel, Decoded, DecodeOptions
+from endo3d.decode.stripes import CodedModel, Decoded, DecodeOptions, stripe_order
 from endo3d.detect.stripes import StripeDetection
 from endo3d.patterns.pattern import Pattern
 
@@ -156,8 +156,9 @@ def score_track(model: CodedModel, rows, lit, cand, sub, bs, zs, opt: DecodeOpti
     return score, logl, z, beta
 
 
-def neighbour_links(tracks: dict[int, _Track], opt: DecodeOptions) -> list[tuple[int, int, int, int]]:
-    """(left, right, stripe step, shared rows) for tracks that are immediate neighbours along rows.
+def neighbour_links(tracks: dict[int, _Track], opt: DecodeOptions, order: int = 1) -> list[tuple[int, int, int, int]]:
+    """(left, right, stripe step, shared rows) for tracks that are immediate neighbours along rows;
+    the step in stripe labels (``order``: +1 if the index grows with u, -1 if it falls).
 
     The step comes from the image: the gap between the two tracks over the gap between neighbouring
     stripes around them (the 30th percentile of the neighbour gaps within 250 px: most neighbours are
@@ -190,13 +191,14 @@ def neighbour_links(tracks: dict[int, _Track], opt: DecodeOptions) -> list[tuple
         ta, tb = tracks[a], tracks[b]
         ia = int(np.argmax(ta.logl))
         ka = int(ta.cand[ia])
+        d = order * d  # the step in stripe labels: toward +u the index grows or falls by one a stripe
         jb = np.nonzero(tb.cand == ka + d)[0]
         if jb.size == 0:
             continue
         za = _depth_at(ta, ia, rows)
         rel = _finite_median(np.abs(za - _depth_at(tb, int(jb[0]), rows)) / za)
         # the tolerance: a third of the depth step that one stripe more would make
-        jn = np.nonzero(tb.cand == ka + d + 1)[0]
+        jn = np.nonzero(tb.cand == ka + d + order)[0]
         if jn.size:
             step = _finite_median(np.abs(_depth_at(tb, int(jn[0]), rows) - za) / za)
             tol = min(opt.neighbour_depth_rel, max(step / 3, 0.005))
@@ -440,7 +442,7 @@ def _checkneighbour_links(links, pattern: Pattern, track_label: np.ndarray, trac
     supported = set()
     for a, b, d, _n in links:
         la, lb = track_label[a], track_label[b]
-        if d == 1 and la >= 0 and lb == la + 1:
+        if abs(d) == 1 and la >= 0 and lb == la + d:
             if dashed[la]:
                 supported.add(b)
             if dashed[lb]:
@@ -512,7 +514,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     # neighbourhood: link tracks that are neighbours along image rows into patches of surface, with
     # the stripe step between them; a patch is then identified as a whole (one offset for all its
     # tracks), from the sum of its tracks' code evidence
-    links = neighbour_links(tracks, opt)
+    links = neighbour_links(tracks, opt, stripe_order(model))
     comp, pos = patches(list(tracks), links)
     for c in np.unique(list(comp.values())) if comp else []:
         members = [t for t in tracks if comp[t] == c]

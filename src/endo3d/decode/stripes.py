@@ -201,6 +201,39 @@ def _cone_frame(projector: Projector) -> tuple[np.ndarray, np.ndarray, np.ndarra
     return np.asarray(projector.centre_cam, dtype=np.float64), axis, front, R
 
 
+def stripe_order(model: CodedModel) -> int:
+    """+1 if the pattern's stripe index grows with the image column u, -1 if it falls.
+
+    It falls when the projector's x axis points toward the camera's -x: a calibration names a
+    centrosymmetric pattern's stripes from the camera toward the projector, so a projector on the
+    camera's -x side has its index growing toward -u. Read from the model: the central stripe and
+    its neighbour (beta = 0) at the middle of the depth range, projected into the camera.
+
+    >>> from endo3d.patterns import builtin_pattern
+    >>> from endo3d.sim.device import default_device, other_device
+    >>> pat = builtin_pattern("direct")
+    >>> [stripe_order(CodedModel(d.camera_model(), d.projector_model(pat), pat, 1.0, (15.0, 60.0)))
+    ...  for d in (default_device(), other_device())]
+    [1, 1]
+    """
+    return _stripe_order(model.camera, model.projector, tuple(model.alphas), tuple(model.depth_range_mm))
+
+
+@lru_cache(maxsize=16)
+def _stripe_order(camera: Camera, projector: Projector, alphas: tuple, depth_range_mm: tuple) -> int:
+    al = np.sort(np.asarray(alphas))
+    k = int(np.argmin(np.abs(al)))
+    a0, a1 = (al[k], al[k + 1]) if k + 1 < al.size else (al[k - 1], al[k])
+    z = 0.5 * (depth_range_mm[0] + depth_range_mm[1])
+    R, c = projector.R_cam_from_proj, projector.centre_cam
+    pts = []
+    for a in (a0, a1):
+        d = R @ np.array([a, 0.0, np.sqrt(1.0 - a * a)])
+        pts.append(c + d * (z - c[2]) / d[2])
+    u = camera.project(np.array(pts))[0][:, 0]
+    return 1 if u[1] >= u[0] else -1
+
+
 def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptions = DecodeOptions()) -> Decoded:
     """Identify every track of a stripe detection with a stripe of the pattern (or leave it out).
 
@@ -252,7 +285,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     # the stripe step between them; a patch is then identified as a whole (one offset for all its
     # tracks), from the sum of its tracks' code evidence
     links = K.neighbour_links(decoded, roff, rows, u, sub_j, sub_f, opt.row_step, cand, c_sub, sub_z, koff, kidx,
-                              logl, _NEAR_PX, opt.neighbour_depth_rel)
+                              logl, _NEAR_PX, opt.neighbour_depth_rel, stripe_order(model))
     pos, moff, members, lo_offset, ooff, shifted = K.patch_offsets(decoded, links, cand, koff, kidx, logl,
                                                                    opt.skip_penalty)
     K.identify_patches(np.exp(shifted), pos, moff, members, lo_offset, ooff, links, cand, koff, kidx, score,
