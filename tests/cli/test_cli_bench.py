@@ -22,7 +22,8 @@ def test_quick_bench_writes_the_table_json_and_report(tmp_path):
     assert data["version"] == 1 and data["quick"] is True
     rows = {row["what"]: row for row in data["rows"]}
     sections = {row["section"] for row in data["rows"]}
-    assert {"calibration", "distances", "polyps", "clinical", "3d direct", "live", "geometry", "speed"} <= sections
+    assert {"calibration", "distances", "polyps", "clinical", "3d direct", "3d random devices", "live", "geometry",
+            "speed"} <= sections
     # the figures the quick bench can be trusted on, at its small sizes
     assert next(v for k, v in rows.items() if k.startswith("camera reprojection RMS"))["ok"]
     assert next(v for k, v in rows.items() if k.startswith("2-25 mm distances"))["ok"]
