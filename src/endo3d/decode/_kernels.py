@@ -796,10 +796,9 @@ def neighbour_pairs(decoded, roff, rows, u, step):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def _cand_depth(sub_z, c_sub, c, sub_j, sub_f, e):
-    """Depth (mm) at sampled row ``e`` (an index into the sampled-row arrays) under the candidate
-    ``c`` of its track."""
-    return _at_row(sub_z, c_sub[c], sub_j[e], sub_f[e])
+def _row_value(sub_vals, c_sub, c, sub_j, sub_f, e):
+    """A candidate's beta or depth at sampled row ``e``, interpolated between its sub-sampled rows."""
+    return _at_row(sub_vals, c_sub[c], sub_j[e], sub_f[e])
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
@@ -906,10 +905,10 @@ def neighbour_links(decoded, roff, rows, u, sub_j, sub_f, step, cand, c_sub, sub
         n = poff[p + 1] - poff[p]
         for k in range(n):
             ea, eb = prow[poff[p] + k], prow_b[poff[p] + k]
-            za = _cand_depth(sub_z, c_sub, ca, sub_j, sub_f, ea)
-            buf[k] = abs(za - _cand_depth(sub_z, c_sub, cb, sub_j, sub_f, eb)) / za
+            za = _row_value(sub_z, c_sub, ca, sub_j, sub_f, ea)
+            buf[k] = abs(za - _row_value(sub_z, c_sub, cb, sub_j, sub_f, eb)) / za
             if cn >= 0:
-                buf2[k] = abs(_cand_depth(sub_z, c_sub, cn, sub_j, sub_f, eb) - za) / za
+                buf2[k] = abs(_row_value(sub_z, c_sub, cn, sub_j, sub_f, eb) - za) / za
         rel = finite_median(buf, n)
         if cn >= 0:
             # a third of the depth step that one stripe more would make (NaN: the largest)
@@ -1121,12 +1120,6 @@ def identify_patches(odds, pos, moff, members, lo, ooff, links, cand, koff, kidx
         if track_label[t] >= 0 and not dashed[track_label[t]] and not supported[t]:
             track_label[t] = -1
             track_reason[t] = 5
-
-
-@numba.njit(cache=True, error_model="numpy", nogil=True)
-def _row_value(sub_vals, c_sub, c, sub_j, sub_f, e):
-    """A candidate's beta or depth at sampled row ``e``, interpolated between its sub-sampled rows."""
-    return _at_row(sub_vals, c_sub[c], sub_j[e], sub_f[e])
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)

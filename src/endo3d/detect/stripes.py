@@ -278,60 +278,6 @@ def _stripe_signal(flat, C, p, taps, bh):
     return sig
 
 
-@numba.njit(cache=True, nogil=True)
-def _abs_second_differences(sig, row_step):
-    """|s[u + 2] - 2 s[u + 1] + s[u]| along every ``row_step``-th row, flattened."""
-    H, W = sig.shape
-    n_rows = (H + row_step - 1) // row_step
-    m = max(W - 2, 0)
-    d = np.empty(n_rows * m, np.float32)
-    n = 0
-    for r in range(0, H, row_step):
-        s = sig[r]
-        for u in range(m):
-            d[n + u] = abs(s[u + 2] - 2.0 * s[u + 1] + s[u])
-        n += m
-    return d
-
-
-def _middle(lo, hi, odd: bool) -> float:
-    """A median from its middle order statistics (float32 values summed in float32, as numpy does)."""
-    return float(hi) if odd else 0.5 * float(lo + hi)
-
-
-def noise_sigma(sig: np.ndarray, row_step: int = 8) -> float:
-    """Robust noise sigma of a background-free signal (H, W): the MAD of horizontal second
-    differences in every ``row_step``-th row, leaving out those beyond 5 times their median (stripe
-    flanks), divided by sqrt(6) (the second difference of white noise has 6 times its variance).
-
-    The values below the cut are the m smallest, so the second median is an order statistic of
-    them all: it is selected among the lower half that the first median's partition left, with no
-    masked copy (exactly the medians of the values and of the values below the cut).
-    """
-    d = _abs_second_differences(sig, int(row_step))
-    n = d.size
-    if n == 0:
-        return 1e-6
-    k = n // 2
-    # (one kth each: numpy's partition at two is ~10x slower than at one and a max.) The values are
-    # >= 0 (NaN last), so their bits as int32 order as they do: numpy selects integers faster
-    part = np.partition(d.view(np.int32), k).view(np.float32)  # part[:k]: the k smallest
-    med = _middle(part[:k].max() if n % 2 == 0 else None, part[k], n % 2 == 1)
-    # (a float32 array against a Python float: compared in float32)
-    m = int(np.count_nonzero(d < 5 * (med + 1e-6)))
-    if m == 0:
-        return 1e-6
-    k2 = m // 2  # <= k
-    if k2 < k:
-        low = np.partition(part[:k].view(np.int32), k2).view(np.float32)
-        hi = low[k2]
-        lo = low[:k2].max() if m % 2 == 0 else None
-    else:
-        hi = part[k]
-        lo = part[:k].max() if m % 2 == 0 else None
-    return 1.4826 * _middle(lo, hi, m % 2 == 1) / math.sqrt(6.0) + 1e-6
-
-
 #: The noise map samples every 16th row of a tile: ~1000 second differences in a 128 px tile, whose
 #: sigma, the median of its 3 x 3 tiles, is within -7/+12 % of the frame's (1st/99th percentiles on
 #: white noise under HD stripes 30-70 px apart), at half the cost of one estimate from every 8th row.
@@ -442,6 +388,19 @@ def noise_map(sig: np.ndarray, tile_px: int = 128, row_step: int = NOISE_ROW_STE
     return NoiseMap(_tile_noise(np.ascontiguousarray(sig, dtype=np.float32), int(row_step), re, ce, float(floor)), re, ce)
 
 
+def noise_sigma(sig: np.ndarray, row_step: int = 8) -> float:
+    """Robust noise sigma of a background-free signal (H, W): the MAD of horizontal second
+    differences in every ``row_step``-th row, leaving out those beyond 5 times their median (stripe
+    flanks), divided by sqrt(6) (the second difference of white noise has 6 times its variance),
+    + 1e-6; 1e-6 when there is nothing to measure. The noise map of a single tile.
+
+    >>> sig = np.random.default_rng(0).normal(0, 0.7, (400, 300)).astype(np.float32)
+    >>> round(noise_sigma(sig, 4), 1)
+    0.7
+    """
+    return float(noise_map(sig, 0, row_step).sigma[0, 0])
+
+
 def quantisation_sigma(image: np.ndarray, weights: np.ndarray | None, options: "StripeDetectOptions") -> float:
     """The noise sigma (signal units) that rounding to integer pixels puts in the stripe signal:
     ``sqrt(sum p_c^2 / 12 * sum g_k^2)`` for the unmixing coefficients p and the taps g of the
@@ -450,13 +409,10 @@ def quantisation_sigma(image: np.ndarray, weights: np.ndarray | None, options: "
     >>> round(quantisation_sigma(np.zeros((4, 4), np.uint8), None, StripeDetectOptions(smooth_along_px=0)), 6)
     0.288675
     """
-    img = np.asarray(image)
+    img = _as_channels(image)
     if not (np.issubdtype(img.dtype, np.integer) or img.dtype == np.bool_):
         return 0.0
-    if img.ndim == 3 and img.shape[2] == 3 and weights is not None:
-        p = signal_coefficients(np.asarray(weights, float))[0].astype(np.float64)
-    else:
-        p = np.ones(1)
+    p = _unmixing(img, weights)
     g = _along_taps(float(options.smooth_along_px)).astype(np.float64)
     return math.sqrt(float(np.sum(p ** 2)) / 12.0 * float(np.sum(g ** 2)))
 
@@ -515,6 +471,26 @@ def noise_at(nmap: NoiseMap, uv: np.ndarray) -> np.ndarray:
                            np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2))
 
 
+def _as_channels(image: np.ndarray) -> np.ndarray:
+    """The frame as (H, W, C), C = 1 or 3; ValueError naming its shape otherwise."""
+    img = np.asarray(image)
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.ndim != 3 or img.shape[2] not in (1, 3):
+        raise ValueError(f"image: must be (H, W) or (H, W, 3), got shape {np.shape(image)}")
+    return img
+
+
+def _unmixing(img: np.ndarray, weights: np.ndarray | None) -> np.ndarray:
+    """(C,) float64 coefficients that turn a frame's channels (H, W, C) into the laser signal (the
+    signal is made with them in float32)."""
+    if img.shape[2] == 1:
+        return np.ones(1)
+    if weights is None:
+        raise ValueError("weights: a colour frame needs the laser colour weights")
+    return np.asarray(signal_coefficients(np.asarray(weights, float))[0], np.float64)
+
+
 def stripe_signal(image: np.ndarray, weights: np.ndarray | None, options: "StripeDetectOptions") -> np.ndarray:
     """(H, W) float32 background-free laser signal of a pattern frame, the input of the peak search.
 
@@ -522,17 +498,8 @@ def stripe_signal(image: np.ndarray, weights: np.ndarray | None, options: "Strip
     ``smooth_along_px`` along the stripes, minus the grey opening of ``background_px`` across them
     (what is narrower than the opening is stripe light; the rest is background).
     """
-    img = np.asarray(image)
-    if img.ndim == 2:
-        img = img[..., None]
-    if img.ndim != 3 or img.shape[2] not in (1, 3):
-        raise ValueError(f"image: must be (H, W) or (H, W, 3), got shape {image.shape}")
-    if img.shape[2] == 3:
-        if weights is None:
-            raise ValueError("weights: a colour frame needs the laser colour weights")
-        p = signal_coefficients(np.asarray(weights, float))[0].astype(np.float32)
-    else:
-        p = np.ones(1, np.float32)
+    img = _as_channels(image)
+    p = _unmixing(img, weights).astype(np.float32)
     if img.dtype not in (np.uint8, np.uint16, np.float32):
         img = img.astype(np.float32)
     img = np.ascontiguousarray(img)
