@@ -105,3 +105,65 @@ def test_the_summary_warns_when_fewer_than_half_the_pairs_are_used(laser_on_set,
     assert any(ln.startswith("laser: 7 of 16 pairs used") for ln in lines), lines
     warn = next(ln for ln in lines if ln.startswith("warning: only 7 of 16 board/pattern pairs were used"))
     assert "no laser line found (9)" in warn
+
+
+@pytest.fixture(scope="module")
+def no_zero_order_set(tmp_path_factory):
+    """A coded set from a device drawn at random (projector on the camera's -x side), its DOE without
+    a zero order: no board shows the spot, the stripes' identities must come from the dashes."""
+    import numpy as np
+
+    import endo3d
+    from endo3d.patterns.coded import direct_pattern
+    from endo3d.sim.device import random_device
+
+    root = tmp_path_factory.mktemp("no_zero")
+    dev = random_device(np.random.default_rng(6), (800, 450))
+    return endo3d.simulate(root / "S", dev, direct_pattern(zero_order=0.0), endo3d.SimulateOptions(
+        seed=2, n_camera_views=12, n_projector_views=10, scenes=("plane_30mm",)))
+
+
+@pytest.mark.slow
+def test_stripes_identified_by_their_dashes_without_a_zero_order(no_zero_order_set, tmp_path):
+    import numpy as np
+
+    from endo3d.bench.threed import evaluate_frame
+    from endo3d.patterns import builtin_pattern
+    from endo3d.reconstruct.pipeline import Reconstructor
+    from endo3d.sim.device import load_device
+
+    s = no_zero_order_set
+    out = tmp_path / "system.json"
+    r = _run(["calibrate", s / "calib", "--pattern", "direct", "-o", out])
+    assert r.exit_code == 0, r.output
+    assert "stripes identified by the pattern's dashes (no zero order on 2 boards)" in r.stderr
+    assert "from 10 of 10 pairs" in r.stderr
+    sysf = load_system(out)
+    assert sysf.quality["stripe_identity"] == "code"
+    dev = load_device(s / "device.json")
+    pat = builtin_pattern("direct")
+    P, T = sysf.projector.to_projector(), dev.projector_model(pat)
+    assert np.linalg.norm(P.centre_cam - T.centre_cam) < 0.05
+    # the projector sits at -x: its axes are the true ones turned by 180 degrees about z (mirror naming)
+    Rt = T.R_cam_from_proj @ np.diag([-1.0, -1.0, 1.0])
+    ang = np.degrees(np.arccos(np.clip(np.sum(P.R_cam_from_proj * Rt, axis=0), -1, 1)))
+    assert np.all(ang < 0.1), ang
+    # the same figures as the same device's calibration from the zero order gives (94.6 % within 0.5 mm
+    # at 800x450 and 30 mm: this device's own precision, 83 % coverage, no wrong stripe)
+    f = evaluate_frame(Reconstructor(load_system(out, pat), pat), dev, pat, s / "scenes" / "plane_30mm")
+    assert not f["refused"] and f["within"] >= 0.93 and f["coverage"] >= 0.8 and f["wrong_points"] == 0, f
+    # asked for the zero order, the same set is refused in one line, the camera kept
+    out2 = tmp_path / "z" / "system.json"
+    out2.parent.mkdir()
+    r = _run(["calibrate", s / "calib", "--pattern", "direct", "--stripe-identity", "zero_order", "-o", out2])
+    assert r.exit_code == 2
+    line = r.stderr.strip().splitlines()[-1]
+    assert line.startswith("error: ") and "the zero order and the central stripe were found on fewer than 2 boards" \
+        in line and "system_camera.json" in line
+    assert not out2.exists()
+
+
+def test_stripe_identity_option_is_checked(laser_on_set, tmp_path):
+    r = _run(["calibrate", laser_on_set / "calib", "--stripe-identity", "dashes", "-o", tmp_path / "s.json"])
+    assert r.exit_code == 2 and "--stripe-identity: 'dashes' is not one of auto, zero_order, code" in r.stderr
+    assert not (tmp_path / "s.json").exists()

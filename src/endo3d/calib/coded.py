@@ -21,10 +21,12 @@ from __future__ import annotations
 import numpy as np
 
 from endo3d import __version__
+from endo3d.calib.coded_identity import CodeTrack, code_search, identify_by_code, projector_axes
 from endo3d.calib.laser import PoseSheet
 from endo3d.calib.pairs import board_line_points, flat_field, pair_board_pose
 from endo3d.calib.result import CalibrationResult, PairResult
 from endo3d.calib.stripes import calibrate_stripes, projector_entry, to_stripe_entries
+from endo3d.decode.reference import track_samples
 from endo3d.detect.stripes import detect_stripes, find_zero_order, relative_amplitude
 from endo3d.geometry.projector import rotvec_from_rotation
 from endo3d.io.errors import InputError
@@ -148,6 +150,7 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
     found = []  # (name, lifted tracks, central track) of the boards with the zero order: the bootstrap
     found_all = []  # (name, lifted tracks, None) of every board with tracks: labelled by the projector
     no_zero: dict[str, str] = {}  # why a board gave no zero order (it is labelled by the projector then)
+    code_tracks: list[CodeTrack] = []  # every board's tracks, sampled for their dashes
     sopt = options.stripe_detect
     copt = options.stripes
     for k, pair in enumerate(loaded):
@@ -175,6 +178,10 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
             uv, X, _ = board_line_points(cam, board, R, t, det.uv[idx])
             if X.shape[0] >= 10:
                 lifted[tr] = (uv, X)
+                rows, uu, lit = track_samples(det, tri[tr], 2, 0.35)
+                _, Xc, kc = board_line_points(cam, board, R, t, np.c_[uu, rows])
+                if Xc.shape[0] >= 8:
+                    code_tracks.append(CodeTrack(name, Xc, lit[kc]))
         if not lifted:
             results.append(PairResult(name, False, f"{pair.label}: no stripe on the board's paper"))
             continue
@@ -199,11 +206,27 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
             continue
         zero_pts.append(Xz[0])
         found.append((name, lifted, cen))
-    rp = bootstrap_projector(zero_pts, [f[1][f[2]][1] for f in found],
-                             [X for f in found for (_, X) in f[1].values()], al)
+    identity = copt.identity
+    rp = None
+    if identity in ("auto", "zero_order"):
+        rp = bootstrap_projector(zero_pts, [f[1][f[2]][1] for f in found],
+                                 [X for f in found for (_, X) in f[1].values()], al)
+    how = "zero order"
     if rp is None:
-        raise InputError(f"{proj_dir}: the zero order and the central stripe were found on fewer than 2 boards: "
-                         "capture the board with the pattern's centre on it at 2 or more distances")
+        if identity == "zero_order":
+            raise InputError(f"{proj_dir}: the zero order and the central stripe were found on fewer than 2 boards: "
+                             "capture the board with the pattern's centre on it at 2 or more distances")
+        # no anchor on the boards: the projector's pose, stripe count and roll from the dashes
+        step("stripe identities from the pattern's code")
+        ci = identify_by_code(code_tracks, pattern)
+        if not ci.ok:
+            zero = "" if identity == "code" else f"the zero order was found on {len(zero_pts)} board(s) (2 needed) and "
+            raise InputError(f"{proj_dir}: the stripes on the boards could not be identified: {zero}{ci.reason}; "
+                             "capture the board with the pattern's centre on it at 2 or more distances, or more "
+                             "boards filled with stripes")
+        rp = (ci.R_cam_from_proj, ci.centre_cam)
+        how = "code"
+        zero_pts = []  # the roll comes from the dashes, not from one spot
     R0, c0 = rp
     # every board is labelled by the projector's pose: those without the zero order too (their stripes'
     # identities follow from the geometry the zero-order boards fixed)
@@ -269,8 +292,11 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
             Rn = np.stack([x, np.cross(z, x), z], axis=1)
             pe = pe.model_copy(update={"rotvec_rad": tuple(map(float, rotvec_from_rotation(Rn)))})
         else:
-            warnings.append("the zero order was found on fewer than 2 boards: the projector's roll is a guess, "
-                            "dash codes may not read")
+            # the roll about the x axis from the dashes on the boards, the stripes' identities now fixed
+            P = pe.to_projector()
+            _, roll, _ = code_search(code_tracks, pattern, P.centre_cam, P.R_cam_from_proj[:, 0], shifts=range(0, 1))
+            Rn = projector_axes(P.R_cam_from_proj[:, 0], roll)
+            pe = pe.model_copy(update={"rotvec_rad": tuple(map(float, rotvec_from_rotation(Rn)))})
     sysf = SystemFile(
         version=SYSTEM_FILE_VERSION, generator=f"endo3d {__version__} calibrate", created=now_iso(),
         image_size=cam.size,
@@ -284,6 +310,7 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
         depth_range_mm=res.depth_range_mm,
         quality={"camera_rms_px": float(cam_res.rms_px), "camera_model": cam_res.model,
                  "stripe_points": int(res.n_points), "stripe_pairs_used": len(poses), "stripe_pairs": len(loaded),
+                 "stripe_identity": how,
                  "stripes_default_method": str(res.default_method),
                  **{f"stripes_heldout_rms_mm_{k}": float(v) for k, v in res.heldout_rms_mm.items()}},
         warnings=warnings,

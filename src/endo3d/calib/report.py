@@ -302,8 +302,11 @@ def summary_lines(result) -> list[str]:
             parts = [f"{own} with fits of their own", f"{seen_few} by the projector model only (seen in too few "
                      "poses)" if seen_few else "", f"{unseen} by the projector model, not validated (never seen)"
                      if unseen else "", f"{len(st.left_out)} left out" if st.left_out else ""]
+            ident = {"code": ", stripes identified by the pattern's dashes (no zero order on 2 boards)",
+                     "zero order": ", stripes counted from the zero order"}.get(
+                result.system.quality.get("stripe_identity"), "")
             lines.append(f"stripes: {len(st.stripes)} of {n_pat} calibrated ({', '.join(p for p in parts if p)}) from "
-                         f"{len(used)} of {len(pairs)} pairs{how}; held-out triangulation RMS: "
+                         f"{len(used)} of {len(pairs)} pairs{how}{ident}; held-out triangulation RMS: "
                          f"{heldout_text(st.heldout_rms_mm)}; default {st.default_method}; depth range "
                          f"{st.depth_range_mm[0]:.1f}-{st.depth_range_mm[1]:.1f} mm")
         if len(used) < 0.5 * len(pairs):

@@ -435,6 +435,13 @@ class StripesCalibOptions:
     spline_knots: tuple[int, int] = (1, 1)
     spline_degree: int = 3
     max_centre_std_mm: float = 0.5
+    # how the boards' stripes get their identities: "zero_order" (the spot and the stripe through it,
+    # on 2 or more boards), "code" (the pattern's dashes), "auto" (the zero order where it is seen)
+    identity: str = "auto"
+
+    def __post_init__(self) -> None:
+        if self.identity not in ("auto", "zero_order", "code"):
+            raise ValueError(f"identity must be 'auto', 'zero_order' or 'code', got {self.identity!r}")
 
 
 def seen_depth_range(depths_by_pose: list[np.ndarray]) -> tuple[float, float]:

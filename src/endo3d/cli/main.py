@@ -325,6 +325,9 @@ def calibrate(
     camera: Optional[Path] = typer.Option(None, "--camera", help="reuse a calibrated camera (camera.json, or a "
                                           "system.json's camera) instead of calibrating it again"),
     fix_aspect_ratio: bool = typer.Option(False, "--fix-aspect-ratio", help="camera: fx = fy (OpenCV's flag)"),
+    stripe_identity: str = typer.Option("auto", "--stripe-identity", help="coded patterns: how the boards' stripes "
+                                        "are identified: zero_order (the spot on 2 or more boards), code (the "
+                                        "dashes), auto (the zero order where seen, else the code)"),
 ) -> None:
     """Calibrate the camera, then the laser or every stripe, from the images alone; write system.json and a report.
 
@@ -333,6 +336,7 @@ def calibrate(
     """
     from endo3d.calib.camera import CameraCalibOptions
     from endo3d.calib.report import summary_lines, write_report
+    from endo3d.calib.stripes import StripesCalibOptions
     from endo3d.calib.system import CalibrateOptions, ProjectorStageError, calibrate_camera_only, calibrate_system, \
         camera_file
     from endo3d.io.atomic import atomic_file
@@ -360,7 +364,10 @@ def calibrate(
             raise CliError(f"{rep_dir}: the report folder (--report) would hold the calibration file {out}; "
                            "choose another folder")
         rep_target = check_output_folder(rep_dir, "calibrate", inputs=inputs, option="--report")
-        opts = CalibrateOptions(camera=CameraCalibOptions(fix_aspect_ratio=fix_aspect_ratio))
+        if stripe_identity not in ("auto", "zero_order", "code"):
+            raise CliError(f"--stripe-identity: {stripe_identity!r} is not one of auto, zero_order, code")
+        opts = CalibrateOptions(camera=CameraCalibOptions(fix_aspect_ratio=fix_aspect_ratio),
+                                stripes=StripesCalibOptions(identity=stripe_identity))
         with Reporter(err_console) as rep:
             rep.stage("calibrating the camera" if camera_only else "calibrating")
             try:
