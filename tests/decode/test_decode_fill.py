@@ -132,3 +132,43 @@ def test_without_the_fill_nothing_is_identified_from_a_neighbour(wall):
     det, model = wall
     dec = decode_stripes(det, model, OFF)
     assert not dec.track_via.any()
+
+
+def test_no_fill_where_a_nearer_stripe_reads_as_well(wall):
+    """The same fragment, with a pattern in which the stripe that would put it nearer (as on an
+    instrument in front of the wall) carries the very same dashes: continuity cannot tell the two
+    apart, so the fill leaves it out (``fill_nearer_guard``); without the guard it fills."""
+    import dataclasses
+
+    from endo3d.patterns.pattern import Pattern
+
+    det, model = wall
+    dec = decode_stripes(det, model)
+    t, lab = _a_track_between_identified_neighbours(det, dec, model.pattern)
+    frag, keep = _fragment(det, t, 26)
+    cut = _subset(det, keep)
+    v0, v1, u0 = det.uv[frag, 1].min(), det.uv[frag, 1].max() + 1, float(np.median(det.uv[frag, 0]))
+    # the stripes' depths along the fragment's middle ray: the nearest one nearer than its own
+    n = len(model.pattern.stripes)
+    ray = model.camera.rays_at(det.uv[frag[frag.size // 2]][None, :])
+    z = model.cone_points(np.repeat(ray, n, axis=0), np.arange(n))[:, 2]
+    lo = DecodeOptions().hypothesis_depths_mm(model.depth_range_mm)[0]
+    nearer = [k for k in range(n) if np.isfinite(z[k]) and lo <= z[k] < z[lab] * (1 - 0.15 / 3)]
+    k = max(nearer, key=lambda j: z[j])
+    own = model.pattern.stripes[lab]
+    twin = dataclasses.replace(model.pattern.stripes[k], period=own.period, duty=own.duty, phase=own.phase,
+                               code=own.code)
+    p = model.pattern
+    pat2 = Pattern(p.name, p.image, p.alpha_range, p.beta_range, p.wavelength_nm,
+                   tuple(twin if s.id == twin.id else s for s in p.stripes))
+    model2 = CodedModel(model.camera, model.projector, pat2, model.alpha_scale, model.depth_range_mm)
+    _, lab_guard, _ = _label_of(cut, decode_stripes(cut, model2), v0, v1, u0)
+    _, lab_free, _ = _label_of(cut, decode_stripes(cut, model2, DecodeOptions(fill_nearer_guard=False)), v0, v1, u0)
+    assert lab_guard == -1 and lab_free == lab
+    _, lab_plain, _ = _label_of(cut, reference.decode_stripes(cut, model2), v0, v1, u0)
+    assert lab_plain == -1
+
+
+def test_decode_options_are_checked():
+    with pytest.raises(ValueError, match="outside_likelihood"):
+        DecodeOptions(outside_likelihood=0.0)

@@ -117,7 +117,7 @@ def evaluate_frame(rec, dev, pattern, scene_dir: Path) -> dict:
     out["n_lit"] = int(lit.sum())
     if r.refused or r.points.shape[0] == 0:
         out.update(within=np.nan, n_eval=0, wrong_points=0, wrong_tracks=0, coverage=0.0, high_conf_2mm=0,
-                   rms_dz=np.nan)
+                   off_2mm=0, rms_dz=np.nan, confidence=np.zeros(0), good=np.zeros(0, bool))
         return out
     ok = _edge_free(depth, r.uv)
     t_idx, X = stripe_index_at_pixels(cam, proj, depth, r.uv)
@@ -139,8 +139,11 @@ def evaluate_frame(rec, dev, pattern, scene_dir: Path) -> dict:
         if wrong.any() else 0,
         coverage=float(min(1.0, inr.sum() / max(lit.sum(), 1))),
         high_conf_2mm=int(((err > 2.0) & ok & (r.confidence >= 0.9)).sum()),
+        off_2mm=int(((err > 2.0) & ok & (r.confidence > 0.5)).sum()),
         rms_dz=float(np.sqrt(np.mean(dz[np.abs(dz) < 0.5] ** 2))) if np.any(np.abs(dz) < 0.5) else np.nan,
         median_depth=float(np.median(X[ok, 2])) if ok.any() else np.nan,
+        # per evaluated point, for the reliability of the confidence
+        confidence=r.confidence[ok].astype(np.float64), good=e < 0.5,
     )
     return out
 

@@ -548,7 +548,8 @@ def _max_elements(eoff):
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
-def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error_rate, log_disagree, log_agree):
+def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error_rate, log_disagree, log_agree,
+                outside, log_outside):
     """Code score of each candidate, and the terms of its log-likelihood.
 
     A row agrees with the prediction by the predicted probability of being lit (or dark); the score
@@ -560,10 +561,12 @@ def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error
     state, roff, coff, eoff, c_row, n_dashed, good : see :func:`element_states`
     lit : (R,) bool — see :func:`sample_tracks`; error_rate : float
     log_disagree, log_agree : float — numpy's logs of the likelihoods of agreement 0 and 1
+    outside, log_outside : float — the likelihood of a row the candidate puts out of the depth range
+        (``DecodeOptions.outside_likelihood``) and numpy's log of it
     step : (E,) float64 — :func:`element_states`' ``arg``. Overwritten with what
-        :func:`code_loglik` sums: on a dashed row the log of its likelihood (0 out of range); on a
-        continuous row, whose agreement is 0 or 1, ``log_disagree`` or ``log_agree`` (0 out of
-        range). The exp of the soft step and the log of the likelihood are taken candidate by
+        :func:`code_loglik` sums: on a dashed row the log of its likelihood (``log_outside`` out of
+        range); on a continuous row, whose agreement is 0 or 1, ``log_disagree`` or ``log_agree``
+        (``log_outside`` out of range). The exp of the soft step and the log of the likelihood are taken candidate by
         candidate (:func:`exp_inplace`, :func:`log_inplace`), while its rows are in the cache.
 
     Returns
@@ -597,7 +600,7 @@ def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error
                     met = (el_state[i] == _CONTINUOUS) == el_lit[i]
                     agree[i] = (1.0 if met else 0.0) if use else 0.0
                     perfect[i] = 1.0 if use else 0.0
-                    el_step[i] = (log_agree if met else log_disagree) if use else 0.0
+                    el_step[i] = (log_agree if met else log_disagree) if use else log_outside
                 continue
             exp_inplace(el_step)  # (here, where the rows are in the cache)
             for i in range(m):  # vectorises
@@ -608,7 +611,7 @@ def code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, error
                 perfect[i] = max(x, 1.0 - x) if use else 0.0
             # (a separate loop: LLVM vectorises a loop only while few arrays may overlap)
             for i in range(m):
-                el_step[i] = error_rate + gain * agree[i] if el_state[i] != _OUTSIDE else 1.0
+                el_step[i] = error_rate + gain * agree[i] if el_state[i] != _OUTSIDE else outside
             log_inplace(el_step)
         _candidate_sums(agree_tab, tab_rows[:k], m, agree_sum)
         _candidate_sums(perfect_tab, tab_rows[:k], m, perfect_sum)
@@ -623,7 +626,7 @@ def code_loglik(log_step, roff, coff, c_row, good, w_obs):
     """Log-likelihood of each candidate, and the candidates kept.
 
     ``w_obs`` times the sum of the logs of its rows' likelihoods (``log_step``: :func:`code_scores`'
-    ``step`` with numpy's log applied to the dashed rows; 0 out of range); ``-inf`` for
+    ``step`` with numpy's log applied to the dashed rows); ``-inf`` for
     unreadable candidates. Only candidates with a finite log-likelihood are kept; a track without
     any is not decoded.
 
@@ -1163,9 +1166,21 @@ def own_agreement(t, c, roff, lit, sub_j, sub_f, c_sub, sub_beta, sub_z, prm, st
 
 
 @numba.njit(cache=True, error_model="numpy", nogil=True)
+def _median_depth(t, c, roff, sub_j, sub_f, c_sub, sub_z, zlo, zhi, buf):
+    """Median depth (mm) of candidate ``c`` of track t over its sampled rows in range (NaN if none)."""
+    n = 0
+    for e in range(roff[t], roff[t + 1]):
+        z = _row_value(sub_z, c_sub, c, sub_j, sub_f, e)
+        if z >= zlo and z <= zhi:
+            buf[n] = z
+            n += 1
+    return finite_median(buf, n) if n else np.nan
+
+
+@numba.njit(cache=True, error_model="numpy", nogil=True)
 def neighbour_fill(sampled, roff, rows, u, lit, sub_j, sub_f, step, coff, cand, c_sub, sub_z, sub_beta, prm, zlo,
-                   zhi, half_tol, depth_rel, min_shared, min_rows_used, min_score, prior, track_label, track_score,
-                   track_post, track_reason):
+                   zhi, half_tol, depth_rel, min_shared, min_rows_used, min_score, prior, nearer_guard, track_label,
+                   track_score, track_post, track_reason):
     """Identify the tracks their code cannot (too short to read, or ambiguous) from an identified
     neighbour: the stripe under which the track continues the neighbour's surface.
 
@@ -1188,6 +1203,8 @@ def neighbour_fill(sampled, roff, rows, u, lit, sub_j, sub_f, step, coff, cand, 
     half_tol : float; depth_rel : float; min_shared, min_rows_used : int; min_score : float
     prior : float — the probability that a track continues its neighbour's surface (and does not lie
         across an occlusion edge from it, where a code that happens to agree cannot tell)
+    nearer_guard : bool — refuse the stripe when a candidate nearer by more than ``depth_rel / 3``
+        (median depth over the track's rows in range) has dashes that agree too (``min_score``)
     track_label, track_score, track_post, track_reason : (T,) — written in place for the tracks
         identified here (reason 0, the posterior the smallest of their neighbours' times ``prior``)
 
@@ -1281,12 +1298,28 @@ def neighbour_fill(sampled, roff, rows, u, lit, sub_j, sub_f, step, coff, cand, 
         g0 = g1
     buf_a = np.empty(longest_span(roff))
     buf_p = np.empty(longest_span(roff))
+    buf_z = np.empty(longest_span(roff))
     for w in range(T):
         if prop[w] < 0 or conflict[w]:
             continue
         c = _candidate_of(coff, cand, w, prop[w])
         sc, n_used = own_agreement(w, c, roff, lit, sub_j, sub_f, c_sub, sub_beta, sub_z, prm, prop[w], zlo, zhi,
                                    half_tol, buf_a, buf_p)
+        if n_used >= min_rows_used and sc >= min_score and nearer_guard:
+            # a nearer stripe whose dashes fit too: the track may lie on an object in front of
+            # the neighbour's surface (an instrument), which continuity cannot tell
+            zc = _median_depth(w, c, roff, sub_j, sub_f, c_sub, sub_z, zlo, zhi, buf_z)
+            for c2 in range(coff[w], coff[w + 1]):
+                if c2 == c:
+                    continue
+                z2 = _median_depth(w, c2, roff, sub_j, sub_f, c_sub, sub_z, zlo, zhi, buf_z)
+                if not z2 < zc * (1.0 - depth_rel / 3):  # (False for NaN)
+                    continue
+                sc2, n2 = own_agreement(w, c2, roff, lit, sub_j, sub_f, c_sub, sub_beta, sub_z, prm, cand[c2], zlo,
+                                        zhi, half_tol, buf_a, buf_p)
+                if n2 >= min_rows_used and sc2 >= min_score:
+                    sc = -1.0
+                    break
         if n_used >= min_rows_used and sc >= min_score:
             track_label[w] = prop[w]
             track_score[w] = sc

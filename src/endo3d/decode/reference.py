@@ -152,7 +152,9 @@ def score_track(model: CodedModel, rows, lit, cand, sub, bs, zs, opt: DecodeOpti
         # relative to what a perfect observation would score (rows at a soft dash end count half)
         perfect = (np.maximum(inside, 1.0 - inside) * ok).sum(axis=1)
         score = np.where(good, (agree * ok).sum(axis=1) / np.maximum(perfect, 1e-12), 0.0)
-        logl = np.where(good, w_obs * (np.log(e + (1 - 2 * e) * agree) * ok).sum(axis=1), -np.inf)
+        # a row out of range is a coin toss (outside_likelihood), not an agreement
+        row_log = np.where(ok, np.log(e + (1 - 2 * e) * agree), np.log(opt.outside_likelihood))
+        logl = np.where(good, w_obs * row_log.sum(axis=1), -np.inf)
     return score, logl, z, beta
 
 
@@ -326,14 +328,22 @@ def own_agreement(tr: _Track, j: int, stripe, opt: DecodeOptions, zlo: float, zh
     return float(np.sum(agree) / max(np.sum(np.maximum(x, 1.0 - x)), 1e-12)), int(b.size)
 
 
+def _median_in_range(z: np.ndarray, zlo: float, zhi: float) -> float:
+    """Median of the depths within [zlo, zhi] (NaN if none)."""
+    with np.errstate(invalid="ignore"):
+        z = z[(z >= zlo) & (z <= zhi)]
+    return float(np.median(z)) if z.size else np.nan
+
+
 def neighbour_fill(sampled: dict[int, _Track], pattern: Pattern, opt: DecodeOptions, zlo: float, zhi: float,
                    track_label, track_score, track_post, track_reason, T: int) -> np.ndarray:
     """Identify the tracks their code cannot (too short to read, or ambiguous) from an identified
     neighbour along image rows: the candidate whose depths continue the neighbour's surface (median
     relative difference over the shared rows, within a third of the depth step one stripe more or
     less would make, 1 to 3 stripes from the neighbour's), if neighbours on both sides agree and the
-    track's own dashes agree with that stripe's code (:func:`own_agreement`); its posterior is the
-    smallest of its neighbours' times ``fill_confidence``. In place; returns the (T,) mask of the
+    track's own dashes agree with that stripe's code (:func:`own_agreement`) and no candidate nearer
+    by more than a third of ``neighbour_depth_rel`` agrees too (``fill_nearer_guard``); its
+    posterior is the smallest of its neighbours' times ``fill_confidence``. In place; returns the (T,) mask of the
     tracks identified here."""
     via = np.zeros(T, bool)
     ident = {t for t in sampled if track_label[t] >= 0}
@@ -388,6 +398,15 @@ def neighbour_fill(sampled: dict[int, _Track], pattern: Pattern, opt: DecodeOpti
         tr = sampled[w]
         j = int(np.nonzero(tr.cand_all == prop[w])[0][0])
         sc, n_used = own_agreement(tr, j, pattern.stripes[prop[w]], opt, zlo, zhi)
+        if n_used >= opt.fill_min_rows and sc >= opt.min_score and opt.fill_nearer_guard:
+            # a nearer stripe whose dashes fit too: the track may lie on an object in front
+            zc = _median_in_range(tr.depth_all[j], zlo, zhi)
+            for j2 in range(tr.cand_all.size):
+                if j2 != j and _median_in_range(tr.depth_all[j2], zlo, zhi) < zc * (1 - opt.neighbour_depth_rel / 3):
+                    sc2, n2 = own_agreement(tr, j2, pattern.stripes[int(tr.cand_all[j2])], opt, zlo, zhi)
+                    if n2 >= opt.fill_min_rows and sc2 >= opt.min_score:
+                        sc = -1.0
+                        break
         if n_used >= opt.fill_min_rows and sc >= opt.min_score:
             track_label[w], track_score[w], track_reason[w] = prop[w], sc, _IDENTIFIED
             track_post[w] = post[w] * opt.fill_confidence

@@ -76,6 +76,10 @@ class DecodeOptions:
     rel_lit: float = 0.35  # a row is lit if its peak is at least this share of the track's running median
     edge_tol_beta: float = 0.0035  # width (direction cosines) of the soft step at a predicted dash end
     error_rate: float = 0.08  # share of rows expected to disagree on the right stripe (noise, texture)
+    # the likelihood of a row that a candidate puts out of the depth range: a coin toss, so that a
+    # stripe which explains few rows is not preferred to one which explains them all (at 1, such
+    # rows counted as agreeing; on unseen devices, long tracks were then taken two stripes off)
+    outside_likelihood: float = 0.5
     rows_per_observation: float = 6.0  # correlated rows that count as one independent observation
     min_score: float = 0.9  # code agreement (normalised) below this: the track is left out
     min_periods: float = 1.5  # a track must span this many of the longest dash periods (in beta) to be read
@@ -93,6 +97,12 @@ class DecodeOptions:
     # whose dashes happen to agree; on the bench's adverse set 96.0 % of the filled points lay within
     # 0.5 mm, on its clean set 99.8 % (2026-12-20), so 0.85 errs on the safe side
     fill_confidence: float = 0.85
+    # no fill where a nearer candidate's dashes agree too (min_score): the track may lie on an object in front
+    fill_nearer_guard: bool = True
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.outside_likelihood <= 1.0:
+            raise ValueError(f"outside_likelihood must be in (0, 1], got {self.outside_likelihood}")
 
     def hypothesis_depths_mm(self, depth_range_mm: tuple[float, float]) -> tuple[float, float]:
         """(nearest, farthest) depth (mm) at which a stripe is still a hypothesis, for a calibrated
@@ -277,7 +287,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
     gain = 1 - 2 * opt.error_rate
     log_disagree, log_agree = np.log(np.array([opt.error_rate + gain * 0.0, opt.error_rate + gain * 1.0]))
     score = K.code_scores(step, state, lit, roff, coff, eoff, c_row, n_dashed, good, opt.error_rate, log_disagree,
-                          log_agree)
+                          log_agree, opt.outside_likelihood, float(np.log(opt.outside_likelihood)))
     decoded, koff, kidx, logl = K.code_loglik(step, roff, coff, c_row, good, opt.row_step / opt.rows_per_observation)
     track_reason[sampled & ~decoded] = K.NO_STRIPE
 
@@ -299,7 +309,7 @@ def decode_stripes(det: StripeDetection, model: CodedModel, options: DecodeOptio
         new = K.neighbour_fill(sampled, roff, rows, u, lit, sub_j, sub_f, opt.row_step, coff, cand, c_sub, sub_z,
                                sub_beta, tab.prm, zlo, zhi, 0.5 * opt.edge_tol_beta, opt.neighbour_depth_rel,
                                opt.fill_min_shared, opt.fill_min_rows, opt.min_score, opt.fill_confidence,
-                               track_label, track_score, track_post, track_reason)
+                               opt.fill_nearer_guard, track_label, track_score, track_post, track_reason)
         if not new.any():
             break
         track_via |= new
