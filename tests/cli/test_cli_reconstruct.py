@@ -80,3 +80,23 @@ def test_reconstruct_refusals_and_bad_input(coded_calibration, tmp_path):
     bad.write_bytes(b"\x89PNG\r\n")
     r = runner.invoke(app, ["reconstruct", "--system", str(sysj), str(bad), "-o", str(tmp_path / "o4")])
     assert r.exit_code == 2 and "bad.png" in r.output
+
+
+def test_min_confidence_keeps_only_the_surer_points(small_coded_calibration, tmp_path):
+    root, s, sysj, _ = small_coded_calibration
+    frame = s / "scenes" / "plane_30mm" / "pattern.png"
+    clouds = {}
+    for c in (0.5, 0.9):
+        out = tmp_path / f"c{c}"
+        r = runner.invoke(app, ["reconstruct", "--system", str(sysj), str(frame), "-o", str(out), "--no-dense",
+                                "--no-mesh", "--min-confidence", str(c)])
+        assert r.exit_code == 0, r.output
+        clouds[c] = read_ply(out / "plane_30mm" / "points.ply")
+    conf = {c: np.asarray(v["confidence"]) for c, v in clouds.items()}
+    tol = 1e-6  # (stored as float32)
+    assert conf[0.9].size > 0 and conf[0.9].min() >= 0.9 - tol and conf[0.5].min() >= 0.5 - tol
+    assert abs(conf[0.9].size - int(np.sum(conf[0.5] >= 0.9 - tol))) <= int(np.sum(np.abs(conf[0.5] - 0.9) < tol))
+    for bad in ("0.3", "1.5"):
+        r = runner.invoke(app, ["reconstruct", "--system", str(sysj), str(frame), "-o", str(tmp_path / bad),
+                                "--min-confidence", bad])
+        assert r.exit_code == 2 and "--min-confidence" in r.output and not (tmp_path / bad).exists()

@@ -46,7 +46,7 @@ def _ensure_device_set(work: Path, seed: int, preset: str, quick: bool, log) -> 
 def run_devices_bench(work: Path, quick: bool = False, progress=None, n_devices: int | None = None) -> BenchResult:
     """The bench table of devices drawn at random (see the module docstring): 6 devices (2 at
     640x360 with ``--quick``)."""
-    from endo3d.bench.threed import evaluate_frame
+    from endo3d.bench.threed import add_reliability, evaluate_frame
     from endo3d.calib.system import CalibrateOptions, calibrate_system
     from endo3d.io.errors import InputError
     from endo3d.io.system import load_system, save_system
@@ -59,6 +59,7 @@ def run_devices_bench(work: Path, quick: bool = False, progress=None, n_devices:
     sec = "3d random devices"
     n = n_devices or (2 if quick else 6)
     per_device = []
+    frames = []  # every reconstructed scene of every device, for the confidence's reliability
     for seed in range(1, n + 1):
         std = _ensure_device_set(work, seed, "standard", quick, log)
         adv = _ensure_device_set(work, seed, "adverse", quick, log)
@@ -94,6 +95,8 @@ def run_devices_bench(work: Path, quick: bool = False, progress=None, n_devices:
                 "refused": [r["scene"] for r in rs if r["refused"]],
                 "scenes": {r["scene"]: round(100 * r["coverage"], 1) for r in rs},
             }
+        fig["off_2mm"] = int(sum(r["off_2mm"] for rs in rows.values() for r in rs if not r["refused"]))
+        frames.extend(r for rs in rows.values() for r in rs if not r["refused"])
         per_device.append(fig)
         s, a = fig["standard"], fig["adverse"]
         z0, z1 = fig["depth_range_mm"]
@@ -123,4 +126,8 @@ def run_devices_bench(work: Path, quick: bool = False, progress=None, n_devices:
         hc = sum(d["adverse"]["high_conf_2mm"] for d in done)
         res.add(sec, "adverse: points > 2 mm off with confidence >= 0.9, all devices", float(hc), "points", "0",
                 hc == 0)
+        off = sum(d["off_2mm"] for d in done)
+        res.add(sec, "all scenes: points > 2 mm off with confidence > 0.5, all devices", float(off), "points", "0",
+                off == 0)
+        add_reliability(res, sec, "all devices, clean and adverse", frames)
     return res

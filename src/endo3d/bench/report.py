@@ -127,6 +127,20 @@ def _plot_3d(ax, rows: list) -> None:
     ax.set(ylabel="%", ylim=(0, 101), title="3D: well-positioned points and coverage per clean scene")
 
 
+@_series_plot("reliability", legend={"fontsize": 7, "loc": "lower right"})
+def _plot_reliability(ax, rows: list) -> None:
+    for name in dict.fromkeys(r["set"] for r in rows):
+        mine = [r for r in rows if r["set"] == name]
+        n = np.array([r["count"] for r in mine], float)
+        ax.plot([r["confidence"] for r in mine], [r["within"] for r in mine], "-", lw=0.8)
+        ax.scatter([r["confidence"] for r in mine], [r["within"] for r in mine], s=8 + 40 * np.sqrt(n / n.max()),
+                   label=name)
+    ax.plot([0.5, 1.0], [0.5, 1.0], "k--", lw=0.8, label="perfectly calibrated")
+    ax.set(xlim=(0.5, 1.0), ylim=(0.3, 1.01), xlabel="confidence (mean of the bin)",
+           ylabel="share of the points within 0.5 mm", title="3D: reliability of the points' confidence "
+           "(marker area: points in the bin)")
+
+
 @_series_plot("live_throughput", grid=False)
 def _plot_throughput(ax, rows: list) -> None:
     labels = [f"{r['kind']}\n{r['size']}" for r in rows]
@@ -154,7 +168,8 @@ def bench_json(result: BenchResult, **extra) -> dict:
 
 
 PLOTS = (("depth_error.png", _plot_depth), ("distance_errors.png", _plot_pairs), ("polyp_sizes.png", _plot_polyps),
-         ("3d_scenes.png", _plot_3d), ("live_throughput.png", _plot_throughput), ("live_memory.png", _plot_memory))
+         ("3d_scenes.png", _plot_3d), ("3d_reliability.png", _plot_reliability), ("live_throughput.png", _plot_throughput),
+         ("live_memory.png", _plot_memory))
 
 
 def write_bench_report(result: BenchResult, out: str | Path, title: str = "endo3d bench") -> Path:

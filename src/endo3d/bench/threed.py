@@ -148,6 +148,23 @@ def evaluate_frame(rec, dev, pattern, scene_dir: Path) -> dict:
     return out
 
 
+def add_reliability(res: BenchResult, sec: str, label: str, frames: list[dict]) -> None:
+    """The reliability of the points' confidence over ``frames`` (:func:`evaluate_frame`'s rows): the
+    gap between confidence and the share within 0.5 mm, its rows and its series for the plot."""
+    from endo3d.reconstruct.confidence import reliability
+
+    c = np.concatenate([r["confidence"] for r in frames] or [np.zeros(0)])
+    g = np.concatenate([r["good"] for r in frames] or [np.zeros(0, bool)])
+    rel = reliability(c, g)
+    res.add(sec, "confidence reliability: |confidence - share within 0.5 mm|, over the points "
+                 f"({c.size} points, {label})", rel.ece, "", "<= 0.05", bool(rel.ece <= 0.05))
+    res.add(sec, "  the same, averaged over the bins of >= 100 points", rel.mean_gap, "")
+    res.series.setdefault("reliability", []).extend(
+        {"set": f"{sec}: {label}", "lo": float(rel.edges[i]), "hi": float(rel.edges[i + 1]),
+         "confidence": float(rel.mean_confidence[i]), "within": float(rel.frequency[i]), "count": int(rel.count[i])}
+        for i in range(rel.count.size) if np.isfinite(rel.frequency[i]))
+
+
 def run_3d_bench(work: Path, quick: bool = False, progress=None, patterns=None) -> BenchResult:
     """The 3D endoscope's bench table (see the module docstring); ``--quick``: the direct pattern only
     (the default), at 1280x720, on a few scenes."""
@@ -224,6 +241,9 @@ def run_3d_bench(work: Path, quick: bool = False, progress=None, patterns=None) 
         hc = sum(r["high_conf_2mm"] for r in ad)
         res.add(sec, "adverse scenes: points more than 2 mm off with confidence >= 0.9", float(hc), "points", "0",
                 hc == 0)
+        off = sum(r["off_2mm"] for r in st + ad)
+        res.add(sec, "all scenes: points more than 2 mm off with confidence > 0.5", float(off), "points", "0", off == 0)
+        add_reliability(res, sec, "clean and adverse scenes", st + ad)
         # speed, one core
         log(f"{pname}: speed")
         img = read_image(std / "scenes" / "polyp_cap_8mm" / "pattern.png")

@@ -530,6 +530,9 @@ def reconstruct(
     dense: bool = typer.Option(True, "--dense/--no-dense", help="dense depth map between the stripes"),
     mesh: bool = typer.Option(True, "--mesh/--no-mesh", help="surface mesh textured with the white frame"),
     as_json: bool = typer.Option(False, "--json", help="one JSON summary line per frame on stdout"),
+    min_confidence: float = typer.Option(0.5, "--min-confidence", help="keep only points of at least this "
+                                         "confidence (the probability that a point lies within 0.5 mm of the "
+                                         "surface), 0.5-1"),
 ) -> None:
     """3D point clouds (PLY with stripe id and confidence), dense depth maps and meshes of pattern frames."""
     import json as _json
@@ -540,16 +543,19 @@ def reconstruct(
     from endo3d.io.ply import write_mesh_ply, write_point_cloud_ply
     from endo3d.io.system import load_system
     from endo3d.reconstruct.dense import depth_picture_with_bar, mesh_from_depth
-    from endo3d.reconstruct.pipeline import Reconstructor
+    from endo3d.reconstruct.pipeline import ReconstructOptions, Reconstructor
 
     refused_any = False
     lines: list[tuple[str, bool]] = []
     with _errors():
+        if not 0.5 <= min_confidence <= 1.0:
+            raise CliError(f"--min-confidence: {min_confidence:g} is outside 0.5-1 (below 0.5 a point is more "
+                           "likely off than on the surface)")
         sysf = load_system(system)
         pat = resolve_pattern(pattern or sysf.pattern.name)
         target = check_output_folder(out, "reconstruct", inputs=[*frames, system, *_pattern_inputs(pattern)],
                                      option="-o")
-        rec = Reconstructor(sysf, pat, source=str(system))
+        rec = Reconstructor(sysf, pat, ReconstructOptions(min_confidence=min_confidence), source=str(system))
         paths = _frames(frames)
         images = [(p, read_image(p)) for p in paths]  # read all first: a bad file stops before any output
         for p, img in images:

@@ -19,9 +19,10 @@ from endo3d.geometry.rays import ALPHA_PLANE_TOL, PARALLEL_TOL, ConeSurface, int
 from endo3d.io.errors import InputError
 from endo3d.io.system import SystemFile, check_frame_size, pattern_fingerprint
 from endo3d.patterns.pattern import Pattern
-from endo3d.reconstruct._kernels import (POINT_DEPTH_JUMP, POINT_OK, POINT_OUT_OF_RANGE, POINT_VAGUE, cone_points,
+from endo3d.reconstruct._kernels import (POINT_DEPTH_JUMP, POINT_OUT_OF_RANGE, POINT_VAGUE, cone_points,
                                          faint_segments, kept_points, point_checks, select_points)
 from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
+from endo3d.reconstruct.confidence import calibrated_confidence, confidence_features
 
 
 FAINT_WINDOW = 41  # peaks along a track: the running median amplitude a segment is compared with
@@ -35,14 +36,26 @@ class ReconstructOptions:
     detect: StripeDetectOptions = field(default_factory=StripeDetectOptions)
     decode: DecodeOptions = field(default_factory=DecodeOptions)
     dense: DenseOptions = field(default_factory=DenseOptions)
-    min_confidence: float = 0.5  # points below (see Reconstruction.confidence) are dropped from the cloud
+    # points whose confidence (Reconstruction.confidence: the calibrated probability of lying within
+    # 0.5 mm of the surface) is below this are dropped from the cloud
+    min_confidence: float = 0.5
+    # the decoder's evidence (posterior x code score x the dash's agreement) times the probability of
+    # being within position_tol_mm given the centre's noise: points below this are dropped before the
+    # confidence is computed (what the confidence model was fitted on)
+    min_evidence: float = 0.5
     max_sigma_px: float = 0.25  # peaks whose centre is this uncertain (faint light at dash ends, dark tissue) are dropped
     # segments (runs of peaks) whose brightest peak is this much fainter than their track's running
     # median are dropped too: light leaking past an occluder, a remnant in a dash gap (the faint
     # ends of a bright dash stay)
     min_relative_amplitude: float = 0.1
-    position_tol_mm: float = 0.5  # the confidence is the probability of being within this of the surface
+    position_tol_mm: float = 0.5  # the evidence's position term: the probability of being within this of the surface
     min_identified_share: float = 0.05  # fewer identified points than this share of the detected: refused
+
+    def __post_init__(self) -> None:
+        for name in ("min_confidence", "min_evidence"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name} must be within 0-1, got {v}")
 
 
 @dataclass
@@ -54,8 +67,8 @@ class Reconstruction:
     points : (N, 3) float64, mm, camera frame
     uv : (N, 2) float64, px
     stripe_id : (N,) int32
-    confidence : (N,) float64 in [0, 1] — probability that the point's stripe identity is right and
-        that it lies within ``position_tol_mm`` of the surface (given its position uncertainty)
+    confidence : (N,) float64 in [0, 1] — the probability that the point lies within 0.5 mm of the
+        surface, calibrated on the bench (:mod:`endo3d.reconstruct.confidence`)
     sigma_z_mm : (N,) float64 — 1-sigma depth uncertainty from the stripe centre's
     n_detected : int — stripe points detected in the frame
     reasons : dict[str, int] — why the other detected points gave no 3D point
@@ -128,6 +141,11 @@ class Reconstructor:
             if same:
                 self._cone_alpha[k] = surf.alpha
         self._cone_group = np.array(group, bool)
+        # the model's own error, for the confidence: the calibration's held-out RMS of its default
+        # method (0.1 mm, conservative, for a calibration that does not say)
+        q = system.quality or {}
+        rms = q.get(f"stripes_heldout_rms_mm_{q.get('stripes_default_method')}")
+        self._model_rms_mm = float(rms) if isinstance(rms, (int, float)) and np.isfinite(rms) and rms > 0 else 0.1
         grid, nu, nv = self.camera.ray_grid(RAY_GRID_PX)
         self._ray_grid = (grid, nu, nv, float(RAY_GRID_PX))
 
@@ -154,7 +172,7 @@ class Reconstructor:
             faint = np.zeros(P, bool)
         conf_id = np.ascontiguousarray(dec.confidence, np.float64)
         sel_i, n_vague_id, n_faint = select_points(dec.stripe, conf_id, det.sigma_px, faint, float(opt.max_sigma_px),
-                                                   float(opt.min_confidence))
+                                                   float(opt.min_evidence))
         lab = dec.stripe[sel_i]
         # np.take: numpy's fancy indexing of rows of a 2D array is ~10x slower
         pts, dX_du = self._points_and_slopes(np.take(det.uv, sel_i, axis=0), lab)
@@ -170,8 +188,20 @@ class Reconstructor:
         conf, sig_z = np.empty(N), np.empty(N)
         point_checks(sel_i, det.track, det.n_tracks, pts, dX_du, np.ascontiguousarray(sig_px, np.float64),
                      conf_id, z0 - 0.1 * span, z1 + 0.1 * span,
-                     float(opt.position_tol_mm), float(opt.min_confidence), DEPTH_JUMP_WINDOW, status, conf, sig_z)
+                     float(opt.position_tol_mm), float(opt.min_evidence), DEPTH_JUMP_WINDOW, status, conf, sig_z)
         good, n_reason, n_status = kept_points(sel_i, status, dec.reason, len(DECODE_REASONS))
+        # the confidence: the evidence turned into the probability of lying within 0.5 mm
+        kept = sel_i[good]
+        tr = det.track[kept]
+        post, score = dec.track_posterior[tr], dec.track_score[tr]
+        via = dec.track_via[tr] if dec.track_via is not None else np.zeros(kept.size, bool)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            dash = np.where(post * score > 0, conf_id[kept] / (post * score), 0.0)  # the decoder's product
+        confidence = calibrated_confidence(confidence_features(post, score, dash, via, sig_z[good], self._model_rms_mm))
+        sure = confidence >= opt.min_confidence
+        n_unsure = int(kept.size - sure.sum())
+        if n_unsure:
+            good, confidence = good[sure], confidence[sure]
         reasons: dict[str, int] = {}
         for code, txt in DECODE_REASONS.items():
             if code and n_reason[code]:
@@ -182,22 +212,28 @@ class Reconstructor:
             reasons["off its track's depth trend (an occlusion edge)"] = int(n_status[POINT_DEPTH_JUMP])
         n_low = int(n_vague_id + n_status[POINT_VAGUE])
         if n_low:
-            reasons["confidence below the minimum"] = n_low
+            reasons["too little evidence (code, dash or centre)"] = n_low
+        if n_unsure:
+            reasons[f"confidence below {opt.min_confidence:g}"] = n_unsure
         if n_faint:
             reasons[f"faint light: centre uncertainty above {opt.max_sigma_px:g} px, or below "
                     f"{opt.min_relative_amplitude:g} of its track's amplitude"] = int(n_faint)
-        n_ok = int(n_status[POINT_OK])
+        n_ok = int(good.size)
         refused = None
         if P == 0:
             refused = "no stripe found in the frame"
         elif n_ok < opt.min_identified_share * P:
-            refused = (f"no stripe decoded: {n_ok} of {P} stripe points identified "
-                       "(a frame of another pattern, or the scene outside the calibrated range)")
+            if n_ok + n_unsure >= opt.min_identified_share * P:
+                refused = (f"only {n_ok} of {P} stripe points have a confidence of at least {opt.min_confidence:g} "
+                           "(lower the minimum confidence)")
+            else:
+                refused = (f"no stripe decoded: {n_ok} of {P} stripe points identified "
+                           "(a frame of another pattern, or the scene outside the calibrated range)")
         if refused:
             return Reconstruction(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int32), np.zeros(0),
                                   np.zeros(0), P, reasons, refused)
         keep = sel_i[good]
-        return Reconstruction(np.take(pts, good, axis=0), np.take(det.uv, keep, axis=0), dec.stripe_id[keep], conf[good],
+        return Reconstruction(np.take(pts, good, axis=0), np.take(det.uv, keep, axis=0), dec.stripe_id[keep], confidence,
                               sig_z[good], P, reasons, None)
 
     def _points_and_slopes(self, uv: np.ndarray, lab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
