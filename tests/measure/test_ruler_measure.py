@@ -49,11 +49,11 @@ def test_refusals():
     prof, _ = _profile_on(lambda X: np.full(len(X), 30.0))
     far = measure(prof, prof.uv[100] + [40.0, 0.0], prof.uv[300])
     assert far.distance_mm is None and "px from the laser line" in far.refused and far.refused.startswith("from:")
-    # outside the calibrated depth range
-    model = RulerModel(CAM, PROJ.stripe_surface(0.0), None, "surface", (40.0, 60.0), 0.0)
+    # far beyond the calibrated depth range: the plane's extrapolated error would be > 3x its own
+    model = RulerModel(CAM, PROJ.stripe_surface(0.0), None, "surface", (80.0, 100.0), 0.0)
     p2 = line_profile(prof.uv, prof.sigma_px, prof.confidence, np.zeros(len(prof), int), model)
     r = measure(p2, prof.uv[100], prof.uv[300])
-    assert r.distance_mm is None and "outside the calibrated depth range" in r.refused
+    assert r.distance_mm is None and "too far beyond the calibrated depth range" in r.refused
     # low confidence
     p3 = line_profile(prof.uv, prof.sigma_px, np.full(len(prof), 0.05), np.zeros(len(prof), int), MODEL)
     assert "not usable" in measure(p3, prof.uv[100], prof.uv[300]).refused
@@ -151,3 +151,30 @@ def test_no_line_at_all_is_said_so():
     none = line_profile(np.full((10, 2), np.nan), np.ones(10), np.zeros(10), np.ones(10, int), MODEL)
     assert measure(none, (10, 10), (20, 20)).refused == "from: no laser line found"
     assert find_polyp(none).reason == "no laser line found"
+
+
+def test_beyond_the_boards_depths_the_plane_is_used_with_a_growing_error():
+    """A wall at 30 mm, the boards at 40-60 mm: the light sheet holds there, the measurement is made,
+    its calibration term grown by the extrapolation factor (1.80 at 30 mm); a spline is not extrapolated."""
+    from endo3d.geometry.error_model import extrapolation_factor
+
+    prof, X = _profile_on(lambda X: np.full(len(X), 30.0))
+    rms = 0.05
+    inside = RulerModel(CAM, PROJ.stripe_surface(0.0), None, "surface", (20.0, 40.0), rms)
+    beyond = RulerModel(CAM, PROJ.stripe_surface(0.0), None, "surface", (40.0, 60.0), rms)
+    got = {}
+    for name, model in (("inside", inside), ("beyond", beyond)):
+        p = line_profile(prof.uv, prof.sigma_px, prof.confidence, np.zeros(len(prof), int), model)
+        got[name] = measure(p, prof.uv[100], prof.uv[300], model.calib_rms_mm)
+        assert got[name].refused is None
+    g = float(extrapolation_factor(30.0, (40.0, 60.0)))
+    assert g == pytest.approx(np.sqrt(13 / 4))
+    assert got["beyond"].distance_mm == pytest.approx(got["inside"].distance_mm)
+    s_in, s_out = got["inside"].uncertainty_mm, got["beyond"].uncertainty_mm
+    det2 = s_in ** 2 - 2 * rms ** 2  # the detection's share, the same in both
+    assert s_out ** 2 == pytest.approx(det2 + 2 * (g * rms) ** 2, rel=1e-6)
+    true = float(np.linalg.norm(X[300] - X[100]))
+    assert abs(got["beyond"].distance_mm - true) < 3 * s_out
+    # a depth spline's model is not extrapolated: beyond its range and margin the point is refused
+    spl = RulerModel(CAM, PROJ.stripe_surface(0.0), object(), "spline", (40.0, 60.0), rms)
+    assert not spl.in_range(np.array([[0.0, 0.0, 30.0]]))[0] and spl.in_range(np.array([[0.0, 0.0, 50.0]]))[0]

@@ -239,6 +239,11 @@ def run_ruler_bench(work: Path, quick: bool = False, progress=None) -> BenchResu
     res.add("distances", "relative accuracy (mean of 1 - |error| / distance)", float(100 * np.mean(rel)), "%",
             ">= 98", float(100 * np.mean(rel)) >= 98)
     res.add("distances", "refused on the standard set", float(len(samples) - len(meas)), "pairs")
+    # the simulator's light sheet is an exact plane: wherever a refusal names the depth range alone,
+    # the model held and the refusal was the calibration's boards', not the model's limit
+    n_range = sum(1 for s in samples if s.refused and "depth range" in s.refused)
+    res.add("distances", "refused for the depth range alone (the plane holds at every depth)", float(n_range),
+            "pairs", "0", n_range == 0)
     if along_z:
         share = 100 * float(np.mean(np.abs(along_z) <= 2.0))
         res.add("distances", f"along the surface on the flat walls ({len(along_z)} pairs, {along_refused} refused): "

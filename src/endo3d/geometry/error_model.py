@@ -31,6 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 __all__ = [
     "depth_error_mm",
     "disparity_px",
+    "extrapolation_factor",
     "lateral_error_mm",
     "relative_depth_error",
     "relative_depth_error_angles",
@@ -302,3 +303,39 @@ def disparity_px(depth_mm: ArrayLike, baseline_mm: ArrayLike, focal_px: ArrayLik
     d = _positive(baseline_mm, "baseline_mm")
     f = _positive(focal_px, "focal_px")
     return _out(f * d / z)
+
+
+def extrapolation_factor(depth_mm: ArrayLike, depth_range_mm: tuple[float, float]) -> FloatOrArray:
+    """How much a calibrated light-surface model's error grows beyond the depths it was fitted on.
+
+    A light surface (plane or cone) fitted to board points spread over ``[z0, z1]`` is a regression
+    of its position on depth: its prediction error at depth ``z`` grows as
+    ``sqrt(1 + (z - zm)^2 / var_z)`` with ``zm`` the mean and ``var_z = (z1 - z0)^2 / 12`` the variance
+    of depths spread evenly over the range. The calibration's held-out RMS is measured within the
+    range; the factor is 1 there and, beyond it, that growth relative to its value at the range's
+    ends: ``sqrt((1 + 12 (z - zm)^2 / (z1 - z0)^2) / 4)``, continuous at ``z0`` and ``z1`` and
+    about ``sqrt(3) |z - zm| / (z1 - z0)`` far out. NaN for non-finite depths.
+
+    Parameters
+    ----------
+    depth_mm : float or array_like, mm
+    depth_range_mm : (z0, z1), the calibrated depth range, z0 < z1
+
+    Returns
+    -------
+    float or ndarray, >= 1
+
+    Examples
+    --------
+    >>> [round(float(extrapolation_factor(z, (20.0, 40.0))), 3) for z in (15.0, 20.0, 30.0, 40.0, 60.0)]
+    [1.392, 1.0, 1.0, 1.0, 2.646]
+    """
+    z0, z1 = float(depth_range_mm[0]), float(depth_range_mm[1])
+    if not z1 > z0:
+        raise ValueError(f"depth_range_mm: must be (z0, z1) with z0 < z1, got {depth_range_mm}")
+    z = np.asarray(depth_mm, dtype=np.float64)
+    d = (z - 0.5 * (z0 + z1)) / (z1 - z0)
+    with np.errstate(invalid="ignore"):
+        g = np.where((z >= z0) & (z <= z1), 1.0, np.sqrt((1.0 + 12.0 * d * d) / 4.0))
+    g = np.where(np.isfinite(z), g, np.nan)
+    return _out(g)

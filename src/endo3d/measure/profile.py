@@ -15,6 +15,7 @@ import numpy as np
 
 from endo3d.calib.laser import DepthSpline
 from endo3d.geometry.camera import Camera
+from endo3d.geometry.error_model import extrapolation_factor
 from endo3d.geometry.rays import PlaneSurface
 
 #: Reasons a profile point has no 3D position (beyond the detector's own reasons).
@@ -22,7 +23,7 @@ PROFILE_REASONS = {
     0: "ok",
     10: "no laser line here",
     11: "the pixel's ray does not meet the light surface",
-    12: "outside the calibrated depth range",
+    12: "beyond the depths where the calibrated model holds",
     13: "low detection confidence",
 }
 
@@ -37,7 +38,8 @@ REASON_MESSAGES = {
     5: "it is ambiguous there (two lines of similar strength, an edge, or a jump along it)",
     10: "no laser line was found there",
     11: "the camera's view there does not meet the laser's light sheet",
-    12: "it is outside the calibrated depth range",
+    12: "it is too far beyond the calibrated depth range (the calibration's error there would be more than "
+        "3 times its error within the range)",
     13: "it is detected with too little confidence there",
 }
 
@@ -64,7 +66,11 @@ class RulerModel:
     depth_range_mm: tuple[float, float]
     calib_rms_mm: float  # held-out triangulation RMS of the chosen method
     line_axis: str = "rows"  # the detector scans rows (the line crosses each row) or columns
-    depth_margin: float = 0.05
+    depth_margin: float = 0.05  # a depth spline is not extrapolated beyond this share of the range
+    # a light surface (plane, cone) is used beyond the boards' depths while its error, growing as it
+    # extrapolates (geometry.error_model.extrapolation_factor), stays within this many times its
+    # error within the range (the held-out RMS)
+    max_model_growth: float = 3.0
 
     @classmethod
     def from_system(cls, system, stripe_index: int = 0) -> RulerModel:
@@ -99,12 +105,21 @@ class RulerModel:
         t = self.surface.intersect(np.zeros(3), rays)
         return rays * t[:, None]
 
+    def model_factor(self, points: np.ndarray) -> np.ndarray:
+        """(N,) how many times its in-range error (``calib_rms_mm``) the model's error is at these
+        points' depths (:func:`~endo3d.geometry.error_model.extrapolation_factor`; NaN where not finite)."""
+        return np.asarray(extrapolation_factor(points[:, 2], self.depth_range_mm), np.float64).reshape(-1)
+
     def in_range(self, points: np.ndarray) -> np.ndarray:
-        """(N,) bool: depth inside the calibrated range (with the margin)."""
+        """(N,) bool: where the model holds: a light surface while its extrapolation error stays within
+        ``max_model_growth`` times its in-range error; a depth spline within the range and its margin."""
         z0, z1 = self.depth_range_mm
-        m = self.depth_margin * (z1 - z0)
         z = points[:, 2]
-        return np.isfinite(z) & (z >= z0 - m) & (z <= z1 + m)
+        if self.method == "spline" and self.spline is not None:
+            m = self.depth_margin * (z1 - z0)
+            return np.isfinite(z) & (z >= z0 - m) & (z <= z1 + m)
+        with np.errstate(invalid="ignore"):
+            return np.isfinite(z) & (z > 0) & (self.model_factor(points) <= self.max_model_growth)
 
     def jacobian_across(self, uv: np.ndarray, step_px: float = 0.25, rays: np.ndarray | None = None) -> np.ndarray:
         """(N, 3) mm/px: derivative of the 3D point with respect to the pixel coordinate that crosses the line.
@@ -140,6 +155,9 @@ class LineProfile:
     corr_rows : float — the detection errors of neighbouring points are correlated: each is white
         noise smoothed along the line by a Gaussian of this sigma (scan lines; the detector's
         ``smooth_along_px``); 0: independent
+    model_factor : (M,) or None — per point, the calibration's error there in units of its in-range
+        error (1 within the calibrated depth range, more beyond it: :meth:`RulerModel.model_factor`);
+        None: 1 everywhere
     """
 
     uv: np.ndarray
@@ -149,6 +167,13 @@ class LineProfile:
     confidence: np.ndarray
     reason: np.ndarray
     corr_rows: float = 0.0
+    model_factor: np.ndarray | None = None
+
+    def calib_factor(self, i: int) -> float:
+        """The calibration error's factor at point ``i`` (1 where none is known)."""
+        if self.model_factor is None or not np.isfinite(self.model_factor[i]):
+            return 1.0
+        return float(self.model_factor[i])
 
     @property
     def valid(self) -> np.ndarray:
@@ -191,7 +216,10 @@ def line_profile(uv: np.ndarray, sigma_px: np.ndarray, confidence: np.ndarray, d
     X[bad] = np.nan
     sig = np.asarray(sigma_px, dtype=np.float64)
     J[bad] = np.nan
-    return LineProfile(uv, X, sig, J, np.asarray(confidence, dtype=np.float64), reason, float(corr_rows))
+    g = np.ones(uv.shape[0])
+    if not (model.method == "spline" and model.spline is not None):
+        g[~bad] = model.model_factor(X[~bad])
+    return LineProfile(uv, X, sig, J, np.asarray(confidence, dtype=np.float64), reason, float(corr_rows), g)
 
 
 # ------------------------------------------------------------------------ along the surface

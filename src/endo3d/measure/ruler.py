@@ -34,6 +34,11 @@ class MeasureOptions:
     along_doubt : float
         Share of the along-surface length's estimated corrections (the noise's bias, the relief the
         smoothing takes off) counted in its uncertainty.
+    polyp_max_model_factor : float
+        The polyp search keeps to the line's points where the calibration's error is at most this
+        many times its in-range error (:attr:`LineProfile.model_factor`; 1.08: the calibrated depths
+        and 5 % of the range beyond them). Beyond, the wall of a lumen seen along its axis reaches
+        far out, and no wall trend fits the line.
     """
 
     max_snap_px: float = 12.0
@@ -43,6 +48,7 @@ class MeasureOptions:
     min_polyp_height_mm: float = 0.25
     along_max_half_window: int = 128
     along_doubt: float = 1.0
+    polyp_max_model_factor: float = 1.08
 
     def __post_init__(self) -> None:
         for name, val, lo, hi in (("max_snap_px", self.max_snap_px, 0.0, 1e4),
@@ -50,7 +56,8 @@ class MeasureOptions:
                                   ("min_confidence", self.min_confidence, 0.0, 1.0),
                                   ("max_relative_uncertainty", self.max_relative_uncertainty, 0.0, 10.0),
                                   ("min_polyp_height_mm", self.min_polyp_height_mm, 0.0, 100.0),
-                                  ("along_doubt", self.along_doubt, 0.0, 10.0)):
+                                  ("along_doubt", self.along_doubt, 0.0, 10.0),
+                                  ("polyp_max_model_factor", self.polyp_max_model_factor, 1.0, 100.0)):
             if not (isinstance(val, (int, float)) and lo <= float(val) <= hi):
                 raise ValueError(f"{name}: must be within {lo:g}-{hi:g}, got {val!r}")
         if not (isinstance(self.along_max_half_window, int) and self.along_max_half_window >= 0):
@@ -196,7 +203,8 @@ def measure(profile: LineProfile, from_uv, to_uv, calib_rms_mm: float = 0.0,
     Returns the straight 3D distance and the distance along the surface, each with a 1-sigma
     uncertainty. Straight: ``d = |X_b - X_a|`` with ``sigma^2 = (e . J_a s_a)^2 + (e . J_b s_b)^2
     + 2 rms_calib^2`` (``e`` the unit chord, ``J s`` an endpoint's detection error carried through
-    the calibration, ``rms_calib`` the calibration's held-out triangulation RMS). Along the surface:
+    the calibration, ``rms_calib`` the calibration's held-out triangulation RMS, times
+    :attr:`LineProfile.model_factor` at each end beyond the calibrated depths). Along the surface:
     the arc length of the profile smoothed at the scale of its own noise, its noise bias taken off
     and its uncertainty from :func:`endo3d.measure.profile.surface_length`, plus the same
     calibration term; when the relief cannot be told from the noise it is None with the reason in
@@ -226,14 +234,16 @@ def measure(profile: LineProfile, from_uv, to_uv, calib_rms_mm: float = 0.0,
         return _refuse("both points snap to the same place on the line", fa, fb)
     e = (Xb - Xa) / d
     var_det = _sigma_point_along(profile, ia, e) ** 2 + _sigma_point_along(profile, ib, e) ** 2
-    sigma = float(np.sqrt(var_det + 2.0 * calib_rms_mm ** 2))
+    # the calibration's error at each end: its held-out RMS, grown where the model extrapolates
+    var_cal = (calib_rms_mm * profile.calib_factor(ia)) ** 2 + (calib_rms_mm * profile.calib_factor(ib)) ** 2
+    sigma = float(np.sqrt(var_det + var_cal))
     # along the surface: the arc length of the profile smoothed at the scale of its noise
     sl = surface_length(profile, ia, ib, Xa, Xb, options.max_gap_px, options.along_max_half_window,
                         options.along_doubt)
     along = along_sigma = None
     if sl.length_mm is not None:
         along = sl.length_mm
-        along_sigma = float(np.sqrt(sl.sigma_mm ** 2 + 2.0 * calib_rms_mm ** 2))
+        along_sigma = float(np.sqrt(sl.sigma_mm ** 2 + var_cal))
         if along_sigma > options.max_relative_uncertainty * along:
             along = along_sigma = None
             along_why = "the surface between the points cannot be told from the noise"
@@ -292,12 +302,18 @@ def find_polyp(profile: LineProfile, calib_rms_mm: float = 0.0, options: Measure
     polyp, each branch longer than 20 points is searched on its own and the clearest bump is proposed.
     """
     v = profile.valid
+    if profile.model_factor is not None:
+        with np.errstate(invalid="ignore"):
+            v = v & ~(profile.model_factor > options.polyp_max_model_factor)
     if not np.isfinite(profile.uv).any():
         return PolypProposal(False, "no laser line found")
     if v.sum() < 20:
         return PolypProposal(False, "too few line points to look for a polyp")
     P = profile.points[v]
     uv = profile.uv[v]
+    # the calibration's error where the line lies beyond the calibrated depths (the largest, to be safe)
+    if profile.model_factor is not None and np.isfinite(profile.model_factor[v]).any():
+        calib_rms_mm = calib_rms_mm * max(1.0, float(np.nanmax(profile.model_factor[v])))
     whole = _find_polyp_in(P, uv, calib_rms_mm, options, camera)
     if whole.found:
         return whole
