@@ -34,7 +34,7 @@ POSITION_TOL_MM = 0.5
 
 
 def confidence_features(posterior: np.ndarray, code_score: np.ndarray, dash_agreement: np.ndarray,
-                        from_neighbour: np.ndarray, sigma_z_mm: np.ndarray, model_rms_mm: float) -> np.ndarray:
+                        from_neighbour: np.ndarray, sigma_z_mm: np.ndarray, model_rms_mm) -> np.ndarray:
     """The features of the confidence model, one row per point.
 
     Parameters
@@ -45,7 +45,8 @@ def confidence_features(posterior: np.ndarray, code_score: np.ndarray, dash_agre
     dash_agreement : (N,) — its own dash's agreement with the stripe's code, [0, 1]
     from_neighbour : (N,) bool
     sigma_z_mm : (N,) — the depth uncertainty from the stripe centre's noise, mm
-    model_rms_mm : float — the calibration's held-out triangulation RMS, mm
+    model_rms_mm : float or (N,) — the calibration's error there, mm: its held-out triangulation RMS
+        (times :func:`~endo3d.geometry.error_model.extrapolation_factor` beyond the calibrated depths)
 
     Returns
     -------
@@ -59,7 +60,7 @@ def confidence_features(posterior: np.ndarray, code_score: np.ndarray, dash_agre
     [[1.0, -13.816, 1.0, 1.0, 0.0, 2.303]]
     """
     post = np.asarray(posterior, np.float64)
-    sig = np.sqrt(np.asarray(sigma_z_mm, np.float64) ** 2 + float(model_rms_mm) ** 2)
+    sig = np.sqrt(np.asarray(sigma_z_mm, np.float64) ** 2 + np.asarray(model_rms_mm, np.float64) ** 2)
     return np.c_[np.ones_like(post), np.log(np.clip(1.0 - post, 1e-6, 1.0)),
                  np.clip(np.asarray(code_score, np.float64), 0.0, 1.0),
                  np.clip(np.asarray(dash_agreement, np.float64), 0.0, 1.0),

@@ -22,6 +22,7 @@ from endo3d.patterns.pattern import Pattern
 from endo3d.reconstruct._kernels import (POINT_DEPTH_JUMP, POINT_OUT_OF_RANGE, POINT_VAGUE, cone_points,
                                          faint_segments, kept_points, point_checks, select_points)
 from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
+from endo3d.geometry.error_model import extrapolation_factor
 from endo3d.reconstruct.confidence import calibrated_confidence, confidence_features
 
 
@@ -150,6 +151,17 @@ class Reconstructor:
         self._ray_grid = (grid, nu, nv, float(RAY_GRID_PX))
 
     @property
+    def accepted_depths_mm(self) -> tuple[float, float]:
+        """(nearest, farthest) depth, mm, at which points are kept: the calibrated range with a 10 %
+        margin. Beyond it the direct code cannot tell the stripes apart well enough: kept as far as
+        the projector model's extrapolated error allows (3 times its own, within the decoder's
+        hypotheses, 7.9-78.7 mm on the bench's default), the adverse set's points more than 2 mm off
+        rose from 91 to 257, with no lit stripe point of the bench's scenes won back."""
+        z0, z1 = map(float, self.system.depth_range_mm)
+        span = z1 - z0
+        return z0 - 0.1 * span, z1 + 0.1 * span
+
+    @property
     def image_size(self) -> tuple[int, int]:
         return tuple(self.system.image_size)  # type: ignore[return-value]
 
@@ -176,8 +188,7 @@ class Reconstructor:
         lab = dec.stripe[sel_i]
         # np.take: numpy's fancy indexing of rows of a 2D array is ~10x slower
         pts, dX_du = self._points_and_slopes(np.take(det.uv, sel_i, axis=0), lab)
-        z0, z1 = self.system.depth_range_mm
-        span = z1 - z0
+        z_lo, z_hi = self.accepted_depths_mm
         # uncertainty: the position's derivative along the row times the centre's sigma (the larger
         # of the noise model's and the scatter realised along the track); confidence: the
         # identity's, times the probability that the point is within position_tol_mm of the
@@ -187,7 +198,7 @@ class Reconstructor:
         status = np.empty(N, np.int8)
         conf, sig_z = np.empty(N), np.empty(N)
         point_checks(sel_i, det.track, det.n_tracks, pts, dX_du, np.ascontiguousarray(sig_px, np.float64),
-                     conf_id, z0 - 0.1 * span, z1 + 0.1 * span,
+                     conf_id, z_lo, z_hi,
                      float(opt.position_tol_mm), float(opt.min_evidence), DEPTH_JUMP_WINDOW, status, conf, sig_z)
         good, n_reason, n_status = kept_points(sel_i, status, dec.reason, len(DECODE_REASONS))
         # the confidence: the evidence turned into the probability of lying within 0.5 mm
@@ -197,7 +208,8 @@ class Reconstructor:
         via = dec.track_via[tr] if dec.track_via is not None else np.zeros(kept.size, bool)
         with np.errstate(invalid="ignore", divide="ignore"):
             dash = np.where(post * score > 0, conf_id[kept] / (post * score), 0.0)  # the decoder's product
-        confidence = calibrated_confidence(confidence_features(post, score, dash, via, sig_z[good], self._model_rms_mm))
+        rms = self._model_rms_mm * np.asarray(extrapolation_factor(pts[good, 2], self.system.depth_range_mm)).reshape(-1)
+        confidence = calibrated_confidence(confidence_features(post, score, dash, via, sig_z[good], rms))
         sure = confidence >= opt.min_confidence
         n_unsure = int(kept.size - sure.sum())
         if n_unsure:
