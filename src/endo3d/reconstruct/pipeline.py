@@ -230,17 +230,15 @@ class Reconstructor:
         if n_faint:
             reasons[f"faint light: centre uncertainty above {opt.max_sigma_px:g} px, or below "
                     f"{opt.min_relative_amplitude:g} of its track's amplitude"] = int(n_faint)
-        n_ok = int(good.size)
+        # whether the frame decoded at all: the points identified and checked, whatever confidence
+        # the caller keeps (a strict --min-confidence thins the cloud, it does not refuse the frame)
+        n_ok = int(good.size) + n_unsure
         refused = None
         if P == 0:
             refused = "no stripe found in the frame"
         elif n_ok < opt.min_identified_share * P:
-            if n_ok + n_unsure >= opt.min_identified_share * P:
-                refused = (f"only {n_ok} of {P} stripe points have a confidence of at least {opt.min_confidence:g} "
-                           "(lower the minimum confidence)")
-            else:
-                refused = (f"no stripe decoded: {n_ok} of {P} stripe points identified "
-                           "(a frame of another pattern, or the scene outside the calibrated range)")
+            refused = (f"no stripe decoded: {n_ok} of {P} stripe points identified "
+                       "(a frame of another pattern, or the scene outside the calibrated range)")
         if refused:
             return Reconstruction(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0, np.int32), np.zeros(0),
                                   np.zeros(0), P, reasons, refused)
