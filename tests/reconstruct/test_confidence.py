@@ -84,3 +84,14 @@ def test_pipeline_confidence_is_calibrated_and_filtered(small_coded_calibration)
     assert strict["n_points"] <= f["n_points"]
     with pytest.raises(ValueError, match="min_confidence"):
         ReconstructOptions(min_confidence=1.5)
+
+
+def test_the_pipelines_fast_form_is_the_model():
+    from endo3d.reconstruct.confidence import point_confidence
+
+    rng = np.random.default_rng(7)
+    n = 5000
+    args = (np.where(rng.random(n) < 0.2, rng.uniform(0.5, 1.0, n), 1.0), rng.uniform(0.0, 1.2, n),
+            rng.uniform(-0.1, 1.1, n), rng.random(n) < 0.3, rng.uniform(0.0, 1.0, n), rng.uniform(0.01, 0.5, n))
+    np.testing.assert_allclose(point_confidence(*args), calibrated_confidence(confidence_features(*args)),
+                               rtol=1e-12, atol=1e-14)

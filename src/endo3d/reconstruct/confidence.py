@@ -72,6 +72,29 @@ def calibrated_confidence(features: np.ndarray, weights: np.ndarray = CONFIDENCE
     return expit(np.asarray(features, np.float64) @ np.asarray(weights, np.float64))
 
 
+def point_confidence(posterior: np.ndarray, code_score: np.ndarray, dash_agreement: np.ndarray,
+                     from_neighbour: np.ndarray, sigma_z_mm: np.ndarray, model_rms_mm,
+                     weights: np.ndarray = CONFIDENCE_WEIGHTS) -> np.ndarray:
+    """``calibrated_confidence(confidence_features(...))`` without the (N, 6) matrix: what the
+    pipeline runs per frame (the same to rounding; about 3x faster on 20 000 points).
+
+    Examples
+    --------
+    >>> args = (np.array([1.0, 0.9]), np.array([0.95, 1.0]), np.array([0.8, 0.6]), np.array([False, True]),
+    ...         np.array([0.03, 0.2]), 0.05)
+    >>> bool(np.allclose(point_confidence(*args), calibrated_confidence(confidence_features(*args))))
+    True
+    """
+    w = np.asarray(weights, np.float64)
+    sig2 = np.square(np.asarray(sigma_z_mm, np.float64)) + np.square(np.asarray(model_rms_mm, np.float64))
+    t = w[0] + w[1] * np.log(np.clip(1.0 - np.asarray(posterior, np.float64), 1e-6, 1.0))
+    t += w[2] * np.clip(code_score, 0.0, 1.0)
+    t += w[3] * np.clip(dash_agreement, 0.0, 1.0)
+    t += w[4] * np.asarray(from_neighbour, np.float64)
+    t += w[5] * (np.log(POSITION_TOL_MM) - 0.5 * np.log(np.maximum(sig2, 1e-12)))
+    return expit(t)
+
+
 def fit_confidence_weights(features: np.ndarray, good: np.ndarray, sample_weight: np.ndarray | None = None) -> np.ndarray:
     """The weights of the logistic model, by maximum likelihood (weighted log loss, BFGS).
 

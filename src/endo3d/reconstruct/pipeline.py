@@ -23,7 +23,7 @@ from endo3d.reconstruct._kernels import (POINT_DEPTH_JUMP, POINT_OUT_OF_RANGE, P
                                          faint_segments, kept_points, point_checks, select_points)
 from endo3d.reconstruct.dense import DenseDepth, DenseOptions, dense_depth
 from endo3d.geometry.error_model import extrapolation_factor
-from endo3d.reconstruct.confidence import calibrated_confidence, confidence_features
+from endo3d.reconstruct.confidence import point_confidence
 
 
 FAINT_WINDOW = 41  # peaks along a track: the running median amplitude a segment is compared with
@@ -209,7 +209,7 @@ class Reconstructor:
         with np.errstate(invalid="ignore", divide="ignore"):
             dash = np.where(post * score > 0, conf_id[kept] / (post * score), 0.0)  # the decoder's product
         rms = self._model_rms_mm * np.asarray(extrapolation_factor(pts[good, 2], self.system.depth_range_mm)).reshape(-1)
-        confidence = calibrated_confidence(confidence_features(post, score, dash, via, sig_z[good], rms))
+        confidence = point_confidence(post, score, dash, via, sig_z[good], rms)
         sure = confidence >= opt.min_confidence
         n_unsure = int(kept.size - sure.sum())
         if n_unsure:
