@@ -73,13 +73,19 @@ def _label_of(det, dec, rows_lo, rows_hi, u_near):
     return int(tr[0]), int(dec.track_label[tr[0]]), int(dec.track_reason[tr[0]])
 
 
-def test_a_short_track_is_identified_from_its_neighbours(wall):
-    det, model = wall
+def _cut_fragment(det, model):
+    """A track with identified neighbours cut down to a 26-row fragment: (label, fragment peaks, the
+    cut detection, its rows v0-v1 and u near the fragment)."""
     dec = decode_stripes(det, model)
     t, lab = _a_track_between_identified_neighbours(det, dec, model.pattern)
     frag, keep = _fragment(det, t, 26)
     cut = _subset(det, keep)
-    v0, v1, u0 = det.uv[frag, 1].min(), det.uv[frag, 1].max() + 1, float(np.median(det.uv[frag, 0]))
+    return lab, frag, cut, det.uv[frag, 1].min(), det.uv[frag, 1].max() + 1, float(np.median(det.uv[frag, 0]))
+
+
+def test_a_short_track_is_identified_from_its_neighbours(wall):
+    det, model = wall
+    lab, frag, cut, v0, v1, u0 = _cut_fragment(det, model)
     # alone, the fragment's code is unreadable
     tc, lab_off, why = _label_of(cut, decode_stripes(cut, model, OFF), v0, v1, u0)
     assert lab_off == -1 and why == 2
@@ -143,11 +149,7 @@ def test_no_fill_where_a_nearer_stripe_reads_as_well(wall):
     from endo3d.patterns.pattern import Pattern
 
     det, model = wall
-    dec = decode_stripes(det, model)
-    t, lab = _a_track_between_identified_neighbours(det, dec, model.pattern)
-    frag, keep = _fragment(det, t, 26)
-    cut = _subset(det, keep)
-    v0, v1, u0 = det.uv[frag, 1].min(), det.uv[frag, 1].max() + 1, float(np.median(det.uv[frag, 0]))
+    lab, frag, cut, v0, v1, u0 = _cut_fragment(det, model)
     # the stripes' depths along the fragment's middle ray: the nearest one nearer than its own
     n = len(model.pattern.stripes)
     ray = model.camera.rays_at(det.uv[frag[frag.size // 2]][None, :])

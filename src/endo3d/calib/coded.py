@@ -27,6 +27,7 @@ from endo3d.calib.pairs import board_line_points, flat_field, pair_board_pose
 from endo3d.calib.result import CalibrationResult, PairResult
 from endo3d.calib.stripes import calibrate_stripes, projector_entry, to_stripe_entries
 from endo3d.decode.reference import track_samples
+from endo3d.decode.stripes import DecodeOptions
 from endo3d.detect.stripes import detect_stripes, find_zero_order, relative_amplitude
 from endo3d.geometry.projector import rotvec_from_rotation
 from endo3d.io.errors import InputError
@@ -178,7 +179,8 @@ def calibrate_coded_pairs(cam_res, board, loaded, w: np.ndarray, proj_dir, patte
             uv, X, _ = board_line_points(cam, board, R, t, det.uv[idx])
             if X.shape[0] >= 10:
                 lifted[tr] = (uv, X)
-                rows, uu, lit = track_samples(det, tri[tr], 2, 0.35)
+                # (the decoder's lit rule, every 2nd row: the boards' tracks are few)
+                rows, uu, lit = track_samples(det, tri[tr], 2, DecodeOptions().rel_lit)
                 _, Xc, kc = board_line_points(cam, board, R, t, np.c_[uu, rows])
                 if Xc.shape[0] >= 8:
                     code_tracks.append(CodeTrack(name, Xc, lit[kc]))

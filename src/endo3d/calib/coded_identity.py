@@ -114,8 +114,15 @@ def _x_from_angles(sign: float, a: float, b: float) -> np.ndarray:
 
 
 def _angles_from_x(x: np.ndarray) -> tuple[float, float, float]:
+    """(sign, a, b) with ``_x_from_angles(sign, a, b)`` parallel to ``x``."""
     s = 1.0 if x[0] >= 0 else -1.0
-    return s, float(x[2] / x[0] * s * s), float(x[1] / abs(x[0]))
+    return s, float(x[2] / x[0]), float(x[1] / abs(x[0]))
+
+
+def track_teeth(tracks: list[CodeTrack], centre: np.ndarray, x_axis: np.ndarray, comb: np.ndarray) -> np.ndarray:
+    """(n_tracks,) int: each track's tooth of the sorted ``comb``, from its points' median alpha."""
+    med = np.array([np.median(cone_alpha(t.points, centre, x_axis)) for t in tracks])
+    return comb_residual(med, comb)[1]
 
 
 def search_cone_axis(points: np.ndarray, comb: np.ndarray, baseline_mm: tuple[float, float] = (1.0, 14.0),
@@ -263,9 +270,7 @@ def code_search(tracks: list[CodeTrack], pattern: Pattern, centre: np.ndarray, x
     R0 = projector_axes(x_axis)
     P = np.concatenate([t.points for t in tracks])
     obs = np.where(np.concatenate([t.lit for t in tracks]), 1, -1)
-    # each track's tooth, from its median alpha
-    med = np.array([np.median(cone_alpha(t.points, centre, x_axis)) for t in tracks])
-    k = np.repeat(comb_residual(med, sc)[1], [t.points.shape[0] for t in tracks])
+    k = np.repeat(track_teeth(tracks, centre, x_axis, sc), [t.points.shape[0] for t in tracks])
     if P.shape[0] > max_rows:  # a share is read as well from a random subset of the rows
         keep = np.random.default_rng(0).choice(P.shape[0], max_rows, replace=False)
         P, obs, k = P[keep], obs[keep], k[keep]
@@ -331,14 +336,12 @@ def identify_by_code(tracks: list[CodeTrack], pattern: Pattern, min_tracks: int 
                                    f"{best:.0%}, next {other:.0%})", agreement=best, runner_up=other,
                             n_tracks=len(tracks))
     # the identities fixed: centre and axis again from every track's points, then the roll once more
-    al_sorted = comb
     pts, als = [], []
-    for t in tracks:
-        _, k = comb_residual(np.array([np.median(cone_alpha(t.points, centre, x))]), al_sorted)
-        j = int(k[0]) + shift
+    for t, k in zip(tracks, track_teeth(tracks, centre, x, comb)):
+        j = int(k) + shift
         if 0 <= j < comb.size:
             pts.append(t.points)
-            als.append(np.full(t.points.shape[0], al_sorted[j]))
+            als.append(np.full(t.points.shape[0], comb[j]))
     centre2, x2 = fit_cone_axis(np.concatenate(pts), np.concatenate(als), centre, x)
     shift2, roll2, scores2 = code_search(tracks, pattern, centre2, x2)
     if shift2 != 0:  # the refit took up the shift: it must now read as no shift
